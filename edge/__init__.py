@@ -1,0 +1,1 @@
+"""The arm side: executes measure requests on one arm and answers with readings."""

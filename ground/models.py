@@ -1,0 +1,282 @@
+"""Hypotheses: parameterized shapes on the field, their priors and their likelihood.
+
+A *model* is a set of hypotheses indexed by a parameter vector ``theta``.  The prior is uniform
+over a box (Knuth, Erner & Frasso 2007, eqs. 5-7).  A hypothesis predicts the light level at a
+point: ``d_white`` inside the shape and ``d_black`` outside, and a reading is that level plus
+Gaussian noise of standard deviation ``sigma`` (eq. 8).
+
+Everything is vectorized: ``theta`` has shape ``(n, ndim)`` (n hypotheses) and the measurement
+points ``x``, ``y`` have shape ``(m,)``; predictions have shape ``(n, m)``.
+Lengths are in cm, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FIELD_X = (0.0, 20.0)
+FIELD_Y = (0.0, 30.0)
+RADIUS = (1.0, 15.0)
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One model parameter with a uniform prior on ``[low, high]`` in ``unit``."""
+
+    name: str
+    unit: str
+    low: float
+    high: float
+
+    def __post_init__(self) -> None:
+        for bound in ("low", "high"):
+            if not math.isfinite(getattr(self, bound)):
+                raise ValueError(f"parameter {self.name!r}: {bound} must be finite")
+        if not self.high > self.low:
+            raise ValueError(
+                f"parameter {self.name!r}: empty prior range [{self.low}, {self.high}] "
+                f"(high must exceed low)"
+            )
+
+    @property
+    def width(self) -> float:
+        return self.high - self.low
+
+
+@dataclass(frozen=True)
+class Levels:
+    """Sensor levels: expected reading on white and on black, and the noise sd (reading units)."""
+
+    d_white: float = 1.0
+    d_black: float = 0.0
+    sigma: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("d_white", "d_black", "sigma"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"levels: {name} must be finite, got {getattr(self, name)}")
+        if not self.sigma > 0:
+            raise ValueError(f"levels: sigma must be > 0, got {self.sigma}")
+        if self.d_white == self.d_black:
+            raise ValueError("levels: d_white and d_black must differ, or no reading is informative")
+
+
+@dataclass(frozen=True)
+class Field:
+    """The rectangular field in cm."""
+
+    x: tuple[float, float] = FIELD_X
+    y: tuple[float, float] = FIELD_Y
+
+    def __post_init__(self) -> None:
+        for axis in ("x", "y"):
+            lo, hi = getattr(self, axis)
+            if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+                raise ValueError(f"field: empty or non-finite {axis} range [{lo}, {hi}]")
+
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask of points inside the field (edges included)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        return (x >= self.x[0]) & (x <= self.x[1]) & (y >= self.y[0]) & (y <= self.y[1])
+
+
+@dataclass(frozen=True)
+class Data:
+    """Readings ``value`` taken at points (``x``, ``y``) in cm; all three arrays have shape (m,)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    value: np.ndarray
+
+    def __post_init__(self) -> None:
+        arrays = {}
+        for name in ("x", "y", "value"):
+            a = np.atleast_1d(np.asarray(getattr(self, name), dtype=float))
+            if a.ndim != 1:
+                raise ValueError(f"data: {name} must be one-dimensional, got shape {a.shape}")
+            bad = ~np.isfinite(a)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"data: {name}[{i}] is {a[i]} (readings and points must be finite)")
+            arrays[name] = a
+            object.__setattr__(self, name, a)
+        if not (len(arrays["x"]) == len(arrays["y"]) == len(arrays["value"])):
+            raise ValueError(
+                f"data: x, y and value lengths differ "
+                f"({len(arrays['x'])}, {len(arrays['y'])}, {len(arrays['value'])})"
+            )
+
+    def __len__(self) -> int:
+        return len(self.value)
+
+    @classmethod
+    def empty(cls) -> Data:
+        return cls(np.empty(0), np.empty(0), np.empty(0))
+
+    def append(self, x: float, y: float, value: float) -> Data:
+        """Return a new ``Data`` with one more reading."""
+        return Data(np.append(self.x, x), np.append(self.y, y), np.append(self.value, value))
+
+
+@dataclass(frozen=True)
+class Model:
+    """A parameterized set of hypotheses with a uniform prior and a two-level forward model.
+
+    Subclasses define ``name``, ``params`` and ``inside``.
+    """
+
+    levels: Levels = field(default_factory=Levels)
+    field: Field = field(default_factory=Field)
+    name: str = "model"
+
+    @property
+    def params(self) -> tuple[Parameter, ...]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    @property
+    def ndim(self) -> int:
+        return len(self.params)
+
+    @property
+    def names(self) -> list[str]:
+        return [p.name for p in self.params]
+
+    @property
+    def low(self) -> np.ndarray:
+        return np.array([p.low for p in self.params])
+
+    @property
+    def high(self) -> np.ndarray:
+        return np.array([p.high for p in self.params])
+
+    @property
+    def log_prior_volume(self) -> float:
+        """log of the prior box volume (the prior density is its inverse)."""
+        return float(np.sum(np.log(self.high - self.low)))
+
+    def from_unit(self, u: np.ndarray) -> np.ndarray:
+        """Map points of the unit cube, shape (n, ndim), to parameters (prior transform)."""
+        u = np.asarray(u, dtype=float)
+        return self.low + u * (self.high - self.low)
+
+    def to_unit(self, theta: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`from_unit`."""
+        return (np.asarray(theta, dtype=float) - self.low) / (self.high - self.low)
+
+    def sample_prior(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` hypotheses drawn from the prior, shape (n, ndim)."""
+        return self.from_unit(rng.random((n, self.ndim)))
+
+    def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean (n, m): is point j inside the shape of hypothesis i."""
+        raise NotImplementedError
+
+    def predict(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Expected reading (n, m) of each hypothesis at each point."""
+        lv = self.levels
+        return np.where(self.inside(theta, x, y), lv.d_white, lv.d_black)
+
+    def reading_log_likelihoods(self, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-reading log-likelihood if the point is white, and if it is black; each (m,)."""
+        lv = self.levels
+        value = np.asarray(value, dtype=float)
+        norm = -0.5 * math.log(2.0 * math.pi) - math.log(lv.sigma)
+        lw = norm - 0.5 * ((value - lv.d_white) / lv.sigma) ** 2
+        lb = norm - 0.5 * ((value - lv.d_black) / lv.sigma) ** 2
+        return lw, lb
+
+    def log_likelihood(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        """Gaussian log-likelihood of ``data`` under each hypothesis, shape (n,)."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        if len(data) == 0:
+            return np.zeros(theta.shape[0])
+        lw, lb = self.reading_log_likelihoods(data.value)
+        ins = self.inside(theta, data.x, data.y)
+        base = lb.sum()
+        return base + (ins * (lw - lb)).sum(axis=1)
+
+    def describe(self) -> dict:
+        """Plain-data description (for summaries and logs)."""
+        return {
+            "name": self.name,
+            "params": [
+                {"name": p.name, "unit": p.unit, "low": p.low, "high": p.high} for p in self.params
+            ],
+            "levels": {
+                "d_white": self.levels.d_white,
+                "d_black": self.levels.d_black,
+                "sigma": self.levels.sigma,
+            },
+            "field": {"x": list(self.field.x), "y": list(self.field.y)},
+        }
+
+
+@dataclass(frozen=True)
+class Circle(Model):
+    """White disc of centre (x0, y0) and radius r, in cm.  The disc may stick out of the field."""
+
+    radius: tuple[float, float] = RADIUS
+    name: str = "circle"
+
+    @property
+    def params(self) -> tuple[Parameter, ...]:
+        return (
+            Parameter("x0", "cm", *self.field.x),
+            Parameter("y0", "cm", *self.field.y),
+            Parameter("r", "cm", *self.radius),
+        )
+
+    def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        theta = np.atleast_2d(theta)
+        dx = np.asarray(x, dtype=float)[None, :] - theta[:, 0:1]
+        dy = np.asarray(y, dtype=float)[None, :] - theta[:, 1:2]
+        return dx * dx + dy * dy <= theta[:, 2:3] ** 2
+
+
+@dataclass(frozen=True)
+class Square(Model):
+    """White square of centre (x0, y0), half-side ``half`` (cm), rotated by ``angle`` degrees.
+
+    A square is symmetric under 90-degree rotation, so the angle prior is [0, 90] degrees.
+    The default half-side prior is 1-13 cm (largest area close to the largest circle's).
+    """
+
+    half: tuple[float, float] = (1.0, 13.0)
+    angle: tuple[float, float] = (0.0, 90.0)
+    name: str = "square"
+
+    @property
+    def params(self) -> tuple[Parameter, ...]:
+        return (
+            Parameter("x0", "cm", *self.field.x),
+            Parameter("y0", "cm", *self.field.y),
+            Parameter("half", "cm", *self.half),
+            Parameter("angle", "deg", *self.angle),
+        )
+
+    def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        theta = np.atleast_2d(theta)
+        dx = np.asarray(x, dtype=float)[None, :] - theta[:, 0:1]
+        dy = np.asarray(y, dtype=float)[None, :] - theta[:, 1:2]
+        a = np.deg2rad(theta[:, 3:4])
+        c, s = np.cos(a), np.sin(a)
+        u = c * dx + s * dy
+        v = -s * dx + c * dy
+        h = theta[:, 2:3]
+        return (np.abs(u) <= h) & (np.abs(v) <= h)
+
+
+MODELS = {"circle": Circle, "square": Square}
+
+
+def make_model(name: str, levels: Levels | None = None, field: Field | None = None) -> Model:
+    """Build a model by name (``circle`` or ``square``) with the given levels and field."""
+    try:
+        cls = MODELS[name]
+    except KeyError:
+        raise ValueError(f"model: unknown model {name!r}; choose one of {sorted(MODELS)}") from None
+    return cls(levels=levels or Levels(), field=field or Field())

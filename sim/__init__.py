@@ -1,0 +1,1 @@
+"""The simulated world: scene and sensor, robotic arm, and network link emulation."""
