@@ -1,4 +1,80 @@
 """Messages and Zenoh key expressions shared by edge and ground.
 
-This package imports neither ``edge`` nor ``ground``: both sides depend on it.
+This package imports neither ``edge`` nor ``ground`` (nor ``sim``): both sides depend on it.
+
+* :mod:`protocol.messages` -- message dataclasses, :func:`encode`, strict :func:`decode`.
+* :mod:`protocol.keys` -- every Zenoh key expression (``protocol.keys.keys(name)``),
+  instrument-name validation.
+* :mod:`protocol.errors` -- the typed :class:`ProtocolError` family.
 """
+
+from protocol.errors import (
+    FieldError,
+    KeyExprError,
+    MalformedError,
+    NonFiniteError,
+    OversizeError,
+    ProtocolError,
+    UnknownKindError,
+    VersionError,
+)
+from protocol.keys import Keys, validate_instrument
+from protocol.messages import (
+    KINDS,
+    MAX_BATCH,
+    MAX_MESSAGE_BYTES,
+    MESSAGE_TYPES,
+    PROTOCOL_VERSION,
+    Abort,
+    EdgeState,
+    MeasureBatch,
+    MeasureRequest,
+    Message,
+    MissionStart,
+    MissionStop,
+    Motion,
+    Reading,
+    Reason,
+    Rejection,
+    Reset,
+    Sequencer,
+    Status,
+    Target,
+    decode,
+    encode,
+)
+
+__all__ = [
+    "KINDS",
+    "MAX_BATCH",
+    "MAX_MESSAGE_BYTES",
+    "MESSAGE_TYPES",
+    "PROTOCOL_VERSION",
+    "Abort",
+    "EdgeState",
+    "FieldError",
+    "KeyExprError",
+    "Keys",
+    "MalformedError",
+    "MeasureBatch",
+    "MeasureRequest",
+    "Message",
+    "MissionStart",
+    "MissionStop",
+    "Motion",
+    "NonFiniteError",
+    "OversizeError",
+    "ProtocolError",
+    "Reading",
+    "Reason",
+    "Rejection",
+    "Reset",
+    "Sequencer",
+    "Status",
+    "Target",
+    "UnknownKindError",
+    "VersionError",
+    "decode",
+    "encode",
+    "validate_instrument",
+]

@@ -1,0 +1,195 @@
+"""Every Zenoh key expression of the instrument, in one place.
+
+Layout (``<i>`` is the instrument name, validated against :data:`INSTRUMENT_PATTERN`)::
+
+    ii/<i>/cmd/measure     ground -> edge  MeasureRequest, MeasureBatch
+    ii/<i>/cmd/mission     ground -> edge  MissionStart, MissionStop
+    ii/<i>/cmd/abort       ground -> edge  Abort, Reset
+    ii/<i>/data/reading    edge -> ground  Reading       (advanced publisher, cached)
+    ii/<i>/data/rejection  edge -> ground  Rejection     (advanced publisher, cached)
+    ii/<i>/status          edge -> ground  Status        (heartbeat)
+    ii/<i>/alive/edge      liveliness token of the edge
+    ii/<i>/alive/ground    liveliness token of the ground
+    ii/<i>/query/journal   edge queryable: journaled answers by request id or mission
+
+Journal queries use selector parameters: ``id=<rid>[,<rid>...]`` and/or ``mission=<mission id>``
+(see :func:`journal_selector` / :func:`parse_journal_parameters`); with neither, every journaled
+answer is returned.  Each reply is one encoded :class:`~protocol.messages.Reading` or
+:class:`~protocol.messages.Rejection` with ``replay=True``.  All replies carry the same key, so
+query with ``consolidation=zenoh.ConsolidationMode.NONE``: Zenoh's default consolidation keeps
+only the last reply per key.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from protocol.errors import KeyExprError
+from protocol.messages import (
+    ID_PATTERN,
+    Abort,
+    MeasureBatch,
+    MeasureRequest,
+    Message,
+    MissionStart,
+    MissionStop,
+    Reading,
+    Rejection,
+    Reset,
+    Status,
+)
+
+ROOT = "ii"
+"""First chunk of every key."""
+
+INSTRUMENT_PATTERN = re.compile(r"[A-Za-z0-9_\-]{1,64}")
+"""Allowed instrument names (no ``/``, wildcards or selector characters)."""
+
+DEFAULT_INSTRUMENT = "sim"
+
+
+def validate_instrument(name: str) -> str:
+    """Return ``name`` if it is a valid instrument name, else raise :class:`KeyExprError`."""
+    if not isinstance(name, str):
+        raise KeyExprError(f"instrument: expected a string, got {type(name).__name__}")
+    if not INSTRUMENT_PATTERN.fullmatch(name):
+        raise KeyExprError(
+            f"instrument: {name[:80]!r} is not a valid name (1-64 characters of A-Z a-z 0-9 _ -)"
+        )
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one instrument (build with :func:`keys`)."""
+
+    instrument: str
+
+    def __post_init__(self) -> None:
+        validate_instrument(self.instrument)
+
+    @property
+    def base(self) -> str:
+        return f"{ROOT}/{self.instrument}"
+
+    @property
+    def cmd_measure(self) -> str:
+        return f"{self.base}/cmd/measure"
+
+    @property
+    def cmd_mission(self) -> str:
+        return f"{self.base}/cmd/mission"
+
+    @property
+    def cmd_abort(self) -> str:
+        return f"{self.base}/cmd/abort"
+
+    @property
+    def cmd_all(self) -> str:
+        """Wildcard matching every command key."""
+        return f"{self.base}/cmd/*"
+
+    @property
+    def data_reading(self) -> str:
+        return f"{self.base}/data/reading"
+
+    @property
+    def data_rejection(self) -> str:
+        return f"{self.base}/data/rejection"
+
+    @property
+    def data_all(self) -> str:
+        """Wildcard matching every data key."""
+        return f"{self.base}/data/*"
+
+    @property
+    def status(self) -> str:
+        return f"{self.base}/status"
+
+    @property
+    def alive_edge(self) -> str:
+        return f"{self.base}/alive/edge"
+
+    @property
+    def alive_ground(self) -> str:
+        return f"{self.base}/alive/ground"
+
+    @property
+    def query_journal(self) -> str:
+        return f"{self.base}/query/journal"
+
+    def kinds_for(self, key: str) -> tuple[type[Message], ...]:
+        """Message classes allowed on ``key`` (empty tuple for keys that carry none)."""
+        return {
+            self.cmd_measure: (MeasureRequest, MeasureBatch),
+            self.cmd_mission: (MissionStart, MissionStop),
+            self.cmd_abort: (Abort, Reset),
+            self.data_reading: (Reading,),
+            self.data_rejection: (Rejection,),
+            self.status: (Status,),
+        }.get(str(key), ())
+
+
+def keys(instrument: str = DEFAULT_INSTRUMENT) -> Keys:
+    """The :class:`Keys` of ``instrument`` (validated)."""
+    return Keys(instrument)
+
+
+ALL_EDGES_ALIVE = f"{ROOT}/*/alive/edge"
+"""Liveliness wildcard: every edge of the fleet."""
+
+ALL_GROUNDS_ALIVE = f"{ROOT}/*/alive/ground"
+"""Liveliness wildcard: every ground of the fleet."""
+
+
+def instrument_of(key: str) -> str:
+    """The instrument name in a concrete key ``ii/<instrument>/...``; raises KeyExprError."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise KeyExprError(f"key {str(key)[:80]!r} is not of the form {ROOT}/<instrument>/...")
+    return validate_instrument(parts[1])
+
+
+def journal_selector(
+    instrument: str, ids: list[str] | tuple[str, ...] = (), mission: str | None = None
+) -> str:
+    """Selector string for a journal query (``ii/<i>/query/journal?id=a,b;mission=m``)."""
+    base = keys(instrument).query_journal
+    params = []
+    for rid in ids:
+        if not ID_PATTERN.fullmatch(rid):
+            raise KeyExprError(f"journal query: bad request id {rid[:80]!r}")
+    if ids:
+        params.append("id=" + ",".join(ids))
+    if mission:
+        if not ID_PATTERN.fullmatch(mission):
+            raise KeyExprError(f"journal query: bad mission id {mission[:80]!r}")
+        params.append(f"mission={mission}")
+    return base + ("?" + ";".join(params) if params else "")
+
+
+def parse_journal_parameters(parameters: str) -> tuple[tuple[str, ...], str | None]:
+    """Parse journal-query parameters (``"id=a,b;mission=m"``) to ``(ids, mission)``.
+
+    Raises :class:`KeyExprError` naming the bad parameter.
+    """
+    ids: list[str] = []
+    mission: str | None = None
+    text = str(parameters or "")
+    if len(text) > 64 * 1024:
+        raise KeyExprError("journal query: parameters too long")
+    for item in filter(None, text.split(";")):
+        name, sep, value = item.partition("=")
+        if name == "id":
+            for rid in filter(None, value.split(",")):
+                if not ID_PATTERN.fullmatch(rid) or len(rid) > 128:
+                    raise KeyExprError(f"journal query: bad request id {rid[:80]!r}")
+                ids.append(rid)
+        elif name == "mission":
+            if not ID_PATTERN.fullmatch(value) or len(value) > 128:
+                raise KeyExprError(f"journal query: bad mission id {value[:80]!r}")
+            mission = value
+        else:
+            raise KeyExprError(f"journal query: unknown parameter {name[:40]!r}")
+    return tuple(ids), mission

@@ -1,0 +1,586 @@
+"""The messages exchanged between ground and edge, and their strict msgpack codec.
+
+Every message is a frozen, keyword-only dataclass.  On the wire it is one msgpack map holding
+``v`` (protocol version, :data:`PROTOCOL_VERSION`), ``kind`` (see :data:`KINDS`) and every field of
+the dataclass by name, including the common envelope:
+
+* ``mission`` -- mission id (``""`` when the message belongs to no mission);
+* ``seq`` -- the sender's sequence number (increases by one per message of that sender);
+* ``sender`` -- the sender's name (an edge uses ``edge/<instrument>/<boot-token>``);
+* ``time`` -- sender's wall clock when sending, in seconds since the Unix epoch.
+
+Commands (:class:`MeasureRequest`, :class:`MeasureBatch` targets, :class:`MissionStart`,
+:class:`MissionStop`, :class:`Abort`, :class:`Reset`) carry a unique ``request_id``.
+
+Lengths are in cm, angles in degrees, durations in seconds, times in Unix seconds.
+
+:func:`encode` turns a message into bytes; :func:`decode` turns bytes into a message and is strict:
+garbage bytes, oversize payloads, an unknown version or kind, a missing, extra or mistyped field,
+and NaN or infinite numbers each raise one :class:`~protocol.errors.ProtocolError` subclass whose
+message names the problem.  Construction validates the same way, so no invalid message can be
+encoded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import threading
+import time as _time
+import typing
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+from protocol.errors import (
+    FieldError,
+    MalformedError,
+    NonFiniteError,
+    OversizeError,
+    ProtocolError,
+    UnknownKindError,
+    VersionError,
+)
+
+PROTOCOL_VERSION = 1
+"""The protocol version this code writes and the only one it reads."""
+
+MAX_MESSAGE_BYTES = 256 * 1024
+"""Largest encoded message accepted by :func:`decode` (and produced by :func:`encode`), bytes."""
+
+MAX_BATCH = 1024
+"""Most targets in one :class:`MeasureBatch`."""
+
+MAX_ID_LEN = 128
+"""Longest request id, mission id or sender name, characters."""
+
+MAX_TEXT_LEN = 2000
+"""Longest free-text field (human-readable messages), characters."""
+
+ID_PATTERN = re.compile(r"[A-Za-z0-9_.:\-]+")
+"""Characters allowed in request ids and mission ids (safe inside Zenoh selector parameters)."""
+
+SENDER_PATTERN = re.compile(r"[A-Za-z0-9_.:/\-]+")
+"""Characters allowed in sender names."""
+
+MAX_SEQ = 2**63 - 1
+
+
+class Reason(StrEnum):
+    """Machine-readable reason of a :class:`Rejection`."""
+
+    OFF_FIELD = "off_field"  # target outside the field rectangle
+    OUT_OF_REACH = "out_of_reach"  # target beyond what the arm's links can reach
+    JOINT_LIMIT = "joint_limit"  # reachable only by exceeding a joint limit
+    MALFORMED = "malformed"  # the command could not be decoded (garbage, bad field, NaN, ...)
+    BAD_VERSION = "bad_version"  # protocol version not spoken by the edge
+    OVERSIZE = "oversize"  # payload too large
+    UNEXPECTED_KIND = "unexpected_kind"  # a valid message sent on the wrong key
+    DUPLICATE_CONFLICT = "duplicate_conflict"  # request id reused with a different target
+    ABORTED = "aborted"  # accepted, then dropped by an abort before it ran
+    STOPPED = "stopped"  # emergency stop is latched; send Reset first
+    QUEUE_FULL = "queue_full"  # too many requests waiting
+    DRIVER_ERROR = "driver_error"  # the arm or sensor failed while executing
+
+
+class EdgeState(StrEnum):
+    """State of an edge process, reported in :class:`Status`."""
+
+    STARTING = "starting"
+    IDLE = "idle"
+    BUSY = "busy"
+    STOPPED = "stopped"  # emergency stop latched
+    STOPPING = "stopping"  # shutting down
+
+
+class Motion(StrEnum):
+    """How the arm reaches a target.
+
+    ``home``: home -> target -> read -> home, as in the paper.  ``direct``: from wherever the arm
+    is straight to the target, read, and stay there (for cost-aware inquiry).
+    """
+
+    HOME = "home"
+    DIRECT = "direct"
+
+
+def _meta(default: Any = dataclasses.MISSING, **constraints: Any) -> Any:
+    """A dataclass field with validation constraints in its metadata."""
+    if default is dataclasses.MISSING:
+        return field(metadata=constraints)
+    return field(default=default, metadata=constraints)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_str(where: str, value: Any, meta: dict) -> str:
+    if not isinstance(value, str):
+        raise FieldError(f"{where}: expected a string, got {type(value).__name__}")
+    limit = meta.get("max_len", MAX_ID_LEN)
+    if len(value) > limit:
+        raise OversizeError(f"{where}: string of {len(value)} characters exceeds {limit}")
+    if not value and not meta.get("empty", True):
+        raise FieldError(f"{where}: must not be empty")
+    pattern = meta.get("pattern")
+    if value and pattern is not None and not pattern.fullmatch(value):
+        raise FieldError(f"{where}: {value[:40]!r} has characters outside {pattern.pattern}")
+    return value
+
+
+def _check_float(where: str, value: Any, meta: dict) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise FieldError(f"{where}: expected a number, got {type(value).__name__}")
+    try:
+        value = float(value)
+    except OverflowError:
+        raise NonFiniteError(f"{where}: integer too large for a float") from None
+    if not math.isfinite(value):
+        raise NonFiniteError(f"{where}: {value} is not finite")
+    if "min" in meta and value < meta["min"]:
+        raise FieldError(f"{where}: {value} is below the minimum {meta['min']}")
+    return value
+
+
+def _check_int(where: str, value: Any, meta: dict) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise FieldError(f"{where}: expected an integer, got {type(value).__name__}")
+    lo = meta.get("min", 0)
+    hi = meta.get("max", MAX_SEQ)
+    if not lo <= value <= hi:
+        raise FieldError(f"{where}: {value} outside [{lo}, {hi}]")
+    return value
+
+
+def _check_bool(where: str, value: Any, meta: dict) -> bool:
+    if not isinstance(value, bool):
+        raise FieldError(f"{where}: expected true/false, got {type(value).__name__}")
+    return value
+
+
+def _check_enum(where: str, value: Any, enum: type[StrEnum]) -> StrEnum:
+    if not isinstance(value, str):
+        raise FieldError(f"{where}: expected a string, got {type(value).__name__}")
+    try:
+        return enum(value)
+    except ValueError:
+        allowed = ", ".join(e.value for e in enum)
+        raise FieldError(f"{where}: {value[:40]!r} is not one of {allowed}") from None
+
+
+def _check_value(where: str, tp: Any, value: Any, meta: dict) -> Any:
+    """Validate (and normalize) one value against the type annotation ``tp``."""
+    if tp is str:
+        return _check_str(where, value, meta)
+    if tp is float:
+        return _check_float(where, value, meta)
+    if tp is bool:
+        return _check_bool(where, value, meta)
+    if tp is int:
+        return _check_int(where, value, meta)
+    if isinstance(tp, type) and issubclass(tp, StrEnum):
+        return _check_enum(where, value, tp)
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise FieldError(f"{where}: expected a map, got {type(value).__name__}")
+        return _from_fields(tp, value, where)
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise FieldError(f"{where}: expected an array, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            limit = meta.get("max_len", MAX_BATCH)
+            if len(value) > limit:
+                raise OversizeError(f"{where}: {len(value)} items exceed the limit {limit}")
+            if len(value) < meta.get("min_len", 0):
+                raise FieldError(f"{where}: needs at least {meta['min_len']} item(s)")
+            return tuple(_check_value(f"{where}[{i}]", args[0], v, {}) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise FieldError(f"{where}: expected {len(args)} items, got {len(value)}")
+        pairs = enumerate(zip(args, value, strict=True))
+        return tuple(_check_value(f"{where}[{i}]", a, v, meta) for i, (a, v) in pairs)
+    raise TypeError(f"{where}: unsupported field type {tp!r}")  # pragma: no cover - programming
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _validate(obj: Any) -> None:
+    """Validate every field of a message dataclass in place (normalizing ints to floats etc.)."""
+    cls = type(obj)
+    hints = _hints(cls)
+    name = getattr(cls, "KIND", cls.__name__)
+    for f in dataclasses.fields(obj):
+        value = _check_value(f"{name}.{f.name}", hints[f.name], getattr(obj, f.name), f.metadata)
+        object.__setattr__(obj, f.name, value)
+    extra = getattr(obj, "_extra_checks", None)
+    if extra is not None:
+        extra()
+
+
+def _from_fields(cls: type, data: dict, where: str) -> Any:
+    """Build a dataclass ``cls`` from a map that must hold exactly its fields."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    missing = [n for n in names if n not in data]
+    if missing:
+        raise FieldError(f"{where}: missing field(s) {', '.join(missing)}")
+    extra = [str(k)[:40] for k in data if k not in names]
+    if extra:
+        raise FieldError(f"{where}: unexpected field(s) {', '.join(extra)}")
+    return cls(**{n: data[n] for n in names})
+
+
+def _to_wire(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _to_wire(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_to_wire(v) for v in value]
+    if isinstance(value, StrEnum):
+        return value.value
+    return value
+
+
+# --------------------------------------------------------------------------- messages
+
+_ID = {"pattern": ID_PATTERN, "empty": False}
+_MISSION = {"pattern": ID_PATTERN, "empty": True}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Target:
+    """One target of a batch: its own request id and the point (x, y) in field cm."""
+
+    request_id: str = _meta(**_ID)
+    x: float
+    y: float
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Message:
+    """Common envelope of every message (see the module docstring)."""
+
+    KIND: ClassVar[str] = ""
+
+    mission: str = _meta("", **_MISSION)
+    seq: int = _meta(0)
+    sender: str = _meta("", pattern=SENDER_PATTERN)
+    time: float = _meta(0.0)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @property
+    def kind(self) -> str:
+        """The wire ``kind`` of this message."""
+        return self.KIND
+
+
+@dataclass(frozen=True, kw_only=True)
+class MeasureRequest(Message):
+    """Ground -> edge: move the sensor over (x, y) [cm, field frame] and take one reading."""
+
+    KIND: ClassVar[str] = "measure"
+
+    request_id: str = _meta(**_ID)
+    x: float
+    y: float
+    motion: Motion = Motion.HOME
+
+    def targets(self) -> tuple[Target, ...]:
+        """This request as a one-target batch."""
+        return (Target(request_id=self.request_id, x=self.x, y=self.y),)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MeasureBatch(Message):
+    """Ground -> edge: several targets, executed in order, each answered on its own."""
+
+    KIND: ClassVar[str] = "measure_batch"
+
+    points: tuple[Target, ...] = _meta(min_len=1, max_len=MAX_BATCH)
+    motion: Motion = Motion.HOME
+
+    def _extra_checks(self) -> None:
+        ids = [t.request_id for t in self.points]
+        if len(set(ids)) != len(ids):
+            dup = next(i for i in ids if ids.count(i) > 1)
+            raise FieldError(f"{self.KIND}.points: request id {dup!r} appears more than once")
+
+    def targets(self) -> tuple[Target, ...]:
+        """The batch's targets, in execution order."""
+        return self.points
+
+
+@dataclass(frozen=True, kw_only=True)
+class Reading(Message):
+    """Edge -> ground: the answer to one measure request.
+
+    ``target_x, target_y``: requested point (cm).  ``x, y``: point actually reached according to
+    forward kinematics of the commanded joint angles (cm).  ``value``: sensor reading (sensor
+    units).  ``joints``: base, elbow, wrist angles (deg).  ``motors``: rotations commanded to the
+    base, elbow and wrist motors from home (deg).  ``move_time``: arm travel time for this
+    reading (s, including the return home for ``motion=home``).  ``t_received``, ``t_read``:
+    edge wall clock when the request was accepted and when the sensor was read (Unix s).
+    ``replay``: true when this is a repeat answered from the journal (no new move).
+    """
+
+    KIND: ClassVar[str] = "reading"
+
+    request_id: str = _meta(**_ID)
+    target_x: float
+    target_y: float
+    x: float
+    y: float
+    value: float
+    joints: tuple[float, float, float]
+    motors: tuple[float, float, float]
+    move_time: float = _meta(min=0.0)
+    t_received: float
+    t_read: float
+    motion: Motion = Motion.HOME
+    replay: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class Rejection(Message):
+    """Edge -> ground: a command refused (``request_id`` is ``""`` if it could not be read)."""
+
+    KIND: ClassVar[str] = "rejection"
+
+    request_id: str = _meta("", pattern=ID_PATTERN)
+    reason: Reason
+    message: str = _meta("", max_len=MAX_TEXT_LEN)
+    replay: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class Status(Message):
+    """Edge -> ground heartbeat: state, requests waiting, last request done, readings taken."""
+
+    KIND: ClassVar[str] = "status"
+
+    state: EdgeState
+    queue_depth: int = 0
+    last_request_id: str = _meta("", pattern=ID_PATTERN)
+    n_done: int = 0
+    driver: str = _meta("", pattern=SENDER_PATTERN)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MissionStart(Message):
+    """Ground -> edge: a mission (``mission`` id) begins; clears any previous abort."""
+
+    KIND: ClassVar[str] = "mission_start"
+
+    request_id: str = _meta(**_ID)
+    note: str = _meta("", max_len=MAX_TEXT_LEN)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MissionStop(Message):
+    """Ground -> edge: the mission ended normally; the arm goes home."""
+
+    KIND: ClassVar[str] = "mission_stop"
+
+    request_id: str = _meta(**_ID)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Abort(Message):
+    """Ground -> edge: drop the queued requests of ``mission`` (all missions if ``""``).
+
+    ``emergency=True`` also stops the motors at once and latches the STOPPED state: every command
+    is then rejected with reason ``stopped`` until a :class:`Reset`.
+    """
+
+    KIND: ClassVar[str] = "abort"
+
+    request_id: str = _meta(**_ID)
+    emergency: bool = False
+    message: str = _meta("", max_len=MAX_TEXT_LEN)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Reset(Message):
+    """Ground -> edge: clear a latched emergency stop; the arm re-homes."""
+
+    KIND: ClassVar[str] = "reset"
+
+    request_id: str = _meta(**_ID)
+
+
+MESSAGE_TYPES: tuple[type[Message], ...] = (
+    MeasureRequest,
+    MeasureBatch,
+    Reading,
+    Rejection,
+    Status,
+    MissionStart,
+    MissionStop,
+    Abort,
+    Reset,
+)
+KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
+"""Wire kind -> message class."""
+
+COMMAND_TYPES: tuple[type[Message], ...] = (
+    MeasureRequest,
+    MeasureBatch,
+    MissionStart,
+    MissionStop,
+    Abort,
+    Reset,
+)
+
+M = TypeVar("M", bound=Message)
+
+
+# --------------------------------------------------------------------------- codec
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize ``msg`` to msgpack bytes (``v`` and ``kind`` first, then its fields).
+
+    Raises :class:`OversizeError` if the result exceeds :data:`MAX_MESSAGE_BYTES`.
+    """
+    if not isinstance(msg, Message) or type(msg) not in MESSAGE_TYPES:
+        raise TypeError(f"encode: not a protocol message: {type(msg).__name__}")
+    wire = {"v": PROTOCOL_VERSION, "kind": msg.KIND}
+    wire.update(_to_wire(msg))
+    data = msgpack.packb(wire, use_bin_type=True)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise OversizeError(f"{msg.KIND}: encoded size {len(data)} exceeds {MAX_MESSAGE_BYTES} B")
+    return data
+
+
+def _as_bytes(data: Any) -> bytes:
+    if isinstance(data, bytes):
+        return data
+    if isinstance(data, bytearray | memoryview):
+        return bytes(data)
+    to_bytes = getattr(data, "to_bytes", None)  # zenoh.ZBytes
+    if callable(to_bytes):
+        out = to_bytes()
+        if isinstance(out, bytes):
+            return out
+    raise MalformedError(f"payload: expected bytes, got {type(data).__name__}")
+
+
+def decode(data: Any, expect: type[M] | tuple[type[Message], ...] | None = None) -> Message:
+    """Parse msgpack bytes into a message, strictly.
+
+    ``data`` may be ``bytes``, ``bytearray``, ``memoryview`` or a ``zenoh.ZBytes``.  ``expect``
+    restricts the accepted classes (a message of another kind raises
+    :class:`UnknownKindError`).  Every failure raises exactly one :class:`ProtocolError`
+    subclass: :class:`MalformedError`, :class:`OversizeError`, :class:`VersionError`,
+    :class:`UnknownKindError`, :class:`FieldError` or :class:`NonFiniteError`.
+    """
+    raw = _as_bytes(data)
+    if len(raw) > MAX_MESSAGE_BYTES:
+        raise OversizeError(f"payload: {len(raw)} bytes exceed {MAX_MESSAGE_BYTES}")
+    if not raw:
+        raise MalformedError("payload: empty")
+    try:
+        wire = msgpack.unpackb(raw, raw=False, strict_map_key=True, use_list=True)
+    except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError...)
+        raise MalformedError(f"payload: not valid msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(wire, dict):
+        raise MalformedError(f"payload: expected a msgpack map, got {type(wire).__name__}")
+    if "v" not in wire:
+        raise VersionError("payload: missing protocol version 'v'")
+    version = wire["v"]
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise VersionError(f"payload: version 'v' must be an integer, got {type(version).__name__}")
+    if version != PROTOCOL_VERSION:
+        raise VersionError(
+            f"payload: protocol version {version} not supported (this side speaks "
+            f"{PROTOCOL_VERSION})"
+        )
+    kind = wire.get("kind")
+    if kind is None:
+        raise UnknownKindError("payload: missing message 'kind'")
+    if not isinstance(kind, str):
+        raise UnknownKindError(f"payload: 'kind' must be a string, got {type(kind).__name__}")
+    cls = KINDS.get(kind)
+    if cls is None:
+        raise UnknownKindError(f"payload: unknown message kind {kind[:40]!r}")
+    if expect is not None:
+        allowed = expect if isinstance(expect, tuple) else (expect,)
+        if cls not in allowed:
+            names = ", ".join(c.KIND for c in allowed)
+            raise UnknownKindError(f"payload: kind {kind!r} not expected here (expected {names})")
+    body = {k: v for k, v in wire.items() if k not in ("v", "kind")}
+    try:
+        return _from_fields(cls, body, kind)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError) as exc:  # defensive: never leak another exception type
+        raise FieldError(f"{kind}: {exc}") from None
+
+
+def kind_of(data: Any) -> str | None:
+    """Best-effort ``kind`` of a payload without validating it (``None`` if unreadable)."""
+    try:
+        wire = msgpack.unpackb(_as_bytes(data)[:MAX_MESSAGE_BYTES], raw=False)
+    except Exception:
+        return None
+    if isinstance(wire, dict) and isinstance(wire.get("kind"), str):
+        return wire["kind"]
+    return None
+
+
+def request_id_of(data: Any) -> str:
+    """Best-effort request id of a payload that may fail to decode (``""`` if none is usable).
+
+    Used to address a :class:`Rejection` for a malformed command to the request it came from.
+    """
+    try:
+        wire = msgpack.unpackb(_as_bytes(data)[:MAX_MESSAGE_BYTES], raw=False)
+    except Exception:
+        return ""
+    rid = wire.get("request_id") if isinstance(wire, dict) else None
+    if isinstance(rid, str) and len(rid) <= MAX_ID_LEN and ID_PATTERN.fullmatch(rid):
+        return rid
+    return ""
+
+
+class Sequencer:
+    """Stamps outgoing messages with this sender's name, the next ``seq`` and the wall time.
+
+    Thread-safe; ``seq`` starts at ``start``.
+    """
+
+    def __init__(self, sender: str, start: int = 0) -> None:
+        _check_str("sender", sender, {"pattern": SENDER_PATTERN})
+        self.sender = sender
+        self._next = _check_int("start", start, {})
+        self._lock = threading.Lock()
+
+    @property
+    def next_seq(self) -> int:
+        """The ``seq`` the next stamped message will get."""
+        return self._next
+
+    def stamp(self, msg: M, *, mission: str | None = None) -> M:
+        """Return a copy of ``msg`` with sender, seq, time (and optionally mission) set."""
+        with self._lock:
+            seq = self._next
+            self._next += 1
+        changes: dict[str, Any] = {"sender": self.sender, "seq": seq, "time": _time.time()}
+        if mission is not None:
+            changes["mission"] = mission
+        return dataclasses.replace(msg, **changes)

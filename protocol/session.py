@@ -1,0 +1,149 @@
+"""One Zenoh ``Config`` builder for every process (router, edge, ground) and its CLI flags.
+
+Start from a Zenoh config file (``--config FILE.json5``, Zenoh's own format, e.g. the TLS/ACL
+configs under ``deploy/zenoh``) or from Zenoh's defaults, then apply the common overrides:
+
+* ``mode``: ``peer``, ``client`` or ``router``;
+* ``connect`` / ``listen``: endpoints such as ``tcp/127.0.0.1:7447``;
+* multicast scouting: **off** unless asked for -- on a shared host (CI, loopback tests) it would
+  pair unrelated sessions with each other;
+* ``connect_timeout`` (seconds, -1 = forever) sets ``connect/timeout_ms``.  zenoh-python 1.10: a
+  *client* whose router is down fails at open unless this says to wait; a *peer* opens anyway
+  and keeps retrying its connect endpoints.
+
+This module imports zenoh but neither ``edge`` nor ``ground`` (nor ``sim``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from typing import Any
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+
+
+def _endpoints(values: Sequence[str] | str | None, what: str) -> list[str]:
+    """Split comma-separated / repeated endpoint arguments; ValueError naming ``what``."""
+    if values is None:
+        return []
+    if isinstance(values, str):
+        values = [values]
+    out: list[str] = []
+    for v in values:
+        for e in str(v).split(","):
+            e = e.strip()
+            if not e:
+                continue
+            if "/" not in e:
+                raise ValueError(
+                    f"{what}: endpoint {e!r} is not of the form PROTO/ADDRESS "
+                    "(e.g. tcp/127.0.0.1:7447)"
+                )
+            out.append(e)
+    return out
+
+
+def zenoh_config(
+    config_file: str | None = None,
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    multicast_scouting: bool = False,
+    connect_timeout: float | None = None,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """Build a Zenoh config: ``config_file`` (JSON5, Zenoh's format) then the overrides.
+
+    ``connect``/``listen``: endpoints such as ``tcp/127.0.0.1:7447`` (``listen`` replaces the
+    file's listen endpoints, ``connect`` its connect endpoints).  Multicast scouting is off
+    unless ``multicast_scouting``.  ``connect_timeout`` (s, -1 = wait forever) sets
+    ``connect/timeout_ms``.  ``extra``: further ``{json5 path: value}`` overrides.
+    Raises ``ValueError`` naming a bad option (unknown mode, malformed endpoint).
+    """
+    if mode is not None and mode not in MODES:
+        raise ValueError(f"mode: {mode!r} is not one of {', '.join(MODES)}")
+    connect = _endpoints(connect, "connect")
+    listen = _endpoints(listen, "listen")
+    cfg = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if mode:
+        cfg.insert_json5("mode", json.dumps(mode))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    if not multicast_scouting:
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+    if connect_timeout is not None:
+        ms = -1 if connect_timeout < 0 else int(connect_timeout * 1000)
+        cfg.insert_json5("connect/timeout_ms", json.dumps(ms))
+    for path, value in (extra or {}).items():
+        cfg.insert_json5(path, json.dumps(value))
+    return cfg
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None = None) -> None:
+    """Add the common Zenoh flags (``--config``, ``--mode``, ``--connect``, ``--listen``,
+    ``--connect-timeout``, ``--multicast-scouting``) to ``p``."""
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--config", metavar="FILE.json5", help="Zenoh config file (Zenoh's format)")
+    z.add_argument(
+        "--mode",
+        choices=MODES,
+        default=None,
+        help=f"zenoh mode (default: the config file's, else {default_mode or 'zenoh default'})",
+    )
+    z.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)",
+    )
+    z.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable, or comma-separated)",
+    )
+    z.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds a client waits at open for its router (-1 = forever)",
+    )
+    z.add_argument(
+        "--multicast-scouting",
+        action="store_true",
+        help="enable multicast scouting (off by default)",
+    )
+    p.set_defaults(_zenoh_default_mode=default_mode)
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The Zenoh config of flags added by :func:`add_zenoh_arguments` (ValueError if bad)."""
+    mode = args.mode or (None if args.config else getattr(args, "_zenoh_default_mode", None))
+    return zenoh_config(
+        args.config,
+        mode=mode,
+        connect=args.connect or (),
+        listen=args.listen or (),
+        multicast_scouting=bool(args.multicast_scouting),
+        connect_timeout=args.connect_timeout,
+    )
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago (bind to port 0, read, close)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+__all__ = ["MODES", "add_zenoh_arguments", "config_from_args", "free_port", "zenoh_config"]

@@ -1,0 +1,252 @@
+"""The simulated scene: one white shape on the black field, and the light sensor that reads it.
+
+Coordinates are field cm (the field is ``[0, 20] x [0, 30]`` by default); angles in degrees.
+
+The noise-free *level* at a point is ``d_black + (d_white - d_black) * f`` where ``f`` is the
+fraction of the sensor's footprint that sees white:
+
+* without a point-spread function (``psf_width = 0``) ``f`` is 1 inside the shape (edges
+  included) and 0 outside;
+* with a Gaussian point-spread function of full width at half maximum ``psf_width`` (cm), the
+  footprint is an isotropic 2-D Gaussian of standard deviation ``s = psf_width / (2 sqrt(2 ln 2))``
+  centred on the point, and ``f`` is the footprint's probability mass over the shape.  It is
+  computed in closed form, not by sampling: for a disc of radius ``r`` at distance ``d`` from the
+  point, ``f = P[chi'^2_2(nc=(d/s)^2) <= (r/s)^2]`` (non-central chi-square CDF); for a square, the
+  isotropic Gaussian factorizes along the square's own axes, so with the point at ``(u, v)`` in the
+  square's frame and half-side ``h``,
+  ``f = [Phi((h-u)/s) - Phi((-h-u)/s)] * [Phi((h-v)/s) - Phi((-h-v)/s)]``.
+
+A reading is the level plus Gaussian noise of standard deviation ``sigma``.  :class:`Sensor` makes
+reading number ``k`` from ``numpy.random.default_rng([seed, k])``, so the same seed gives the same
+readings in the same order whatever process takes them (an edge restarted from its journal resumes
+the same noise sequence).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import ndtr
+from scipy.stats import ncx2
+
+FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+"""Full width at half maximum of a Gaussian, in units of its standard deviation (~2.3548)."""
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"scene: {name} must be finite, got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class CircleShape:
+    """White disc of centre (x0, y0) and radius r, cm."""
+
+    x0: float
+    y0: float
+    r: float
+
+    def __post_init__(self) -> None:
+        for n in ("x0", "y0", "r"):
+            object.__setattr__(self, n, _finite(n, getattr(self, n)))
+        if not self.r > 0:
+            raise ValueError(f"scene: circle radius r must be > 0 cm, got {self.r}")
+
+    name = "circle"
+
+    @property
+    def params(self) -> tuple[float, ...]:
+        """(x0, y0, r) in cm, in the order of ground's Circle model."""
+        return (self.x0, self.y0, self.r)
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask (m,): points inside the disc, edge included."""
+        dx = np.asarray(x, dtype=float) - self.x0
+        dy = np.asarray(y, dtype=float) - self.y0
+        return dx * dx + dy * dy <= self.r * self.r
+
+    def coverage(self, x: np.ndarray, y: np.ndarray, s: float) -> np.ndarray:
+        """Mass (m,) of an isotropic Gaussian footprint of sd ``s`` cm over the disc."""
+        dx = np.asarray(x, dtype=float) - self.x0
+        dy = np.asarray(y, dtype=float) - self.y0
+        nc = (dx * dx + dy * dy) / (s * s)
+        return np.clip(ncx2.cdf((self.r / s) ** 2, 2, nc), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class SquareShape:
+    """White square of centre (x0, y0), half-side ``half`` (cm), rotated ``angle`` degrees."""
+
+    x0: float
+    y0: float
+    half: float
+    angle: float = 0.0
+
+    def __post_init__(self) -> None:
+        for n in ("x0", "y0", "half", "angle"):
+            object.__setattr__(self, n, _finite(n, getattr(self, n)))
+        if not self.half > 0:
+            raise ValueError(f"scene: square half-side must be > 0 cm, got {self.half}")
+
+    name = "square"
+
+    @property
+    def params(self) -> tuple[float, ...]:
+        """(x0, y0, half, angle) in cm and degrees, in the order of ground's Square model."""
+        return (self.x0, self.y0, self.half, self.angle)
+
+    def _frame(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dx = np.asarray(x, dtype=float) - self.x0
+        dy = np.asarray(y, dtype=float) - self.y0
+        a = math.radians(self.angle)
+        c, s = math.cos(a), math.sin(a)
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask (m,): points inside the square, edges included."""
+        u, v = self._frame(x, y)
+        return (np.abs(u) <= self.half) & (np.abs(v) <= self.half)
+
+    def coverage(self, x: np.ndarray, y: np.ndarray, s: float) -> np.ndarray:
+        """Mass (m,) of an isotropic Gaussian footprint of sd ``s`` cm over the square."""
+        u, v = self._frame(x, y)
+        h = self.half
+        fu = ndtr((h - u) / s) - ndtr((-h - u) / s)
+        fv = ndtr((h - v) / s) - ndtr((-h - v) / s)
+        return np.clip(fu * fv, 0.0, 1.0)
+
+
+Shape = CircleShape | SquareShape
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A shape, the sensor levels on white and black, its noise sd, and its footprint width.
+
+    ``d_white``, ``d_black``, ``sigma`` are in sensor units; ``psf_width`` is the FWHM of the
+    Gaussian footprint in cm (0 = a point sensor); ``field_x``, ``field_y`` bound the field in cm.
+    """
+
+    shape: Shape
+    d_white: float = 1.0
+    d_black: float = 0.0
+    sigma: float = 0.1
+    psf_width: float = 0.0
+    field_x: tuple[float, float] = (0.0, 20.0)
+    field_y: tuple[float, float] = (0.0, 30.0)
+
+    def __post_init__(self) -> None:
+        for n in ("d_white", "d_black", "sigma", "psf_width"):
+            object.__setattr__(self, n, _finite(n, getattr(self, n)))
+        if self.sigma < 0:
+            raise ValueError(f"scene: sigma must be >= 0, got {self.sigma}")
+        if self.psf_width < 0:
+            raise ValueError(f"scene: psf_width must be >= 0 cm, got {self.psf_width}")
+        for n in ("field_x", "field_y"):
+            lo, hi = (_finite(n, v) for v in getattr(self, n))
+            if not hi > lo:
+                raise ValueError(f"scene: empty {n} range [{lo}, {hi}]")
+            object.__setattr__(self, n, (lo, hi))
+
+    @property
+    def psf_sd(self) -> float:
+        """Standard deviation of the Gaussian footprint, cm (0 without PSF)."""
+        return self.psf_width / FWHM_PER_SIGMA
+
+    def on_field(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask: points within the field rectangle (edges included)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        return (
+            (x >= self.field_x[0])
+            & (x <= self.field_x[1])
+            & (y >= self.field_y[0])
+            & (y <= self.field_y[1])
+        )
+
+    def white_fraction(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Fraction (m,) of the footprint on white at each point (0 or 1 without PSF)."""
+        if self.psf_width == 0:
+            return self.shape.inside(x, y).astype(float)
+        return self.shape.coverage(x, y, self.psf_sd)
+
+    def level(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Noise-free expected reading at the points, shape of ``np.broadcast(x, y)``."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        shape = np.broadcast(x, y).shape
+        xf, yf = np.broadcast_to(x, shape).ravel(), np.broadcast_to(y, shape).ravel()
+        f = self.white_fraction(xf, yf)
+        return (self.d_black + (self.d_white - self.d_black) * f).reshape(shape)
+
+    def read(self, x: np.ndarray | float, y: np.ndarray | float, rng: np.random.Generator):
+        """Noisy readings: level plus N(0, sigma^2) drawn from ``rng``."""
+        lv = self.level(x, y)
+        return lv + self.sigma * rng.standard_normal(lv.shape)
+
+    def describe(self) -> dict:
+        """Plain-data description (for logs and summaries)."""
+        names = (
+            ("x0", "y0", "r")
+            if isinstance(self.shape, CircleShape)
+            else ("x0", "y0", "half", "angle")
+        )
+        return {
+            "shape": self.shape.name,
+            "params": dict(zip(names, self.shape.params, strict=True)),
+            "d_white": self.d_white,
+            "d_black": self.d_black,
+            "sigma": self.sigma,
+            "psf_width": self.psf_width,
+            "field": {"x": list(self.field_x), "y": list(self.field_y)},
+        }
+
+
+@dataclass
+class Sensor:
+    """A seeded noisy light sensor over a :class:`Scene`.
+
+    Reading ``k`` (counting from ``start_index``) uses ``default_rng([seed, k])``; :attr:`index`
+    is the number of the next reading.
+    """
+
+    scene: Scene
+    seed: int = 0
+    start_index: int = 0
+    index: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        if self.seed < 0 or self.start_index < 0:
+            raise ValueError("sensor: seed and start_index must be >= 0")
+        self.index = self.start_index
+
+    def read(self, x: float, y: float) -> float:
+        """One noisy reading at (x, y) cm; advances :attr:`index`."""
+        rng = np.random.default_rng([self.seed, self.index])
+        self.index += 1
+        return float(self.scene.read(float(x), float(y), rng))
+
+
+def parse_shape(text: str) -> Shape:
+    """Parse ``circle:X0,Y0,R`` or ``square:X0,Y0,HALF[,ANGLE_DEG]`` (cm, degrees)."""
+    kind, sep, rest = str(text).partition(":")
+    try:
+        values = [float(v) for v in rest.split(",")] if sep else []
+    except ValueError:
+        raise ValueError(f"scene: bad numbers in {text!r}") from None
+    kind = kind.strip().lower()
+    if kind == "circle" and len(values) == 3:
+        return CircleShape(*values)
+    if kind == "square" and len(values) in (3, 4):
+        return SquareShape(*values)
+    raise ValueError(
+        f"scene: {text!r} is not circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, degrees)"
+    )
+
+
+DEFAULT_SHAPE = CircleShape(12.0, 17.0, 4.0)
+"""Default scene shape, cm (a disc fully on the field)."""

@@ -1,0 +1,377 @@
+"""Protocol: round-trips, strict decoding, fuzzing with hypothesis, key expressions."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from enum import StrEnum
+
+import msgpack
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from protocol import errors, keys, messages
+from protocol.messages import (
+    ID_PATTERN,
+    KINDS,
+    MAX_MESSAGE_BYTES,
+    MESSAGE_TYPES,
+    MeasureBatch,
+    MeasureRequest,
+    Reading,
+    Reason,
+    Rejection,
+    Sequencer,
+    Target,
+    decode,
+    encode,
+)
+
+ids = st.from_regex(r"[A-Za-z0-9_.:\-]{1,20}", fullmatch=True)
+senders = st.from_regex(r"[A-Za-z0-9_.:/\-]{0,20}", fullmatch=True)
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+nonneg = st.floats(min_value=0.0, max_value=1e9, allow_nan=False)
+texts = st.text(max_size=50)
+
+
+def strategy_for(tp: typing.Any, f: dataclasses.Field | None) -> st.SearchStrategy:
+    meta = f.metadata if f is not None else {}
+    name = f.name if f is not None else ""
+    if tp is str:
+        if name in ("message", "note"):
+            return texts
+        if name == "sender" or name == "driver":
+            return senders
+        if meta.get("empty", True):
+            return st.one_of(st.just(""), ids)
+        return ids
+    if tp is float:
+        return nonneg if "min" in meta else finite
+    if tp is int:
+        return st.integers(min_value=0, max_value=2**63 - 1)
+    if tp is bool:
+        return st.booleans()
+    if isinstance(tp, type) and issubclass(tp, StrEnum):
+        return st.sampled_from(list(tp))
+    if tp is Target:
+        return st.builds(Target, request_id=ids, x=finite, y=finite)
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if args[1] is Ellipsis:
+            items = strategy_for(args[0], None)
+            return st.lists(items, min_size=1, max_size=5, unique_by=lambda t: t.request_id).map(
+                tuple
+            )
+        return st.tuples(*(strategy_for(a, None) for a in args))
+    raise AssertionError(tp)
+
+
+def message_strategy(cls: type) -> st.SearchStrategy:
+    hints = typing.get_type_hints(cls)
+    return st.builds(
+        cls, **{f.name: strategy_for(hints[f.name], f) for f in dataclasses.fields(cls)}
+    )
+
+
+any_message = st.one_of(*(message_strategy(c) for c in MESSAGE_TYPES))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(any_message)
+def test_round_trip_every_message(msg: messages.Message) -> None:
+    data = encode(msg)
+    back = decode(data)
+    assert back == msg
+    assert type(back) is type(msg)
+    assert encode(back) == data
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.KIND)
+def test_each_kind_round_trips(cls: type) -> None:
+    @settings(max_examples=30, deadline=None)
+    @given(message_strategy(cls))
+    def check(msg: messages.Message) -> None:
+        assert decode(encode(msg), expect=cls) == msg
+
+    check()
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash(data: bytes) -> None:
+    try:
+        msg = decode(data)
+    except errors.ProtocolError:
+        return
+    # Accepted: then it must be a fully valid message that re-encodes to an equal one.
+    assert decode(encode(msg)) == msg
+
+
+def _wire(msg: messages.Message) -> dict:
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+bad_values = st.one_of(
+    st.just(math.nan),
+    st.just(math.inf),
+    st.just(-math.inf),
+    st.none(),
+    st.just([1, 2]),
+    st.just({"a": 1}),
+    st.just(b"bytes"),
+    st.just(True),
+    st.just("x" * 5000),
+    st.just(-1),
+)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(any_message, st.data())
+def test_mutated_messages_rejected(msg: messages.Message, data: st.DataObject) -> None:
+    wire = _wire(msg)
+    names = [k for k in wire if k not in ("v", "kind")]
+    op = data.draw(st.sampled_from(["drop", "extra", "retype", "version", "kind"]))
+    if op == "drop":
+        key = data.draw(st.sampled_from(["v", "kind", *names]))
+        del wire[key]
+        expected: type = errors.ProtocolError
+    elif op == "extra":
+        wire[data.draw(st.sampled_from(["zz", "extra", "X"]))] = 1
+        expected = errors.FieldError
+    elif op == "retype":
+        key = data.draw(st.sampled_from(names))
+        value = data.draw(bad_values)
+        # Some substitutions are legitimately valid (e.g. True for a bool field): skip those.
+        try:
+            dataclasses.replace(msg, **{key: value})
+        except errors.ProtocolError:
+            pass
+        else:
+            assume(False)
+        wire[key] = value
+        expected = errors.ProtocolError
+    elif op == "version":
+        wire["v"] = data.draw(st.sampled_from([0, 2, 99, -1, "1", 1.0, None, True]))
+        expected = errors.VersionError
+    else:
+        wire["kind"] = data.draw(st.sampled_from(["", "Measure", "nope", 3, None]))
+        expected = errors.UnknownKindError
+    raw = msgpack.packb(wire, use_bin_type=True)
+    with pytest.raises(expected):
+        decode(raw)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(any_message, st.data())
+def test_byte_flips_never_crash(msg: messages.Message, data: st.DataObject) -> None:
+    raw = bytearray(encode(msg))
+    for _ in range(data.draw(st.integers(1, 4))):
+        i = data.draw(st.integers(0, len(raw) - 1))
+        raw[i] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(1, len(raw)))
+    try:
+        out = decode(bytes(raw[:cut]))
+    except errors.ProtocolError:
+        return
+    assert decode(encode(out)) == out
+
+
+def test_each_problem_has_its_own_error() -> None:
+    good = _wire(MeasureRequest(request_id="r1", x=1.0, y=2.0))
+
+    def raw(**changes: object) -> bytes:
+        w = dict(good)
+        for k, v in changes.items():
+            if v is KeyError:
+                del w[k]
+            else:
+                w[k] = v
+        return msgpack.packb(w, use_bin_type=True)
+
+    with pytest.raises(errors.MalformedError, match="msgpack"):
+        decode(b"\xc1garbage")
+    with pytest.raises(errors.MalformedError, match="map"):
+        decode(msgpack.packb([1, 2, 3]))
+    with pytest.raises(errors.MalformedError):
+        decode(encode(MeasureRequest(request_id="r1", x=1.0, y=2.0)) + b"\x00")  # trailing bytes
+    with pytest.raises(errors.OversizeError):
+        decode(b"\x80" * (MAX_MESSAGE_BYTES + 1))
+    with pytest.raises(errors.VersionError, match="version 7"):
+        decode(raw(v=7))
+    with pytest.raises(errors.VersionError, match="missing"):
+        decode(raw(v=KeyError))
+    with pytest.raises(errors.UnknownKindError, match="unknown"):
+        decode(raw(kind="teleport"))
+    with pytest.raises(errors.FieldError, match="missing field.*x"):
+        decode(raw(x=KeyError))
+    with pytest.raises(errors.FieldError, match="measure.y: expected a number"):
+        decode(raw(y="3"))
+    with pytest.raises(errors.NonFiniteError, match="measure.x"):
+        decode(raw(x=math.nan))
+    with pytest.raises(errors.NonFiniteError):
+        decode(raw(y=-math.inf))
+    with pytest.raises(errors.FieldError, match="unexpected field"):
+        decode(raw(extra=1))
+    with pytest.raises(errors.FieldError, match="motion"):
+        decode(raw(motion="teleport"))
+    with pytest.raises(errors.FieldError, match="request_id"):
+        decode(raw(request_id=""))
+    with pytest.raises(errors.FieldError, match="request_id"):
+        decode(raw(request_id="a b/c"))
+    with pytest.raises(errors.UnknownKindError, match="not expected"):
+        decode(encode(Rejection(reason=Reason.OFF_FIELD)), expect=MeasureRequest)
+    # ints are accepted for floats and normalized; bools are not numbers
+    assert decode(raw(x=3)).x == 3.0
+    with pytest.raises(errors.FieldError):
+        decode(raw(x=True))
+    # every error is a ValueError, so "bad input" handlers catch it
+    assert issubclass(errors.ProtocolError, ValueError)
+
+
+def test_construction_validates() -> None:
+    with pytest.raises(errors.NonFiniteError, match="measure.x"):
+        MeasureRequest(request_id="r", x=math.nan, y=0.0)
+    with pytest.raises(errors.FieldError, match="move_time"):
+        Reading(
+            request_id="r",
+            target_x=0,
+            target_y=0,
+            x=0,
+            y=0,
+            value=0,
+            joints=(0, 0, 0),
+            motors=(0, 0, 0),
+            move_time=-1,
+            t_received=0,
+            t_read=0,
+        )
+    with pytest.raises(errors.FieldError, match="joints"):
+        Reading(
+            request_id="r",
+            target_x=0,
+            target_y=0,
+            x=0,
+            y=0,
+            value=0,
+            joints=(0, 0),
+            motors=(0, 0, 0),
+            move_time=1,
+            t_received=0,
+            t_read=0,
+        )
+    with pytest.raises(errors.FieldError, match="more than once"):
+        MeasureBatch(points=(Target(request_id="a", x=0, y=0), Target(request_id="a", x=1, y=1)))
+    with pytest.raises(errors.FieldError, match="at least"):
+        MeasureBatch(points=())
+    with pytest.raises(errors.OversizeError):
+        MeasureBatch(
+            points=tuple(
+                Target(request_id=f"r{i}", x=0, y=0) for i in range(messages.MAX_BATCH + 1)
+            )
+        )
+
+
+def test_largest_batch_fits() -> None:
+    pts = tuple(
+        Target(request_id=f"mission-000123-r{i:06d}", x=19.999999, y=29.123456)
+        for i in range(messages.MAX_BATCH)
+    )
+    msg = MeasureBatch(mission="mission-000123", points=pts)
+    assert decode(encode(msg)) == msg
+
+
+def test_sequencer_and_kinds() -> None:
+    s = Sequencer("edge/sim/abc123", start=5)
+    a = s.stamp(MeasureRequest(request_id="r1", x=1, y=2), mission="m")
+    b = s.stamp(Rejection(reason=Reason.STOPPED))
+    assert (a.seq, b.seq) == (5, 6) and a.sender == b.sender == "edge/sim/abc123"
+    assert a.mission == "m" and a.time > 0
+    assert set(KINDS) == {c.KIND for c in MESSAGE_TYPES}
+    assert messages.kind_of(encode(a)) == "measure"
+    assert messages.kind_of(b"\xc1") is None
+    assert messages.request_id_of(msgpack.packb({"request_id": "r9", "x": "bad"})) == "r9"
+    assert messages.request_id_of(msgpack.packb({"request_id": "bad id"})) == ""
+
+
+def test_zbytes_payload_accepted() -> None:
+    import zenoh
+
+    msg = MeasureRequest(request_id="r1", x=1, y=2)
+    assert decode(zenoh.ZBytes(encode(msg))) == msg
+
+
+# --------------------------------------------------------------------------- keys
+
+
+def test_keys_layout() -> None:
+    k = keys.keys("bench-1")
+    assert k.cmd_measure == "ii/bench-1/cmd/measure"
+    assert k.cmd_mission == "ii/bench-1/cmd/mission"
+    assert k.cmd_abort == "ii/bench-1/cmd/abort"
+    assert k.data_reading == "ii/bench-1/data/reading"
+    assert k.data_rejection == "ii/bench-1/data/rejection"
+    assert k.status == "ii/bench-1/status"
+    assert k.alive_edge == "ii/bench-1/alive/edge"
+    assert k.alive_ground == "ii/bench-1/alive/ground"
+    assert k.query_journal == "ii/bench-1/query/journal"
+    assert k.kinds_for(k.cmd_measure) == (MeasureRequest, MeasureBatch)
+    assert keys.instrument_of(k.status) == "bench-1"
+
+
+@pytest.mark.parametrize("name", ["", "a/b", "a*", "a$b", "x?y", "a b", "é", "a" * 65, "a#b"])
+def test_bad_instrument_names(name: str) -> None:
+    with pytest.raises(errors.KeyExprError, match="instrument"):
+        keys.keys(name)
+
+
+def test_key_expressions_are_valid_zenoh() -> None:
+    import zenoh
+
+    k = keys.keys("arm_7")
+    for attr in (
+        "cmd_measure",
+        "cmd_mission",
+        "cmd_abort",
+        "cmd_all",
+        "data_reading",
+        "data_rejection",
+        "data_all",
+        "status",
+        "alive_edge",
+        "alive_ground",
+        "query_journal",
+    ):
+        zenoh.KeyExpr(getattr(k, attr))
+    zenoh.KeyExpr(keys.ALL_EDGES_ALIVE)
+
+
+def test_journal_selector_round_trip() -> None:
+    sel = keys.journal_selector("arm", ids=["r1", "r-2"], mission="m.1")
+    assert sel == "ii/arm/query/journal?id=r1,r-2;mission=m.1"
+    assert keys.parse_journal_parameters(sel.split("?", 1)[1]) == (("r1", "r-2"), "m.1")
+    assert keys.parse_journal_parameters("") == ((), None)
+    with pytest.raises(errors.KeyExprError, match="unknown parameter"):
+        keys.parse_journal_parameters("foo=1")
+    with pytest.raises(errors.KeyExprError, match="request id"):
+        keys.parse_journal_parameters("id=a b")
+    assert ID_PATTERN.fullmatch("abc-1.2:3_4")
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"\x91" * 100_000,
+        b"\xdf\xff\xff\xff\xff",
+        b"\xdd\xff\xff\xff\xff",
+        b"\xc7\x01\x05a",
+        b"\xd6\xff\x00\x00\x00\x01",
+        b"\xa3abc",
+        b"\xc0",
+    ],
+    ids=["deep", "huge-map", "huge-array", "ext", "timestamp", "str", "nil"],
+)
+def test_hostile_msgpack_is_malformed(data: bytes) -> None:
+    with pytest.raises(errors.MalformedError):
+        decode(data)
