@@ -61,7 +61,9 @@ class Levels:
         if not self.sigma > 0:
             raise ValueError(f"levels: sigma must be > 0, got {self.sigma}")
         if self.d_white == self.d_black:
-            raise ValueError("levels: d_white and d_black must differ, or no reading is informative")
+            raise ValueError(
+                "levels: d_white and d_black must differ, or no reading is informative"
+            )
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,9 @@ class Data:
             bad = ~np.isfinite(a)
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
-                raise ValueError(f"data: {name}[{i}] is {a[i]} (readings and points must be finite)")
+                raise ValueError(
+                    f"data: {name}[{i}] is {a[i]} (readings and points must be finite)"
+                )
             arrays[name] = a
             object.__setattr__(self, name, a)
         if not (len(arrays["x"]) == len(arrays["y"]) == len(arrays["value"])):

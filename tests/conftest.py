@@ -1,4 +1,4 @@
-"""Shared pytest configuration: the ``link`` marker skips, with its reason, where root is missing."""
+"""Shared pytest configuration: the `link` marker skips, with its reason, where root is missing."""
 
 from __future__ import annotations
 
