@@ -86,6 +86,8 @@ class EdgeServer:
         self._threads: list[threading.Thread] = []
         self._pub_reading = self._pub_rejection = self._pub_status = None
         self._subscriber = None
+        self.ground_alive = False
+        """True while a ground's liveliness token for this instrument is seen."""
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -114,12 +116,17 @@ class EdgeServer:
         self._pub_status = self.session.declare_publisher(k.status)
         self._token = self.session.liveliness().declare_token(k.alive_edge)
         self._queryable = self.session.declare_queryable(k.query_journal, self._on_query)
+        # presence of the ground (its liveliness token): logged when it comes and goes
+        self._ground_presence = self.session.liveliness().declare_subscriber(
+            k.alive_ground, self._on_ground_alive, history=True
+        )
         self._entities = [
             self._pub_reading,
             self._pub_rejection,
             self._pub_status,
             self._token,
             self._queryable,
+            self._ground_presence,
         ]
         self.executor.start()
         for target, name in ((self._dispatch, "edge-dispatch"), (self._beat, "edge-heartbeat")):
@@ -155,6 +162,14 @@ class EdgeServer:
         except Exception:  # noqa: BLE001 - closing must not raise
             log.exception("closing the zenoh session failed")
         log.info("edge %s closed", self.keys.base)
+
+    def _on_ground_alive(self, sample: zenoh.Sample) -> None:
+        online = sample.kind == zenoh.SampleKind.PUT
+        self.ground_alive = online
+        if online:
+            log.info("ground online (%s)", sample.key_expr)
+        else:
+            log.warning("ground offline (%s)", sample.key_expr)
 
     @staticmethod
     def _undeclare(entity: object) -> None:

@@ -811,7 +811,7 @@ def run_nested(
             raise ValueError("run_nested: the likelihood is zero at every point drawn")
         if float(logl.min()) == lmax and l_top is not None and lmax >= l_top - top_tol:
             break  # every live point on the highest plateau the data allow: nothing is above
-        if log_z_dead > -math.inf and math.log1p(math.exp(lmax + log_x - log_z_dead)) < dlogz:
+        if log_z_dead > -math.inf and np.logaddexp(0.0, lmax + log_x - log_z_dead) < dlogz:
             break
         order = np.lexsort((lab, logl))
         ls = logl[order]

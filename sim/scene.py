@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import ndtr
-from scipy.stats import ncx2
 
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 """Full width at half maximum of a Gaussian, in units of its standard deviation (~2.3548)."""
@@ -71,6 +70,8 @@ class CircleShape:
 
     def coverage(self, x: np.ndarray, y: np.ndarray, s: float) -> np.ndarray:
         """Mass (m,) of an isotropic Gaussian footprint of sd ``s`` cm over the disc."""
+        from scipy.stats import ncx2  # imported here: scipy.stats costs ~1 s at process start
+
         dx = np.asarray(x, dtype=float) - self.x0
         dy = np.asarray(y, dtype=float) - self.y0
         nc = (dx * dx + dy * dy) / (s * s)

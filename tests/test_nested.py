@@ -279,3 +279,21 @@ def test_levels_other_than_default() -> None:
     rs = _runs(model, data, 10, 200)
     err = np.array([r.log_z - orc.log_z for r in rs])
     assert abs(err.mean()) < 3.3 * np.mean([r.log_z_err for r in rs]) / math.sqrt(10) + 0.02
+
+
+def test_termination_check_survives_a_huge_likelihood_range():
+    """Sixty sharp readings: the live points' L exceeds the dead points' Z by > e^709.
+
+    The termination test once computed exp() of that ratio and overflowed.
+    """
+    from ground.models import Circle, Data, Levels
+    from ground.nested import run_nested
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 20, 60)
+    y = rng.uniform(0, 30, 60)
+    inside = (x - 10) ** 2 + (y - 15) ** 2 <= 36
+    v = np.where(inside, 1.0, 0.0) + 0.01 * rng.standard_normal(60)
+    res = run_nested(Circle(levels=Levels(sigma=0.01)), Data(x, y, v), n_live=200, seed=1)
+    assert np.isfinite(res.log_z) and res.log_z_err > 0
+    assert np.all(np.abs(res.mean() - [10, 15, 6]) < 4 * res.sd() + 0.5)

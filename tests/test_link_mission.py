@@ -1,0 +1,207 @@
+"""Whole missions between two network namespaces over an emulated bad link (root only).
+
+Ground host: the router (``ii router`` on 10.77.0.1:7447) and the ground; edge host: the edge
+with its simulated arm.  Every frame between them crosses the userspace link emulator
+(``sim/link.py``).  Faults: (a) 250 ms one-way delay, (b) 1 s delay and 10 % loss, (c) a 10 s
+outage in the middle of the mission, (d) the edge process killed (SIGKILL) and restarted,
+(e) the ground process killed (SIGKILL) and restarted from its mission log.
+
+Each mission must end with exactly the readings of the same mission run in process without any
+link (same count, points and values), each reading taken once by the edge (journal) and counted
+once by the ground (mission log); ``emulated_link`` asserts that no namespace and no process is
+left behind, also when a test fails.  Budget: a fixed easy scene with few readings and small
+nested-sampling settings; faults are triggered by the ground's progress lines.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from linkutil import HostProcess, emulated_link
+from runtimeutil import PYTHON, edge_argv, env, exactly_once, ground_argv, router_argv
+
+pytestmark = [pytest.mark.link, pytest.mark.slow]
+
+SCENE = "circle:11,16,4.5"
+SEED = 1
+MISSION_ARGS = ["--tolerance", "0.7"]  # with runtimeutil.FAST (n_live 120): about 10 readings
+PORT = 7447
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The same mission in process, without any link."""
+    tmp = tmp_path_factory.mktemp("ref")
+    out = tmp / "ref.json"
+    subprocess.run([PYTHON, "-m", "ground", "mission", "--inproc", "--no-log", "--quiet",
+                    "--scene", SCENE, "--seed", str(SEED), "--n-live", "120", *MISSION_ARGS,
+                    "--summary", str(out)], check=True, env=env(), cwd=tmp,
+                   capture_output=True, timeout=300)
+    return json.loads(out.read_text())
+
+
+def wait_progress(p: HostProcess, n: int, timeout_s: float = 180.0) -> None:
+    """Wait until ``p`` printed the progress line of step ``n`` (``[  n readings]``)."""
+    deadline = time.monotonic() + timeout_s
+    tag = f"[{n:3d} readings]"
+    while time.monotonic() < deadline:
+        if any(line.startswith(tag) for line in list(p.stderr_lines)):
+            return
+        if p.proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"{p.name}: no {tag!r} line within {timeout_s} s\n{p.tail()}")
+
+
+Fault = Callable[[object, dict], None]
+
+
+def run_link_mission(tmp: Path, reference: dict, mission: str, link_kwargs: dict,
+                     fault: Fault | None = None, timeout_s: float = 300.0,
+                     edge_extra: tuple[str, ...] = ()) -> dict:
+    """Run the mission across an emulated link, apply ``fault(link, state)`` (it may replace
+    ``state["ground"]`` / ``state["edge"]``), check the outcome; return figures."""
+    journal = tmp / "edge.journal"
+    log = tmp / "m.mcap"
+    stats_path = tmp / "stats.json"
+    summary = tmp / "s.json"
+    t0 = time.monotonic()
+    with emulated_link(static_neighbors=True, seed=3, **link_kwargs) as link:
+        endpoint = f"tcp/{link.addr('ground')}:{PORT}"
+        router = HostProcess(link, "ground", router_argv(endpoint), name="router")
+        router.wait_for("router ready", timeout_s=30)
+        state: dict = {"tmp": tmp, "endpoint": endpoint, "journal": journal}
+        state["edge_argv"] = edge_argv(endpoint, journal, seed=SEED, extra=edge_extra)
+        state["ground_argv"] = ground_argv(endpoint, scene=SCENE, seed=SEED, extra=[
+            *MISSION_ARGS, "--mission-id", mission, "--log", str(log), "--resume",
+            "--summary", str(summary), "--stats", str(stats_path), "--edge-wait", "120",
+            "--log-level", "INFO"])
+        state["edge"] = HostProcess(link, "edge", state["edge_argv"], name="edge")
+        state["ground"] = HostProcess(link, "ground", state["ground_argv"], name="ground")
+        state["reference"] = reference
+        try:
+            if fault is not None:
+                fault(link, state)
+            rc = state["ground"].wait(timeout_s)
+            assert rc == 0, state["ground"].tail() + "\n" + state["edge"].tail()
+        except BaseException:
+            print(state["ground"].tail(60))
+            print(state["edge"].tail(30))
+            raise
+        link_stats = link.stats()
+        state["edge"].stop()
+        router.stop()
+    wall = time.monotonic() - t0
+    got = json.loads(summary.read_text())
+    assert got["n_measurements"] == reference["n_measurements"]
+    for a, b in zip(got["measurements"], reference["measurements"], strict=True):
+        assert a["x"] == pytest.approx(b["x"], abs=1e-9)
+        assert a["y"] == pytest.approx(b["y"], abs=1e-9)
+        assert a["value"] == pytest.approx(b["value"], abs=1e-9)
+    exactly_once(journal, log, mission, expected=reference["n_measurements"])
+    stats = json.loads(stats_path.read_text())["sim"]
+    figures = {"test_wall_s": round(wall, 1), "mission_wall_s": round(got["timing"]["wall_s"], 1),
+               "readings": got["n_measurements"], "requests_sent": stats["requests_sent"],
+               "retries": stats["retries"], "duplicates_ignored": stats["duplicates"],
+               "rt_per_reading": round(stats["round_trips_per_reading"], 2),
+               "ping_s": stats["ping_s"],
+               "lost_frames": {k: v.lost for k, v in link_stats.items()}}
+    print(f"{mission}: {figures}")
+    return figures
+
+
+def test_a_250ms_delay(tmp_path: Path, reference: dict) -> None:
+    run_link_mission(tmp_path, reference, "link-a", {"delay_s": 0.25})
+
+
+def test_b_1s_delay_and_10pc_loss(tmp_path: Path, reference: dict) -> None:
+    f = run_link_mission(tmp_path, reference, "link-b", {"delay_s": 1.0, "loss": 0.10},
+                         timeout_s=400)
+    assert sum(f["lost_frames"].values()) > 0  # the loss did happen
+
+
+def _edge_reading_times(journal: Path, mission: str) -> list[float]:
+    from edge.journal import read_records
+    from protocol.messages import decode
+
+    out = []
+    for rec in read_records(journal):
+        if rec.get("t") == "answer" and rec.get("kind") == "reading":
+            msg = decode(rec["msg"])
+            if msg.mission == mission:
+                out.append(msg.t_read)
+    return out
+
+
+def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
+    """The link goes down (both directions, 10 s) just after a request left the ground; the
+    edge's arm moves in real time (time scale 1.5: the sensor is read about 0.8 s after the
+    request arrives), so that reading is taken during the outage; it reaches the ground after."""
+    outage_s = 10.0
+
+    state_box: dict = {}
+
+    def outage(link, state: dict) -> None:
+        wait_progress(state["ground"], reference["n_measurements"] // 2)
+        state_box["outage_at"] = time.time()
+        link.outage(outage_s)
+
+    f = run_link_mission(tmp_path, reference, "link-c", {"delay_s": 0.05}, outage,
+                         edge_extra=("--time-scale", "1.5"))
+    t0 = state_box["outage_at"]
+    during = [t for t in _edge_reading_times(tmp_path / "edge.journal", "link-c")
+              if t0 < t < t0 + outage_s]
+    assert during, "no reading was taken while the link was down"
+    assert f["mission_wall_s"] >= outage_s
+
+
+def test_d_edge_killed_and_restarted(tmp_path: Path, reference: dict) -> None:
+    def kill_edge(link, state: dict) -> None:
+        wait_progress(state["ground"], reference["n_measurements"] // 2)
+        state["edge"].proc.kill()
+        state["edge"].proc.wait(10)
+        time.sleep(1.0)
+        state["edge"] = HostProcess(link, "edge", state["edge_argv"], name="edge2")
+        state_box["ground"] = state["ground"]
+
+    state_box: dict = {}
+    f = run_link_mission(tmp_path, reference, "link-d", {"delay_s": 0.05}, kill_edge)
+    err = "\n".join(state_box["ground"].stderr_lines)
+    assert "edge offline" in err and err.count("edge online") >= 2  # presence seen
+    assert f["retries"] >= 1  # the request sent while the edge was down was sent again
+
+
+def test_e_ground_killed_and_restarted(tmp_path: Path, reference: dict) -> None:
+    def kill_ground(link, state: dict) -> None:
+        wait_progress(state["ground"], reference["n_measurements"] // 2)
+        state["ground"].proc.kill()
+        state["ground"].proc.wait(10)
+        state["ground"] = HostProcess(link, "ground", state["ground_argv"], name="ground2")
+        state_box["ground"] = state["ground"]
+
+    state_box: dict = {}
+    run_link_mission(tmp_path, reference, "link-e", {"delay_s": 0.05}, kill_ground)
+    err = state_box["ground"].stderr_lines
+    assert any("resuming mission link-e" in ln for ln in err)
+    prior = json.loads((tmp_path / "stats.json").read_text())["sim"]["prior_readings"]
+    assert prior >= reference["n_measurements"] // 2
+
+
+def test_bench_link_smoke(tmp_path: Path) -> None:
+    """``ii bench link`` runs and reports one row per profile with sane figures."""
+    out = tmp_path / "rows.json"
+    p = subprocess.run([PYTHON, "-m", "ground", "bench", "link", "--profiles",
+                        "loopback,lan-5ms", "--json", str(out)], env=env(), cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    rows = json.loads(out.read_text())
+    assert [r["profile"] for r in rows] == ["loopback", "lan-5ms"]
+    for r in rows:
+        assert r["readings"] > 0 and r["wall_s"] > 0
+        assert r["ratio"] >= 0.5 and r["rt_per_reading"] >= 1.0
+    assert "ratio" in p.stdout and "lan-5ms" in p.stdout

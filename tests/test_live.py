@@ -1,0 +1,128 @@
+"""Live Foxglove view: a real ``ii mission --foxglove`` process and a WebSocket client.
+
+The client speaks the Foxglove WebSocket protocol: it connects with the protocol's subprotocol,
+reads ``serverInfo`` and ``advertise``, sends ``subscribe`` and decodes binary message-data frames
+(opcode 1, subscription id u32, log time u64, payload).  foxglove-sdk 0.30.3's server accepts the
+subprotocol ``foxglove.sdk.v1`` (the successor of ``foxglove.websocket.v1``; a client offering only
+the old name gets HTTP 400), so the client offers both.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import websockets
+
+from ground import display
+from ground.live import LiveDisplay
+from ground.missionlog import load_mission
+
+SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+
+
+async def _subscribe_and_collect(url: str, topics: list[str], want_readings: int,
+                                 timeout: float = 60.0) -> tuple[dict, dict[str, list]]:
+    """Subscribe to ``topics``; return the advertised channels and the payloads received."""
+    got: dict[str, list] = {t: [] for t in topics}
+    async with websockets.connect(url, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
+        assert ws.subprotocol in SUBPROTOCOLS
+        channels: dict[str, dict] = {}
+        sub_topic: dict[int, str] = {}
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            frame = await asyncio.wait_for(ws.recv(), timeout=deadline - time.monotonic())
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "advertise":
+                    subs = []
+                    for ch in msg["channels"]:
+                        channels[ch["topic"]] = ch
+                        if ch["topic"] in topics:
+                            sid = len(sub_topic) + 1
+                            sub_topic[sid] = ch["topic"]
+                            subs.append({"id": sid, "channelId": ch["id"]})
+                    if subs:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                continue
+            assert frame[0] == 1, "binary frame must be message data"
+            sid, log_time = struct.unpack_from("<IQ", frame, 1)
+            assert log_time > 0
+            got[sub_topic[sid]].append(frame[13:])
+            if len(got[display.TOPIC_PLOT_READING]) >= want_readings:
+                return channels, got
+    raise AssertionError(f"timed out; received { {t: len(v) for t, v in got.items()} }")
+
+
+@pytest.mark.slow
+def test_ii_mission_foxglove_serves_readings(tmp_path: Path) -> None:
+    log_path = tmp_path / "live.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ground", "mission", "--seed", "2", "--max-measurements", "4",
+         "--n-live", "60", "--spacing", "2", "--quiet", "--log", str(log_path),
+         "--foxglove", "--foxglove-port", "0", "--foxglove-wait", "30"],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        url = None
+        assert proc.stderr is not None
+        t0 = time.monotonic()
+        while url is None and time.monotonic() - t0 < 60:
+            line = proc.stderr.readline()
+            assert line, "ii mission exited before serving"
+            m = re.search(r"ws://127\.0\.0\.1:\d+", line)
+            url = m.group(0) if m else None
+        assert url
+        topics = [display.TOPIC_PLOT_READING, display.TOPIC_READINGS, display.TOPIC_ENTROPY]
+        channels, got = asyncio.run(_subscribe_and_collect(url, topics, want_readings=1))
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert channels[display.TOPIC_READINGS]["schemaName"] == "foxglove.SceneUpdate"
+    assert channels[display.TOPIC_READINGS]["encoding"] == "protobuf"
+    assert channels[display.TOPIC_ENTROPY]["schemaName"] == "foxglove.Grid"
+    first = json.loads(got[display.TOPIC_PLOT_READING][0])
+    assert got[display.TOPIC_READINGS], "scene update of the readings arrived"
+    # what the viewer saw is what the log holds
+    log = load_mission(log_path)
+    r = log.readings[first["n"] - 1]
+    assert (first["x"], first["y"], first["value"]) == (r["x"], r["y"], r["value"])
+    assert f"mission log: {log_path}" in out
+
+
+def test_live_display_advertises_before_first_reading_and_stops() -> None:
+    live = LiveDisplay(port=0, wait_for_subscriber=20)
+    readings = [{"value": 0.25 * k, "x": 1.0 + k, "y": 2.0} for k in range(3)]
+
+    def mission() -> None:
+        for topic in (display.TOPIC_PLOT_READING, display.TOPIC_HYPOTHESES):
+            assert live.wait_subscribed(20, topic)
+        live.on_start({"model": "circle", "field": {"x": [0, 20], "y": [0, 30]}})
+        for n, r in enumerate(readings, start=1):
+            live.on_step({"n": n - 1, "model": "circle", "chosen": [r["x"], r["y"]],
+                          "hypotheses": [[10.0, 15.0, 3.0], [9.0, 14.0, 4.0]],
+                          "mean": [10.0, 15.0, 3.5]})
+            live.on_reading(n, r)
+
+    t = threading.Thread(target=mission)
+    t.start()
+    try:
+        _, got = asyncio.run(_subscribe_and_collect(
+            live.url, [display.TOPIC_PLOT_READING, display.TOPIC_HYPOTHESES], want_readings=3))
+    finally:
+        t.join(timeout=30)
+        live.on_finish({})  # stops the server
+    assert live.closed
+    assert [json.loads(p)["value"] for p in got[display.TOPIC_PLOT_READING]] == [0.0, 0.25, 0.5]
+    assert len(got[display.TOPIC_HYPOTHESES]) == 3
