@@ -15,6 +15,11 @@ import os
 import sys
 
 SUBCOMMANDS: list[str] = [
+    "ground.cli_mission",
+    "ground.cli_bench",
+    "ground.cli_log",
+    "sim.link_cli",
+    "ground.cli_runtime",
 ]
 
 

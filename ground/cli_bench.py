@@ -12,6 +12,16 @@ BENCHES: dict[str, tuple[str, str]] = {
         "nested sampling vs grid-quadrature oracle (and dynesty when installed): "
         "wall time, likelihood calls, log Z error and calibration over seeds",
     ),
+    "measurements": (
+        "ground.bench_measurements",
+        "readings needed per inquiry strategy (ours, the paper's histogram, random, raster) "
+        "over seeded scenes from the prior: median/mean/p90/max, converged, coverage, compute",
+    ),
+    "link": (
+        "ground.bench_link",
+        "a mission over Zenoh (router, edge, ground processes) under emulated links: wall "
+        "time and round trips per reading, as a ratio to the ideal (readings x RTT + compute)",
+    ),
 }
 
 

@@ -1,0 +1,258 @@
+"""Inquiry engine: candidates, scoring hypotheses, the chosen point, costs, stopping."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ground.entropy import MixtureEntropy
+from ground.inquiry import (
+    CostContext,
+    CostTerm,
+    InquiryConfig,
+    ScoringSet,
+    candidate_grid,
+    choose_point,
+    inside_fraction,
+    parameter_periods,
+    parameter_tolerances,
+    posterior_stats,
+    rejection_posterior,
+    stop_rule,
+    top_weight_points,
+    travel_distance,
+)
+from ground.models import Circle, Data, Field, Levels, Square
+
+CIRCLE = Circle()
+
+
+def _data(points: list[tuple[float, float]], truth: tuple[float, float, float], seed: int = 0
+          ) -> Data:
+    """Noisy readings of a true circle at the points (sigma 0.1, levels 1/0)."""
+    rng = np.random.default_rng(seed)
+    x = np.array([p[0] for p in points], float)
+    y = np.array([p[1] for p in points], float)
+    ins = CIRCLE.inside(np.array([truth]), x, y)[0]
+    return Data(x, y, ins.astype(float) + 0.1 * rng.standard_normal(len(x)))
+
+
+def test_candidate_grid_is_jittered_and_inside_the_reachable_field() -> None:
+    fld = Field()
+    reach = lambda x, y: (x - 20.0) ** 2 + y**2 <= 22.0**2  # noqa: E731 - arm at a corner
+    seen = set()
+    for s in range(5):
+        x, y = candidate_grid(fld, 1.5, np.random.default_rng(s), reach)
+        assert len(x) > 100
+        assert np.all(fld.contains(x, y)) and np.all(reach(x, y))
+        dx = np.diff(np.unique(np.round(x, 9)))
+        np.testing.assert_allclose(dx, 1.5, atol=1e-9)
+        seen.add((round(float(x.min()), 6), round(float(y.min()), 6)))
+    assert len(seen) == 5  # the alignment moves every time
+    with pytest.raises(ValueError, match="spacing"):
+        candidate_grid(fld, 0.0, np.random.default_rng(0))
+
+
+def test_choose_point_never_leaves_the_workspace() -> None:
+    """Refined candidates too stay in the field and in the arm's reach, even when the most
+    informative region is outside it."""
+    data = _data([(15.0, 20.0)], (15.0, 20.0, 3.0))
+    theta, w = rejection_posterior(CIRCLE, data, np.random.default_rng(1), target=3000,
+                                   budget=200_000)
+    sc = ScoringSet(theta, w, "rejection")
+    reach = lambda x, y: x <= 14.0  # noqa: E731 - the shape's found region is out of reach
+    for s in range(5):
+        d = choose_point(CIRCLE, sc, np.random.default_rng(s), InquiryConfig(), reachable=reach)
+        assert np.all(d.x <= 14.0) and np.all(Field().contains(d.x, d.y))
+        assert d.chosen[0] <= 14.0
+    nowhere = lambda x, y: np.zeros(np.shape(x), bool)  # noqa: E731
+    with pytest.raises(ValueError, match="reachable"):
+        choose_point(CIRCLE, sc, np.random.default_rng(0), InquiryConfig(), reachable=nowhere)
+
+
+def test_inside_fraction_matches_brute_force() -> None:
+    rng = np.random.default_rng(2)
+    theta = CIRCLE.sample_prior(700, rng)
+    w = rng.random(700)
+    w /= w.sum()
+    x, y = rng.uniform(0, 20, 50), rng.uniform(0, 30, 50)
+    want = np.array([sum(w[i] for i in range(700) if (x[j] - theta[i, 0]) ** 2
+                         + (y[j] - theta[i, 1]) ** 2 <= theta[i, 2] ** 2) for j in range(50)])
+    np.testing.assert_allclose(inside_fraction(CIRCLE, theta, w, x, y), want, atol=1e-12)
+
+
+def test_rejection_posterior_is_the_restricted_prior() -> None:
+    """With black readings only, the posterior is the prior restricted to circles that avoid
+    every reading (sigma 0.1: the likelihood ratio is e^-50 per covered point).  The rejection
+    samples avoid them and their radius distribution matches the restricted prior's."""
+    pts = [(10.0, 15.0), (5.0, 8.0), (15.0, 24.0)]
+    data = _data(pts, (1.0, 1.0, 1.0))  # a circle that covers none of them
+    rng = np.random.default_rng(3)
+    s, w = rejection_posterior(CIRCLE, data, rng, target=4000, budget=400_000)
+    assert len(s) == 4000
+    np.testing.assert_allclose(w, 1 / 4000)  # no box: plain rejection from the prior
+    px, py = np.array(pts).T
+    assert not CIRCLE.inside(s, px, py).any()
+    ref = CIRCLE.sample_prior(400_000, np.random.default_rng(4))
+    ref = ref[~CIRCLE.inside(ref, px, py).any(axis=1)]
+    p_ref = np.mean(ref[:, 2] < 4.0)
+    p = np.mean(s[:, 2] < 4.0)
+    assert abs(p - p_ref) < 4 * math.sqrt(p_ref * (1 - p_ref) / len(s))
+    # the work budget ends the sampling: one batch of proposals, fewer samples than asked
+    few, _ = rejection_posterior(CIRCLE, data, rng, target=10**9, budget=1)
+    assert 0 < len(few) <= 20_000
+
+
+def test_box_proposal_stays_exact_even_when_the_box_is_wrong() -> None:
+    """Defensive mixture: a box around the right region speeds rejection up, a box that misses
+    half the posterior leaves the weighted samples unbiased (only less even)."""
+    pts = [(10.0, 15.0), (4.0, 6.0), (16.0, 24.0), (4.0, 24.0), (16.0, 6.0)]
+    data = _data(pts, (1.0, 1.0, 1.0))
+    ref, _ = rejection_posterior(CIRCLE, data, np.random.default_rng(20), target=20_000,
+                                 budget=2_000_000)
+    p_ref = np.mean(ref[:, 2] < 3.0)
+    for box in [(np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.5])),  # covers the support
+                (np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.1]))]:  # cuts it (r < 2.4)
+        s, w = rejection_posterior(CIRCLE, data, np.random.default_rng(21), target=20_000,
+                                   budget=2_000_000, box=box)
+        ess = 1 / np.sum(w**2)
+        p = float(w @ (s[:, 2] < 3.0))
+        assert abs(p - p_ref) < 4 * math.sqrt(p_ref * (1 - p_ref) * (1 / ess + 1 / len(ref)))
+    with pytest.raises(ValueError, match="box"):
+        rejection_posterior(CIRCLE, data, np.random.default_rng(0), target=5, budget=5,
+                            box=(np.ones(3), np.ones(3)))
+
+
+def test_top_weight_points_keeps_the_mass() -> None:
+    log_w = np.log(np.array([0.5, 0.3, 0.2, 1e-12, 1e-13]))
+    theta = np.arange(10.0).reshape(5, 2)
+    t, w = top_weight_points(theta, log_w, max_points=10)
+    assert len(t) == 3 and w.sum() == pytest.approx(1.0)
+    t, w = top_weight_points(theta, log_w, max_points=2)
+    np.testing.assert_allclose(t, theta[:2])
+
+
+@pytest.mark.parametrize("criterion", ["entropy", "hybrid"])
+def test_after_a_white_reading_the_point_splits_the_hypotheses(criterion: str) -> None:
+    """Once a white reading is in, the chosen point is where the posterior hypotheses disagree
+    (w close to 1/2, almost one bit of expected information), at the edge of the found circle,
+    not inside the settled white region nor far out on the settled black field.  Checked with an
+    independent, much larger posterior sample."""
+    truth = (9.0, 14.0, 4.0)
+    pts = [(10.0, 15.0), (3.0, 26.0), (17.0, 5.0), (9.5, 13.0)]
+    data = _data(pts, truth)
+    model = CIRCLE
+    ref, _ = rejection_posterior(model, data, np.random.default_rng(99), target=20_000,
+                                 budget=4_000_000)
+    me = MixtureEntropy(model.levels)
+    for s in range(6):
+        rng = np.random.default_rng([s, 1])
+        theta, w = rejection_posterior(model, data, rng, target=4000, budget=400_000)
+        sc = ScoringSet(theta, w, "rejection")
+        d = choose_point(model, sc, np.random.default_rng([s, 2]),
+                         InquiryConfig(criterion=criterion), data=data,
+                         scale=np.full(3, 0.25))
+        assert d.criterion == ("entropy" if criterion == "entropy" else "variance")
+        cx, cy = d.chosen
+        w_ref = inside_fraction(model, ref, np.full(len(ref), 1 / len(ref)), np.array([cx]),
+                                np.array([cy]))[0]
+        assert 0.3 < w_ref < 0.7, (s, cx, cy, w_ref)
+        assert me.information(np.array([w_ref]))[0] > 0.6
+        # settled regions: inside every hypothesis, or outside all of them
+        ins = model.inside(ref, np.array([cx]), np.array([cy]))[:, 0]
+        assert 0 < ins.mean() < 1
+        # near the edge of the found circle: within the spread of the hypotheses' edges
+        dist = np.hypot(cx - ref[:, 0], cy - ref[:, 1]) - ref[:, 2]
+        assert np.quantile(dist, 0.05) < 0 < np.quantile(dist, 0.95)
+
+
+def test_histogram_estimator_picks_an_informative_point_too() -> None:
+    data = _data([(10.0, 15.0)], (10.0, 15.0, 5.0))
+    theta, _ = rejection_posterior(CIRCLE, data, np.random.default_rng(5), target=150,
+                                   budget=100_000)
+    sc = ScoringSet(theta, np.full(len(theta), 1 / len(theta)), "resampled")
+    cfg = InquiryConfig(estimator="histogram", scoring="resampled", refine_levels=0)
+    d = choose_point(CIRCLE, sc, np.random.default_rng(6), cfg)
+    w = inside_fraction(CIRCLE, theta, sc.weights, np.array([d.chosen[0]]),
+                        np.array([d.chosen[1]]))[0]
+    assert 0.25 < w < 0.75
+    assert d.n_coarse == len(d.x)  # no refinement
+
+
+def test_costs_enter_the_utility_without_changing_the_core() -> None:
+    """A travel cost pulls the choice towards the sensor; information alone is unchanged."""
+    data = _data([(10.0, 15.0)], (10.0, 15.0, 6.0))
+    theta, w = rejection_posterior(CIRCLE, data, np.random.default_rng(7), target=3000,
+                                   budget=300_000)
+    sc = ScoringSet(theta, w, "rejection")
+    here = CostContext(position=(2.0, 2.0), n=1)
+    free = choose_point(CIRCLE, sc, np.random.default_rng(8), InquiryConfig(), context=here)
+    cost = InquiryConfig(costs=(CostTerm("travel", travel_distance, weight=0.05),))
+    paid = choose_point(CIRCLE, sc, np.random.default_rng(8), cost, context=here)
+    d_free = math.dist(free.chosen, here.position)
+    d_paid = math.dist(paid.chosen, here.position)
+    assert d_paid < d_free
+    np.testing.assert_allclose(paid.score[: paid.n_coarse],
+                               paid.information[: paid.n_coarse]
+                               - 0.05 * travel_distance(paid.x[: paid.n_coarse],
+                                                        paid.y[: paid.n_coarse], here))
+    with pytest.raises(ValueError, match="weight"):
+        CostTerm("bad", travel_distance, weight=-1.0)
+
+
+def test_posterior_stats_and_periodic_angles() -> None:
+    sq = Square()
+    assert np.isnan(parameter_periods(sq)[:3]).all() and parameter_periods(sq)[3] == 90.0
+    assert np.isnan(parameter_periods(CIRCLE)).all()
+    rng = np.random.default_rng(9)
+    n = 20_000
+    angle = (rng.normal(0.0, 2.0, n)) % 90.0  # straddles the 0/90 identification
+    theta = np.column_stack([rng.normal(5, 0.2, n), rng.normal(6, 0.3, n),
+                             rng.normal(3, 0.1, n), angle])
+    st = posterior_stats(sq, theta, np.ones(n))
+    assert min(st.mean[3], 90 - st.mean[3]) < 0.1
+    assert st.sd[3] == pytest.approx(2.0, rel=0.05)
+    assert st.sd[0] == pytest.approx(0.2, rel=0.05)
+    assert st.hi[1] - st.lo[1] == pytest.approx(2 * 1.96 * 0.3, rel=0.05)
+    assert st.covers([5.0, 6.0, 3.0, 89.5]).all()
+    assert not st.covers([5.0, 6.0, 3.0, 45.0])[3]
+
+
+def test_stop_rule_and_tolerances() -> None:
+    tol = parameter_tolerances(Square(), np.array([5.0, 5.0, 2.5, 10.0]), 0.25)
+    assert tol[:3].tolist() == [0.25, 0.25, 0.25]
+    assert tol[3] == pytest.approx(math.degrees(0.25 / 2.5))
+    tol2 = parameter_tolerances(CIRCLE, np.zeros(3), 0.25, {"r": 0.1})
+    assert tol2.tolist() == [0.25, 0.25, 0.1]
+    with pytest.raises(ValueError, match="unknown parameter"):
+        parameter_tolerances(CIRCLE, np.zeros(3), 0.25, {"z": 1.0})
+    assert stop_rule(np.array([0.1, 0.2, 0.2]), tol2[:3] * 0 + 0.25, 5, 100).reason == "converged"
+    s = stop_rule(np.array([0.1, 0.3, 0.2]), np.full(3, 0.25), 100, 100)
+    assert s.stop and not s.converged and s.reason == "max_measurements"
+    assert not stop_rule(np.array([0.1, 0.3, 0.2]), np.full(3, 0.25), 99, 100).stop
+
+
+def test_config_validation_names_the_field() -> None:
+    with pytest.raises(ValueError, match="spacing_cm"):
+        InquiryConfig(spacing_cm=-1)
+    with pytest.raises(ValueError, match="estimator"):
+        InquiryConfig(estimator="guess")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="scoring"):
+        InquiryConfig(scoring="all")  # type: ignore[arg-type]
+    assert InquiryConfig(costs=(CostTerm("t", travel_distance, 0.1),)).to_dict()["costs"] == [
+        {"name": "t", "weight": 0.1}
+    ]
+
+
+def test_levels_other_than_default() -> None:
+    """Raw NXT-like levels with white darker than black still give a sensible choice."""
+    model = Circle(levels=Levels(d_white=20.0, d_black=60.0, sigma=3.0))
+    rng = np.random.default_rng(10)
+    x, y = np.array([10.0]), np.array([15.0])
+    data = Data(x, y, np.array([21.0]))  # white
+    theta, w = rejection_posterior(model, data, rng, target=3000, budget=300_000)
+    sc = ScoringSet(theta, w, "rejection")
+    d = choose_point(model, sc, np.random.default_rng(11), InquiryConfig())
+    assert 0.25 < d.w[d.index] < 0.75

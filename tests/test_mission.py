@@ -1,0 +1,292 @@
+"""The mission loop: contract (observers, resume, determinism), statistics, summary, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import binom
+
+from ground.mission import (
+    Measurement,
+    MissionConfig,
+    SceneSource,
+    Step,
+    StepRecorder,
+    prior_scene,
+    run_mission,
+    simulated_scene,
+)
+from ground.models import Levels
+from ground.summary import (
+    SUMMARY_VERSION,
+    build_summary,
+    read_summary,
+    validate_summary,
+    write_summary,
+)
+
+II = [sys.executable, "-m", "ground"]
+
+
+class Recorder:
+    """Observer keeping every call in order."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, object]] = []
+
+    def on_start(self, cfg: dict) -> None:
+        self.calls.append(("start", cfg))
+
+    def on_step(self, step: Step) -> None:
+        self.calls.append(("step", step))
+
+    def on_reading(self, n: int, m: Measurement) -> None:
+        self.calls.append(("reading", (n, m)))
+
+    def on_finish(self, result: object) -> None:
+        self.calls.append(("finish", result))
+
+
+class Refusing:
+    """A source that must not be asked (the prior readings should suffice)."""
+
+    def measure(self, x_cm: float, y_cm: float) -> Measurement:
+        raise AssertionError(f"asked for a reading at ({x_cm}, {y_cm})")
+
+
+class Sloppy:
+    """A source whose arm misses the requested point by a fixed offset (cm)."""
+
+    def __init__(self, scene, seed: int) -> None:
+        self.inner = SceneSource(scene, seed)
+
+    def measure(self, x_cm: float, y_cm: float) -> Measurement:
+        x, y = min(x_cm + 0.05, 20.0), y_cm
+        m = self.inner.measure(x, y)
+        return Measurement(value=m.value, x=x, y=y, extras={"arm": "sloppy"})
+
+
+SCENE = simulated_scene("circle", (12.0, 17.0, 4.0))
+CFG = MissionConfig(seed=5, max_measurements=60, compare_models=("circle", "square"))
+
+
+@pytest.fixture(scope="module")
+def base_run():
+    rec = Recorder()
+    res = run_mission(CFG, SceneSource(SCENE, seed=5), [rec])
+    return res, rec
+
+
+def test_observers_see_the_whole_mission(base_run) -> None:
+    res, rec = base_run
+    kinds = [k for k, _ in rec.calls]
+    assert kinds[0] == "start" and kinds[-1] == "finish"
+    cfg = rec.calls[0][1]
+    assert cfg["seed"] == 5 and cfg["model"] == "circle"
+    json.dumps(cfg)  # plain data
+    steps = [v for k, v in rec.calls if k == "step"]
+    readings = [v for k, v in rec.calls if k == "reading"]
+    assert [s.n for s in steps] == list(range(res.n_measurements + 1))
+    assert [n for n, _ in readings] == list(range(1, res.n_measurements + 1))
+    # each step is followed by the reading at the point it chose
+    for s, (_, m) in zip(steps, readings, strict=False):
+        assert (m.requested_x, m.requested_y) == s.chosen
+        assert s.hypotheses.shape == (150, 3)
+        assert len(s.candidates_x) == len(s.entropy) >= s.n_coarse > 0
+    last = steps[-1]
+    assert last.stop and last.chosen is None and last.stop_reason == res.stop_reason
+    assert set(last.models) == {"circle", "square"}
+    assert set(res.models) == {"circle", "square"}
+    assert res.converged and res.stop_reason == "converged"
+    assert res.n_measurements < 40
+
+
+def test_resume_from_prior_readings_reaches_the_same_decisions(base_run) -> None:
+    res, rec = base_run
+    k = res.n_measurements // 2
+    prior = [dataclasses.asdict(m) | {"n": i + 1} for i, m in enumerate(res.measurements[:k])]
+    rec2 = Recorder()
+    sensor = SceneSource(SCENE, seed=5)
+    sensor.sensor.index = k  # the edge continues its noise sequence
+    res2 = run_mission(CFG, sensor, [rec2], prior_readings=prior)
+    assert res2.resume_divergences == []
+    assert [m.point for m in res2.measurements] == [m.point for m in res.measurements]
+    assert res2.n_measurements == res.n_measurements
+    assert res2.estimate == res.estimate
+    steps1 = [v for kk, v in rec.calls if kk == "step"]
+    steps2 = [v for kk, v in rec2.calls if kk == "step"]
+    for a, b in zip(steps1, steps2, strict=True):
+        assert a.chosen == b.chosen
+        np.testing.assert_array_equal(a.hypotheses, b.hypotheses)
+        np.testing.assert_array_equal(a.entropy, b.entropy)
+    # all readings known: the loop never asks the source
+    full = [dataclasses.asdict(m) for m in res.measurements]
+    res3 = run_mission(CFG, Refusing(), prior_readings=full)
+    assert res3.n_measurements == res.n_measurements and res3.converged
+
+
+def test_loop_uses_where_the_reading_was_taken() -> None:
+    cfg = MissionConfig(seed=2, max_measurements=40, compare_models=("circle",))
+    res = run_mission(cfg, Sloppy(SCENE, 2))
+    for m in res.measurements:
+        assert m.x == pytest.approx(min(m.requested_x + 0.05, 20.0))
+        assert m.extras == {"arm": "sloppy"}
+    assert res.converged
+
+
+def test_mission_stays_in_the_arm_workspace() -> None:
+    """A workspace smaller than the field: no reading is ever requested outside it."""
+    reach = lambda x, y: np.hypot(np.asarray(x) - 20.0, np.asarray(y)) <= 25.0  # noqa: E731
+    cfg = MissionConfig(seed=4, max_measurements=12, compare_models=("circle",),
+                        reachable=reach, reachable_name="disc r=25 cm around (20, 0)")
+    rec = StepRecorder()
+    res = run_mission(cfg, SceneSource(SCENE, 4), [rec])
+    pts = np.array([(m.requested_x, m.requested_y) for m in res.measurements])
+    assert np.all(reach(pts[:, 0], pts[:, 1]))
+    for s in rec.steps:
+        if len(s.candidates_x):
+            assert np.all(reach(s.candidates_x, s.candidates_y))
+    assert res.config["reachable"] == "disc r=25 cm around (20, 0)"
+
+
+def test_max_measurements_and_bad_input() -> None:
+    res = run_mission(dataclasses.replace(CFG, max_measurements=3), SceneSource(SCENE, 1))
+    assert res.n_measurements == 3 and not res.converged
+    assert res.stop_reason == "max_measurements"
+    s = build_summary(res, SCENE)
+    validate_summary(s)
+    assert s["stop_reason"] == "max_measurements" and not s["converged"]
+    with pytest.raises(ValueError, match="seed"):
+        MissionConfig(seed=-1)
+    with pytest.raises(ValueError, match="tolerance_cm"):
+        MissionConfig(tolerance_cm=0)
+    with pytest.raises(ValueError, match="unknown model"):
+        MissionConfig(model="triangle")
+    with pytest.raises(ValueError, match="value"):
+        Measurement(value=float("nan"))
+    with pytest.raises(ValueError, match="value is missing"):
+        run_mission(CFG, Refusing(), prior_readings=[{"x": 1.0, "y": 2.0}])
+
+
+def test_summary_contract(base_run, tmp_path: Path) -> None:
+    res, _ = base_run
+    s = build_summary(res, SCENE)
+    for key in ("version", "scene", "converged", "stop_reason", "n_measurements", "estimate",
+                "models", "measurements", "timing"):
+        assert key in s
+    assert s["version"] == SUMMARY_VERSION
+    assert s["scene"]["model"] == "circle"
+    assert s["scene"]["params"] == {"x0": 12.0, "y0": 17.0, "r": 4.0}
+    assert s["estimate"]["model"] == "circle"
+    assert set(s["estimate"]["params"]) == {"x0", "y0", "r"}
+    for p in s["estimate"]["params"].values():
+        assert {"mean", "sd"} <= set(p)
+    for m in s["models"].values():
+        assert {"log_evidence", "log_evidence_err"} == set(m)
+    assert len(s["measurements"]) == s["n_measurements"] == res.n_measurements
+    assert set(s["measurements"][0]) == {"x", "y", "value"}
+    assert {"wall_s", "inference_s_median", "inquiry_s_median"} <= set(s["timing"])
+    path = write_summary(tmp_path / "out" / "s.json", s)
+    assert read_summary(path) == json.loads(json.dumps(s))
+    bad = dict(s)
+    del bad["models"]
+    with pytest.raises(ValueError, match="models"):
+        validate_summary(bad)
+    with pytest.raises(ValueError, match="stop_reason"):
+        validate_summary({**s, "stop_reason": "tired"})
+
+
+@pytest.mark.slow
+def test_missions_converge_and_intervals_cover_at_the_expected_rate() -> None:
+    """Scenes drawn from the prior (so the posterior is calibrated on average): most missions
+    converge within the cap, and the truth lies inside the 95% interval of each parameter about
+    95% of the time (binomial lower bound at the 0.1% level over all scene x parameter pairs)."""
+    n_scenes = 16
+    covered, total, converged, readings = 0, 0, 0, []
+    for i in range(n_scenes):
+        seed = 1000 + i
+        scene = prior_scene("circle", seed)
+        cfg = MissionConfig(seed=seed, max_measurements=70, compare_models=("circle",))
+        res = run_mission(cfg, SceneSource(scene, seed))
+        cov = res.interval_covers(scene.shape.params)
+        covered += sum(cov.values())
+        total += len(cov)
+        converged += res.converged
+        readings.append(res.n_measurements)
+    lo = binom.ppf(0.001, total, 0.95)
+    assert covered >= lo, (covered, total, readings)
+    # r < 1.5 cm circles may need more than the cap to be found at all (p = 0.036 each)
+    assert converged >= n_scenes - 2, readings
+    assert np.median(readings) <= 20, readings
+
+
+@pytest.mark.slow
+def test_square_mission_and_other_levels() -> None:
+    """A square scene fitted with the square model, NXT-like levels (white darker)."""
+    lv = Levels(d_white=30.0, d_black=60.0, sigma=2.0)
+    scene = simulated_scene("square", (9.0, 14.0, 4.0, 25.0), lv)
+    cfg = MissionConfig(model="square", levels=lv, seed=3, max_measurements=80)
+    res = run_mission(cfg, SceneSource(scene, 3))
+    assert res.converged, res.n_measurements
+    cov = res.interval_covers(scene.shape.params)
+    assert sum(cov.values()) >= 3, res.estimate
+    assert res.models["square"]["log_evidence"] > res.models["circle"]["log_evidence"]
+
+
+def _run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([*II, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_cli_end_to_end(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = _run_cli("mission", "--inproc", "--scene", "circle:8,20,5", "--seed", "4",
+                 "--summary", str(out / "summary.json"), "--plot", str(out / "fig"),
+                 cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "readings]" in p.stderr  # progress lines
+    assert "converged" in p.stdout
+    s = read_summary(out / "summary.json")
+    assert s["converged"] and s["scene"]["params"] == {"x0": 8.0, "y0": 20.0, "r": 5.0}
+    pngs = sorted((out / "fig").glob("*.png"))
+    names = {q.name for q in pngs}
+    assert "convergence.png" in names and any(n.startswith("figure2_step") for n in names)
+    for q in pngs:
+        assert q.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and q.stat().st_size > 10_000
+    # a random scene from the square prior, square model, chosen figure steps
+    p = _run_cli("mission", "--inproc", "--model", "square", "--seed", "2",
+                 "--max-measurements", "12",
+                 "--noise", "0.2", "--levels", "0.8,0.1", "--plot", str(out / "sq"),
+                 "--plot-steps", "1,5", "--quiet", "--summary", str(out / "sq.json"),
+                 cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    s = read_summary(out / "sq.json")
+    assert s["scene"]["model"] == "square" and s["estimate"]["model"] == "square"
+    assert s["n_measurements"] <= 12
+    assert {q.name for q in (out / "sq").glob("*.png")} == {
+        "figure2_step001.png", "figure2_step005.png", "convergence.png"}
+
+
+def test_cli_rejects_bad_options(tmp_path: Path) -> None:
+    p = _run_cli("mission", "--inproc", "--scene", "triangle:1,2", cwd=tmp_path)
+    assert p.returncode == 2 and "--scene" in p.stderr
+    p = _run_cli("mission", "--inproc", "--levels", "1", cwd=tmp_path)
+    assert p.returncode == 2 and "--levels" in p.stderr
+    p = _run_cli("mission", "--inproc", "--noise", "-1", "--max-measurements", "1",
+                 cwd=tmp_path)
+    assert p.returncode == 2 and "noise" in p.stderr
+
+
+def test_measurement_from_log_map() -> None:
+    m = Measurement.from_any({"n": 3, "value": 0.9, "x": 1.0, "y": 2.0, "requested_x": 1.0,
+                              "requested_y": 2.0, "extras": {"request_id": "ab"}})
+    assert m.point == (1.0, 2.0) and m.extras["request_id"] == "ab"
+    assert Measurement(value=1.0, requested_x=3.0, requested_y=4.0).point == (3.0, 4.0)
+    assert math.isclose(Measurement(value="0.5").value, 0.5)
