@@ -5,8 +5,10 @@ Example, a simulated arm serving instrument ``bench`` through a router on loopba
     python -m edge --instrument bench --connect tcp/127.0.0.1:7447 \\
         --journal /var/lib/ii/bench.journal --scene circle:12,17,4 --noise 0.1 --seed 7
 
-Prints one line ``edge ready instrument=<name> journal=<path>`` on stdout once serving; logs go
-to stderr.  SIGTERM or SIGINT shut it down cleanly (exit code 0).
+Prints one line ``edge ready instrument=<name> journal=<path> log=<path>`` on stdout once
+serving; logs go to stderr.  SIGTERM or SIGINT shut it down cleanly (exit code 0), finishing the
+MCAP protocol log (``--log``, default ``<journal>.mcap``; an existing file is never overwritten,
+the next free ``<journal>.<n>.mcap`` is used instead; ``--no-log`` for none).
 """
 
 from __future__ import annotations
@@ -55,6 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--journal", metavar="PATH", help="journal file (default ./ii-edge-<instrument>.journal)"
     )
+    log_group = p.add_mutually_exclusive_group()
+    log_group.add_argument(
+        "--log",
+        metavar="PATH.mcap",
+        help="MCAP protocol log (default <journal>.mcap; if it exists, <journal>.<n>.mcap)",
+    )
+    log_group.add_argument("--no-log", action="store_true", help="write no protocol log")
     p.add_argument(
         "--driver",
         choices=("sim", "nxt"),
@@ -149,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from edge.driver import Driver, DriverError
     from edge.journal import Journal, JournalError
+    from edge.protolog import ProtocolLog, free_path
     from edge.server import EdgeServer
 
     try:
@@ -156,6 +166,21 @@ def main(argv: list[str] | None = None) -> int:
     except (JournalError, OSError) as exc:
         print(f"ii edge: cannot open journal {journal_path}: {exc}", file=sys.stderr)
         return 1
+    protocol_log = None
+    if not args.no_log:
+        log_path = free_path(args.log or journal_path.with_name(journal_path.name + ".mcap"))
+        try:
+            protocol_log = ProtocolLog(log_path, instrument)
+        except OSError as exc:
+            print(f"ii edge: cannot open protocol log {log_path}: {exc}", file=sys.stderr)
+            journal.close()
+            return 1
+
+    def close_logs() -> None:
+        if protocol_log is not None:
+            protocol_log.close()
+        journal.close()
+
     driver: Driver
     try:
         if args.driver == "nxt":
@@ -168,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             driver = SimDriver(scene, seed=args.seed, kinematics=kin, time_scale=args.time_scale)
     except DriverError as exc:
         print(f"ii edge: {exc}", file=sys.stderr)
-        journal.close()
+        close_logs()
         return 1
 
     try:
@@ -176,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         session = zenoh.open(cfg)
     except Exception as exc:  # zenoh.ZError, config errors
         print(f"ii edge: cannot open the zenoh session: {exc}", file=sys.stderr)
-        journal.close()
+        close_logs()
         driver.close()
         return 1
 
@@ -199,16 +224,18 @@ def main(argv: list[str] | None = None) -> int:
         sender=f"edge/{instrument}/{secrets.token_hex(4)}",
         heartbeat=args.heartbeat,
         cache_samples=args.cache,
+        protocol_log=protocol_log,
     )
     try:
         server.start()
-        print(f"edge ready instrument={instrument} journal={journal_path}", flush=True)
+        where = "none" if protocol_log is None else protocol_log.path
+        print(f"edge ready instrument={instrument} journal={journal_path} log={where}", flush=True)
         while not stop.wait(0.5):
             pass
     finally:
         server.close()
         driver.close()
-        journal.close()
+        close_logs()
     return 0
 
 

@@ -16,6 +16,10 @@ Declared entities (keys from :mod:`protocol.keys`):
 * queryable ``ii/<i>/query/journal``: replies with journaled answers (see :mod:`protocol.keys`;
   every reply has the same key, so query with ``consolidation=zenoh.ConsolidationMode.NONE``).
 
+With a ``protocol_log`` (:class:`edge.protolog.ProtocolLog`) every command payload is logged as
+received (before decoding) and every message published or replied as sent; a Reading or
+Rejection is fsynced to the log before it is published.
+
 :meth:`EdgeServer.close` undeclares everything and closes the session (a session left open
 hangs interpreter exit).
 """
@@ -32,6 +36,7 @@ import zenoh.ext as zext
 from edge.driver import Driver
 from edge.executor import Executor, Field
 from edge.journal import Journal
+from edge.protolog import ProtocolLog
 from protocol.errors import KeyExprError
 from protocol.keys import Keys, parse_journal_parameters
 from protocol.messages import Message, Reading, Rejection, Sequencer, Status, encode
@@ -63,8 +68,10 @@ class EdgeServer:
         cache_samples: int = 10000,
         miss_heartbeat: float = 0.5,
         max_inbox: int = 10000,
+        protocol_log: ProtocolLog | None = None,
     ) -> None:
         self.session = session
+        self.protocol_log = protocol_log
         self.keys = keys
         self.heartbeat = float(heartbeat)
         self.cache_samples = int(cache_samples)
@@ -193,12 +200,18 @@ class EdgeServer:
             if pub is None:
                 log.debug("not publishing %s: server closed", msg.KIND)
                 return
-            pub.put(encode(msg))
+            data = encode(msg)
+            if self.protocol_log is not None:  # logged (and synced) before the ground can see it
+                sync = not isinstance(msg, Status)
+                self.protocol_log.log("sent", str(pub.key_expr), data, sync=sync)
+            pub.put(data)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         channel = key.rsplit("/", 1)[-1] if key.startswith(self.keys.base + "/cmd/") else key
         payload = sample.payload.to_bytes()
+        if self.protocol_log is not None:
+            self.protocol_log.log("received", key, payload)
         if channel == "abort":
             self.executor.handle("abort", payload)
             return
@@ -226,4 +239,7 @@ class EdgeServer:
                 query.reply_err(str(exc).encode())
                 return
             for msg in self.executor.journal_answers(ids, mission):
-                query.reply(self.keys.query_journal, encode(msg))
+                data = encode(msg)
+                query.reply(self.keys.query_journal, data)
+                if self.protocol_log is not None:
+                    self.protocol_log.log("sent", self.keys.query_journal, data)
