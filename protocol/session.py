@@ -125,7 +125,11 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None 
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """The Zenoh config of flags added by :func:`add_zenoh_arguments` (ValueError if bad)."""
+    """The Zenoh config of flags added by :func:`add_zenoh_arguments` (ValueError if bad).
+
+    Also turns on Zenoh's own log (to stdout) when ``RUST_LOG`` is set, e.g. ``RUST_LOG=info``,
+    so a service's journal shows why a link was refused."""
+    zenoh.try_init_log_from_env()
     mode = args.mode or (None if args.config else getattr(args, "_zenoh_default_mode", None))
     return zenoh_config(
         args.config,
