@@ -22,16 +22,15 @@ blocking on a pipe, and reports the tail of the output when something goes wrong
 
 from __future__ import annotations
 
+import functools
 import os
-import re
-import subprocess
 import sys
-import threading
-import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+from runtimeutil import Proc
 
 from sim import netns
 from sim.link import PREFIX, LinkEmulator
@@ -80,8 +79,8 @@ def emulated_link(*args: Any, **kwargs: Any) -> Iterator[LinkEmulator]:
         assert not left, f"link {link.name} left behind: {left}"
 
 
-class HostProcess:
-    """A process in a host namespace of ``link`` whose output lines are collected.
+class HostProcess(Proc):
+    """A :class:`runtimeutil.Proc` started in host namespace ``host`` of ``link``.
 
     ``argv`` runs with ``env`` (default :func:`host_env`).  Lines are in :attr:`stdout_lines`
     and :attr:`stderr_lines` as they arrive.  The link's teardown kills the process if the test
@@ -93,78 +92,14 @@ class HostProcess:
         name: str | None = None,
     ) -> None:
         self.host = host
-        self.name = name or f"{host}:{Path(str(argv[0])).name}"
-        self.argv = list(map(str, argv))
-        self.stdout_lines: list[str] = []
-        self.stderr_lines: list[str] = []
-        self._cond = threading.Condition()
-        self.proc = link.popen(host, self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, bufsize=1,
-                               env=env if env is not None else host_env())
-        self._threads = [
-            threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout_lines),
-                             daemon=True),
-            threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr_lines),
-                             daemon=True),
-        ]
-        for t in self._threads:
-            t.start()
-
-    def _pump(self, stream: Any, into: list[str]) -> None:
-        for line in stream:
-            with self._cond:
-                into.append(line.rstrip("\n"))
-                self._cond.notify_all()
-        with self._cond:
-            self._cond.notify_all()
+        super().__init__(name or f"{host}:{Path(str(argv[0])).name}", argv,
+                         popen=functools.partial(link.popen, host),
+                         environ=env if env is not None else host_env())
 
     @property
-    def pid(self) -> int:
-        """Process id (the command itself: ``ip netns exec`` execs it)."""
-        return self.proc.pid
+    def stdout_lines(self) -> list[str]:
+        return self.out
 
-    def wait_for(self, pattern: str | Callable[[str], bool], timeout_s: float = 30.0) -> str:
-        """Wait until a stdout line contains ``pattern`` (a regex) or satisfies it (a callable);
-        return the line.  Raises AssertionError with the output tail on timeout or exit."""
-        match = pattern if callable(pattern) else (lambda s: re.search(pattern, s) is not None)
-        deadline = time.monotonic() + timeout_s
-        seen = 0
-        with self._cond:
-            while True:
-                for line in self.stdout_lines[seen:]:
-                    if match(line):
-                        return line
-                seen = len(self.stdout_lines)
-                left = deadline - time.monotonic()
-                if left <= 0 or (self.proc.poll() is not None and not self._threads[0].is_alive()):
-                    raise AssertionError(
-                        f"{self.name}: no line matching {pattern!r} within {timeout_s} s "
-                        f"(exit {self.proc.poll()}).\n{self.tail()}"
-                    )
-                self._cond.wait(min(left, 0.1))
-
-    def wait(self, timeout_s: float = 30.0) -> int:
-        """Wait for the process to exit and its output to be read; return its exit code."""
-        rc = self.proc.wait(timeout=timeout_s)
-        for t in self._threads:
-            t.join(timeout=5)
-        return rc
-
-    def stop(self, timeout_s: float = 5.0) -> int | None:
-        """SIGTERM, then SIGKILL after ``timeout_s`` seconds; return the exit code."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        for t in self._threads:
-            t.join(timeout=5)
-        return self.proc.returncode
-
-    def tail(self, n: int = 30) -> str:
-        """Last ``n`` lines of stdout and stderr, for failure messages."""
-        out = "\n".join(self.stdout_lines[-n:])
-        err = "\n".join(self.stderr_lines[-n:])
-        return f"--- {self.name} stdout:\n{out}\n--- {self.name} stderr:\n{err}"
+    @property
+    def stderr_lines(self) -> list[str]:
+        return self.err

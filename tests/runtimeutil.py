@@ -109,7 +109,7 @@ class Proc:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def wait_for(self, pattern: str, *, stream: str = "out", timeout_s: float = 60.0) -> str:
+    def wait_for(self, pattern: str, timeout_s: float = 60.0, *, stream: str = "out") -> str:
         """Wait for a line matching regex ``pattern`` on ``stream`` ("out"/"err"); return it.
         AssertionError with the output tail on timeout or exit."""
         lines = self.out if stream == "out" else self.err
