@@ -52,6 +52,7 @@ import numpy as np
 
 from ground.entropy import MixtureEntropy, histogram_entropy
 from ground.models import Data, Field, Model, Square
+from ground.nested import weighted_quantile
 
 Reachable = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``reachable(x_cm, y_cm) -> bool mask``: points the arm can put its sensor on."""
@@ -687,13 +688,6 @@ class PosteriorStats:
         return (t >= self.lo) & (t <= self.hi)
 
 
-def _weighted_quantile(v: np.ndarray, w: np.ndarray, q: Sequence[float]) -> np.ndarray:
-    order = np.argsort(v)
-    v, w = v[order], w[order]
-    c = np.cumsum(w) - 0.5 * w
-    return np.interp(q, c / w.sum(), v)
-
-
 def posterior_stats(model: Model, theta: np.ndarray, weights: np.ndarray) -> PosteriorStats:
     """Weighted statistics of posterior points ``theta`` (n, d) with ``weights`` (n,)."""
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
@@ -715,7 +709,7 @@ def posterior_stats(model: Model, theta: np.ndarray, weights: np.ndarray) -> Pos
     lo = np.empty_like(mean)
     hi = np.empty_like(mean)
     for i in range(theta.shape[1]):
-        lo[i], hi[i] = _weighted_quantile(u[:, i], wts, (0.025, 0.975))
+        lo[i], hi[i] = weighted_quantile(u[:, i], wts, (0.025, 0.975))
     return PosteriorStats(model.names, mean, sd, lo, hi, periods, low)
 
 

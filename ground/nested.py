@@ -151,6 +151,19 @@ def log_z_from_counts(log_l: np.ndarray, n_live: np.ndarray) -> float:
     return float(_logsumexp(log_l + widths))
 
 
+def weighted_quantile(values: np.ndarray, weights: np.ndarray, q: Sequence[float] | np.ndarray
+                      ) -> np.ndarray:
+    """Quantiles ``q`` (in [0, 1]) of ``values`` (n,) under ``weights`` (n,, any positive scale).
+
+    Each point is spread over its weight on the cumulative axis and the quantile is linearly
+    interpolated between point midpoints (the Hazen rule for weighted samples).
+    """
+    order = np.argsort(values, kind="stable")
+    w = np.asarray(weights, dtype=float)[order]
+    mid = (np.cumsum(w) - 0.5 * w) / w.sum()
+    return np.interp(q, mid, np.asarray(values, dtype=float)[order])
+
+
 @dataclass(frozen=True)
 class NestedResult:
     """Outcome of :func:`run_nested`.
@@ -217,14 +230,9 @@ class NestedResult:
         qs = np.atleast_1d(np.asarray(q, dtype=float))
         if np.any((qs < 0) | (qs > 1)):
             raise ValueError(f"quantile: q must lie in [0, 1], got {q}")
-        w = self.weights
         out = np.empty((len(qs), self.theta.shape[1]))
         for j in range(self.theta.shape[1]):
-            order = np.argsort(self.theta[:, j], kind="stable")
-            x = self.theta[order, j]
-            c = np.cumsum(w[order])
-            mid = c - 0.5 * w[order]
-            out[:, j] = np.interp(qs, mid, x)
+            out[:, j] = weighted_quantile(self.theta[:, j], self.weights, qs)
         return out[0] if np.ndim(q) == 0 else out
 
     def interval(self, level: float = 0.95) -> np.ndarray:
