@@ -336,13 +336,18 @@ def test_sigkill_between_accept_and_answer(router, edges, ground_factory, tmp_pa
     g.wait(lambda: g.edge_alive())
     req1 = MeasureRequest(mission="mk", request_id="k1", x=18.0, y=28.0)
     req2 = MeasureRequest(mission="mk", request_id="k2", x=2.0, y=2.0)
-    g.send("measure", encode(req1))
-    g.send("measure", encode(req2))
     deadline = time.monotonic() + 15
+    next_send = 0.0
     while journal_counts(journal)[1].get("k1", 0) == 0 or not any(
         r["t"] == "accepted" and r["rid"] == "k2" for r in read_records(journal)
     ):
         assert time.monotonic() < deadline, "edge never started k1"
+        if time.monotonic() >= next_send:
+            # A ground retries with the same ids until the edge has them (a put can race the
+            # router's propagation of the edge's subscriber); the edge ignores the duplicates.
+            g.send("measure", encode(req1))
+            g.send("measure", encode(req2))
+            next_send = time.monotonic() + 1.0
         time.sleep(0.01)
     edge.kill()  # k1 is between accepted/started and answered; k2 is accepted, not started
     readings, started = journal_counts(journal)
