@@ -8,6 +8,7 @@ same scenes with the same sensor noise sequence, until every parameter's posteri
   tolerance-scaled variance reduction once found; scored with thousands of weighted posterior
   samples; coarse-to-fine candidate grid).
 * ``ours-entropy``: the same with the entropy criterion throughout (paper eq. 14, exact).
+* ``ours-nostop``: ``ours`` without the stop-aware variance target (ablation).
 * ``ours-k150``: ``ours`` scored with the K = 150 resampled hypotheses only (ablation: what
   scoring with many weighted samples buys).
 * ``paper``: the paper's inquiry: K = 150 equally weighted hypotheses, one simulated reading per
@@ -17,7 +18,9 @@ same scenes with the same sensor noise sequence, until every parameter's posteri
   count on that search at which the posterior meets the tolerance.
 * ``raster``: a full raster of the field at spacings from 2 cm down to 0.25 cm (see
   ``RASTER_SPACINGS``); per scene the coarsest one whose posterior meets the tolerance counts
-  (its number of points).
+  (its number of points).  A scanning instrument cannot choose its spacing per scene, so the
+  finest of these spacings (the one raster that serves every scene) is printed too
+  (:func:`fixed_raster`, assuming a finer raster never loses a scene).
 
 Printed per strategy: median, mean, 90th percentile and maximum readings (over all scenes, a
 scene that did not converge counts with its cap), fraction converged, fraction of scenes whose
@@ -43,10 +46,12 @@ from ground import nested
 from ground.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.mission import (
     DEFAULT_N_LIVE,
+    SCENE_PURPOSE,
     MissionConfig,
     SceneSource,
     prior_scene,
     run_mission,
+    simulated_scene,
     step_rng,
 )
 from ground.models import Data, Field, Levels, make_model
@@ -54,9 +59,10 @@ from ground.models import Data, Field, Levels, make_model
 ADAPTIVE: dict[str, InquiryConfig] = {
     "ours": InquiryConfig(),
     "ours-entropy": InquiryConfig(criterion="entropy"),
+    "ours-nostop": InquiryConfig(stop_aware=False),
     "ours-k150": InquiryConfig(scoring="resampled"),
     "paper": InquiryConfig(criterion="entropy", estimator="histogram", scoring="resampled",
-                           refine_levels=0),
+                           refine_levels=0, search_spacing_cm=None),
 }
 STRATEGIES = (*ADAPTIVE, "random", "raster")
 RASTER_SPACINGS = (2.0, 1.75, 1.5, 1.25, 1.0, 0.85, 0.7, 0.6, 0.5, 0.4, 0.3, 0.25)
@@ -71,6 +77,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"comma-separated subset of {','.join(STRATEGIES)} (default all)")
     p.add_argument("--model", choices=("circle", "square"), default="circle",
                    help="scene prior and fitted model (default circle)")
+    p.add_argument("--scene-size", default=None, metavar="LO,HI",
+                   help="draw the scenes' size (circle r, square half, cm) uniformly in [LO, HI] "
+                        "instead of from the prior, e.g. 1,2 for tiny circles; the fitted "
+                        "model's prior is unchanged")
     p.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
                    help="posterior sd tolerance, cm (default 0.25)")
     p.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
@@ -98,6 +108,30 @@ class SceneResult:
     covered: dict[str, bool]
     step_s: list[float] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_range(text: str, option: str) -> tuple[float, float]:
+    """``LO,HI`` as two finite floats with LO < HI (ValueError naming ``option``)."""
+    try:
+        lo, hi = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ValueError(f"{option}: expected LO,HI, got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"{option}: need 0 < LO < HI, got {text!r}")
+    return lo, hi
+
+
+def bench_scene(model: str, seed: int, levels: Levels,
+                size: tuple[float, float] | None = None) -> Any:
+    """Scene ``seed`` drawn from ``model``'s prior; with ``size`` (cm), its size parameter
+    (``r`` or ``half``, index 2) redrawn uniformly in that range from the same generator."""
+    if size is None:
+        return prior_scene(model, seed, levels, Field())
+    m = make_model(model, levels, Field())
+    rng = np.random.default_rng([int(seed), SCENE_PURPOSE])
+    theta = m.sample_prior(1, rng)[0]
+    theta[2] = rng.uniform(*size)
+    return simulated_scene(model, theta, levels, Field())
 
 
 def scene_seed(base: int, i: int) -> int:
@@ -219,6 +253,16 @@ def run_raster(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: 
     return SceneResult("raster", i, truth, n, False, cov, times, {"spacing_cm": s})
 
 
+def fixed_raster(rows: Sequence[SceneResult], fld: Field) -> tuple[float, int] | None:
+    """The raster a scanning instrument would have to use on these scenes: the finest of the
+    per-scene coarsest sufficient spacings (every scene's posterior meets the tolerance at it or
+    coarser), and its number of points.  None if some scene met it at no spacing tried."""
+    if not rows or not all(r.converged for r in rows):
+        return None
+    spacing = min(float(r.extra["spacing_cm"]) for r in rows)
+    return spacing, len(raster_points(fld, spacing)[0])
+
+
 def summarize(rows: Sequence[SceneResult]) -> dict[str, Any]:
     """Figures of one strategy over its scenes."""
     n = np.array([r.n for r in rows], dtype=float)
@@ -251,9 +295,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"ii bench measurements: {exc}", file=sys.stderr)
         return 2
-    scenes = [prior_scene(args.model, scene_seed(args.seed, i), levels, Field())
+    try:
+        size = parse_range(args.scene_size, "--scene-size") if args.scene_size else None
+    except ValueError as exc:
+        print(f"ii bench measurements: {exc}", file=sys.stderr)
+        return 2
+    scenes = [bench_scene(args.model, scene_seed(args.seed, i), levels, size)
               for i in range(args.scenes)]
-    print(f"# {args.scenes} {args.model} scenes from the prior (base seed {args.seed}), "
+    what = "from the prior" if size is None else f"from the prior, size in {list(size)} cm"
+    print(f"# {args.scenes} {args.model} scenes {what} (base seed {args.seed}), "
           f"tolerance {args.tolerance} cm, sigma {args.noise}, levels {dw},{db}, "
           f"n_live {args.n_live}, {os.cpu_count()} cpus")
     results: dict[str, list[SceneResult]] = {}
@@ -289,9 +339,17 @@ def run(args: argparse.Namespace) -> int:
               f"{t['step_s_median']:7.3f}")
     if "raster" in table and "ours" in table:
         ratio = table["raster"]["median"] / table["ours"]["median"]
-        worst = max(r.n for r in results["raster"])
-        print(f"\nraster / ours (medians): {ratio:.1f}x; one raster spacing fine enough for "
-              f"every scene needs {worst} readings")
+        print(f"\nraster at each scene's own coarsest sufficient spacing / ours (medians): "
+              f"{ratio:.1f}x")
+        fixed = fixed_raster(results["raster"], Field())
+        if fixed is None:
+            print("no raster spacing tried reaches the tolerance on every scene")
+        else:
+            spacing, count = fixed
+            print(f"one raster spacing for every scene (a scanning instrument cannot know the "
+                  f"scene first): {spacing} cm, {count} readings = "
+                  f"{count / table['ours']['median']:.1f}x ours' median, "
+                  f"{count / table['ours']['mean']:.1f}x ours' mean")
     print(f"total {time.perf_counter() - t_all:.1f} s")
     if args.json:
         out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "table": table,

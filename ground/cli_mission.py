@@ -77,6 +77,9 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"nested-sampling live points (default {DEFAULT_N_LIVE})")
     g.add_argument("--spacing", type=float, default=1.0, metavar="CM",
                    help="candidate grid spacing, cm (jittered each step; default 1)")
+    g.add_argument("--search-spacing", type=float, default=0.5, metavar="CM",
+                   help="candidate grid spacing while the shape is still searched for, cm "
+                        "(default 0.5; 0 = same as --spacing)")
     g.add_argument("--estimator", choices=("exact", "histogram"), default="exact",
                    help="entropy of the predicted reading: exact mixture entropy (default) or "
                         "the paper's sample-and-histogram estimate")
@@ -147,7 +150,11 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         raise ValueError(f"--max-measurements must be >= 0, got {args.max_measurements}")
     if not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ValueError(f"--spacing must be > 0 cm, got {args.spacing}")
-    inquiry = InquiryConfig(spacing_cm=args.spacing, estimator=args.estimator,
+    search = getattr(args, "search_spacing", 0.5)
+    if not (math.isfinite(search) and search >= 0):
+        raise ValueError(f"--search-spacing must be >= 0 cm, got {search}")
+    inquiry = InquiryConfig(spacing_cm=args.spacing, search_spacing_cm=search or None,
+                            estimator=args.estimator,
                             scoring=args.scoring,
                             criterion=getattr(args, "criterion", "hybrid"))
     return MissionConfig(
@@ -188,8 +195,10 @@ def report(result: MissionResult, stream: TextIO | None = None) -> None:
     print(f"mission {state} after {result.n_measurements} readings "
           f"(stop: {result.stop_reason})", file=out)
     for name, p in result.estimate["params"].items():
+        unsettled = "" if p.get("settled", True) else (
+            f"  NOT settled: sd above the tolerance {p['tolerance']:.3f}")
         print(f"  {name:6s} = {p['mean']:8.3f} ± {p['sd']:.3f} {p['unit']}  "
-              f"(95%: {p['lo95']:.3f} .. {p['hi95']:.3f})", file=out)
+              f"(95%: {p['lo95']:.3f} .. {p['hi95']:.3f}){unsettled}", file=out)
     ev = ", ".join(f"{k} {v['log_evidence']:.2f} ± {v['log_evidence_err']:.2f}"
                    for k, v in result.models.items())
     print(f"  log evidence (nats): {ev}", file=out)

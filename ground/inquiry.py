@@ -123,9 +123,19 @@ class InquiryConfig:
         tolerance: the stopping rule's own target; see :meth:`MixtureEntropy.learned_fraction`)
         or ``hybrid``: entropy while the shape is being searched for, variance once it is found
         (posterior probability > ``found_probability`` that some reading is inside the shape).
-    found_probability: threshold of the ``hybrid`` switch.
+    found_probability: threshold of the ``hybrid`` switch (and of the search phase below).
+    search_spacing_cm, search_refine_top: coarse spacing and refined candidates while the shape
+        is still searched for (posterior probability <= ``found_probability`` that a reading so
+        far is inside it) and no coarse candidate is inside it with probability
+        ``search_max_w`` or more: the hunt for a small shape in the narrow holes left between
+        black readings, whose best points a coarse grid misses (measured in ``ii bench
+        measurements``: a 1.05 cm circle found after 177 readings with the 1 cm grid, 47 with
+        the 0.5 cm one).  None: no separate search grid.  Used from the start of the search,
+        the fine grid cost about 0.8 readings per typical scene (seeds 0 and 7, 50 scenes each).
     variance_power: p of the ``variance`` criterion's target ``sum_k (Var_k / tol_k^2)^p``
         (1: total scaled variance; larger p weighs the worst parameter more).
+    stop_aware: in the ``variance`` criterion, an outcome after which every sd is below its
+        tolerance counts as no variance left (see :func:`variance_gain`).
     scoring: ``weighted`` (rejection samples from the prior while possible, else all weighted
         dead points) or ``resampled`` (the K equally weighted posterior hypotheses, as the paper).
     k_hypotheses: K, the equally weighted posterior hypotheses for figures and logs (150).
@@ -149,7 +159,11 @@ class InquiryConfig:
     estimator: Estimator = "exact"
     criterion: Criterion = "hybrid"
     found_probability: float = 0.9
+    search_spacing_cm: float | None = 0.5
+    search_max_w: float = 0.3
+    search_refine_top: int = 12
     variance_power: float = 1.0
+    stop_aware: bool = True
     scoring: Scoring = "weighted"
     k_hypotheses: int = 150
     rejection_target: int = 4000
@@ -178,6 +192,14 @@ class InquiryConfig:
         if self.scoring not in ("weighted", "resampled"):
             raise ValueError(f"inquiry: scoring must be 'weighted' or 'resampled', got "
                              f"{self.scoring!r}")
+        if self.search_spacing_cm is not None and not (
+                math.isfinite(self.search_spacing_cm) and self.search_spacing_cm > 0):
+            raise ValueError(f"inquiry: search_spacing_cm must be > 0 or None, got "
+                             f"{self.search_spacing_cm}")
+        if self.search_refine_top < 1:
+            raise ValueError("inquiry: search_refine_top must be >= 1")
+        if not (math.isfinite(self.variance_power) and self.variance_power > 0):
+            raise ValueError(f"inquiry: variance_power must be > 0, got {self.variance_power}")
         if self.k_hypotheses < 2:
             raise ValueError(f"inquiry: k_hypotheses must be >= 2, got {self.k_hypotheses}")
 
@@ -398,17 +420,21 @@ def inside_fraction(
 
 def variance_gain(
     w: np.ndarray, delta: np.ndarray, second: np.ndarray, total: np.ndarray,
-    scale: np.ndarray, learned: np.ndarray, power: float = 1.0,
+    scale: np.ndarray, learned: np.ndarray, power: float = 1.0, stop_aware: bool = False,
 ) -> np.ndarray:
-    """Expected decrease of ``sum_k (Var_k / scale_k^2)^power`` from one reading, per candidate.
+    """Expected decrease of ``J = sum_k (Var_k / scale_k^2)^power`` from one reading, per candidate.
 
     The reading splits the posterior into the hypotheses that put the point inside (weight
     ``w``, moments ``delta``, ``second``) and the rest (``total`` = sum_i w_i c_ik^2 is each
     parameter's variance).  Noiseless, the posterior variance becomes the inside group's with
     probability w and the outside group's otherwise; a noisy reading moves it only the fraction
     ``learned`` (see :meth:`MixtureEntropy.learned_fraction`) of the way, which is exact in
-    expectation for ``power = 1`` (law of total variance).  Returns shape (m,), >= 0 for
-    power 1.
+    expectation for ``power = 1`` (law of total variance).
+
+    ``stop_aware``: the stopping rule's own target.  An outcome after which every sd is below
+    its scale (the mission stops) counts ``J = 0``: the reading is worth all the variance it
+    leaves unfinished, so a reading that may end the mission beats one that merely shrinks it.
+    Returns shape (m,), >= 0 for power 1.
     """
     ok = (w > 0) & (w < 1)
     wi = np.where(ok, w, 0.5)
@@ -419,10 +445,11 @@ def variance_gain(
     var_in = tot + learned * (np.maximum(var_in, 0.0) - tot)
     var_out = tot + learned * (np.maximum(var_out, 0.0) - tot)
     s2 = (np.asarray(scale, dtype=float) ** 2)[:, None]
-    now = np.sum((tot / s2) ** power, axis=0)
-    after = wi * np.sum((var_in / s2) ** power, axis=0) + (1 - wi) * np.sum(
-        (var_out / s2) ** power, axis=0)
-    return np.where(ok, now - after, 0.0)
+    now, j_in, j_out = (np.sum((v / s2) ** power, axis=0) for v in (tot, var_in, var_out))
+    if stop_aware:
+        j_in = np.where(np.all(var_in < s2, axis=0), 0.0, j_in)
+        j_out = np.where(np.all(var_out < s2, axis=0), 0.0, j_out)
+    return np.where(ok, now - (wi * j_in + (1 - wi) * j_out), 0.0)
 
 
 def inside_moments(
@@ -516,7 +543,7 @@ def score_candidates(
         sc = np.ones(len(delta)) if scale is None else np.asarray(scale, dtype=float)
         total = scoring.weights @ centred**2
         gain = variance_gain(w, delta, second, total, sc, table.learned_fraction(w),
-                             config.variance_power)
+                             config.variance_power, config.stop_aware)
     cost = np.zeros(len(x))
     for term in config.costs:
         c = np.asarray(term.fn(x, y, context), dtype=float)
@@ -582,12 +609,16 @@ def choose_point(
     reachable.
     """
     context = context or CostContext()
+    found = found_probability(model, scoring, data) if data is not None else 0.0
+    searching = found <= config.found_probability
     criterion = config.criterion
     if criterion == "hybrid":
-        found = found_probability(model, scoring, data) if data is not None else 0.0
-        criterion = "variance" if found > config.found_probability else "entropy"
+        criterion = "entropy" if searching else "variance"
+    changes: dict = {}
     if criterion != config.criterion:
-        config = replace(config, criterion=criterion)
+        changes["criterion"] = criterion
+    if changes:
+        config = replace(config, **changes)
     centred = scoring.centred(model) if criterion == "variance" else None
     fld = model.field
     table = MixtureEntropy(model.levels)
@@ -596,7 +627,17 @@ def choose_point(
         raise ValueError(
             f"inquiry: no reachable candidate on a {config.spacing_cm} cm grid over the field"
         )
-    parts = [score_candidates(model, scoring, x, y, config, rng, context, table, scale, centred)]
+    coarse = score_candidates(model, scoring, x, y, config, rng, context, table, scale, centred)
+    if (searching and config.search_spacing_cm is not None
+            and float(np.max(coarse.w)) < config.search_max_w):
+        config = replace(config, spacing_cm=config.search_spacing_cm,
+                         refine_top=config.search_refine_top)
+        x, y = candidate_grid(fld, config.spacing_cm, rng, reachable)
+        if len(x):
+            coarse = score_candidates(model, scoring, x, y, config, rng, context, table, scale,
+                                      centred)
+    parts = [coarse]
+    x, y = coarse.x, coarse.y
     n_coarse = len(x)
     cell = config.spacing_cm
     current = parts[0]

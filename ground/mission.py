@@ -339,7 +339,10 @@ class MissionResult:
 
     converged: every sd below tolerance; stop_reason: ``converged``, ``max_measurements`` or
     ``uninformative``; n_measurements: readings used (prior ones included).
-    estimate: ``{"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit"}}}``.
+    estimate: ``{"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
+        "tolerance", "settled"}}}``; ``settled``: sd below the tolerance (a mission stopped as
+        ``uninformative`` says here which parameters the readings cannot pin down, e.g. the
+        size of a square whose far sides are all off the field).
     models: per model ``{"log_evidence", "log_evidence_err"}`` (nats) on the final data.
     measurements: every reading in order (requested and reached points filled in).
     timing: ``wall_s`` and per-step lists ``inference_s``, ``inquiry_s`` (s).
@@ -533,7 +536,8 @@ def run_mission(
     params = {}
     for i, p in enumerate(model.params):
         entry = {"mean": float(stats.mean[i]), "sd": float(stats.sd[i]),
-                 "lo95": float(stats.lo[i]), "hi95": float(stats.hi[i]), "unit": p.unit}
+                 "lo95": float(stats.lo[i]), "hi95": float(stats.hi[i]), "unit": p.unit,
+                 "tolerance": float(tol[i]), "settled": bool(stats.sd[i] < tol[i])}
         if np.isfinite(periods[i]):
             entry["period"] = float(periods[i])
         params[p.name] = entry

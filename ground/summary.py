@@ -9,7 +9,9 @@
     converged          bool
     stop_reason        "converged" | "max_measurements" | "uninformative"
     n_measurements     int
-    estimate           {"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit"}}}
+    estimate           {"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
+                        "tolerance", "settled"}}}  (tolerance: the stopping rule's bound on sd,
+                        settled: sd below it; both added within version 1)
     models             {name: {"log_evidence", "log_evidence_err"}}   (nats)
     measurements       [{"x", "y", "value"}, ...] in order (cm, reading units; where taken)
     timing             {"wall_s", "inference_s_median", "inquiry_s_median"}   (s)
@@ -70,7 +72,8 @@ def _median(values: Any) -> float:
 def build_summary(result: Any, scene: Any = None) -> dict[str, Any]:
     """The summary map of a :class:`ground.mission.MissionResult` (and the true scene if known)."""
     params = {
-        name: {k: p[k] for k in ("mean", "sd", "lo95", "hi95", "unit") if k in p}
+        name: {k: p[k] for k in ("mean", "sd", "lo95", "hi95", "unit", "tolerance", "settled")
+               if k in p}
         for name, p in result.estimate["params"].items()
     }
     measurements = []

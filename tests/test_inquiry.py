@@ -23,6 +23,7 @@ from ground.inquiry import (
     stop_rule,
     top_weight_points,
     travel_distance,
+    variance_gain,
 )
 from ground.models import Circle, Data, Field, Levels, Square
 
@@ -256,3 +257,54 @@ def test_levels_other_than_default() -> None:
     sc = ScoringSet(theta, w, "rejection")
     d = choose_point(model, sc, np.random.default_rng(11), InquiryConfig())
     assert 0.25 < d.w[d.index] < 0.75
+
+
+def test_stop_aware_variance_gain_counts_a_finished_outcome_as_nothing_left() -> None:
+    """One parameter, four equally weighted hypotheses at 0, 0.2 (inside the candidate) and 3, 5
+    (outside).  Tolerance 0.5: the inside outcome leaves variance 0.01 < 0.25 (the mission would
+    stop), the outside one 1.0.  The plain gain is the hand-computed drop of Var / tol^2; the
+    stop-aware gain is larger by exactly w * Var_in / tol^2."""
+    c = np.array([0.0, 0.2, 3.0, 5.0])
+    wts = np.full(4, 0.25)
+    c = c - wts @ c
+    ins = np.array([1.0, 1.0, 0.0, 0.0])
+    w = np.array([wts @ ins])
+    delta = np.array([[wts @ (c * ins)]])
+    second = np.array([[wts @ (c**2 * ins)]])
+    total = np.array([wts @ c**2])
+    scale = np.array([0.5])
+    learned = np.ones(1)
+    plain = variance_gain(w, delta, second, total, scale, learned)
+    aware = variance_gain(w, delta, second, total, scale, learned, stop_aware=True)
+    var_in, var_out = 0.01, 1.0
+    now = total[0] / 0.25
+    assert plain[0] == pytest.approx(now - 0.5 * var_in / 0.25 - 0.5 * var_out / 0.25)
+    assert aware[0] - plain[0] == pytest.approx(0.5 * var_in / 0.25)
+
+
+def test_search_for_a_small_shape_uses_the_fine_grid() -> None:
+    """While nothing white has been seen and no coarse candidate is inside the shape with
+    probability 0.3 or more (small circles hiding between black readings), the coarse grid is
+    the search spacing (0.5 cm: about 4 times the points of the 1 cm grid); once a white reading
+    is in, the ordinary grid is back."""
+    xs, ys = np.meshgrid(np.arange(1.0, 20.0, 2.5), np.arange(1.0, 30.0, 2.5))
+    black = [(float(a), float(b)) for a, b in zip(xs.ravel(), ys.ravel(), strict=True)]
+    data = _data(black, truth=(30.0, 40.0, 1.0))  # far away: every reading black
+    theta, w = rejection_posterior(CIRCLE, data, np.random.default_rng(5), target=4000,
+                                   budget=3_000_000)
+    sc = ScoringSet(theta, w, "rejection")
+    d = choose_point(CIRCLE, sc, np.random.default_rng(6), InquiryConfig(), data=data,
+                     scale=np.full(3, 0.25))
+    assert d.criterion == "entropy"
+    assert d.n_coarse > 2000, d.n_coarse
+    plain = choose_point(CIRCLE, sc, np.random.default_rng(6),
+                         InquiryConfig(search_spacing_cm=None), data=data, scale=np.full(3, 0.25))
+    assert plain.n_coarse < 700
+    # the fine search finds a hole at least as likely to hold the circle
+    assert d.w[d.index] >= plain.w[plain.index] - 0.01
+    found = _data([(10.0, 15.0), *black[:3]], truth=(9.0, 14.0, 4.0))
+    theta, w = rejection_posterior(CIRCLE, found, np.random.default_rng(7), target=4000,
+                                   budget=3_000_000)
+    d = choose_point(CIRCLE, ScoringSet(theta, w, "rejection"), np.random.default_rng(8),
+                     InquiryConfig(), data=found, scale=np.full(3, 0.25))
+    assert d.criterion == "variance" and d.n_coarse < 700

@@ -187,7 +187,8 @@ def test_summary_contract(base_run, tmp_path: Path) -> None:
     assert s["estimate"]["model"] == "circle"
     assert set(s["estimate"]["params"]) == {"x0", "y0", "r"}
     for p in s["estimate"]["params"].values():
-        assert {"mean", "sd"} <= set(p)
+        assert {"mean", "sd", "tolerance", "settled"} <= set(p)
+        assert p["settled"] == (p["sd"] < p["tolerance"])
     for m in s["models"].values():
         assert {"log_evidence", "log_evidence_err"} == set(m)
     assert len(s["measurements"]) == s["n_measurements"] == res.n_measurements
@@ -238,6 +239,24 @@ def test_square_mission_and_other_levels() -> None:
     cov = res.interval_covers(scene.shape.params)
     assert sum(cov.values()) >= 3, res.estimate
     assert res.models["square"]["log_evidence"] > res.models["circle"]["log_evidence"]
+
+
+@pytest.mark.slow
+def test_square_with_one_corner_on_the_field_stops_and_says_what_is_unknown() -> None:
+    """A square (centre 19, 29; half 8; angle 0) shows only its corner at (11, 21): the two
+    edges through it fix the angle and that corner, but not the size.  With the centre in the
+    field (the prior), half is only known to lie in [4.5, 9] (right edge x0 + half >= 20 with
+    x0 = 11 + half <= 20).  The mission must stop as uninformative, not run to its cap, keep the
+    angle settled, report half as not settled, and its 95% interval must span that range."""
+    scene = simulated_scene("square", (19.0, 29.0, 8.0, 0.0))
+    cfg = MissionConfig(model="square", seed=5, max_measurements=80, compare_models=("square",))
+    res = run_mission(cfg, SceneSource(scene, 5))
+    assert res.stop_reason == "uninformative" and not res.converged, res.n_measurements
+    p = res.estimate["params"]
+    assert p["angle"]["settled"] and not p["half"]["settled"]
+    assert p["half"]["lo95"] < 5.0 and p["half"]["hi95"] > 8.5, p["half"]
+    assert 4.3 < p["half"]["mean"] < 7.2
+    assert all(res.interval_covers(scene.shape.params).values()), p
 
 
 def _run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:

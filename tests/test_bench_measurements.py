@@ -1,0 +1,59 @@
+"""``ii bench measurements`` helpers: scene families, the fixed raster, bad options."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ground.bench_measurements import (
+    SceneResult,
+    bench_scene,
+    fixed_raster,
+    parse_range,
+    raster_points,
+)
+from ground.models import Field, Levels
+
+II = [sys.executable, "-m", "ground"]
+
+
+def test_scene_size_family_keeps_the_prior_centre_and_draws_the_size() -> None:
+    lv = Levels()
+    sizes = [bench_scene("circle", s, lv, (1.0, 2.0)).shape.r for s in range(200)]
+    assert 1.0 <= min(sizes) and max(sizes) <= 2.0
+    assert np.std(sizes) == pytest.approx(1 / np.sqrt(12), rel=0.2)
+    a = bench_scene("circle", 3, lv).shape
+    b = bench_scene("circle", 3, lv, (1.0, 2.0)).shape
+    assert (a.x0, a.y0) == (b.x0, b.y0)
+    assert bench_scene("square", 3, lv, (2.0, 3.0)).shape.half <= 3.0
+
+
+def test_parse_range_names_the_option() -> None:
+    assert parse_range("1,2", "--scene-size") == (1.0, 2.0)
+    for bad in ("2,1", "1", "a,b", "0,1", "1,inf"):
+        with pytest.raises(ValueError, match="--scene-size"):
+            parse_range(bad, "--scene-size")
+
+
+def test_fixed_raster_is_the_finest_per_scene_spacing() -> None:
+    rows = [SceneResult("raster", i, [], 0, True, {}, extra={"spacing_cm": s})
+            for i, s in enumerate((2.0, 1.25, 1.5))]
+    spacing, count = fixed_raster(rows, Field())
+    assert spacing == 1.25
+    assert count == len(raster_points(Field(), 1.25)[0]) == 16 * 24
+    rows.append(SceneResult("raster", 3, [], 9600, False, {}, extra={"spacing_cm": 0.25}))
+    assert fixed_raster(rows, Field()) is None
+
+
+def test_bench_cli_runs_a_small_family_and_refuses_bad_options() -> None:
+    p = subprocess.run([*II, "bench", "measurements", "--scenes", "1", "--strategies", "ours",
+                        "--scene-size", "6,8", "--quiet"], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "size in [6.0, 8.0] cm" in p.stdout and "\nours " in p.stdout
+    p = subprocess.run([*II, "bench", "measurements", "--scene-size", "8,6"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--scene-size" in p.stderr
