@@ -75,6 +75,9 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after N readings (default 200)")
     g.add_argument("--n-live", type=int, default=DEFAULT_N_LIVE, metavar="N",
                    help=f"nested-sampling live points (default {DEFAULT_N_LIVE})")
+    g.add_argument("--confirm-n-live", type=int, default=4 * DEFAULT_N_LIVE, metavar="N",
+                   help="live points of the run that confirms a stop and gives the reported "
+                        f"posterior (default {4 * DEFAULT_N_LIVE}; 0: no confirmation)")
     g.add_argument("--spacing", type=float, default=1.0, metavar="CM",
                    help="candidate grid spacing, cm (jittered each step; default 1)")
     g.add_argument("--search-spacing", type=float, default=0.5, metavar="CM",
@@ -160,6 +163,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     return MissionConfig(
         model=args.model, levels=levels, tolerance_cm=args.tolerance,
         max_measurements=args.max_measurements, seed=args.seed, n_live=args.n_live,
+        confirm_n_live=getattr(args, "confirm_n_live", 4 * DEFAULT_N_LIVE),
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
     )
 

@@ -9,10 +9,11 @@ parameter's posterior sd is below its tolerance.
 
 One step n (readings so far): nested sampling on readings 1..n (``n_live`` live points) gives
 the posterior mean/sd/95% interval, the evidence and K = 150 equally weighted hypotheses (for
-figures and logs); the stopping rule is checked; otherwise the candidates are scored with
-thousands of weighted posterior samples (see :mod:`ground.inquiry`) and the best is measured.
-When the mission stops, the evidence of every model in ``compare_models`` is computed on the
-final readings.
+figures and logs); the stopping rule is checked (a stop is confirmed by a finer run with
+``confirm_n_live`` live points, whose posterior is then the one reported); otherwise the
+candidates are scored with thousands of weighted posterior samples (see
+:mod:`ground.inquiry`) and the best is measured.  When the mission stops, the evidence of every
+model in ``compare_models`` is computed on the final readings.
 
 Contract (PLAN.md, "Mission loop contract"):
 
@@ -68,6 +69,7 @@ PURPOSE_INFER = 0
 PURPOSE_INQUIRE = 1
 PURPOSE_HYPOTHESES = 2
 PURPOSE_SCORING = 3
+PURPOSE_CONFIRM = 4
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 
 DEFAULT_N_LIVE = 400
@@ -220,6 +222,13 @@ class MissionConfig:
     max_measurements: stop after this many readings.
     seed: mission seed (non-negative int); step n uses ``default_rng([seed, n, purpose])``.
     n_live: nested-sampling live points per inference.
+    confirm_n_live: when a step's inference meets the stopping rule, it is redone with this many
+        live points (its own random stream) and the mission stops only if that finer posterior
+        meets the rule too; the finer posterior is the one reported, and the final evidences
+        use it as well.  0 disables the confirmation.  (Measured: with 400 live points the 95%
+        intervals came out a little narrower than an exact rejection sample's in 3 of 39
+        borderline parameter checks; the stop is also where the sd's own Monte Carlo noise is
+        selected on.)
     inquiry: candidate grid and scoring (see :class:`ground.inquiry.InquiryConfig`).
     compare_models: models whose evidence is computed at the end (the fitted one at every step).
     evidence_every_step: compute every compared model's evidence at every step (slower).
@@ -238,6 +247,7 @@ class MissionConfig:
     max_measurements: int = 200
     seed: int = 0
     n_live: int = DEFAULT_N_LIVE
+    confirm_n_live: int = 4 * DEFAULT_N_LIVE
     inquiry: InquiryConfig = dfield(default_factory=InquiryConfig)
     compare_models: tuple[str, ...] = ("circle", "square")
     evidence_every_step: bool = False
@@ -261,6 +271,9 @@ class MissionConfig:
             raise ValueError(f"mission: seed must be a non-negative integer, got {self.seed}")
         if self.n_live < 10:
             raise ValueError(f"mission: n_live must be >= 10, got {self.n_live}")
+        if self.confirm_n_live != 0 and self.confirm_n_live < 10:
+            raise ValueError(f"mission: confirm_n_live must be 0 or >= 10, got "
+                             f"{self.confirm_n_live}")
 
     def make_model(self, name: str | None = None) -> Model:
         return make_model(name or self.model, self.levels, self.field)
@@ -276,6 +289,7 @@ class MissionConfig:
             "max_measurements": int(self.max_measurements),
             "seed": int(self.seed),
             "n_live": int(self.n_live),
+            "confirm_n_live": int(self.confirm_n_live),
             "inquiry": self.inquiry.to_dict(),
             "compare_models": list(self.compare_models),
             "evidence_every_step": self.evidence_every_step,
@@ -382,9 +396,9 @@ class MissionResult:
 # One step of reasoning
 
 
-def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int
-           ) -> Any:
-    return nested.run_nested(model, data, n_live=config.n_live,
+def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int,
+           n_live: int | None = None) -> Any:
+    return nested.run_nested(model, data, n_live=n_live or config.n_live,
                              rng=step_rng(config.seed, n, purpose))
 
 
@@ -412,6 +426,15 @@ def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
     a = ess_r / (ess_r + ess_d)
     return ScoringSet(np.concatenate([samples, theta]), np.concatenate([a * sw, (1 - a) * w]),
                       "pooled")
+
+
+def _assess(model: Model, res: Any, config: MissionConfig, n: int
+            ) -> tuple[Any, np.ndarray, StopDecision]:
+    """Posterior statistics of a nested-sampling run, the tolerances and the stopping decision
+    after ``n`` readings."""
+    stats = posterior_stats(model, res.theta, np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
+    tol = parameter_tolerances(model, stats.mean, config.tolerance_cm, config.tolerances)
+    return stats, tol, stop_rule(stats.sd, tol, n, config.max_measurements)
 
 
 def _evidence(res: Any) -> dict[str, float]:
@@ -453,13 +476,15 @@ def run_mission(
         # ---- inference on the readings so far
         t0 = time.perf_counter()
         res = _infer(model, data, config, n, PURPOSE_INFER)
-        theta_w = np.exp(np.asarray(res.log_w) - np.max(res.log_w))
-        stats = posterior_stats(model, res.theta, theta_w)
+        stats, tol, decision = _assess(model, res, config, n)
+        confirmed = False
+        if decision.converged and config.confirm_n_live:
+            res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+            stats, tol, decision = _assess(model, res, config, n)
+            confirmed = True
         hyp = np.asarray(res.posterior_samples(config.inquiry.k_hypotheses,
                                                step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         models = {config.model: _evidence(res)}
-        tol = parameter_tolerances(model, stats.mean, config.tolerance_cm, config.tolerances)
-        decision: StopDecision = stop_rule(stats.sd, tol, n, config.max_measurements)
         final = decision.stop
         t1 = time.perf_counter()
 
@@ -481,7 +506,8 @@ def run_mission(
         if final or config.evidence_every_step:
             for name in other_models:
                 idx = list(config.compare_models).index(name)
-                r = _infer(config.make_model(name), data, config, n, PURPOSE_EVIDENCE + idx)
+                r = _infer(config.make_model(name), data, config, n, PURPOSE_EVIDENCE + idx,
+                           config.confirm_n_live if confirmed else None)
                 models[name] = _evidence(r)
         t3 = time.perf_counter()
         inference_s.append((t1 - t0) + (t3 - t2))

@@ -13,7 +13,10 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
+from ground import nested
+from ground.inquiry import posterior_stats
 from ground.mission import (
+    PURPOSE_CONFIRM,
     Measurement,
     MissionConfig,
     SceneSource,
@@ -22,8 +25,9 @@ from ground.mission import (
     prior_scene,
     run_mission,
     simulated_scene,
+    step_rng,
 )
-from ground.models import Levels
+from ground.models import Data, Levels
 from ground.summary import (
     SUMMARY_VERSION,
     build_summary,
@@ -106,6 +110,27 @@ def test_observers_see_the_whole_mission(base_run) -> None:
     assert set(res.models) == {"circle", "square"}
     assert res.converged and res.stop_reason == "converged"
     assert res.n_measurements < 40
+
+
+def test_the_reported_posterior_is_the_confirming_run(base_run) -> None:
+    """A stop found with ``n_live`` points is redone with ``confirm_n_live`` on the same readings
+    (its own random stream); the reported estimate and evidence are that finer run's, recomputed
+    here independently."""
+    res, _ = base_run
+    assert res.converged and res.config["confirm_n_live"] == 4 * res.config["n_live"]
+    model = CFG.make_model()
+    data = Data.empty()
+    for m in res.measurements:
+        data = data.append(*m.point, m.value)
+    n = res.n_measurements
+    fine = nested.run_nested(model, data, n_live=CFG.confirm_n_live,
+                             rng=step_rng(CFG.seed, n, PURPOSE_CONFIRM))
+    st = posterior_stats(model, fine.theta, np.exp(fine.log_w - fine.log_w.max()))
+    est = res.estimate["params"]
+    assert [est[k]["mean"] for k in model.names] == pytest.approx(list(st.mean), abs=1e-12)
+    assert [est[k]["sd"] for k in model.names] == pytest.approx(list(st.sd), abs=1e-12)
+    assert res.models["circle"]["log_evidence"] == pytest.approx(fine.log_z, abs=1e-12)
+    assert all(v["settled"] for v in est.values())
 
 
 def test_resume_from_prior_readings_reaches_the_same_decisions(base_run) -> None:
