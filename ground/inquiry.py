@@ -614,11 +614,8 @@ def choose_point(
     criterion = config.criterion
     if criterion == "hybrid":
         criterion = "entropy" if searching else "variance"
-    changes: dict = {}
     if criterion != config.criterion:
-        changes["criterion"] = criterion
-    if changes:
-        config = replace(config, **changes)
+        config = replace(config, criterion=criterion)
     centred = scoring.centred(model) if criterion == "variance" else None
     fld = model.field
     table = MixtureEntropy(model.levels)
@@ -630,15 +627,14 @@ def choose_point(
     coarse = score_candidates(model, scoring, x, y, config, rng, context, table, scale, centred)
     if (searching and config.search_spacing_cm is not None
             and float(np.max(coarse.w)) < config.search_max_w):
-        config = replace(config, spacing_cm=config.search_spacing_cm,
-                         refine_top=config.search_refine_top)
-        x, y = candidate_grid(fld, config.spacing_cm, rng, reachable)
-        if len(x):
-            coarse = score_candidates(model, scoring, x, y, config, rng, context, table, scale,
-                                      centred)
+        fx, fy = candidate_grid(fld, config.search_spacing_cm, rng, reachable)
+        if len(fx):
+            config = replace(config, spacing_cm=config.search_spacing_cm,
+                             refine_top=config.search_refine_top)
+            coarse = score_candidates(model, scoring, fx, fy, config, rng, context, table,
+                                      scale, centred)
     parts = [coarse]
-    x, y = coarse.x, coarse.y
-    n_coarse = len(x)
+    n_coarse = len(coarse.x)
     cell = config.spacing_cm
     current = parts[0]
     for _ in range(config.refine_levels):
