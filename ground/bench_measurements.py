@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from ground import nested
+from ground.cli_mission import levels_arg, make_levels
 from ground.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.mission import (
     DEFAULT_N_LIVE,
@@ -85,7 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="posterior sd tolerance, cm (default 0.25)")
     p.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
                    help="sensor noise sd (default 0.1)")
-    p.add_argument("--levels", default="1,0", metavar="DW,DB",
+    p.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
                    help="reading on white and on black (default 1,0)")
     p.add_argument("--max-measurements", type=int, default=200, metavar="N",
                    help="cap for the adaptive strategies (default 200)")
@@ -284,18 +285,14 @@ def summarize(rows: Sequence[SceneResult]) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print the table; exit code 0 (2 on bad options)."""
     try:
-        dw, db = (float(v) for v in str(args.levels).split(","))
-        levels = Levels(d_white=dw, d_black=db, sigma=args.noise)
+        levels = make_levels(args)
+        dw, db = levels.d_white, levels.d_black
         wanted = [s.strip() for s in args.strategies.split(",") if s.strip()]
         bad = [s for s in wanted if s not in STRATEGIES]
         if bad:
             raise ValueError(f"--strategies: unknown {bad}; choose from {list(STRATEGIES)}")
         if args.scenes < 1:
             raise ValueError("--scenes must be >= 1")
-    except ValueError as exc:
-        print(f"ii bench measurements: {exc}", file=sys.stderr)
-        return 2
-    try:
         size = parse_range(args.scene_size, "--scene-size") if args.scene_size else None
     except ValueError as exc:
         print(f"ii bench measurements: {exc}", file=sys.stderr)

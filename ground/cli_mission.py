@@ -29,7 +29,8 @@ from ground.mission import (
 from ground.models import Field, Levels
 
 
-def _levels_arg(text: str) -> tuple[float, float]:
+def levels_arg(text: str) -> tuple[float, float]:
+    """``--levels DW,DB`` as two floats (an argparse type: a clear error naming the option)."""
     try:
         dw, db = (float(v) for v in text.split(","))
     except ValueError:
@@ -62,7 +63,7 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                         "default: drawn from the --model prior with --seed")
     g.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
                    help="sensor noise sd, reading units (default 0.1)")
-    g.add_argument("--levels", type=_levels_arg, default=(1.0, 0.0), metavar="DW,DB",
+    g.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
                    help="expected reading on white and on black (default 1,0)")
     g = p.add_argument_group("mission")
     g.add_argument("--seed", type=int, default=0, help="mission seed (default 0)")
@@ -153,17 +154,15 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         raise ValueError(f"--max-measurements must be >= 0, got {args.max_measurements}")
     if not (math.isfinite(args.spacing) and args.spacing > 0):
         raise ValueError(f"--spacing must be > 0 cm, got {args.spacing}")
-    search = getattr(args, "search_spacing", 0.5)
-    if not (math.isfinite(search) and search >= 0):
-        raise ValueError(f"--search-spacing must be >= 0 cm, got {search}")
-    inquiry = InquiryConfig(spacing_cm=args.spacing, search_spacing_cm=search or None,
-                            estimator=args.estimator,
-                            scoring=args.scoring,
-                            criterion=getattr(args, "criterion", "hybrid"))
+    if not (math.isfinite(args.search_spacing) and args.search_spacing >= 0):
+        raise ValueError(f"--search-spacing must be >= 0 cm, got {args.search_spacing}")
+    inquiry = InquiryConfig(spacing_cm=args.spacing, search_spacing_cm=args.search_spacing or None,
+                            estimator=args.estimator, scoring=args.scoring,
+                            criterion=args.criterion)
     return MissionConfig(
         model=args.model, levels=levels, tolerance_cm=args.tolerance,
         max_measurements=args.max_measurements, seed=args.seed, n_live=args.n_live,
-        confirm_n_live=getattr(args, "confirm_n_live", 4 * DEFAULT_N_LIVE),
+        confirm_n_live=args.confirm_n_live,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
     )
 

@@ -129,9 +129,10 @@ class InquiryConfig:
         far is inside it) and no coarse candidate is inside it with probability
         ``search_max_w`` or more: the hunt for a small shape in the narrow holes left between
         black readings, whose best points a coarse grid misses (measured in ``ii bench
-        measurements``: a 1.05 cm circle found after 177 readings with the 1 cm grid, 47 with
-        the 0.5 cm one).  None: no separate search grid.  Used from the start of the search,
-        the fine grid cost about 0.8 readings per typical scene (seeds 0 and 7, 50 scenes each).
+        measurements --seed 0``: a 1.05 cm circle took 177 readings with the 1 cm grid, 97 with
+        these defaults, 47 with the 0.5 cm grid from the start of the search).  None: no
+        separate search grid.  Used from the start of the search, the fine grid cost about 0.8
+        readings per typical scene (seeds 0 and 7, 50 scenes each), hence ``search_max_w``.
     variance_power: p of the ``variance`` criterion's target ``sum_k (Var_k / tol_k^2)^p``
         (1: total scaled variance; larger p weighs the worst parameter more).
     stop_aware: in the ``variance`` criterion, an outcome after which every sd is below its

@@ -51,6 +51,7 @@ from ground.inquiry import (
     CostContext,
     Decision,
     InquiryConfig,
+    PosteriorStats,
     Reachable,
     ScoringSet,
     StopDecision,
@@ -429,7 +430,7 @@ def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
 
 
 def _assess(model: Model, res: Any, config: MissionConfig, n: int
-            ) -> tuple[Any, np.ndarray, StopDecision]:
+            ) -> tuple[PosteriorStats, np.ndarray, StopDecision]:
     """Posterior statistics of a nested-sampling run, the tolerances and the stopping decision
     after ``n`` readings."""
     stats = posterior_stats(model, res.theta, np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
