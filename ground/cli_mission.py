@@ -211,18 +211,13 @@ def report(result: MissionResult, stream: TextIO | None = None) -> None:
 
 def run_inproc(args: argparse.Namespace) -> int:
     """Run the mission of ``args`` in this process against the simulated scene; exit code."""
-    from ground.plots import mission_figures
-    from ground.summary import build_summary, write_summary
-
     try:
         scene = make_scene(args)
         config = make_config(args, scene)
     except ValueError as exc:
         print(f"ii mission: {exc}", file=sys.stderr)
         return 2
-    shape = scene.describe()
-    print(f"scene: {shape['shape']} " + ", ".join(f"{k}={v:.3f}" for k, v in
-                                                  shape["params"].items()), file=sys.stderr)
+    print(scene_line(scene), file=sys.stderr)
     recorder = StepRecorder()
     try:  # the MCAP log and live view (ground/cli_log.py); the log observes first
         outputs = MissionOutputs(args, config, scene)
@@ -235,23 +230,42 @@ def run_inproc(args: argparse.Namespace) -> int:
         observers.append(ProgressPrinter())
     result = run_mission(config, SceneSource(scene, seed=args.seed), observers)
     report(result)
+    write_outputs(args, config, result, recorder.steps, scene)
+    outputs.close()
+    return 0
+
+
+def scene_line(scene: Any) -> str:
+    """One line naming a simulated scene's shape and true parameters (cm, degrees)."""
+    shape = scene.describe()
+    return f"scene: {shape['shape']} " + ", ".join(
+        f"{k}={v:.3f}" for k, v in shape["params"].items())
+
+
+def write_outputs(args: argparse.Namespace, config: MissionConfig, result: MissionResult,
+                  steps: list[Step], scene: Any = None, stream: TextIO | None = None) -> None:
+    """After a mission: the summary JSON (``--summary``) and Figure 2 panels (``--plot``,
+    ``--plot-steps``), each path printed to ``stream`` (default stdout)."""
+    out = stream or sys.stdout
     if args.summary:
+        from ground.summary import build_summary, write_summary
+
         path = write_summary(args.summary, build_summary(result, scene))
-        print(f"summary: {path}")
+        print(f"summary: {path}", file=out)
     if args.plot:
+        from ground.plots import mission_figures
+
         readings = [(*m.point, m.value) for m in result.measurements]
         which = None
         if args.plot_steps:
             which = [int(v) for v in args.plot_steps.split(",") if v.strip()]
         paths = mission_figures(
-            recorder.steps, readings, args.plot, field=(config.field.x, config.field.y),
-            truth=shape, levels={"d_white": config.levels.d_white,
-                                 "d_black": config.levels.d_black},
+            steps, readings, args.plot, field=(config.field.x, config.field.y),
+            truth=None if scene is None else scene.describe(),
+            levels={"d_white": config.levels.d_white, "d_black": config.levels.d_black},
             tolerance=config.tolerance_cm, which=which,
         )
-        print(f"figures: {', '.join(str(p) for p in paths)}")
-    outputs.close()
-    return 0
+        print(f"figures: {', '.join(str(p) for p in paths)}", file=out)
 
 
 def run(args: argparse.Namespace) -> int:

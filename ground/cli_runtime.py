@@ -223,10 +223,9 @@ def _prepare(m: _Mission, session: Any) -> None:
 
 def _run_one(m: _Mission) -> None:
     """Run one prepared mission to its end (result or error stored in ``m``)."""
-    from ground.cli_mission import ProgressPrinter, report
+    from ground.cli_mission import ProgressPrinter, report, scene_line, write_outputs
     from ground.mission import StepRecorder, run_mission
     from ground.runtime import LinkError
-    from ground.summary import build_summary, write_summary
 
     args = m.args
     outputs = m.outputs
@@ -234,9 +233,7 @@ def _run_one(m: _Mission) -> None:
     scene = m.scene
     try:
         if scene is not None:
-            shape = scene.describe()
-            print(f"scene: {shape['shape']} " + ", ".join(
-                f"{k}={v:.3f}" for k, v in shape["params"].items()), file=m.err, flush=True)
+            print(scene_line(scene), file=m.err, flush=True)
         recorder = StepRecorder()
         observers: list[Any] = [*outputs.observers, recorder]
         if not args.quiet:
@@ -247,23 +244,7 @@ def _run_one(m: _Mission) -> None:
         m.result = result
         m.source.end_mission()
         report(result, m.out)
-        if args.summary:
-            path = write_summary(args.summary, build_summary(result, scene))
-            print(f"summary: {path}", file=m.out)
-        if args.plot:
-            from ground.plots import mission_figures
-
-            readings = [(*r.point, r.value) for r in result.measurements]
-            which = None
-            if args.plot_steps:
-                which = [int(v) for v in args.plot_steps.split(",") if v.strip()]
-            paths = mission_figures(
-                recorder.steps, readings, args.plot, field=(config.field.x, config.field.y),
-                truth=None if scene is None else scene.describe(),
-                levels={"d_white": config.levels.d_white, "d_black": config.levels.d_black},
-                tolerance=config.tolerance_cm, which=which,
-            )
-            print(f"figures: {', '.join(str(p) for p in paths)}", file=m.out)
+        write_outputs(args, config, result, recorder.steps, scene, m.out)
     except LinkError as exc:
         m.error = exc
         m.exit_code = 1
