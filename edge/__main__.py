@@ -18,13 +18,11 @@ import json
 import logging
 import os
 import secrets
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
-from protocol.session import add_zenoh_arguments, config_from_args
+from protocol.session import add_zenoh_arguments, config_from_args, stop_on_signals
 from sim.kinematics import ArmGeometry, Kinematics
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
@@ -205,14 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         driver.close()
         return 1
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: shutting down", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop = stop_on_signals(log)
 
     server = EdgeServer(
         session,

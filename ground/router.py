@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from collections.abc import Sequence
@@ -58,7 +57,7 @@ def serve(cfg: object, stop: threading.Event, *, quiet: bool = False) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """``ii router``: run until SIGTERM/SIGINT; returns the exit code."""
-    from protocol.session import config_from_args
+    from protocol.session import config_from_args, stop_on_signals
 
     logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -69,14 +68,7 @@ def run(args: argparse.Namespace) -> int:
     except Exception as exc:  # ValueError, zenoh.ZError on a bad file
         print(f"ii router: {exc}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: shutting down", signum)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop = stop_on_signals(log)
     return serve(cfg, stop)
 
 

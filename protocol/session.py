@@ -18,6 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import signal
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -141,6 +144,20 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     )
 
 
+def stop_on_signals(log: logging.Logger) -> threading.Event:
+    """An event set on SIGTERM or SIGINT (each logged on ``log``): a serving process waits on it
+    and shuts down cleanly instead of dying mid-write.  Call from the main thread."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %d: shutting down", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    return stop
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free on ``host`` a moment ago (bind to port 0, read, close)."""
     import socket
@@ -150,4 +167,5 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-__all__ = ["MODES", "add_zenoh_arguments", "config_from_args", "free_port", "zenoh_config"]
+__all__ = ["MODES", "add_zenoh_arguments", "config_from_args", "free_port", "stop_on_signals",
+           "zenoh_config"]
