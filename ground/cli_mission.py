@@ -79,6 +79,10 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--confirm-n-live", type=int, default=4 * DEFAULT_N_LIVE, metavar="N",
                    help="live points of the run that confirms a stop and gives the reported "
                         f"posterior (default {4 * DEFAULT_N_LIVE}; 0: no confirmation)")
+    g.add_argument("--confirm-margin", type=float, default=1.1, metavar="F",
+                   help="also run the confirming inference, and let it decide, when every sd "
+                        "is below F times its tolerance (default 1.1; 1: only when the first "
+                        "run meets the stopping rule)")
     g.add_argument("--spacing", type=float, default=1.0, metavar="CM",
                    help="candidate grid spacing, cm (jittered each step; default 1)")
     g.add_argument("--search-spacing", type=float, default=0.5, metavar="CM",
@@ -162,7 +166,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     return MissionConfig(
         model=args.model, levels=levels, tolerance_cm=args.tolerance,
         max_measurements=args.max_measurements, seed=args.seed, n_live=args.n_live,
-        confirm_n_live=args.confirm_n_live,
+        confirm_n_live=args.confirm_n_live, confirm_margin=args.confirm_margin,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
     )
 

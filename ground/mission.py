@@ -9,8 +9,9 @@ parameter's posterior sd is below its tolerance.
 
 One step n (readings so far): nested sampling on readings 1..n (``n_live`` live points) gives
 the posterior mean/sd/95% interval, the evidence and K = 150 equally weighted hypotheses (for
-figures and logs); the stopping rule is checked (a stop is confirmed by a finer run with
-``confirm_n_live`` live points, whose posterior is then the one reported); otherwise the
+figures and logs); the stopping rule is checked (a stop, or sds within ``confirm_margin`` of
+their tolerances, is redone by a finer run with ``confirm_n_live`` live points, which then
+decides and is the posterior used and reported); otherwise the
 candidates are scored with thousands of weighted posterior samples (see
 :mod:`ground.inquiry`) and the best is measured.  When the mission stops, the evidence of every
 model in ``compare_models`` is computed on the final readings.
@@ -230,6 +231,11 @@ class MissionConfig:
         intervals came out a little narrower than an exact rejection sample's in 3 of 39
         borderline parameter checks; the stop is also where the sd's own Monte Carlo noise is
         selected on.)
+    confirm_margin: the finer run is also made, and decides, when every sd is below
+        ``confirm_margin`` times its tolerance without meeting the rule (the 400-point sd has a
+        Monte Carlo error of about 3 %, measured over 20 runs on final data sets, so a stop
+        that waits for both runs to agree is delayed; 1 confirms only stops the first run
+        meets).
     inquiry: candidate grid and scoring (see :class:`ground.inquiry.InquiryConfig`).
     compare_models: models whose evidence is computed at the end (the fitted one at every step).
     evidence_every_step: compute every compared model's evidence at every step (slower).
@@ -249,6 +255,7 @@ class MissionConfig:
     seed: int = 0
     n_live: int = DEFAULT_N_LIVE
     confirm_n_live: int = 4 * DEFAULT_N_LIVE
+    confirm_margin: float = 1.1
     inquiry: InquiryConfig = dfield(default_factory=InquiryConfig)
     compare_models: tuple[str, ...] = ("circle", "square")
     evidence_every_step: bool = False
@@ -275,6 +282,8 @@ class MissionConfig:
         if self.confirm_n_live != 0 and self.confirm_n_live < 10:
             raise ValueError(f"mission: confirm_n_live must be 0 or >= 10, got "
                              f"{self.confirm_n_live}")
+        if not (math.isfinite(self.confirm_margin) and self.confirm_margin >= 1):
+            raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
 
     def make_model(self, name: str | None = None) -> Model:
         return make_model(name or self.model, self.levels, self.field)
@@ -291,6 +300,7 @@ class MissionConfig:
             "seed": int(self.seed),
             "n_live": int(self.n_live),
             "confirm_n_live": int(self.confirm_n_live),
+            "confirm_margin": float(self.confirm_margin),
             "inquiry": self.inquiry.to_dict(),
             "compare_models": list(self.compare_models),
             "evidence_every_step": self.evidence_every_step,
@@ -479,7 +489,8 @@ def run_mission(
         res = _infer(model, data, config, n, PURPOSE_INFER)
         stats, tol, decision = _assess(model, res, config, n)
         confirmed = False
-        if decision.converged and config.confirm_n_live:
+        near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
+        if config.confirm_n_live and (decision.converged or near):
             res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
             stats, tol, decision = _assess(model, res, config, n)
             confirmed = True

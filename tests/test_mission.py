@@ -17,6 +17,7 @@ from ground import nested
 from ground.inquiry import posterior_stats
 from ground.mission import (
     PURPOSE_CONFIRM,
+    PURPOSE_INFER,
     Measurement,
     MissionConfig,
     SceneSource,
@@ -110,6 +111,32 @@ def test_observers_see_the_whole_mission(base_run) -> None:
     assert set(res.models) == {"circle", "square"}
     assert res.converged and res.stop_reason == "converged"
     assert res.n_measurements < 40
+
+
+def _stats(model, data: Data, n_live: int, rng: np.random.Generator):
+    r = nested.run_nested(model, data, n_live=n_live, rng=rng)
+    return posterior_stats(model, r.theta, np.exp(r.log_w - r.log_w.max()))
+
+
+def test_the_finer_run_decides_near_the_tolerance(base_run) -> None:
+    """Within ``confirm_margin`` of the tolerances the finer run replaces the first one (here a
+    huge margin makes every step near); a step stopped by ``max_measurements`` keeps the first
+    run.  Replayed from the base run's readings and recomputed independently."""
+    res, _ = base_run
+    cfg = dataclasses.replace(CFG, confirm_margin=1e6, max_measurements=4)
+    rec = StepRecorder()
+    run_mission(cfg, Refusing(), [rec], prior_readings=res.measurements[:4])
+    model = cfg.make_model()
+    for n, n_live, purpose in ((2, cfg.confirm_n_live, PURPOSE_CONFIRM),
+                               (4, cfg.n_live, PURPOSE_INFER)):
+        data = Data.empty()
+        for m in res.measurements[:n]:
+            data = data.append(*m.point, m.value)
+        st = _stats(model, data, n_live, step_rng(cfg.seed, n, purpose))
+        assert list(rec.steps[n].sd) == pytest.approx(list(st.sd), abs=1e-12), n
+    assert rec.steps[4].stop_reason == "max_measurements"
+    with pytest.raises(ValueError, match="confirm_margin"):
+        MissionConfig(confirm_margin=0.9)
 
 
 def test_the_reported_posterior_is_the_confirming_run(base_run) -> None:
