@@ -24,8 +24,11 @@ same scenes with the same sensor noise sequence, until every parameter's posteri
 
 Printed per strategy: median, mean, 90th percentile and maximum readings (over all scenes, a
 scene that did not converge counts with its cap), fraction converged, fraction of scenes whose
-truth lies inside the 95% credible interval of every parameter (and per parameter), and median
-compute per step (inference + inquiry, s).  Nothing is asserted.
+truth lies inside the 95% credible interval of every parameter (and per parameter), median
+compute per step (inference + inquiry, s) and, for the adaptive strategies, the information the
+readings carried (:func:`final_bits`: median bits, and median bits per reading).  Readings
+needed = bits at the stop / bits per reading: the first is set by the shape of the final
+region, the second by how evenly each reading splits the hypotheses.  Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -157,7 +160,21 @@ def run_adaptive(name: str, scene: Any, i: int, seed: int, args: argparse.Namesp
     truth = list(scene.shape.params)
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
     return SceneResult(name, i, truth, res.n_measurements, res.converged,
-                       res.interval_covers(truth), step_s)
+                       res.interval_covers(truth), step_s, {"bits": final_bits(res, cfg)})
+
+
+def final_bits(res: Any, config: MissionConfig) -> float:
+    """Information of a mission's readings, ``log2(L_max / Z)`` bits (``Z`` the fitted model's
+    final evidence, ``L_max`` :meth:`ground.models.Model.max_log_likelihood`).  With the levels
+    many sigma apart the likelihood is ``L_max`` on the region the readings leave and about 0
+    elsewhere, so this is ``log2(prior volume / final region volume)``: what the readings
+    told, against the at most 1 bit a binary reading can carry."""
+    model = config.make_model()
+    data = Data.empty()
+    for m in res.measurements:
+        data = data.append(*m.point, m.value)
+    log_z = res.models[config.model]["log_evidence"]
+    return float((model.max_log_likelihood(data) - log_z) / math.log(2))
 
 
 def _infer_check(model: Any, data: Data, seed: int, n: int, tol_cm: float, n_live: int
@@ -269,6 +286,8 @@ def summarize(rows: Sequence[SceneResult]) -> dict[str, Any]:
     n = np.array([r.n for r in rows], dtype=float)
     steps = [t for r in rows for t in r.step_s]
     names = list(rows[0].covered) if rows else []
+    has_bits = np.array(["bits" in r.extra for r in rows], dtype=bool)
+    bits = np.array([r.extra["bits"] for r in rows if "bits" in r.extra], dtype=float)
     return {
         "scenes": len(rows),
         "median": float(np.median(n)),
@@ -279,7 +298,14 @@ def summarize(rows: Sequence[SceneResult]) -> dict[str, Any]:
         "coverage_all": float(np.mean([all(r.covered.values()) for r in rows])),
         "coverage": {k: float(np.mean([r.covered[k] for r in rows])) for k in names},
         "step_s_median": float(np.median(steps)) if steps else float("nan"),
+        "bits_median": float(np.median(bits)) if bits.size else float("nan"),
+        "bits_per_reading_median": (float(np.median(bits / n[has_bits])) if bits.size
+                                    else float("nan")),
     }
+
+
+def _num(v: float, width: int, digits: int) -> str:
+    return f"{v:{width}.{digits}f}" if math.isfinite(v) else f"{'-':>{width}s}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -328,12 +354,17 @@ def run(args: argparse.Namespace) -> int:
     table = {name: summarize(rows) for name, rows in results.items()}
     print()
     print(f"{'strategy':10s} {'median':>7s} {'mean':>7s} {'p90':>7s} {'max':>7s} "
-          f"{'conv':>6s} {'cover':>6s}  {'per-parameter coverage':24s} {'s/step':>7s}")
+          f"{'conv':>6s} {'cover':>6s}  {'per-parameter coverage':24s} {'s/step':>7s} "
+          f"{'bits':>6s} {'b/read':>6s}")
     for name, t in table.items():
         per = " ".join(f"{k}={v:.2f}" for k, v in t["coverage"].items())
         print(f"{name:10s} {t['median']:7.1f} {t['mean']:7.1f} {t['p90']:7.1f} {t['max']:7.0f} "
               f"{t['converged']:6.2f} {t['coverage_all']:6.2f}  {per:24s} "
-              f"{t['step_s_median']:7.3f}")
+              f"{t['step_s_median']:7.3f} {_num(t['bits_median'], 6, 2)} "
+              f"{_num(t['bits_per_reading_median'], 6, 3)}")
+    print("bits: median information of a mission's readings, log2(L_max / Z) = log2(prior "
+          "volume / final region volume);\nb/read: median of bits / readings (a binary "
+          "reading carries at most 1 bit)")
     if "raster" in table and "ours" in table:
         ratio = table["raster"]["median"] / table["ours"]["median"]
         print(f"\nraster at each scene's own coarsest sufficient spacing / ours (medians): "

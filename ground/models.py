@@ -203,6 +203,15 @@ class Model:
         base = lb.sum()
         return base + (ins * (lw - lb)).sum(axis=1)
 
+    def max_log_likelihood(self, data: Data) -> float:
+        """``ln L_max = sum_i max(ln N(d_i; d_W), ln N(d_i; d_B))`` (nats): the likelihood of a
+        hypothesis that explains every reading by its nearer level, which bounds
+        :meth:`log_likelihood` (0 for no readings)."""
+        if len(data) == 0:
+            return 0.0
+        lw, lb = self.reading_log_likelihoods(data.value)
+        return float(np.maximum(lw, lb).sum())
+
     def describe(self) -> dict:
         """Plain-data description (for summaries and logs)."""
         return {

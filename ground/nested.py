@@ -700,10 +700,7 @@ def _max_log_likelihood(model: Model, data: Data) -> float | None:
     """
     if type(model).log_likelihood is not Model.log_likelihood:
         return None
-    if len(data) == 0:
-        return 0.0
-    lw, lb = model.reading_log_likelihoods(data.value)
-    return float(np.maximum(lw, lb).sum())
+    return model.max_log_likelihood(data)
 
 
 def _make_rng(seed, rng) -> np.random.Generator:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -11,11 +12,14 @@ import pytest
 from ground.bench_measurements import (
     SceneResult,
     bench_scene,
+    final_bits,
     fixed_raster,
     parse_range,
     raster_points,
 )
-from ground.models import Field, Levels
+from ground.mission import MissionConfig, SceneSource, run_mission
+from ground.models import Data, Field, Levels
+from ground.oracle import oracle
 
 II = [sys.executable, "-m", "ground"]
 
@@ -57,3 +61,23 @@ def test_bench_cli_runs_a_small_family_and_refuses_bad_options() -> None:
     p = subprocess.run([*II, "bench", "measurements", "--scene-size", "8,6"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--scene-size" in p.stderr
+
+
+def test_final_bits_is_the_log_volume_ratio_of_the_final_region() -> None:
+    """``final_bits`` from the mission's own (nested-sampling) evidence agrees with the exact
+    quadrature evidence within the sampler's error bar, and with log2(prior / region volume)
+    where the region is known exactly: no reading yet (0 bits)."""
+    cfg = MissionConfig(seed=4, compare_models=("circle",), max_measurements=60)
+    scene = bench_scene("circle", 4, cfg.levels)
+    res = run_mission(cfg, SceneSource(scene, seed=4))
+    model = cfg.make_model()
+    data = Data.empty()
+    for m in res.measurements:
+        data = data.append(*m.point, m.value)
+    exact = oracle(model, data)
+    want = (model.max_log_likelihood(data) - exact.log_z) / np.log(2)
+    err = 3 * res.models["circle"]["log_evidence_err"] / np.log(2) + 0.01
+    assert final_bits(res, cfg) == pytest.approx(want, abs=err)
+    assert 0.6 * res.n_measurements < want < 1.4 * res.n_measurements
+    start = dataclasses.replace(cfg, max_measurements=0)
+    assert final_bits(run_mission(start, None), start) == pytest.approx(0.0, abs=1e-9)
