@@ -362,9 +362,9 @@ def run(args: argparse.Namespace) -> int:
               f"{t['converged']:6.2f} {t['coverage_all']:6.2f}  {per:24s} "
               f"{t['step_s_median']:7.3f} {_num(t['bits_median'], 6, 2)} "
               f"{_num(t['bits_per_reading_median'], 6, 3)}")
-    print("bits: median information of a mission's readings, log2(L_max / Z) = log2(prior "
-          "volume / final region volume);\nb/read: median of bits / readings (a binary "
-          "reading carries at most 1 bit)")
+    print("bits: median information of a mission's readings, log2(L_max / Z), which is "
+          "log2(prior volume / final region volume) when the levels are many sigma apart;\n"
+          "b/read: median of bits / readings (a binary reading carries at most 1 bit)")
     if "raster" in table and "ours" in table:
         ratio = table["raster"]["median"] / table["ours"]["median"]
         print(f"\nraster at each scene's own coarsest sufficient spacing / ours (medians): "
