@@ -83,6 +83,10 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run the confirming inference, and let it decide, when every sd "
                         "is below F times its tolerance (default 1.1; 1: only when the first "
                         "run meets the stopping rule)")
+    g.add_argument("--decide-models", type=float, default=0.0, metavar="NATS",
+                   help="once the parameters are settled, go on until the best compared model "
+                        "leads the others' log evidence by NATS, with readings chosen to tell "
+                        "them apart (default 0: stop on the parameters alone)")
     g.add_argument("--spacing", type=float, default=1.0, metavar="CM",
                    help="candidate grid spacing, cm (jittered each step; default 1)")
     g.add_argument("--search-spacing", type=float, default=0.5, metavar="CM",
@@ -167,6 +171,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         model=args.model, levels=levels, tolerance_cm=args.tolerance,
         max_measurements=args.max_measurements, seed=args.seed, n_live=args.n_live,
         confirm_n_live=args.confirm_n_live, confirm_margin=args.confirm_margin,
+        decide_models=args.decide_models,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
     )
 
@@ -209,6 +214,16 @@ def report(result: MissionResult, stream: TextIO | None = None) -> None:
     ev = ", ".join(f"{k} {v['log_evidence']:.2f} ± {v['log_evidence_err']:.2f}"
                    for k, v in result.models.items())
     print(f"  log evidence (nats): {ev}", file=out)
+    z = sorted(((v["log_evidence"], k) for k, v in result.models.items()), reverse=True)
+    if len(z) > 1:
+        lead = z[0][0] - z[1][0]
+        wanted = float(result.config.get("decide_models") or 0.0)
+        verdict = ("decided" if wanted and lead >= wanted else
+                   "NOT decided by these readings" if lead < (wanted or 3.0) else "favoured")
+        hint = "" if wanted or lead >= 3.0 else (
+            "; --decide-models 3 goes on with readings chosen to tell the models apart")
+        print(f"  model: {z[0][1]} {verdict} (leads {z[1][1]} by {lead:.2f} nats){hint}",
+              file=out)
     t = result.timing
     print(f"  wall time {t['wall_s']:.2f} s", file=out)
 

@@ -56,6 +56,7 @@ from ground.inquiry import (
     Reachable,
     ScoringSet,
     StopDecision,
+    choose_discriminating_point,
     choose_point,
     parameter_tolerances,
     posterior_box,
@@ -72,6 +73,7 @@ PURPOSE_INQUIRE = 1
 PURPOSE_HYPOTHESES = 2
 PURPOSE_SCORING = 3
 PURPOSE_CONFIRM = 4
+PURPOSE_DISCRIMINATE = 5
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 
 DEFAULT_N_LIVE = 400
@@ -236,6 +238,12 @@ class MissionConfig:
         Monte Carlo error of about 3 %, measured over 20 runs on final data sets, so a stop
         that waits for both runs to agree is delayed; 1 confirms only stops the first run
         meets).
+    decide_models: when every sd is below its tolerance, go on until the best of
+        ``compare_models`` leads the others' log evidence by this many nats (0: do not wait;
+        3 is about 20 to 1), with readings chosen to tell the models apart
+        (:func:`ground.inquiry.choose_discriminating_point`), or until no reading can.  Readings
+        chosen to pin down one model's parameters need not tell it from another: a square
+        whose corners were never probed fits a circle as well.
     inquiry: candidate grid and scoring (see :class:`ground.inquiry.InquiryConfig`).
     compare_models: models whose evidence is computed at the end (the fitted one at every step).
     evidence_every_step: compute every compared model's evidence at every step (slower).
@@ -256,6 +264,7 @@ class MissionConfig:
     n_live: int = DEFAULT_N_LIVE
     confirm_n_live: int = 4 * DEFAULT_N_LIVE
     confirm_margin: float = 1.1
+    decide_models: float = 0.0
     inquiry: InquiryConfig = dfield(default_factory=InquiryConfig)
     compare_models: tuple[str, ...] = ("circle", "square")
     evidence_every_step: bool = False
@@ -282,6 +291,9 @@ class MissionConfig:
         if self.confirm_n_live != 0 and self.confirm_n_live < 10:
             raise ValueError(f"mission: confirm_n_live must be 0 or >= 10, got "
                              f"{self.confirm_n_live}")
+        if not (math.isfinite(self.decide_models) and self.decide_models >= 0):
+            raise ValueError(f"mission: decide_models must be >= 0 nats, got "
+                             f"{self.decide_models}")
         if not (math.isfinite(self.confirm_margin) and self.confirm_margin >= 1):
             raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
 
@@ -301,6 +313,7 @@ class MissionConfig:
             "n_live": int(self.n_live),
             "confirm_n_live": int(self.confirm_n_live),
             "confirm_margin": float(self.confirm_margin),
+            "decide_models": float(self.decide_models),
             "inquiry": self.inquiry.to_dict(),
             "compare_models": list(self.compare_models),
             "evidence_every_step": self.evidence_every_step,
@@ -448,6 +461,31 @@ def _assess(model: Model, res: Any, config: MissionConfig, n: int
     return stats, tol, stop_rule(stats.sd, tol, n, config.max_measurements)
 
 
+def models_decided(models: Mapping[str, Mapping[str, float]], nats: float) -> bool:
+    """Does the best model's log evidence (``log_z``) lead every other's by ``nats`` or more?"""
+    z = sorted((v["log_z"] for v in models.values()), reverse=True)
+    return len(z) < 2 or z[0] - z[1] >= nats
+
+
+def _discriminate(runs: Mapping[str, tuple[Model, Any]], models: Mapping[str, Mapping[str, float]],
+                  data: Data, config: MissionConfig, n: int,
+                  last: tuple[float, float] | None) -> Decision:
+    """The reading that best tells the compared models apart, each scored with its own
+    posterior samples (as the fitted model's, :func:`_scoring_set`)."""
+    names = list(runs)
+    sets = []
+    for name in names:
+        m, r = runs[name]
+        hyp = np.asarray(r.posterior_samples(config.inquiry.k_hypotheses,
+                                             step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
+        sets.append(_scoring_set(m, data, r, hyp, config, n))
+    return choose_discriminating_point(
+        [runs[k][0] for k in names], sets, [models[k]["log_z"] for k in names],
+        step_rng(config.seed, n, PURPOSE_DISCRIMINATE), config.inquiry,
+        reachable=config.reachable, context=CostContext(position=last, n=n),
+    )
+
+
 def _evidence(res: Any) -> dict[str, float]:
     return {"log_z": float(res.log_z), "log_z_err": float(res.log_z_err)}
 
@@ -503,9 +541,9 @@ def run_mission(
         # ---- inquiry
         choice: Decision | None = None
         scoring = None
+        last = measurements[-1].point if measurements else None
         if not final:
             scoring = _scoring_set(model, data, res, hyp, config, n)
-            last = measurements[-1].point if measurements else None
             choice = choose_point(
                 model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
                 reachable=config.reachable, context=CostContext(position=last, n=n), scale=tol,
@@ -515,15 +553,26 @@ def run_mission(
                 decision = StopDecision(True, False, "uninformative")
                 final = True
         t2 = time.perf_counter()
-        if final or config.evidence_every_step:
+        deciding = decision.converged and config.decide_models > 0 and bool(other_models)
+        runs = {config.model: (model, res)}
+        if final or config.evidence_every_step or deciding:
             for name in other_models:
                 idx = list(config.compare_models).index(name)
-                r = _infer(config.make_model(name), data, config, n, PURPOSE_EVIDENCE + idx,
+                other = config.make_model(name)
+                r = _infer(other, data, config, n, PURPOSE_EVIDENCE + idx,
                            config.confirm_n_live if confirmed else None)
                 models[name] = _evidence(r)
+                runs[name] = (other, r)
         t3 = time.perf_counter()
+        if deciding and n < config.max_measurements and not models_decided(
+                models, config.decide_models):
+            choice = _discriminate(runs, models, data, config, n, last)
+            if choice.max_information >= config.inquiry.min_information:
+                decision = StopDecision(False, True, None)
+                final = False
+        t4 = time.perf_counter()
         inference_s.append((t1 - t0) + (t3 - t2))
-        inquiry_s.append(t2 - t1)
+        inquiry_s.append((t2 - t1) + (t4 - t3))
 
         empty = np.empty(0)
         step = Step(

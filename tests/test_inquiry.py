@@ -13,9 +13,12 @@ from ground.inquiry import (
     CostTerm,
     InquiryConfig,
     ScoringSet,
+    best_candidate,
     candidate_grid,
+    choose_discriminating_point,
     choose_point,
     inside_fraction,
+    model_information,
     parameter_periods,
     parameter_tolerances,
     posterior_stats,
@@ -242,6 +245,9 @@ def test_config_validation_names_the_field() -> None:
         InquiryConfig(estimator="guess")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="scoring"):
         InquiryConfig(scoring="all")  # type: ignore[arg-type]
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="entropy_floor"):
+            InquiryConfig(entropy_floor=bad)
     assert InquiryConfig(costs=(CostTerm("t", travel_distance, 0.1),)).to_dict()["costs"] == [
         {"name": "t", "weight": 0.1}
     ]
@@ -308,3 +314,76 @@ def test_search_for_a_small_shape_uses_the_fine_grid() -> None:
     d = choose_point(CIRCLE, ScoringSet(theta, w, "rejection"), np.random.default_rng(8),
                      InquiryConfig(), data=found, scale=np.full(3, 0.25))
     assert d.criterion == "variance" and d.n_coarse < 700
+
+
+def test_best_candidate_keeps_to_the_informative_ones() -> None:
+    score = np.array([3.0, 2.0, 1.0, 0.5])
+    info = np.array([0.2, 0.6, 0.69, 0.1])
+    assert best_candidate(score, info) == 0
+    assert best_candidate(score, info, 0.85) == 1      # 0.6 >= 0.85 * 0.69, 0.2 is not
+    assert best_candidate(score, info, 0.95) == 2
+    assert best_candidate(score, info, 1.0) == 2
+
+
+def test_entropy_floor_bounds_the_chosen_information() -> None:
+    """With the variance criterion the chosen point carries at least ``entropy_floor`` of the
+    best candidate's expected information, and without the floor it may carry less (same
+    candidates: same random draws)."""
+    truth = (4.0, 5.0, 9.0)
+    pts = [(10.0, 15.0), (3.0, 26.0), (4.0, 4.0), (12.0, 6.0), (1.0, 12.0)]
+    data = _data(pts, truth)
+    below = 0
+    for s in range(8):
+        theta, w = rejection_posterior(CIRCLE, data, np.random.default_rng([s, 1]), target=4000,
+                                       budget=400_000)
+        sc = ScoringSet(theta, w, "rejection")
+        for floor in (0.0, 0.85):
+            d = choose_point(CIRCLE, sc, np.random.default_rng([s, 2]),
+                             InquiryConfig(criterion="variance", entropy_floor=floor),
+                             data=data, scale=np.full(3, 0.25))
+            ratio = d.best_information / d.max_information
+            if floor:
+                assert ratio >= 0.85 - 1e-12, (s, ratio)
+            else:
+                below += ratio < 0.85
+    assert below > 0
+
+
+def test_model_information_is_the_mutual_information() -> None:
+    """Against direct numerical integration of H(mixture of models) - sum p H(model)."""
+    from scipy.integrate import quad
+    from scipy.stats import norm
+
+    lv = Levels(sigma=0.3)
+    me = MixtureEntropy(lv)
+    w = np.array([[0.9, 0.2, 0.5], [0.1, 0.2, 0.0]])
+    p = np.array([0.3, 0.7])
+
+    def h(wi: float) -> float:
+        f = lambda v: wi * norm.pdf(v, 1, 0.3) + (1 - wi) * norm.pdf(v, 0, 0.3)  # noqa: E731
+        return quad(lambda v: -f(v) * np.log(max(f(v), 1e-300)), -3, 4, limit=200)[0]
+
+    got = model_information(me, w, p)
+    for j in range(3):
+        want = h(p @ w[:, j]) - sum(p[k] * h(w[k, j]) for k in range(2))
+        assert got[j] == pytest.approx(want, abs=2e-3), j
+    assert got[1] == pytest.approx(0.0, abs=1e-9)          # both models predict alike
+
+
+def test_discriminating_point_is_where_the_models_disagree() -> None:
+    """Two hypothesis sets that agree everywhere except around one corner of a square: the
+    chosen point is there, and carries nearly the largest possible information."""
+    sq = Square()
+    square = np.array([[10.0, 15.0, 4.0, 0.0]])
+    circle = np.array([[10.0, 15.0, 4.0]])
+    d = choose_discriminating_point(
+        [sq, CIRCLE], [ScoringSet(square, np.ones(1), "t"), ScoringSet(circle, np.ones(1), "t")],
+        [0.0, 0.0], np.random.default_rng(1), InquiryConfig())
+    x, y = d.chosen
+    assert sq.inside(square, np.array([x]), np.array([y]))[0, 0]
+    assert not CIRCLE.inside(circle, np.array([x]), np.array([y]))[0, 0]
+    assert d.criterion == "discriminate"
+    assert d.best_information > 0.9 * np.log(2)
+    with pytest.raises(ValueError, match="two models"):
+        choose_discriminating_point([sq], [ScoringSet(square, np.ones(1), "t")], [0.0],
+                                    np.random.default_rng(1), InquiryConfig())

@@ -137,6 +137,8 @@ def test_the_finer_run_decides_near_the_tolerance(base_run) -> None:
     assert rec.steps[4].stop_reason == "max_measurements"
     with pytest.raises(ValueError, match="confirm_margin"):
         MissionConfig(confirm_margin=0.9)
+    with pytest.raises(ValueError, match="decide_models"):
+        MissionConfig(decide_models=-1.0)
 
 
 def test_the_reported_posterior_is_the_confirming_run(base_run) -> None:
@@ -282,15 +284,24 @@ def test_missions_converge_and_intervals_cover_at_the_expected_rate() -> None:
 
 @pytest.mark.slow
 def test_square_mission_and_other_levels() -> None:
-    """A square scene fitted with the square model, NXT-like levels (white darker)."""
+    """A square scene fitted with the square model, NXT-like levels (white darker).  The
+    readings that settle the square's parameters fit a circle as well (measured: circle ahead
+    by 0.7 nats); with ``decide_models`` the mission goes on with readings chosen to tell the
+    two apart until the square leads by 3 nats."""
     lv = Levels(d_white=30.0, d_black=60.0, sigma=2.0)
     scene = simulated_scene("square", (9.0, 14.0, 4.0, 25.0), lv)
-    cfg = MissionConfig(model="square", levels=lv, seed=3, max_measurements=80)
-    res = run_mission(cfg, SceneSource(scene, 3))
-    assert res.converged, res.n_measurements
+    cfg = MissionConfig(model="square", levels=lv, seed=3, max_measurements=80,
+                        decide_models=3.0)
+    rec = StepRecorder()
+    res = run_mission(cfg, SceneSource(scene, 3), [rec])
+    assert res.converged and res.stop_reason == "converged", res.n_measurements
     cov = res.interval_covers(scene.shape.params)
     assert sum(cov.values()) >= 3, res.estimate
-    assert res.models["square"]["log_evidence"] > res.models["circle"]["log_evidence"]
+    z = {k: v["log_evidence"] for k, v in res.models.items()}
+    assert z["square"] - z["circle"] >= 3.0, z
+    asked = [s for s in rec.steps if s.criterion == "discriminate"]
+    assert asked and all(s.converged and not s.stop for s in asked)
+    assert rec.steps[-1].stop and rec.steps[-1].converged
 
 
 @pytest.mark.slow
