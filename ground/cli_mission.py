@@ -200,6 +200,28 @@ class ProgressPrinter:
               file=self.stream, flush=True)
 
 
+def model_verdict(models: dict[str, dict[str, float]], decide_nats: float = 0.0,
+                  decisive_nats: float = 3.0) -> str:
+    """Which compared model the evidences favour, and whether that is decided: ``decided``
+    when the mission was asked to wait for a lead of ``decide_nats`` and got it, ``favoured``
+    for a lead of ``decisive_nats`` (about 20 to 1) without being asked, else ``NOT decided``.
+    Empty for a single model."""
+    z = sorted(((v["log_evidence"], k) for k, v in models.items()), reverse=True)
+    if len(z) < 2:
+        return ""
+    lead = z[0][0] - z[1][0]
+    if decide_nats and lead >= decide_nats:
+        verdict, hint = "decided", ""
+    elif not decide_nats and lead >= decisive_nats:
+        verdict, hint = "favoured", ""
+    else:
+        verdict = "NOT decided by these readings"
+        hint = "" if decide_nats else (
+            f"; --decide-models {decisive_nats:g} goes on with readings chosen to tell the "
+            "models apart")
+    return f"{z[0][1]} {verdict} (leads {z[1][1]} by {lead:.2f} nats){hint}"
+
+
 def report(result: MissionResult, stream: TextIO | None = None) -> None:
     """Print the outcome of a mission (estimate, evidences, timing)."""
     out = stream or sys.stdout
@@ -214,16 +236,9 @@ def report(result: MissionResult, stream: TextIO | None = None) -> None:
     ev = ", ".join(f"{k} {v['log_evidence']:.2f} ± {v['log_evidence_err']:.2f}"
                    for k, v in result.models.items())
     print(f"  log evidence (nats): {ev}", file=out)
-    z = sorted(((v["log_evidence"], k) for k, v in result.models.items()), reverse=True)
-    if len(z) > 1:
-        lead = z[0][0] - z[1][0]
-        wanted = float(result.config.get("decide_models") or 0.0)
-        verdict = ("decided" if wanted and lead >= wanted else
-                   "NOT decided by these readings" if lead < (wanted or 3.0) else "favoured")
-        hint = "" if wanted or lead >= 3.0 else (
-            "; --decide-models 3 goes on with readings chosen to tell the models apart")
-        print(f"  model: {z[0][1]} {verdict} (leads {z[1][1]} by {lead:.2f} nats){hint}",
-              file=out)
+    verdict = model_verdict(result.models, float(result.config.get("decide_models") or 0.0))
+    if verdict:
+        print(f"  model: {verdict}", file=out)
     t = result.timing
     print(f"  wall time {t['wall_s']:.2f} s", file=out)
 

@@ -372,3 +372,18 @@ def test_measurement_from_log_map() -> None:
     assert m.point == (1.0, 2.0) and m.extras["request_id"] == "ab"
     assert Measurement(value=1.0, requested_x=3.0, requested_y=4.0).point == (3.0, 4.0)
     assert math.isclose(Measurement(value="0.5").value, 0.5)
+
+
+def test_model_verdict_says_whether_the_models_were_decided() -> None:
+    from ground.cli_mission import model_verdict
+
+    def ev(c: float, s: float) -> dict:
+        return {"circle": {"log_evidence": c}, "square": {"log_evidence": s}}
+
+    assert model_verdict({"circle": {"log_evidence": 1.0}}) == ""
+    assert model_verdict(ev(5.0, 1.0)).startswith("circle favoured (leads square by 4.00")
+    close = model_verdict(ev(5.0, 6.0))
+    assert close.startswith("square NOT decided") and "--decide-models 3" in close
+    assert model_verdict(ev(5.0, 1.0), 3.0).startswith("circle decided")
+    asked = model_verdict(ev(5.0, 1.0), 6.0)
+    assert asked.startswith("circle NOT decided") and "--decide-models" not in asked
