@@ -14,7 +14,9 @@ their tolerances, is redone by a finer run with ``confirm_n_live`` live points, 
 decides and is the posterior used and reported); otherwise the
 candidates are scored with thousands of weighted posterior samples (see
 :mod:`ground.inquiry`) and the best is measured.  When the mission stops, the evidence of every
-model in ``compare_models`` is computed on the final readings.
+model in ``compare_models`` is computed on the final readings.  With ``decide_models``, a step
+whose parameters are settled but whose best model does not yet lead by that many nats measures
+the point that best tells the models apart instead of stopping (criterion ``discriminate``).
 
 Contract (PLAN.md, "Mission loop contract"):
 
