@@ -22,6 +22,7 @@ from ground.mission import (
     SceneSource,
     Step,
     StepRecorder,
+    model_lead,
     prior_scene,
     run_mission,
     simulated_scene,
@@ -206,10 +207,10 @@ def model_verdict(models: dict[str, dict[str, float]], decide_nats: float = 0.0,
     when the mission was asked to wait for a lead of ``decide_nats`` and got it, ``favoured``
     for a lead of ``decisive_nats`` (about 20 to 1) without being asked, else ``NOT decided``.
     Empty for a single model."""
-    z = sorted(((v["log_evidence"], k) for k, v in models.items()), reverse=True)
-    if len(z) < 2:
+    ranked = model_lead({k: v["log_evidence"] for k, v in models.items()})
+    if ranked is None:
         return ""
-    lead = z[0][0] - z[1][0]
+    best, second, lead = ranked
     if decide_nats and lead >= decide_nats:
         verdict, hint = "decided", ""
     elif not decide_nats and lead >= decisive_nats:
@@ -219,7 +220,7 @@ def model_verdict(models: dict[str, dict[str, float]], decide_nats: float = 0.0,
         hint = "" if decide_nats else (
             f"; --decide-models {decisive_nats:g} goes on with readings chosen to tell the "
             "models apart")
-    return f"{z[0][1]} {verdict} (leads {z[1][1]} by {lead:.2f} nats){hint}"
+    return f"{best} {verdict} (leads {second} by {lead:.2f} nats){hint}"
 
 
 def report(result: MissionResult, stream: TextIO | None = None) -> None:

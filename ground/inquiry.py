@@ -638,11 +638,7 @@ def choose_point(
     centred = scoring.centred(model) if criterion == "variance" else None
     fld = model.field
     table = MixtureEntropy(model.levels)
-    x, y = candidate_grid(fld, config.spacing_cm, rng, reachable)
-    if len(x) == 0:
-        raise ValueError(
-            f"inquiry: no reachable candidate on a {config.spacing_cm} cm grid over the field"
-        )
+    x, y = _coarse_grid(fld, config.spacing_cm, rng, reachable)
     coarse = score_candidates(model, scoring, x, y, config, rng, context, table, scale, centred)
     if (searching and config.search_spacing_cm is not None
             and float(np.max(coarse.w)) < config.search_max_w):
@@ -652,32 +648,58 @@ def choose_point(
                              refine_top=config.search_refine_top)
             coarse = score_candidates(model, scoring, fx, fy, config, rng, context, table,
                                       scale, centred)
-    parts = [coarse]
-    n_coarse = len(coarse.x)
-    cell = config.spacing_cm
-    current = parts[0]
-    for _ in range(config.refine_levels):
-        top = np.argsort(current.score)[::-1][: config.refine_top]
-        if not np.any(current.gain[top] > 0):
-            break
-        fx, fy = _local_grid(current.x[top], current.y[top], cell, config.refine_factor, rng)
-        keep = _allowed(fld, reachable, fx, fy)
-        if not keep.any():
-            break
-        current = score_candidates(model, scoring, fx[keep], fy[keep], config, rng, context,
-                                   table, scale, centred)
-        parts.append(current)
-        cell /= config.refine_factor
-    cat = {k: np.concatenate([getattr(p, k) for p in parts])
-           for k in ("x", "y", "w", "entropy", "information", "score")}
+    parts = _refined(
+        coarse, lambda fx, fy: score_candidates(model, scoring, fx, fy, config, rng, context,
+                                                table, scale, centred),
+        fld, config, rng, reachable)
+    cat = _joined(parts)
     return Decision(
-        x=cat["x"], y=cat["y"], entropy=cat["entropy"], w=cat["w"],
-        information=cat["information"], score=cat["score"], n_coarse=n_coarse,
+        **cat, n_coarse=len(coarse.x),
         index=best_candidate(cat["score"], cat["information"],
                              config.entropy_floor if criterion == "variance" else 0.0),
         scoring_source=scoring.source,
         scoring_size=len(scoring.weights), criterion=criterion,
     )
+
+
+def _coarse_grid(fld: Field, spacing_cm: float, rng: np.random.Generator,
+                 reachable: Reachable | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`candidate_grid`, refusing an empty one (ValueError)."""
+    x, y = candidate_grid(fld, spacing_cm, rng, reachable)
+    if len(x) == 0:
+        raise ValueError(
+            f"inquiry: no reachable candidate on a {spacing_cm} cm grid over the field"
+        )
+    return x, y
+
+
+def _refined(first: Scored, score: Callable[[np.ndarray, np.ndarray], Scored], fld: Field,
+             config: InquiryConfig, rng: np.random.Generator, reachable: Reachable | None,
+             need_gain: bool = True) -> list[Scored]:
+    """``first`` (scored on a grid of ``config.spacing_cm``) and, ``config.refine_levels``
+    times, ``score`` on jittered grids ``config.refine_factor`` times finer around the
+    ``config.refine_top`` best candidates of the previous level; stops early when no reachable
+    point is left or (``need_gain``) none of those best candidates has any gain."""
+    parts = [first]
+    cell = config.spacing_cm
+    for _ in range(config.refine_levels):
+        current = parts[-1]
+        top = np.argsort(current.score)[::-1][: config.refine_top]
+        if need_gain and not np.any(current.gain[top] > 0):
+            break
+        fx, fy = _local_grid(current.x[top], current.y[top], cell, config.refine_factor, rng)
+        keep = _allowed(fld, reachable, fx, fy)
+        if not keep.any():
+            break
+        parts.append(score(fx[keep], fy[keep]))
+        cell /= config.refine_factor
+    return parts
+
+
+def _joined(parts: Sequence[Scored]) -> dict[str, np.ndarray]:
+    """The candidates of every level, coarse first: the arrays a :class:`Decision` holds."""
+    return {k: np.concatenate([getattr(p, k) for p in parts])
+            for k in ("x", "y", "w", "entropy", "information", "score")}
 
 
 def best_candidate(score: np.ndarray, information: np.ndarray, floor: float = 0.0) -> int:
@@ -724,31 +746,16 @@ def choose_discriminating_point(
     table = MixtureEntropy(models[0].levels)
     fld = models[0].field
 
-    def score(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+    def score(x: np.ndarray, y: np.ndarray) -> Scored:
         w = np.array([inside_fraction(m, sc.theta, sc.weights, x, y)
                       for m, sc in zip(models, scorings, strict=True)])
         info = model_information(table, w, p)
-        return x, y, p @ w, table(p @ w), info, info - total_cost(config, x, y, context)
+        cost = total_cost(config, x, y, context)
+        return Scored(x, y, p @ w, table(p @ w), info, info, cost, info - cost)
 
-    x, y = candidate_grid(fld, config.spacing_cm, rng, reachable)
-    if len(x) == 0:
-        raise ValueError(
-            f"inquiry: no reachable candidate on a {config.spacing_cm} cm grid over the field"
-        )
-    parts = [score(x, y)]
-    cell = config.spacing_cm
-    for _ in range(config.refine_levels):
-        cur = parts[-1]
-        top = np.argsort(cur[5])[::-1][: config.refine_top]
-        fx, fy = _local_grid(cur[0][top], cur[1][top], cell, config.refine_factor, rng)
-        keep = _allowed(fld, reachable, fx, fy)
-        if not keep.any():
-            break
-        parts.append(score(fx[keep], fy[keep]))
-        cell /= config.refine_factor
-    cx, cy, cw, ch, ci, cs = (np.concatenate(a) for a in zip(*parts, strict=True))
-    return Decision(x=cx, y=cy, entropy=ch, w=cw, information=ci, score=cs,
-                    n_coarse=len(parts[0][0]), index=int(np.argmax(cs)),
+    first = score(*_coarse_grid(fld, config.spacing_cm, rng, reachable))
+    cat = _joined(_refined(first, score, fld, config, rng, reachable, need_gain=False))
+    return Decision(**cat, n_coarse=len(first.x), index=int(np.argmax(cat["score"])),
                     scoring_source=scorings[0].source, scoring_size=len(scorings[0].weights),
                     criterion="discriminate")
 

@@ -463,23 +463,36 @@ def _assess(model: Model, res: Any, config: MissionConfig, n: int
     return stats, tol, stop_rule(stats.sd, tol, n, config.max_measurements)
 
 
+def model_lead(log_z: Mapping[str, float]) -> tuple[str, str, float] | None:
+    """The best model, the runner-up and by how many nats the best one's log evidence leads
+    (None for fewer than two models)."""
+    z = sorted(((v, k) for k, v in log_z.items()), reverse=True)
+    if len(z) < 2:
+        return None
+    return z[0][1], z[1][1], z[0][0] - z[1][0]
+
+
 def models_decided(models: Mapping[str, Mapping[str, float]], nats: float) -> bool:
     """Does the best model's log evidence (``log_z``) lead every other's by ``nats`` or more?"""
-    z = sorted((v["log_z"] for v in models.values()), reverse=True)
-    return len(z) < 2 or z[0] - z[1] >= nats
+    lead = model_lead({k: v["log_z"] for k, v in models.items()})
+    return lead is None or lead[2] >= nats
 
 
 def _discriminate(runs: Mapping[str, tuple[Model, Any]], models: Mapping[str, Mapping[str, float]],
                   data: Data, config: MissionConfig, n: int,
-                  last: tuple[float, float] | None) -> Decision:
+                  last: tuple[float, float] | None,
+                  hypotheses: Mapping[str, np.ndarray]) -> Decision:
     """The reading that best tells the compared models apart, each scored with its own
-    posterior samples (as the fitted model's, :func:`_scoring_set`)."""
+    posterior samples (as the fitted model's, :func:`_scoring_set`); ``hypotheses``: the K
+    resampled ones already drawn this step, by model name."""
     names = list(runs)
     sets = []
     for name in names:
         m, r = runs[name]
-        hyp = np.asarray(r.posterior_samples(config.inquiry.k_hypotheses,
-                                             step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
+        hyp = hypotheses.get(name)
+        if hyp is None:
+            hyp = np.asarray(r.posterior_samples(config.inquiry.k_hypotheses,
+                                                 step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         sets.append(_scoring_set(m, data, r, hyp, config, n))
     return choose_discriminating_point(
         [runs[k][0] for k in names], sets, [models[k]["log_z"] for k in names],
@@ -568,7 +581,7 @@ def run_mission(
         t3 = time.perf_counter()
         if deciding and n < config.max_measurements and not models_decided(
                 models, config.decide_models):
-            choice = _discriminate(runs, models, data, config, n, last)
+            choice = _discriminate(runs, models, data, config, n, last, {config.model: hyp})
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False
