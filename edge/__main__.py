@@ -22,8 +22,8 @@ import sys
 from pathlib import Path
 
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
+from protocol.kinematics import ArmGeometry, Kinematics
 from protocol.session import add_zenoh_arguments, config_from_args, stop_on_signals
-from sim.kinematics import ArmGeometry, Kinematics
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
 log = logging.getLogger("edge")
@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--arm-config",
         metavar="FILE.json",
-        help="arm geometry as JSON (keys of sim.kinematics.ArmGeometry)",
+        help="arm geometry as JSON (keys of protocol.kinematics.ArmGeometry)",
     )
     p.add_argument(
         "--field",

@@ -2,7 +2,7 @@
 
 A driver knows nothing about the protocol or the journal: it moves the three joints to given
 angles, reads the light sensor, returns home, and stops on an emergency.  The executor computes
-joint angles and motor rotations with :class:`sim.kinematics.Kinematics` and validates every
+joint angles and motor rotations with :class:`protocol.kinematics.Kinematics` and validates every
 target *before* calling the driver.
 
 Angles are degrees, times seconds.

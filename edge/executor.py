@@ -37,6 +37,7 @@ from collections.abc import Callable
 from edge.driver import Driver, DriverError, EmergencyStopped
 from edge.journal import Accepted, Journal
 from protocol import errors
+from protocol.kinematics import Kinematics, UnreachableError
 from protocol.messages import (
     Abort,
     EdgeState,
@@ -55,7 +56,6 @@ from protocol.messages import (
     decode,
     request_id_of,
 )
-from sim.kinematics import Kinematics, UnreachableError
 
 log = logging.getLogger("edge.executor")
 

@@ -10,7 +10,7 @@ rotations, journal, executor, Zenoh serving -- is the same code the tests run wi
 Wiring assumed (configurable): base motor on port A, elbow on B, wrist on C, light sensor on S1
 with its floodlight on.  The arm must be in its home pose when the driver starts: the NXT
 encoders are relative, so home is motor rotation 0.  ``motors`` passed to :meth:`move_to` are the
-target rotations from home (deg) computed by :meth:`sim.kinematics.Kinematics.motor_rotations`;
+target rotations from home (deg) computed by :meth:`protocol.kinematics.Kinematics.motor_rotations`;
 the three motors turn simultaneously (one thread each) by the difference from their current
 encoder counts, and brake at the end.  Reading = ``Light.get_lightness()`` scaled to
 ``[0, 1]`` by ``scale`` (raw 0..1023 -> 0..1 by default), so its levels match the simulated
@@ -24,7 +24,7 @@ import time
 from typing import Any
 
 from edge.driver import Driver, DriverError, EmergencyStopped
-from sim.kinematics import Kinematics
+from protocol.kinematics import Kinematics
 
 INSTALL_HINT = (
     "the NXT driver needs nxt-python: pip install 'intelligent-instrument[nxt]' "

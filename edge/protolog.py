@@ -1,7 +1,8 @@
 """The edge's MCAP protocol log: every protocol message the edge sent or received, byte for byte.
 
 One schemaless ``msgpack`` channel per (direction, Zenoh key), named
-``/protocol/edge/<sent|received>/<key>`` like the ground's mission log (:mod:`ground.missionlog`;
+``/protocol/edge/<sent|received>/<key>`` like the ground's mission log
+(:mod:`ground.logs.missionlog`;
 the edge does not import the ground).  Each MCAP message holds the payload exactly as it was on
 the wire (malformed payloads too: received bytes are logged before decoding); its log time is
 when it was logged, its publish time and sequence the message's own ``time`` and ``seq`` when

@@ -39,9 +39,9 @@ from edge.journal import Journal
 from edge.protolog import ProtocolLog
 from protocol.errors import KeyExprError
 from protocol.keys import Keys, parse_journal_parameters
+from protocol.kinematics import Kinematics
 from protocol.messages import Message, Reading, Rejection, Sequencer, Status, encode
 from protocol.session import zenoh_config  # noqa: F401 - re-exported for callers
-from sim.kinematics import Kinematics
 
 log = logging.getLogger("edge.server")
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import threading
 
 from edge.driver import Driver, EmergencyStopped
+from protocol.kinematics import Kinematics
 from sim.arm import MoveInterrupted, SimArm
-from sim.kinematics import Kinematics
 from sim.scene import DEFAULT_SHAPE, Scene, Sensor
 
 

@@ -17,7 +17,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from sim.kinematics import ArmGeometry, Kinematics
+from protocol.kinematics import ArmGeometry, Kinematics
 from sim.scene import Sensor
 
 
@@ -114,7 +114,8 @@ class SimArm:
     def visit(self, x: float, y: float, sensor: Sensor, *, direct: bool = False) -> Visit:
         """Go to (x, y) cm, read, and (unless ``direct``) return home, as in the paper.
 
-        Raises :class:`~sim.kinematics.UnreachableError` before moving if (x, y) is unreachable.
+        Raises :class:`~protocol.kinematics.UnreachableError` before moving if (x, y) is
+        unreachable.
         """
         pose = self.kinematics.solve(x, y)
         t = 0.0

@@ -14,7 +14,8 @@ Import from a test module (pytest puts ``tests/`` on ``sys.path``)::
         # here: every process started in the namespaces is dead, the namespaces are gone,
         # and emulated_link has asserted it (also when the body raised)
 
-``emulated_link`` takes the arguments of :class:`sim.link.LinkEmulator` (times in seconds, loss
+``emulated_link`` takes the arguments of :class:`sim.link.emulator.LinkEmulator` (times in seconds,
+loss
 as a fraction, rates in bytes/s).  :class:`HostProcess` starts a command in a host namespace and
 collects its stdout/stderr lines in background threads, so a test can wait for a line without
 blocking on a pipe, and reports the tail of the output when something goes wrong.
@@ -32,8 +33,8 @@ from typing import Any
 
 from runtimeutil import Proc
 
-from sim import netns
-from sim.link import PREFIX, LinkEmulator
+from sim.link import netns
+from sim.link.emulator import PREFIX, LinkEmulator
 
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable

@@ -51,7 +51,7 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
 
 
 def router_argv(listen: str, *extra: str) -> list[str]:
-    return [PYTHON, "-m", "ground.router", "--listen", listen, *extra]
+    return [PYTHON, "-m", "ground.remote.router", "--listen", listen, *extra]
 
 
 def edge_argv(connect: str, journal: Path | str, *, instrument: str = "sim",
@@ -199,7 +199,7 @@ def journal_readings(path: Path | str, mission: str) -> dict[str, int]:
 
 def log_request_ids(path: Path | str) -> list[str]:
     """Request ids of the readings of a mission log, in order."""
-    from ground.missionlog import read_readings
+    from ground.logs.missionlog import read_readings
 
     return [r.get("extras", {}).get("request_id") for r in read_readings(path)]
 
@@ -209,7 +209,7 @@ def exactly_once(journal: Path | str, log: Path | str, mission: str,
     """Assert no reading was lost or duplicated: every journaled reading of ``mission`` was
     taken once and is in the mission log once, in request-id order, and vice versa.  Returns
     the request ids."""
-    from ground.runtime import request_id
+    from ground.remote.runtime import request_id
 
     j = journal_readings(journal, mission)
     ids = log_request_ids(log)

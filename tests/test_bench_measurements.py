@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from ground.bench_measurements import (
+from ground.bench.measurements import (
     SceneResult,
     bench_scene,
     final_bits,
@@ -17,9 +17,9 @@ from ground.bench_measurements import (
     parse_range,
     raster_points,
 )
-from ground.mission import MissionConfig, SceneSource, run_mission
-from ground.models import Data, Field, Levels
-from ground.oracle import oracle
+from ground.mission.loop import MissionConfig, SceneSource, run_mission
+from ground.science.models import Data, Field, Levels
+from ground.science.oracle import oracle
 
 II = [sys.executable, "-m", "ground"]
 

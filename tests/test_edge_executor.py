@@ -14,6 +14,7 @@ from edge.driver import Driver, DriverError
 from edge.executor import Executor
 from edge.journal import Accepted, Journal
 from edge.sim_driver import SimDriver
+from protocol.kinematics import ArmGeometry, Kinematics
 from protocol.messages import (
     Abort,
     EdgeState,
@@ -31,7 +32,6 @@ from protocol.messages import (
     Target,
     encode,
 )
-from sim.kinematics import ArmGeometry, Kinematics
 from sim.scene import CircleShape, Scene
 
 

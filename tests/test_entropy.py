@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from ground.entropy import (
+from ground.science.entropy import (
     MixtureEntropy,
     binary_entropy,
     direct_mixture_entropy,
     histogram_entropy,
     noise_entropy,
 )
-from ground.models import Levels
+from ground.science.models import Levels
 
 LEVELS = [
     Levels(),  # the paper's setting: well separated levels

@@ -34,7 +34,7 @@ from runtimeutil import (
     router_argv,
 )
 
-from ground.runtime import request_id
+from ground.remote.runtime import request_id
 from protocol.keys import keys
 from protocol.messages import (
     MeasureRequest,

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from ground.entropy import MixtureEntropy
-from ground.inquiry import (
+from ground.science.entropy import MixtureEntropy
+from ground.science.inquiry import (
     CostContext,
     CostTerm,
     InquiryConfig,
@@ -28,7 +28,7 @@ from ground.inquiry import (
     travel_distance,
     variance_gain,
 )
-from ground.models import Circle, Data, Field, Levels, Square
+from ground.science.models import Circle, Data, Field, Levels, Square
 
 CIRCLE = Circle()
 

@@ -8,15 +8,15 @@ import time
 import numpy as np
 import pytest
 
-from protocol.messages import Reason
-from sim.arm import MoveInterrupted, SimArm
-from sim.kinematics import (
+from protocol.kinematics import (
     ArmGeometry,
     JointLimitError,
     Kinematics,
     OutOfReachError,
     UnreachableError,
 )
+from protocol.messages import Reason
+from sim.arm import MoveInterrupted, SimArm
 from sim.scene import CircleShape, Scene, Sensor
 
 KIN = Kinematics()

@@ -21,8 +21,10 @@ import pytest
 from linkutil import HostProcess, emulated_link, host_env, leftovers, python_argv
 
 from ground.cli import build_parser
-from sim import link_cli, linkprobe, netns
-from sim.link import PREFIX, LinkEmulator, LinkProfile, cleanup_stale, control, read_state
+from sim.link import cli as link_cli
+from sim.link import netns
+from sim.link import probe as linkprobe
+from sim.link.emulator import PREFIX, LinkEmulator, LinkProfile, cleanup_stale, control, read_state
 
 SCHED = 0.005  # allowance for wake-up latency of the forwarder and the probes, s
 
@@ -246,11 +248,11 @@ def test_outages_cut_traffic_then_it_resumes() -> None:
     interval, n = 0.01, 350
     with emulated_link(outages=[(2.0, 0.4)], static_neighbors=True) as link:
         t0 = time.monotonic() - control(link.state_dir, {"op": "ping"})["uptime_s"]
-        sink = HostProcess(link, "edge", [sys.executable, "-m", "sim.linkprobe", "sink",
+        sink = HostProcess(link, "edge", [sys.executable, "-m", "sim.link.probe", "sink",
                                           "--bind", link.addr("edge"), "--port", "47020",
                                           "--idle", "0.5", "--expect", str(n)])
         sink.wait_for("ready", 10)
-        sender = HostProcess(link, "ground", [sys.executable, "-m", "sim.linkprobe", "send",
+        sender = HostProcess(link, "ground", [sys.executable, "-m", "sim.link.probe", "send",
                                               "--to", link.addr("edge"), "--port", "47020",
                                               "--count", str(n), "--interval", str(interval)])
         time.sleep(max(0.0, t0 + 1.0 - time.monotonic()))
@@ -370,7 +372,7 @@ def test_teardown_kills_everything_even_when_the_body_raises() -> None:
 
 OWNER = r"""
 import subprocess, sys, time
-from sim.link import LinkEmulator
+from sim.link.emulator import LinkEmulator
 link = LinkEmulator(name=sys.argv[1]).start()
 p = subprocess.Popen(link.exec_argv("ground", ["sleep", "300"]))
 print(link.forwarder_pid, p.pid, flush=True)
@@ -449,8 +451,8 @@ def test_cli_up_status_exec_cut_down_and_run() -> None:
 
     py = sys.executable
     run = _ii("link", "run", "--delay", "20ms", "--reverse-delay", "40ms", "--",
-              py, "-m", "sim.linkprobe", "echo", "--bind", "{ground}", "--port", "47030",
-              ":::", "sh", "-c", f"sleep 0.5; {py} -m sim.linkprobe probe --to "
+              py, "-m", "sim.link.probe", "echo", "--bind", "{ground}", "--port", "47030",
+              ":::", "sh", "-c", f"sleep 0.5; {py} -m sim.link.probe probe --to "
               "$II_LINK_ADDR_GROUND --port 47030 --count 5 --interval 0.1 --wait 0.5")
     assert run.returncode == 0, run.stderr
     res = json.loads([ln for ln in run.stdout.splitlines() if ln.startswith('{"sent"')][0])

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import websockets
 
-from ground import display
-from ground.live import LiveDisplay
-from ground.missionlog import load_mission
+from ground.logs.missionlog import load_mission
+from ground.views import display
+from ground.views.live import LiveDisplay
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 

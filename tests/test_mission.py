@@ -13,9 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from ground import nested
-from ground.inquiry import posterior_stats
-from ground.mission import (
+from ground.mission.loop import (
     PURPOSE_CONFIRM,
     PURPOSE_INFER,
     Measurement,
@@ -28,14 +26,16 @@ from ground.mission import (
     simulated_scene,
     step_rng,
 )
-from ground.models import Data, Levels
-from ground.summary import (
+from ground.mission.summary import (
     SUMMARY_VERSION,
     build_summary,
     read_summary,
     validate_summary,
     write_summary,
 )
+from ground.science import nested
+from ground.science.inquiry import posterior_stats
+from ground.science.models import Data, Levels
 
 II = [sys.executable, "-m", "ground"]
 
@@ -375,7 +375,7 @@ def test_measurement_from_log_map() -> None:
 
 
 def test_model_verdict_says_whether_the_models_were_decided() -> None:
-    from ground.cli_mission import model_verdict
+    from ground.cli.mission import model_verdict
 
     def ev(c: float, s: float) -> dict:
         return {"circle": {"log_evidence": c}, "square": {"log_evidence": s}}

@@ -21,8 +21,7 @@ from mcap.reader import make_reader
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from ground import display
-from ground.missionlog import (
+from ground.logs.missionlog import (
     TOPIC_READING,
     TOPIC_STEP,
     MissionLogWriter,
@@ -33,6 +32,7 @@ from ground.missionlog import (
     recover,
     scan,
 )
+from ground.views import display
 from protocol import messages as pm
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,7 +44,7 @@ CONFIG = {"model": "circle", "seed": 7, "levels": {"d_white": 1.0, "d_black": 0.
 
 
 def synthetic_step(n: int, rng: np.random.Generator, stop: bool = False) -> dict:
-    """A step with the fields of ground.mission.Step (random numbers)."""
+    """A step with the fields of ground.mission.loop.Step (random numbers)."""
     ox, oy = rng.random(2)
     gx, gy = np.meshgrid(np.arange(ox, 20, 1.0), np.arange(oy, 30, 1.0))
     cx, cy = gx.ravel(), gy.ravel()
@@ -243,7 +243,7 @@ CHILD = textwrap.dedent(
     sys.path.insert(0, {root!r})
     sys.path.insert(0, {tests!r})
     from test_missionlog import CONFIG, SCENE, synthetic_step
-    from ground.missionlog import MissionLogWriter
+    from ground.logs.missionlog import MissionLogWriter
 
     w = MissionLogWriter({path!r}, scene=SCENE)
     w.on_start(CONFIG)
@@ -380,7 +380,7 @@ class EdgeBytesSource:
             self.inbox.put(data)
 
     def measure(self, x_cm: float, y_cm: float):
-        from ground.mission import Measurement
+        from ground.mission.loop import Measurement
 
         self.n += 1
         rid = f"{self.mission}-{self.n}"
@@ -407,9 +407,9 @@ def test_mission_through_edge_logs_protocol_and_matches_journal(tmp_path: Path) 
     from edge.executor import Executor
     from edge.journal import Journal
     from edge.sim_driver import SimDriver
-    from ground.inquiry import InquiryConfig
-    from ground.mission import MissionConfig, run_mission, simulated_scene
-    from ground.models import Field, Levels
+    from ground.mission.loop import MissionConfig, run_mission, simulated_scene
+    from ground.science.inquiry import InquiryConfig
+    from ground.science.models import Field, Levels
 
     scene = simulated_scene("circle", [9.0, 12.0, 5.0], Levels(), Field())
     journal = Journal(tmp_path / "edge.journal")

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from ground.models import Circle, Data, Field, Levels, Parameter, Square, make_model
+from ground.science.models import Circle, Data, Field, Levels, Parameter, Square, make_model
 
 
 @pytest.mark.parametrize(

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from ground.bench_inference import comparison_datasets, datasets
-from ground.models import Data, Levels, make_model
-from ground.nested import NestedResult, log_z_from_counts, run_nested
-from ground.oracle import OracleResult, oracle
+from ground.bench.inference import comparison_datasets, datasets
+from ground.science.models import Data, Levels, make_model
+from ground.science.nested import NestedResult, log_z_from_counts, run_nested
+from ground.science.oracle import OracleResult, oracle
 
 N_RUNS = 40
 N_LIVE = 100
@@ -286,8 +286,8 @@ def test_termination_check_survives_a_huge_likelihood_range():
 
     The termination test once computed exp() of that ratio and overflowed.
     """
-    from ground.models import Circle, Data, Levels
-    from ground.nested import run_nested
+    from ground.science.models import Circle, Data, Levels
+    from ground.science.nested import run_nested
 
     rng = np.random.default_rng(0)
     x = rng.uniform(0, 20, 60)

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from ground.bench_inference import datasets
-from ground.models import Data, make_model
-from ground.oracle import oracle
+from ground.bench.inference import datasets
+from ground.science.models import Data, make_model
+from ground.science.oracle import oracle
 
 
 def _uniform_sd(lo: float, hi: float) -> float:

@@ -15,14 +15,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from ground.cli import main as ii
-from ground.inquiry import InquiryConfig
-from ground.mission import (
-    MissionConfig,
-    SceneSource,
-    run_mission,
-    simulated_scene,
-)
-from ground.missionlog import (
+from ground.logs.missionlog import (
     TOPIC_READING,
     MissionLogWriter,
     compare_records,
@@ -33,8 +26,15 @@ from ground.missionlog import (
     scan,
     unpack,
 )
-from ground.models import Field, Levels
-from ground.replay import DECISION_KEYS, config_from_dict, replay
+from ground.logs.replay import DECISION_KEYS, config_from_dict, replay
+from ground.mission.loop import (
+    MissionConfig,
+    SceneSource,
+    run_mission,
+    simulated_scene,
+)
+from ground.science.inquiry import InquiryConfig
+from ground.science.models import Field, Levels
 from sim.scene import Sensor
 
 # small and fast, yet a real mission: nested sampling + entropy inquiry on a 2 cm grid

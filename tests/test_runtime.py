@@ -33,7 +33,7 @@ from runtimeutil import (
     router_argv,
 )
 
-from ground.runtime import ReadingRejected, ZenohReadingSource, request_id
+from ground.remote.runtime import ReadingRejected, ZenohReadingSource, request_id
 from protocol.keys import keys
 from protocol.messages import MeasureRequest, Reason, encode
 from protocol.session import zenoh_config
@@ -368,7 +368,7 @@ def test_ground_rejects_bad_options() -> None:
 
 @pytest.mark.slow
 def test_ground_stops_cleanly_on_sigterm_while_waiting_for_its_edge(tmp_path: Path) -> None:
-    from ground.missionlog import load_mission
+    from ground.logs.missionlog import load_mission
 
     endpoint = free_endpoint()
     with processes() as procs:

@@ -1,0 +1,240 @@
+"""``ii bench link``: a whole mission over Zenoh under several links, against the ideal.
+
+For each link profile a router and the ground run on the ground host and the edge (simulated
+arm) on the edge host; between the two hosts every frame crosses the userspace link emulator of
+:mod:`sim.link.emulator` (network namespaces: needs root).  Printed per profile:
+
+* readings, mission wall time (s; from the first inference to the result, startup excluded);
+* ideal = readings x one round trip (2 x one-way delay) + the ground's compute time (s), plus
+  the outage's duration for the outage profile (nothing can cross the link then);
+* ratio = wall / ideal (1.0 would be a link that costs nothing beyond its propagation delay);
+* round trips per reading: measure requests sent (retries included) plus retry journal queries,
+  per reading (1.0 on a perfect link); retries; duplicates the ground ignored;
+* ping: the ground's catch-up journal query round trip at start (s); lost frames (both
+  directions, counted by the emulator); latency request -> reading, median and max (s).
+
+Without root only the ``loopback`` profile runs (router, edge and ground on 127.0.0.1).
+Benchmarks print figures; they assert nothing about time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "loopback": {"link": None},
+    "lan-5ms": {"link": {"delay_s": 0.005}},
+    "delay-250ms": {"link": {"delay_s": 0.25}},
+    "delay-1s-loss-10pc": {"link": {"delay_s": 1.0, "loss": 0.10}},
+    "outage-10s": {"link": {"delay_s": 0.05}, "outage_s": 10.0},
+}
+"""Profile name -> LinkEmulator keyword arguments (None: no link) and an optional outage (s)
+started when half of the readings are in."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench link``."""
+    p.add_argument("--profiles", default=",".join(PROFILES),
+                   help=f"comma-separated profiles (default all: {', '.join(PROFILES)})")
+    p.add_argument("--scene", default="circle:11,16,4.5", help="true shape (cm), edge side")
+    p.add_argument("--seed", type=int, default=1, help="mission and sensor seed")
+    p.add_argument("--tolerance", type=float, default=0.7, metavar="CM",
+                   help="mission stopping tolerance, cm (default 0.7: about 10 readings)")
+    p.add_argument("--n-live", type=int, default=120, help="nested-sampling live points")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="give up a profile after this many seconds")
+    p.add_argument("--edge-heartbeat", type=float, default=None, metavar="S",
+                   help="seconds between the edge's status messages (edge default if unset)")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write the rows as JSON")
+    p.add_argument("--keep", metavar="DIR", default=None,
+                   help="keep each run's logs, journal and mission log under DIR")
+
+
+@dataclass
+class Row:
+    """The figures of one profile (times in s)."""
+
+    profile: str
+    readings: int
+    wall_s: float
+    compute_s: float
+    rtt_s: float
+    ideal_s: float
+    ratio: float
+    outage_s: float
+    rt_per_reading: float
+    retries: int
+    duplicates: int
+    ping_s: float | None
+    lost_frames: int
+    latency_median_s: float
+    latency_max_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _can_emulate() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root for network namespaces"
+    if shutil.which("ip") is None:
+        return "needs the `ip` command (iproute2)"
+    return None
+
+
+def _wait_progress(log_path: Path, n: int, child: Any, timeout_s: float) -> None:
+    """Wait until the ground's stderr log holds the progress line of step ``n``."""
+    rx = re.compile(rf"^\[\s*{n} readings\]", re.M)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and child.alive():
+        if log_path.exists() and rx.search(log_path.read_text(errors="replace")):
+            return
+        time.sleep(0.05)
+
+
+def run_profile(name: str, args: argparse.Namespace, run_dir: Path) -> Row:
+    """Run one mission under profile ``name``; return its figures (RuntimeError on failure)."""
+    from ground.remote.launcher import Child
+    from ground.remote.router import DEFAULT_LISTEN  # noqa: F401 - documents the port used below
+    from protocol.session import free_port
+
+    prof = PROFILES[name]
+    link_kw = prof["link"]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    link = None
+    children: list[Child] = []
+    try:
+        if link_kw is None:
+            host = "127.0.0.1"
+            endpoint = f"tcp/{host}:{free_port(host)}"
+
+            def argv_on(_host: str, argv: list[str]) -> list[str]:
+                return argv
+        else:
+            from sim.link.emulator import LinkEmulator
+
+            link = LinkEmulator(static_neighbors=True, seed=args.seed, **link_kw).start()
+            endpoint = f"tcp/{link.addr('ground')}:7447"
+
+            def argv_on(h: str, argv: list[str]) -> list[str]:
+                return link.exec_argv(h, argv)  # type: ignore[union-attr]
+
+        zopts = ["--mode", "client", "--connect", endpoint, "--connect-timeout", "-1"]
+        router = Child("router", argv_on("ground", [py, "-m", "ground.remote.router", "--listen",
+                                                    endpoint]), run_dir / "router.log")
+        children.append(router)
+        router.wait_line("router ready", 60)
+        edge = Child("edge", argv_on("edge", [
+            py, "-m", "edge", *zopts, "--journal", str(run_dir / "edge.journal"),
+            "--scene", args.scene, "--seed", str(args.seed), "--log-level", "WARNING",
+            *([] if args.edge_heartbeat is None else ["--heartbeat", str(args.edge_heartbeat)]),
+        ]), run_dir / "edge.log")
+        children.append(edge)
+        stats_path = run_dir / "stats.json"
+        ground_log = run_dir / "ground.log"
+        ground = Child("ground", argv_on("ground", [
+            py, "-m", "ground", "ground", *zopts, "--scene", args.scene, "--seed",
+            str(args.seed), "--tolerance", str(args.tolerance), "--n-live", str(args.n_live),
+            "--no-log", "--stats", str(stats_path), "--edge-wait", "120",
+        ]), ground_log)
+        children.append(ground)
+        if prof.get("outage_s") and link is not None:
+            _wait_progress(ground_log, 5, ground, args.timeout)
+            link.outage(float(prof["outage_s"]))
+        deadline = time.monotonic() + args.timeout
+        while ground.alive() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if ground.alive():
+            raise RuntimeError(f"{name}: the mission did not finish within {args.timeout:.0f} s")
+        if ground.proc.returncode != 0:
+            raise RuntimeError(f"{name}: ground exited with {ground.proc.returncode}\n"
+                               f"{ground.tail()}\n{edge.tail()}")
+        lost = 0
+        if link is not None:
+            lost = sum(s.lost for s in link.stats().values())
+        st = json.loads(stats_path.read_text())["sim"]
+    finally:
+        for c in reversed(children):
+            c.stop()
+        if link is not None:
+            link.close()
+    n = int(st["n_measurements"])
+    rtt = 2.0 * float((link_kw or {}).get("delay_s", 0.0))
+    compute = float(st["compute_s"])
+    wall = float(st["mission_wall_s"])
+    outage = float(prof.get("outage_s") or 0.0) if link is not None else 0.0
+    ideal = n * rtt + compute + outage
+    lat = [float(v) for v in st.get("latencies_s") or []]
+    return Row(profile=name, readings=n, wall_s=wall, compute_s=compute, rtt_s=rtt,
+               ideal_s=ideal, ratio=wall / ideal if ideal > 0 else float("nan"), outage_s=outage,
+               rt_per_reading=float(st["round_trips_per_reading"]), retries=int(st["retries"]),
+               duplicates=int(st["duplicates"]), ping_s=st.get("ping_s"), lost_frames=lost,
+               latency_median_s=float(statistics.median(lat)) if lat else 0.0,
+               latency_max_s=float(max(lat)) if lat else 0.0)
+
+
+def format_rows(rows: list[Row]) -> str:
+    """The result table."""
+    head = (f"{'profile':<20} {'readings':>8} {'wall s':>8} {'ideal s':>8} {'ratio':>6} "
+            f"{'RT/read':>7} {'retries':>7} {'dups':>5} {'ping s':>7} {'lost fr':>7} "
+            f"{'lat med':>7} {'lat max':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        ping = "-" if r.ping_s is None else f"{r.ping_s:.3f}"
+        lines.append(f"{r.profile:<20} {r.readings:>8d} {r.wall_s:>8.1f} {r.ideal_s:>8.1f} "
+                     f"{r.ratio:>6.2f} {r.rt_per_reading:>7.2f} {r.retries:>7d} "
+                     f"{r.duplicates:>5d} {ping:>7} {r.lost_frames:>7d} "
+                     f"{r.latency_median_s:>7.2f} {r.latency_max_s:>7.2f}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``ii bench link``: run the profiles, print the table; exit code."""
+    names = [n.strip() for n in str(args.profiles).split(",") if n.strip()]
+    unknown = [n for n in names if n not in PROFILES]
+    if unknown:
+        print(f"ii bench link: --profiles: unknown {', '.join(unknown)} "
+              f"(known: {', '.join(PROFILES)})", file=sys.stderr)
+        return 2
+    why = _can_emulate()
+    if why:
+        dropped = [n for n in names if PROFILES[n]["link"] is not None]
+        names = [n for n in names if PROFILES[n]["link"] is None]
+        if dropped:
+            print(f"ii bench link: link emulation {why}; skipping {', '.join(dropped)}",
+                  file=sys.stderr)
+    rows: list[Row] = []
+    base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ii-bench-link-"))
+    try:
+        for name in names:
+            print(f"running {name} ...", file=sys.stderr, flush=True)
+            try:
+                rows.append(run_profile(name, args, base / name))
+            except RuntimeError as exc:
+                print(f"ii bench link: {exc}", file=sys.stderr)
+                return 1
+    finally:
+        if not args.keep:
+            shutil.rmtree(base, ignore_errors=True)
+    print(f"mission: scene {args.scene}, seed {args.seed}, tolerance {args.tolerance} cm, "
+          f"n_live {args.n_live}; ideal = readings x 2 x one-way delay + ground compute "
+          f"(+ outage)")
+    print(format_rows(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+    return 0
+
+
+__all__ = ["PROFILES", "Row", "add_arguments", "format_rows", "run", "run_profile"]

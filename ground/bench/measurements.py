@@ -1,0 +1,388 @@
+"""``ii bench measurements``: how many readings each inquiry strategy needs.
+
+Seeded scenes are drawn from the prior of ``--model`` (default circle); every strategy runs on the
+same scenes with the same sensor noise sequence, until every parameter's posterior sd is below
+``--tolerance`` (cm) or a cap on readings.  Strategies:
+
+* ``ours``: the default inquiry (``hybrid`` criterion: exact mixture entropy while searching,
+  tolerance-scaled variance reduction once found; scored with thousands of weighted posterior
+  samples; coarse-to-fine candidate grid).
+* ``ours-entropy``: the same with the entropy criterion throughout (paper eq. 14, exact).
+* ``ours-nostop``: ``ours`` without the stop-aware variance target (ablation).
+* ``ours-k150``: ``ours`` scored with the K = 150 resampled hypotheses only (ablation: what
+  scoring with many weighted samples buys).
+* ``paper``: the paper's inquiry: K = 150 equally weighted hypotheses, one simulated reading per
+  hypothesis, histogram entropy, a single jittered grid (no refinement).
+* ``random``: readings at uniformly random points of the field.  Inference is run only on a
+  geometric schedule of reading counts and then bisected, so the reported count is the first
+  count on that search at which the posterior meets the tolerance.
+* ``raster``: a full raster of the field at spacings from 2 cm down to 0.25 cm (see
+  ``RASTER_SPACINGS``); per scene the coarsest one whose posterior meets the tolerance counts
+  (its number of points).  A scanning instrument cannot choose its spacing per scene, so the
+  finest of these spacings (the one raster that serves every scene) is printed too
+  (:func:`fixed_raster`, assuming a finer raster never loses a scene).
+
+Printed per strategy: median, mean, 90th percentile and maximum readings (over all scenes, a
+scene that did not converge counts with its cap), fraction converged, fraction of scenes whose
+truth lies inside the 95% credible interval of every parameter (and per parameter), median
+compute per step (inference + inquiry, s) and, for the adaptive strategies, the information the
+readings carried (:func:`final_bits`: median bits, and median bits per reading).  Readings
+needed = bits at the stop / bits per reading: the first is set by the shape of the final
+region, the second by how evenly each reading splits the hypotheses.  Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ground.cli.mission import levels_arg, make_levels
+from ground.mission.loop import (
+    DEFAULT_N_LIVE,
+    SCENE_PURPOSE,
+    MissionConfig,
+    SceneSource,
+    prior_scene,
+    run_mission,
+    simulated_scene,
+    step_rng,
+)
+from ground.science import nested
+from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
+from ground.science.models import Data, Field, Levels, make_model
+
+ADAPTIVE: dict[str, InquiryConfig] = {
+    "ours": InquiryConfig(),
+    "ours-entropy": InquiryConfig(criterion="entropy"),
+    "ours-nostop": InquiryConfig(stop_aware=False),
+    "ours-k150": InquiryConfig(scoring="resampled"),
+    "paper": InquiryConfig(criterion="entropy", estimator="histogram", scoring="resampled",
+                           refine_levels=0, search_spacing_cm=None),
+}
+STRATEGIES = (*ADAPTIVE, "random", "raster")
+RASTER_SPACINGS = (2.0, 1.75, 1.5, 1.25, 1.0, 0.85, 0.7, 0.6, 0.5, 0.4, 0.3, 0.25)
+_RANDOM_PURPOSE = 77
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench measurements``."""
+    p.add_argument("--scenes", type=int, default=50, help="number of scenes (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the scenes (default 0)")
+    p.add_argument("--strategies", default=",".join(STRATEGIES),
+                   help=f"comma-separated subset of {','.join(STRATEGIES)} (default all)")
+    p.add_argument("--model", choices=("circle", "square"), default="circle",
+                   help="scene prior and fitted model (default circle)")
+    p.add_argument("--scene-size", default=None, metavar="LO,HI",
+                   help="draw the scenes' size (circle r, square half, cm) uniformly in [LO, HI] "
+                        "instead of from the prior, e.g. 1,2 for tiny circles; the fitted "
+                        "model's prior is unchanged")
+    p.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
+                   help="posterior sd tolerance, cm (default 0.25)")
+    p.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
+                   help="sensor noise sd (default 0.1)")
+    p.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
+                   help="reading on white and on black (default 1,0)")
+    p.add_argument("--max-measurements", type=int, default=200, metavar="N",
+                   help="cap for the adaptive strategies (default 200)")
+    p.add_argument("--random-max", type=int, default=1500, metavar="N",
+                   help="cap for random points (default 1500)")
+    p.add_argument("--n-live", type=int, default=DEFAULT_N_LIVE, help="nested-sampling live points")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write per-scene results")
+    p.add_argument("--quiet", action="store_true", help="no per-scene lines")
+
+
+@dataclass
+class SceneResult:
+    """One strategy on one scene: readings used, converged, coverage per parameter, compute."""
+
+    strategy: str
+    scene: int
+    truth: list[float]
+    n: int
+    converged: bool
+    covered: dict[str, bool]
+    step_s: list[float] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_range(text: str, option: str) -> tuple[float, float]:
+    """``LO,HI`` as two finite floats with LO < HI (ValueError naming ``option``)."""
+    try:
+        lo, hi = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ValueError(f"{option}: expected LO,HI, got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"{option}: need 0 < LO < HI, got {text!r}")
+    return lo, hi
+
+
+def bench_scene(model: str, seed: int, levels: Levels,
+                size: tuple[float, float] | None = None) -> Any:
+    """Scene ``seed`` drawn from ``model``'s prior; with ``size`` (cm), its size parameter
+    (``r`` or ``half``, index 2) redrawn uniformly in that range from the same generator."""
+    if size is None:
+        return prior_scene(model, seed, levels, Field())
+    m = make_model(model, levels, Field())
+    rng = np.random.default_rng([int(seed), SCENE_PURPOSE])
+    theta = m.sample_prior(1, rng)[0]
+    theta[2] = rng.uniform(*size)
+    return simulated_scene(model, theta, levels, Field())
+
+
+def scene_seed(base: int, i: int) -> int:
+    """Mission/sensor/scene seed of scene ``i`` of a run with base seed ``base``."""
+    return int(base) * 100_003 + int(i)
+
+
+def _covers(model: Any, theta: np.ndarray, weights: np.ndarray, truth: Sequence[float]
+            ) -> tuple[dict[str, bool], np.ndarray]:
+    st = posterior_stats(model, theta, weights)
+    cov = st.covers(truth)
+    return dict(zip(model.names, map(bool, cov), strict=True)), st.sd
+
+
+def run_adaptive(name: str, scene: Any, i: int, seed: int, args: argparse.Namespace,
+                 levels: Levels) -> SceneResult:
+    """An adaptive strategy on one scene: a full mission."""
+    cfg = MissionConfig(model=args.model, levels=levels, tolerance_cm=args.tolerance,
+                        max_measurements=args.max_measurements, seed=seed, n_live=args.n_live,
+                        inquiry=ADAPTIVE[name], compare_models=(args.model,))
+    res = run_mission(cfg, SceneSource(scene, seed=seed))
+    truth = list(scene.shape.params)
+    step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
+    return SceneResult(name, i, truth, res.n_measurements, res.converged,
+                       res.interval_covers(truth), step_s, {"bits": final_bits(res, cfg)})
+
+
+def final_bits(res: Any, config: MissionConfig) -> float:
+    """Information of a mission's readings, ``log2(L_max / Z)`` bits (``Z`` the fitted model's
+    final evidence, ``L_max`` :meth:`ground.science.models.Model.max_log_likelihood`).  With the
+    levels
+    many sigma apart the likelihood is ``L_max`` on the region the readings leave and about 0
+    elsewhere, so this is ``log2(prior volume / final region volume)``: what the readings
+    told, against the at most 1 bit a binary reading can carry."""
+    model = config.make_model()
+    data = Data.empty()
+    for m in res.measurements:
+        data = data.append(*m.point, m.value)
+    log_z = res.models[config.model]["log_evidence"]
+    return float((model.max_log_likelihood(data) - log_z) / math.log(2))
+
+
+def _infer_check(model: Any, data: Data, seed: int, n: int, tol_cm: float, n_live: int
+                 ) -> tuple[bool, Any, Any, float]:
+    t = time.perf_counter()
+    m = max(len(data), 1)
+    res = nested.run_nested(model, data, n_live=n_live, rng=step_rng(seed, n, 0),
+                            max_batch=max(500, int(4_000_000 // m)))
+    w = np.exp(res.log_w - res.log_w.max())
+    st = posterior_stats(model, res.theta, w)
+    tol = parameter_tolerances(model, st.mean, tol_cm)
+    return bool(np.all(st.sd < tol)), res, w, time.perf_counter() - t
+
+
+def run_random(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: Levels
+               ) -> SceneResult:
+    """Uniform random points: geometric schedule of counts, then bisection."""
+    from sim.scene import Sensor
+
+    model = make_model(args.model, levels, Field())
+    fld = model.field
+    rng = np.random.default_rng([seed, _RANDOM_PURPOSE])
+    cap = int(args.random_max)
+    xy = np.column_stack([rng.uniform(*fld.x, cap), rng.uniform(*fld.y, cap)])
+    sensor = Sensor(scene, seed=seed)
+    values = np.array([sensor.read(x, y) for x, y in xy])
+    truth = list(scene.shape.params)
+    times: list[float] = []
+    cache: dict[int, tuple[bool, Any, Any]] = {}
+
+    def check(n: int) -> bool:
+        if n not in cache:
+            ok, res, w, dt = _infer_check(model, Data(xy[:n, 0], xy[:n, 1], values[:n]), seed,
+                                          n, args.tolerance, args.n_live)
+            times.append(dt)
+            cache[n] = (ok, res, w)
+        return cache[n][0]
+
+    lo, hi = 0, None
+    n = 8
+    while n <= cap:
+        if check(n):
+            hi = n
+            break
+        lo = n
+        n = cap if n == cap else min(cap, int(math.ceil(n * 1.5)))
+        if lo == cap:
+            break
+    if hi is None:
+        cov, _ = _covers(model, cache[lo][1].theta, cache[lo][2], truth)
+        return SceneResult("random", i, truth, cap, False, cov, times)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if check(mid):
+            hi = mid
+        else:
+            lo = mid
+    cov, _ = _covers(model, cache[hi][1].theta, cache[hi][2], truth)
+    return SceneResult("random", i, truth, hi, True, cov, times)
+
+
+def raster_points(fld: Field, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """A raster of the field at ``spacing`` cm, centred (half a spacing in from the edges)."""
+    nx = max(1, int(math.floor((fld.x[1] - fld.x[0]) / spacing)))
+    ny = max(1, int(math.floor((fld.y[1] - fld.y[0]) / spacing)))
+    xs = fld.x[0] + (fld.x[1] - fld.x[0] - (nx - 1) * spacing) / 2 + spacing * np.arange(nx)
+    ys = fld.y[0] + (fld.y[1] - fld.y[0] - (ny - 1) * spacing) / 2 + spacing * np.arange(ny)
+    gx, gy = np.meshgrid(xs, ys)
+    return gx.ravel(), gy.ravel()
+
+
+def run_raster(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: Levels
+               ) -> SceneResult:
+    """The coarsest raster whose posterior meets the tolerance."""
+    from sim.scene import Sensor
+
+    model = make_model(args.model, levels, Field())
+    truth = list(scene.shape.params)
+    times: list[float] = []
+    last = None
+    for s in RASTER_SPACINGS:
+        x, y = raster_points(model.field, s)
+        sensor = Sensor(scene, seed=seed)
+        v = np.array([sensor.read(a, b) for a, b in zip(x, y, strict=True)])
+        ok, res, w, dt = _infer_check(model, Data(x, y, v), seed, len(x), args.tolerance,
+                                      args.n_live)
+        times.append(dt)
+        last = (len(x), res, w, s)
+        if ok:
+            cov, _ = _covers(model, res.theta, w, truth)
+            return SceneResult("raster", i, truth, len(x), True, cov, times, {"spacing_cm": s})
+    n, res, w, s = last
+    cov, _ = _covers(model, res.theta, w, truth)
+    return SceneResult("raster", i, truth, n, False, cov, times, {"spacing_cm": s})
+
+
+def fixed_raster(rows: Sequence[SceneResult], fld: Field) -> tuple[float, int] | None:
+    """The raster a scanning instrument would have to use on these scenes: the finest of the
+    per-scene coarsest sufficient spacings (every scene's posterior meets the tolerance at it or
+    coarser), and its number of points.  None if some scene met it at no spacing tried."""
+    if not rows or not all(r.converged for r in rows):
+        return None
+    spacing = min(float(r.extra["spacing_cm"]) for r in rows)
+    return spacing, len(raster_points(fld, spacing)[0])
+
+
+def summarize(rows: Sequence[SceneResult]) -> dict[str, Any]:
+    """Figures of one strategy over its scenes."""
+    n = np.array([r.n for r in rows], dtype=float)
+    steps = [t for r in rows for t in r.step_s]
+    names = list(rows[0].covered) if rows else []
+    has_bits = np.array(["bits" in r.extra for r in rows], dtype=bool)
+    bits = np.array([r.extra["bits"] for r in rows if "bits" in r.extra], dtype=float)
+    return {
+        "scenes": len(rows),
+        "median": float(np.median(n)),
+        "mean": float(np.mean(n)),
+        "p90": float(np.percentile(n, 90)),
+        "max": float(np.max(n)),
+        "converged": float(np.mean([r.converged for r in rows])),
+        "coverage_all": float(np.mean([all(r.covered.values()) for r in rows])),
+        "coverage": {k: float(np.mean([r.covered[k] for r in rows])) for k in names},
+        "step_s_median": float(np.median(steps)) if steps else float("nan"),
+        "bits_median": float(np.median(bits)) if bits.size else float("nan"),
+        "bits_per_reading_median": (float(np.median(bits / n[has_bits])) if bits.size
+                                    else float("nan")),
+    }
+
+
+def _num(v: float, width: int, digits: int) -> str:
+    return f"{v:{width}.{digits}f}" if math.isfinite(v) else f"{'-':>{width}s}"
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark and print the table; exit code 0 (2 on bad options)."""
+    try:
+        levels = make_levels(args)
+        dw, db = levels.d_white, levels.d_black
+        wanted = [s.strip() for s in args.strategies.split(",") if s.strip()]
+        bad = [s for s in wanted if s not in STRATEGIES]
+        if bad:
+            raise ValueError(f"--strategies: unknown {bad}; choose from {list(STRATEGIES)}")
+        if args.scenes < 1:
+            raise ValueError("--scenes must be >= 1")
+        size = parse_range(args.scene_size, "--scene-size") if args.scene_size else None
+    except ValueError as exc:
+        print(f"ii bench measurements: {exc}", file=sys.stderr)
+        return 2
+    scenes = [bench_scene(args.model, scene_seed(args.seed, i), levels, size)
+              for i in range(args.scenes)]
+    what = "from the prior" if size is None else f"from the prior, size in {list(size)} cm"
+    print(f"# {args.scenes} {args.model} scenes {what} (base seed {args.seed}), "
+          f"tolerance {args.tolerance} cm, sigma {args.noise}, levels {dw},{db}, "
+          f"n_live {args.n_live}, {os.cpu_count()} cpus")
+    results: dict[str, list[SceneResult]] = {}
+    t_all = time.perf_counter()
+    for name in wanted:
+        rows = []
+        t0 = time.perf_counter()
+        for i, sc in enumerate(scenes):
+            seed = scene_seed(args.seed, i)
+            if name in ADAPTIVE:
+                r = run_adaptive(name, sc, i, seed, args, levels)
+            elif name == "random":
+                r = run_random(sc, i, seed, args, levels)
+            else:
+                r = run_raster(sc, i, seed, args, levels)
+            rows.append(r)
+            if not args.quiet:
+                truth = ", ".join(f"{v:.2f}" for v in r.truth)
+                print(f"  {name:9s} scene {i:3d} ({truth}): {r.n:5d} readings "
+                      f"{'converged' if r.converged else 'NOT converged'} "
+                      f"covered={''.join('y' if c else 'n' for c in r.covered.values())}"
+                      + (f" {r.extra}" if r.extra else ""), flush=True)
+        results[name] = rows
+        print(f"# {name}: {time.perf_counter() - t0:.1f} s", flush=True)
+    table = {name: summarize(rows) for name, rows in results.items()}
+    print()
+    print(f"{'strategy':10s} {'median':>7s} {'mean':>7s} {'p90':>7s} {'max':>7s} "
+          f"{'conv':>6s} {'cover':>6s}  {'per-parameter coverage':24s} {'s/step':>7s} "
+          f"{'bits':>6s} {'b/read':>6s}")
+    for name, t in table.items():
+        per = " ".join(f"{k}={v:.2f}" for k, v in t["coverage"].items())
+        print(f"{name:10s} {t['median']:7.1f} {t['mean']:7.1f} {t['p90']:7.1f} {t['max']:7.0f} "
+              f"{t['converged']:6.2f} {t['coverage_all']:6.2f}  {per:24s} "
+              f"{t['step_s_median']:7.3f} {_num(t['bits_median'], 6, 2)} "
+              f"{_num(t['bits_per_reading_median'], 6, 3)}")
+    print("bits: median information of a mission's readings, log2(L_max / Z), which is "
+          "log2(prior volume / final region volume) when the levels are many sigma apart;\n"
+          "b/read: median of bits / readings (a binary reading carries at most 1 bit)")
+    if "raster" in table and "ours" in table:
+        ratio = table["raster"]["median"] / table["ours"]["median"]
+        print(f"\nraster at each scene's own coarsest sufficient spacing / ours (medians): "
+              f"{ratio:.1f}x")
+        fixed = fixed_raster(results["raster"], Field())
+        if fixed is None:
+            print("no raster spacing tried reaches the tolerance on every scene")
+        else:
+            spacing, count = fixed
+            print(f"one raster spacing for every scene (a scanning instrument cannot know the "
+                  f"scene first): {spacing} cm, {count} readings = "
+                  f"{count / table['ours']['median']:.1f}x ours' median, "
+                  f"{count / table['ours']['mean']:.1f}x ours' mean")
+    print(f"total {time.perf_counter() - t_all:.1f} s")
+    if args.json:
+        out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "table": table,
+               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+    return 0

@@ -1,0 +1,66 @@
+"""The ``ii`` command line.
+
+Each subcommand lives in the module that holds its job; this file only wires them together.
+A module listed in ``SUBCOMMANDS`` provides ``add_parser(subparsers)``, which registers its
+parser and sets ``func`` (a callable taking the parsed ``argparse.Namespace`` and returning an
+exit code).  Subcommands that belong to the edge side (``ii edge``) run the ``edge`` package
+as its own process, so that ``ground`` never imports ``edge``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+SUBCOMMANDS: list[str] = [
+    "ground.cli.mission",
+    "ground.cli.bench",
+    "ground.cli.log",
+    "sim.link.cli",
+    "ground.cli.runtime",
+]
+
+
+def _add_edge(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "edge",
+        help="run the edge process beside the arm (same as `python -m edge`)",
+        add_help=False,
+    )
+    p.set_defaults(func=None, exec_module="edge")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the top-level ``ii`` parser with every subcommand registered."""
+    parser = argparse.ArgumentParser(
+        prog="ii",
+        description=(
+            "Intelligent Instrument: locate and characterize a white shape on a black field "
+            "with as few light readings as possible. Lengths are in cm, angles in degrees, "
+            "times in seconds."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        importlib.import_module(name).add_parser(sub)
+    _add_edge(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``ii`` console script; returns the process exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "edge":
+        os.execv(sys.executable, [sys.executable, "-m", "edge", *argv[1:]])
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

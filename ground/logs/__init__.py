@@ -1,0 +1,1 @@
+"""MCAP mission logs: writer, reader, recovery and replay."""

@@ -1,0 +1,1 @@
+"""The mission: its configuration, reading sources, loop and summary."""

@@ -1,0 +1,684 @@
+"""The ground's Zenoh runtime: a :class:`~ground.mission.loop.ReadingSource` that asks an edge.
+
+:class:`ZenohReadingSource` takes readings from the edge of one instrument over an open Zenoh
+session (several sources may share one session: a fleet, one ground serving several
+instruments, each on its own keys ``ii/<instrument>/...``).
+
+Exactly-once, end to end:
+
+* the request id of reading ``index`` (0-based, counting prior readings) of mission ``m`` is
+  :func:`request_id` ``(m, index)`` -- deterministic, so a restarted ground re-asks the same id;
+* the ground publishes a :class:`~protocol.messages.MeasureRequest` and, until it has the
+  reading, re-publishes it **with the same id** (every :attr:`retry_s`, backing off, and at once
+  when the edge's liveliness token comes back or a transport reopens) and asks the edge's
+  journal queryable for it; the edge executes an id at most once and answers duplicates from
+  its journal;
+* readings arrive through an advanced subscriber (history with late-publisher detection, and
+  heartbeat recovery) so readings published while the link was down are recovered, and through
+  journal-query replies; a reading is accepted once: the first answer for the pending id whose
+  target matches the request; later copies (replays, recovered samples, query replies) are
+  counted in :attr:`LinkStats.duplicates` and ignored;
+* readings that arrive before they are asked for (a resumed ground receives the edge's cached
+  readings of its mission) are kept and used without a new request;
+* if the edge's journal holds the pending id's reading for another target (the edge answers the
+  request with ``duplicate_conflict``; e.g. a ground restarted with different code chose
+  another point), the journaled reading is used: it was taken once for this id and is counted
+  once, at the point where it was taken.
+
+Presence: the ground declares the liveliness token ``ii/<i>/alive/ground`` and follows
+``ii/<i>/alive/edge`` (history on), so it sees the edge come and go (events go to the log).
+
+Hostile or malformed messages on the data keys (garbage, wrong version, wrong kind, a reading
+for another target, replayed ids) are rejected, logged and counted; serving goes on.
+
+Times in seconds, lengths in cm.  :meth:`ZenohReadingSource.close` undeclares everything it
+declared (the caller closes the session: a session left open hangs interpreter exit).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+import zenoh.ext as zext
+
+from ground.mission.loop import Measurement
+from protocol import errors
+from protocol.keys import Keys, journal_selector, keys
+from protocol.messages import (
+    ID_PATTERN,
+    MeasureRequest,
+    MissionStart,
+    MissionStop,
+    Motion,
+    Reading,
+    Reason,
+    Rejection,
+    Sequencer,
+    Status,
+    decode,
+    encode,
+)
+
+log = logging.getLogger("ground.remote.runtime")
+
+ProtocolLog = Callable[[str, str, str, bytes], None]
+"""``protocol_log(side, direction, key, payload)``: e.g. ``MissionLogWriter.log_protocol``."""
+EventLog = Callable[..., None]
+"""``event_log(kind, **data)``: e.g. ``MissionLogWriter.log_event``."""
+
+IGNORED_REASONS = frozenset({Reason.MALFORMED, Reason.BAD_VERSION, Reason.OVERSIZE,
+                             Reason.UNEXPECTED_KIND})
+"""Rejections of a *payload* the ground never sends: they cannot be about its own requests."""
+TRANSIENT_REASONS = frozenset({Reason.QUEUE_FULL, Reason.STOPPED})
+"""Rejections after which the same request is retried later."""
+UNCONFIRMED_LIMIT = 3
+"""Attempts of one request answered by final rejections unconfirmed by the edge journal, after
+which the request is given up."""
+
+
+class LinkError(RuntimeError):
+    """The edge refused a request for good, or no reading came within the timeout."""
+
+
+class ReadingRejected(LinkError):
+    """The edge answered a request with a final rejection (``reason``, ``request_id``)."""
+
+    def __init__(self, rejection: Rejection) -> None:
+        self.rejection = rejection
+        self.reason = rejection.reason
+        self.request_id = rejection.request_id
+        super().__init__(f"edge rejected request {rejection.request_id}: "
+                         f"{rejection.reason.value} ({rejection.message})")
+
+
+class ReadingTimeout(LinkError, TimeoutError):
+    """No reading for a request within ``timeout_s``."""
+
+
+def request_id(mission_id: str, index: int) -> str:
+    """The request id of reading ``index`` (0-based) of mission ``mission_id``.
+
+    Deterministic: the same (mission, index) always gives the same id, so a ground restarted
+    mid-mission re-asks for the reading it was waiting for, and the edge answers from its journal.
+    """
+    if not isinstance(mission_id, str) or not ID_PATTERN.fullmatch(mission_id):
+        raise ValueError(f"mission_id: {str(mission_id)[:40]!r} is not a valid id "
+                         f"({ID_PATTERN.pattern})")
+    if int(index) != index or index < 0:
+        raise ValueError(f"index: must be a non-negative integer, got {index!r}")
+    return f"{mission_id}.r{int(index):05d}"
+
+
+@dataclass
+class LinkStats:
+    """Counters of one source (all plain ints/floats; ``latencies_s`` per reading, s)."""
+
+    readings: int = 0
+    requests_sent: int = 0  # MeasureRequest publications, retries included
+    retries: int = 0  # re-publications of a request already sent
+    journal_queries: int = 0
+    early: int = 0  # readings used without a request (received before they were asked for)
+    via_query: int = 0  # readings accepted from a journal-query reply
+    duplicates: int = 0  # copies of readings already accepted (replays, recovery, replies)
+    foreign: int = 0  # readings/rejections of other missions
+    rejected: int = 0  # data messages refused as malformed or inconsistent
+    misses: int = 0  # samples the advanced subscriber reported as missed
+    target_mismatch: int = 0  # journaled readings used although taken for another target
+    edge_online: int = 0  # edge liveliness token appeared
+    edge_offline: int = 0  # edge liveliness token disappeared
+    ping_s: float | None = None  # journal-query round trip at start, s
+    latencies_s: list[float] = field(default_factory=list)
+
+    def round_trips_per_reading(self) -> float:
+        """Request publications plus retry journal queries per reading (1.0 on a perfect
+        link; the catch-up query at start is not counted)."""
+        extra = self.journal_queries - (1 if self.ping_s is not None else 0)
+        return (self.requests_sent + max(0, extra)) / max(1, self.readings)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k != "latencies_s"}
+        d["latencies_s"] = list(self.latencies_s)
+        d["round_trips_per_reading"] = self.round_trips_per_reading()
+        return d
+
+
+class ZenohReadingSource:
+    """A :class:`~ground.mission.loop.ReadingSource` over Zenoh for one instrument and mission.
+
+    ``session``: an open Zenoh session (not closed here).  ``instrument``: edge name in the keys.
+    ``mission_id``: id in every request and reading.  ``start_index``: readings already taken
+    (the mission loop's ``prior_readings``; the first new request has this index).
+    ``retry_s``: first re-send interval (s); later ones back off by ``backoff`` up to
+    ``max_retry_s``, but never below ``rtt_factor`` x the smoothed answer latency.
+    ``timeout_s``: give up on one reading after this long (None: wait forever).
+    ``edge_wait_s``: :meth:`start` waits this long for the edge's liveliness token.
+    ``motion``: how the arm moves (``home`` as in the paper, or ``direct``).
+    ``protocol_log``/``event_log``: optional hooks (the mission log's ``log_protocol`` and
+    ``log_event``); their exceptions are swallowed (the log may already be closed).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        instrument: str,
+        mission_id: str,
+        *,
+        start_index: int = 0,
+        retry_s: float = 2.0,
+        max_retry_s: float = 8.0,
+        backoff: float = 1.5,
+        rtt_factor: float = 3.0,
+        timeout_s: float | None = 600.0,
+        edge_wait_s: float = 30.0,
+        motion: Motion | str = Motion.HOME,
+        sender: str | None = None,
+        protocol_log: ProtocolLog | None = None,
+        event_log: EventLog | None = None,
+    ) -> None:
+        request_id(mission_id, 0)  # validates the mission id
+        for name, v in (("retry_s", retry_s), ("max_retry_s", max_retry_s)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be > 0 s, got {v}")
+        if timeout_s is not None and not timeout_s > 0:
+            raise ValueError(f"timeout_s: must be > 0 s or None, got {timeout_s}")
+        self.session = session
+        self.keys: Keys = keys(instrument)
+        self.instrument = self.keys.instrument
+        self.mission_id = mission_id
+        self.index = int(start_index)
+        self.retry_s = float(retry_s)
+        self.max_retry_s = float(max_retry_s)
+        self.backoff = float(backoff)
+        self.rtt_factor = float(rtt_factor)
+        self.timeout_s = timeout_s
+        self.edge_wait_s = float(edge_wait_s)
+        self.motion = Motion(motion)
+        self.sequencer = Sequencer(sender or f"ground/{self.instrument}")
+        self.protocol_log = protocol_log
+        self.event_log = event_log
+        self.stats = LinkStats()
+        self.srtt: float | None = None
+        """Smoothed latency request -> reading (from the first send, capped at ``max_retry_s``)
+        or the catch-up query's round trip, s (None until measured)."""
+        self.edge_alive = False
+        self.last_status: Status | None = None
+        self._cv = threading.Condition()
+        self._pending: tuple[str, float, float] | None = None
+        self._answer: Reading | Rejection | None = None
+        self._early: dict[str, Reading] = {}
+        self._consumed: set[str] = set()
+        self._kick = False  # resend now (edge or transport came back)
+        self._confirm = False  # query the journal now (a rejection to confirm)
+        self._unconfirmed = 0  # attempts answered by an unconfirmed final rejection
+        self._unconfirmed_attempt = 0
+        self._attempt = 0  # attempts (sends) of the pending request so far
+        self._entities: list[Any] = []
+        self._pubs: dict[str, Any] = {}
+        self._querier: Any = None
+        self._closed = False
+        self._started = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> ZenohReadingSource:
+        """Declare publishers, subscribers, token and listeners; wait for the edge (up to
+        ``edge_wait_s``).  Returns self."""
+        if self._started:
+            return self
+        k = self.keys
+        s = self.session
+        self._pubs = {
+            k.cmd_measure: s.declare_publisher(k.cmd_measure),
+            k.cmd_mission: s.declare_publisher(k.cmd_mission),
+        }
+        # History without max_samples: the edge's whole cache is fetched when the edge's
+        # publisher is (re)detected -- a small history would turn a recoverable gap into a
+        # reported miss.  Heartbeat recovery pairs with the edge's miss-detection heartbeat.
+        history = zext.HistoryConfig(detect_late_publishers=True)
+        recovery = zext.RecoveryConfig(heartbeat=True)
+        subs = []
+        for key in (k.data_reading, k.data_rejection):
+            sub = zext.declare_advanced_subscriber(
+                s, key, self._on_sample, history=history, recovery=recovery,
+            )
+            subs.append(sub)
+            subs.append(sub.sample_miss_listener(self._on_miss))
+        self._querier = s.declare_querier(k.query_journal,
+                                          consolidation=zenoh.ConsolidationMode.NONE)
+        subs.append(self._querier)
+        status = s.declare_subscriber(k.status, self._on_status)
+        token = s.liveliness().declare_token(k.alive_ground)
+        alive = s.liveliness().declare_subscriber(k.alive_edge, self._on_alive, history=True)
+        transport = s.info.declare_transport_events_listener(self._on_transport)
+        self._entities = [*self._pubs.values(), *subs, status, token, alive, transport]
+        self._started = True
+        if not self.wait_edge(self.edge_wait_s):
+            log.warning("%s: edge not seen after %.0f s; requests will be retried",
+                        self.instrument, self.edge_wait_s)
+        else:
+            self.catch_up()
+        return self
+
+    def catch_up(self, timeout_s: float = 20.0) -> int:
+        """Ask the edge's journal for every answer of this mission (a resumed mission gets the
+        readings it will re-ask for) and time the query: the round trip ground -> edge ->
+        ground seeds :attr:`srtt` (s) and is kept in :attr:`LinkStats.ping_s`.  Returns the
+        number of replies."""
+        selector = journal_selector(self.instrument, mission=self.mission_id)
+        t0 = time.monotonic()
+        n = 0
+        try:
+            replies = self.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE,
+                                       timeout=timeout_s)
+            for reply in replies:
+                n += 1
+                self._on_reply(reply)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("%s: journal catch-up failed: %s", self.instrument, exc)
+            return n
+        rtt = time.monotonic() - t0
+        self.stats.journal_queries += 1
+        if rtt < timeout_s * 0.9:
+            self.stats.ping_s = rtt
+            with self._cv:
+                if self.srtt is None:
+                    self.srtt = rtt
+        log.info("%s: journal catch-up: %d answer(s) in %.3f s", self.instrument, n, rtt)
+        return n
+
+    def close(self) -> None:
+        """Undeclare every entity this source declared (idempotent; the session stays open)."""
+        with self._cv:
+            if self._closed:
+                return
+            self._closed = True
+            entities, self._entities = self._entities, []
+            self._pubs = {}
+            self._querier = None
+            self._cv.notify_all()
+        for e in reversed(entities):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001 - best effort at shutdown
+                log.debug("undeclare failed", exc_info=True)
+
+    def __enter__(self) -> ZenohReadingSource:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_edge(self, timeout_s: float) -> bool:
+        """Wait until the edge's liveliness token is seen and a subscriber matches the
+        measure-command publisher and a queryable the journal querier (so the first request
+        and the catch-up query are not sent into the void); True if all happened within
+        ``timeout_s`` seconds."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while not self.edge_alive and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+            pub = self._pubs.get(self.keys.cmd_measure)
+            querier = self._querier
+        while pub is not None and not self._closed:
+            try:
+                # matching_status is a MatchingStatus object (always truthy): read .matching
+                if pub.matching_status.matching and (
+                        querier is None or querier.matching_status.matching):
+                    return True
+            except Exception:  # noqa: BLE001 - undeclared meanwhile
+                return False
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return self.edge_alive
+
+    # ------------------------------------------------------------------ mission commands
+
+    def begin_mission(self, note: str = "") -> None:
+        """Tell the edge a mission starts (``MissionStart``; harmless when repeated)."""
+        self._send(self.keys.cmd_mission, MissionStart(
+            mission=self.mission_id, request_id=f"{self.mission_id}.start", note=note[:2000]))
+
+    def end_mission(self) -> None:
+        """Tell the edge the mission ended (``MissionStop``: the arm goes home)."""
+        self._send(self.keys.cmd_mission, MissionStop(
+            mission=self.mission_id, request_id=f"{self.mission_id}.stop"))
+
+    # ------------------------------------------------------------------ the reading source
+
+    def measure(self, x_cm: float, y_cm: float) -> Measurement:
+        """Reading ``self.index`` at (x, y) cm from the edge, exactly once; see the module doc.
+
+        Raises :class:`ReadingRejected` on a final rejection, :class:`ReadingTimeout` after
+        ``timeout_s``.
+        """
+        if not self._started:
+            self.start()
+        x, y = float(x_cm), float(y_cm)
+        rid = request_id(self.mission_id, self.index)
+        req = MeasureRequest(mission=self.mission_id, request_id=rid, x=x, y=y,
+                             motion=self.motion)
+        t0 = time.monotonic()
+        attempts = 0
+        interval = self._first_interval()
+        with self._cv:
+            self._pending = (rid, x, y)
+            self._answer = None
+            self._unconfirmed = 0
+            self._unconfirmed_attempt = 0
+            self._attempt = 0
+            self._confirm = False
+            early = self._early.pop(rid, None)
+            if early is not None and self._matches(early, x, y):
+                self._answer = early
+                self.stats.early += 1
+            elif early is not None:
+                self._reject_data(early, "target differs from the request")
+        next_send = t0  # when to (re)send the request
+        try:
+            while True:
+                with self._cv:
+                    while (self._answer is None and not self._closed and not self._kick
+                           and not self._confirm):
+                        left = next_send - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._cv.wait(min(left, 0.5))
+                    answer = self._answer
+                    closed = self._closed
+                    confirm, self._confirm = self._confirm, False
+                    self._kick = False
+                if answer is not None:
+                    break
+                if confirm:
+                    self._query_journal(rid)
+                    continue
+                if closed:
+                    raise LinkError(f"{self.instrument}: source closed while waiting for {rid}")
+                if self.timeout_s is not None and time.monotonic() - t0 > self.timeout_s:
+                    raise ReadingTimeout(f"{self.instrument}: no reading for {rid} after "
+                                         f"{self.timeout_s:.0f} s ({attempts} attempts)")
+                if attempts:
+                    self.stats.retries += 1
+                    self._query_journal(rid)
+                    log.info("%s: no answer for %s yet; sending again (attempt %d)",
+                             self.instrument, rid, attempts + 1)
+                attempts += 1
+                with self._cv:
+                    self._attempt = attempts
+                self._send(self.keys.cmd_measure, req)
+                self.stats.requests_sent += 1
+                next_send = time.monotonic() + interval
+                interval = min(self.max_retry_s, interval * self.backoff)
+        finally:
+            with self._cv:
+                self._pending = None
+                self._answer = None
+        if isinstance(answer, Rejection):
+            raise ReadingRejected(answer)
+        latency = time.monotonic() - t0
+        with self._cv:
+            self._consumed.add(rid)
+            self.stats.readings += 1
+            self.stats.latencies_s.append(latency)
+            # latency from the first send: after retries it over-estimates the round trip
+            # (never under-estimates it), which only makes later retries less eager
+            if attempts:  # not for readings that were there before being asked for
+                sample = min(latency, self.max_retry_s)
+                self.srtt = sample if self.srtt is None else 0.8 * self.srtt + 0.2 * sample
+        self.index += 1
+        return Measurement(
+            value=answer.value, x=answer.x, y=answer.y,
+            extras={
+                "request_id": rid,
+                "target_x": answer.target_x,
+                "target_y": answer.target_y,
+                "joints": list(answer.joints),
+                "motors": list(answer.motors),
+                "move_time": answer.move_time,
+                "t_read": answer.t_read,
+                "edge_sender": answer.sender,
+                "edge_seq": answer.seq,
+                "attempts": attempts,
+                "latency_s": latency,
+            },
+        )
+
+    def _first_interval(self) -> float:
+        base = self.retry_s
+        if self.srtt is not None:
+            base = max(base, self.rtt_factor * self.srtt)
+        return min(base, self.max_retry_s)
+
+    # ------------------------------------------------------------------ sending
+
+    def _send(self, key: str, msg: Any) -> None:
+        stamped = self.sequencer.stamp(msg)
+        payload = encode(stamped)
+        with self._cv:
+            pub = self._pubs.get(key)
+        if pub is None:
+            return
+        try:
+            pub.put(payload)
+        except Exception as exc:  # noqa: BLE001 - the session may be reconnecting
+            log.warning("%s: publishing %s failed: %s", self.instrument, msg.KIND, exc)
+        self._log_protocol("sent", key, payload)
+
+    def _query_journal(self, rid: str) -> None:
+        """Ask the edge's journal for ``rid`` (replies are handled like samples)."""
+        self.stats.journal_queries += 1
+        selector = journal_selector(self.instrument, ids=[rid])
+        try:
+            self.session.get(selector, self._on_reply,
+                             consolidation=zenoh.ConsolidationMode.NONE,
+                             timeout=max(2.0, self.max_retry_s))
+        except Exception as exc:  # noqa: BLE001
+            log.warning("%s: journal query failed: %s", self.instrument, exc)
+
+    # ------------------------------------------------------------------ receiving
+
+    def _log_protocol(self, direction: str, key: str, payload: bytes) -> None:
+        if self.protocol_log is None:
+            return
+        try:
+            self.protocol_log("ground", direction, key, payload)
+        except Exception:  # noqa: BLE001 - the log may be closed after the mission
+            pass
+
+    def _event(self, kind: str, **data: Any) -> None:
+        if self.event_log is None:
+            return
+        try:
+            self.event_log(kind, instrument=self.instrument, **data)
+        except Exception:  # noqa: BLE001
+            pass
+
+    @staticmethod
+    def _matches(reading: Reading, x: float, y: float) -> bool:
+        return reading.target_x == x and reading.target_y == y
+
+    def _reject_data(self, msg: Any, why: str) -> None:
+        self.stats.rejected += 1
+        rid = getattr(msg, "request_id", "")
+        log.warning("%s: data message %s refused: %s", self.instrument, rid or "<unreadable>", why)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            self._log_protocol("received", key, payload)
+            self._handle(key, payload, via_query=False)
+        except Exception:  # noqa: BLE001 - never let a callback raise into zenoh
+            log.exception("%s: handling a data sample failed", self.instrument)
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        try:
+            if reply.ok is None:
+                err = reply.err
+                text = err.payload.to_bytes()[:200] if err is not None else b""
+                log.warning("%s: journal query error: %r", self.instrument, text)
+                return
+            key = str(reply.ok.key_expr)
+            payload = reply.ok.payload.to_bytes()
+            self._log_protocol("received", key, payload)
+            self._handle(key, payload, via_query=True)
+        except Exception:  # noqa: BLE001
+            log.exception("%s: handling a journal reply failed", self.instrument)
+
+    def _handle(self, key: str, payload: bytes, *, via_query: bool) -> None:
+        expect = (Reading, Rejection)
+        if not via_query:
+            expect = (Rejection,) if key == self.keys.data_rejection else (Reading,)
+        try:
+            msg = decode(payload, expect)
+        except errors.ProtocolError as exc:
+            self.stats.rejected += 1
+            log.warning("%s: refused a %d-byte message on %s: %s", self.instrument,
+                        len(payload), key, exc)
+            return
+        if not msg.sender.startswith(f"edge/{self.instrument}"):
+            self._reject_data(msg, f"sender {msg.sender!r} is not this instrument's edge")
+            return
+        with self._cv:
+            if msg.mission != self.mission_id:
+                self.stats.foreign += 1
+                return
+            rid = msg.request_id
+            if rid in self._consumed:
+                self.stats.duplicates += 1
+                return
+            pending = self._pending
+            if isinstance(msg, Rejection):
+                self._on_rejection(msg, pending, via_query)
+                return
+            if pending is not None and pending[0] == rid:
+                if self._answer is not None:
+                    self.stats.duplicates += 1
+                    return
+                if not self._matches(msg, pending[1], pending[2]):
+                    if not via_query:
+                        self._reject_data(msg, "target differs from the request")
+                        return
+                    # The edge's journal holds this id's reading, taken for another target (a
+                    # ground restarted with different code chose another point): that reading
+                    # exists and is this mission's; use it (taken where it was taken) rather
+                    # than lose it or take a second one under the same id.
+                    self.stats.target_mismatch += 1
+                    log.warning("%s: the edge journal holds %s for target (%g, %g) cm, not "
+                                "(%g, %g) cm; using that reading", self.instrument, rid,
+                                msg.target_x, msg.target_y, pending[1], pending[2])
+                self._answer = msg
+                if via_query:
+                    self.stats.via_query += 1
+                self._cv.notify_all()
+            elif rid in self._early:
+                self.stats.duplicates += 1
+            elif rid.startswith(self.mission_id + ".r"):
+                self._early[rid] = msg  # asked for later (e.g. by a resumed mission)
+            else:
+                self._reject_data(msg, "request id is not one of this mission's")
+
+    def _on_rejection(self, rej: Rejection, pending: tuple[str, float, float] | None,
+                      via_query: bool) -> None:
+        """Called with the lock held.
+
+        A final rejection is believed when the edge's journal confirms it (it arrives as a
+        journal-query reply), or when :data:`UNCONFIRMED_LIMIT` successive attempts (sends) of
+        the request were each answered by one (the edge does not journal every refusal, e.g. of
+        an aborted mission's requests): forged rejections, however many, between two attempts
+        count once, so they cannot end a mission that the edge is serving.
+        """
+        if pending is None or rej.request_id != pending[0] or self._answer is not None:
+            self.stats.foreign += 1
+            return
+        if rej.reason in IGNORED_REASONS:
+            log.warning("%s: ignoring a %s rejection addressed to %s (the ground sends no such "
+                        "payload)", self.instrument, rej.reason.value, rej.request_id)
+            self.stats.rejected += 1
+            return
+        if rej.reason in TRANSIENT_REASONS:
+            log.warning("%s: %s refused for now (%s); will retry", self.instrument,
+                        rej.request_id, rej.reason.value)
+            return
+        if not via_query and self._attempt > self._unconfirmed_attempt:
+            self._unconfirmed_attempt = self._attempt  # count at most one per attempt
+            self._unconfirmed += 1
+        if via_query or self._unconfirmed >= UNCONFIRMED_LIMIT:
+            self._answer = rej
+            self._cv.notify_all()
+            return
+        log.warning("%s: %s rejected (%s: %s); asking the journal to confirm", self.instrument,
+                    rej.request_id, rej.reason.value, rej.message[:200])
+        self._confirm = True
+        self._cv.notify_all()
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            payload = sample.payload.to_bytes()
+            msg = decode(payload, Status)
+        except errors.ProtocolError as exc:
+            self.stats.rejected += 1
+            log.warning("%s: refused a status message: %s", self.instrument, exc)
+            return
+        except Exception:  # noqa: BLE001
+            log.exception("%s: status handling failed", self.instrument)
+            return
+        self.last_status = msg  # type: ignore[assignment]
+
+    def _on_miss(self, miss: Any) -> None:
+        self.stats.misses += int(getattr(miss, "nb", 1))
+        log.warning("%s: %d sample(s) reported missed; asking the journal", self.instrument,
+                    getattr(miss, "nb", 1))
+        with self._cv:
+            pending = self._pending
+            self._kick = pending is not None
+            self._cv.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            online = sample.kind == zenoh.SampleKind.PUT
+            with self._cv:
+                changed = online != self.edge_alive
+                self.edge_alive = online
+                if online:
+                    self.stats.edge_online += 1
+                    self._kick = self._pending is not None and self.stats.edge_online > 1
+                else:
+                    self.stats.edge_offline += 1
+                self._cv.notify_all()
+            if changed:
+                what = "edge_online" if online else "edge_offline"
+                (log.info if online else log.warning)("%s: %s", self.instrument,
+                                                      what.replace("_", " "))
+                self._event(what, key=str(sample.key_expr))
+        except Exception:  # noqa: BLE001
+            log.exception("liveliness handling failed")
+
+    def _on_transport(self, event: Any) -> None:
+        try:
+            opened = event.kind == zenoh.SampleKind.PUT
+            log.info("%s: transport to %s %s", self.instrument, event.transport.whatami,
+                     "opened" if opened else "closed")
+            if opened:
+                with self._cv:
+                    self._kick = self._pending is not None
+                    self._cv.notify_all()
+        except Exception:  # noqa: BLE001
+            log.exception("transport event handling failed")
+
+
+__all__ = [
+    "LinkError", "LinkStats", "ReadingRejected", "ReadingTimeout", "ZenohReadingSource",
+    "request_id",
+]

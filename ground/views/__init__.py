@@ -1,0 +1,1 @@
+"""Views of a mission: Foxglove channels, the live server, matplotlib figures and reports."""

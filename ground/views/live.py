@@ -1,0 +1,200 @@
+"""Live Foxglove view of a running mission: foxglove-sdk's WebSocket server on localhost.
+
+:class:`LiveDisplay` is a mission observer.  It serves the display channels of
+``ground/display.py`` (the same messages the MCAP log holds) over the Foxglove WebSocket protocol
+(subprotocol ``foxglove.websocket.v1``), so an operator can open Foxglove, connect to
+``ws://127.0.0.1:<port>`` and watch the field, the posterior hypotheses, the entropy map and the
+readings as they arrive.  All channels are advertised when the server starts, so a client can
+subscribe before the first reading.  The server binds to 127.0.0.1 by default; pass another
+``host`` only on a trusted network (there is no authentication).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import foxglove
+from foxglove import messages as fm
+
+from ground.logs.missionlog import plain
+from ground.views import display
+from ground.views.display import DisplayMessage, DisplayState
+
+DEFAULT_PORT = 8765
+SUBSCRIBE_GRACE_S = 0.3
+"""Seconds :meth:`LiveDisplay.on_start` waits after the first subscription for the others."""
+
+_CHANNEL_TYPES: dict[str, type | None] = {
+    display.TOPIC_FIELD: fm.SceneUpdate,
+    display.TOPIC_TRUTH: fm.SceneUpdate,
+    display.TOPIC_HYPOTHESES: fm.SceneUpdate,
+    display.TOPIC_READINGS: fm.SceneUpdate,
+    display.TOPIC_NEXT: fm.SceneUpdate,
+    display.TOPIC_ENTROPY: fm.Grid,
+    display.TOPIC_ENTROPY_POINTS: fm.SceneUpdate,
+    display.TOPIC_ARM: fm.FrameTransforms,
+    display.TOPIC_JOINTS: fm.JointStates,
+    display.TOPIC_PLOT_POSTERIOR: None,  # JSON
+    display.TOPIC_PLOT_READING: None,  # JSON
+}
+
+
+class _Listener:
+    """foxglove ServerListener: remembers which topics have at least one subscriber."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.subscribed: dict[str, int] = {}
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self.cond:
+            self.subscribed[channel.topic] = self.subscribed.get(channel.topic, 0) + 1
+            self.cond.notify_all()
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        with self.cond:
+            left = self.subscribed.get(channel.topic, 0) - 1
+            if left > 0:
+                self.subscribed[channel.topic] = left
+            else:
+                self.subscribed.pop(channel.topic, None)
+            self.cond.notify_all()
+
+
+class LiveDisplay:
+    """A Foxglove WebSocket server showing a mission live; a mission observer.
+
+    ``host``/``port``: where to listen (port 0 picks a free port; see :attr:`port`).
+    ``wait_for_subscriber``: seconds :meth:`on_start` waits for a client to subscribe to
+    anything (plus :data:`SUBSCRIBE_GRACE_S` for its other subscriptions) before the mission
+    goes on (0: do not wait).  ``linger``: seconds
+    :meth:`on_finish` keeps serving before stopping (so a viewer sees the end).
+    ``scene``: plain description of the simulated scene (true shape), default the config's.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
+                 name: str = "intelligent-instrument", wait_for_subscriber: float = 0.0,
+                 linger: float = 0.0, scene: dict[str, Any] | None = None) -> None:
+        self.context = foxglove.Context()
+        self._listener = _Listener()
+        self.wait_s = float(wait_for_subscriber)
+        self.linger_s = float(linger)
+        self._channels: dict[str, foxglove.Channel] = {}
+        for topic, cls in _CHANNEL_TYPES.items():
+            self._channel(topic, cls.get_schema() if cls is not None else None)
+        self.server = foxglove.start_server(
+            name=name, host=host, port=port, context=self.context,
+            server_listener=self._listener,
+        )
+        self.host = host
+        self.scene = plain(scene) if scene is not None else None
+        self._state: DisplayState | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+
+    @property
+    def port(self) -> int:
+        """The TCP port the server listens on."""
+        return int(self.server.port)
+
+    @property
+    def closed(self) -> bool:
+        """True once the server has been stopped."""
+        return self._closed
+
+    @property
+    def url(self) -> str:
+        """``ws://host:port`` to give Foxglove's "Open connection"."""
+        return f"ws://{self.host}:{self.port}"
+
+    def _channel(self, topic: str, schema: Any) -> foxglove.Channel:
+        ch = self._channels.get(topic)
+        if ch is None:
+            if schema is None:
+                ch = foxglove.Channel(topic, message_encoding="json", context=self.context)
+            else:
+                ch = foxglove.Channel(topic, schema=schema, message_encoding="protobuf",
+                                      context=self.context)
+            self._channels[topic] = ch
+        return ch
+
+    def send(self, msg: DisplayMessage, log_time_ns: int | None = None) -> None:
+        """Publish one display message to every subscribed client."""
+        if self._closed:
+            return
+        schema = None
+        if msg.schema_name:
+            schema = foxglove.Schema(name=msg.schema_name, encoding=msg.schema_encoding,
+                                     data=msg.schema_data)
+        ch = self._channel(msg.topic, schema)
+        ch.log(msg.data, log_time=log_time_ns if log_time_ns is not None else time.time_ns())
+
+    def wait_subscribed(self, timeout: float, topic: str | None = None) -> bool:
+        """Wait up to ``timeout`` s for a subscriber (to ``topic``, or to any channel)."""
+        deadline = time.monotonic() + timeout
+        with self._listener.cond:
+            while True:
+                subs = self._listener.subscribed
+                if (topic in subs) if topic is not None else bool(subs):
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._listener.cond.wait(left)
+
+    # ------------------------------------------------------------------ observer
+
+    def on_start(self, config: Any) -> None:
+        """Show the field and truth; optionally wait for a viewer to subscribe."""
+        cfg = plain(config)
+        with self._lock:
+            self._state = DisplayState.from_config(cfg if isinstance(cfg, dict) else {},
+                                                   self.scene)
+            now = time.time_ns()
+            msgs = self._state.on_start(now)
+        if self.wait_s > 0 and self.wait_subscribed(self.wait_s):
+            time.sleep(SUBSCRIBE_GRACE_S)  # a viewer subscribes to its panels' topics in a burst
+        for m in msgs:
+            self.send(m, now)
+
+    def on_step(self, step: Any) -> None:
+        """Show hypotheses, entropy map and next point of one step."""
+        if self._state is None:
+            return
+        now = time.time_ns()
+        with self._lock:
+            msgs = self._state.on_step(plain(step), now)
+        for m in msgs:
+            self.send(m, now)
+
+    def on_reading(self, n: int, measurement: Any) -> None:
+        """Show reading ``n``."""
+        if self._state is None:
+            return
+        rec = plain(measurement)
+        rec = {"n": int(n), **(rec if isinstance(rec, dict) else {"value": rec})}
+        now = time.time_ns()
+        with self._lock:
+            msgs = self._state.on_reading(rec, now)
+        for m in msgs:
+            self.send(m, now)
+
+    def on_finish(self, result: Any) -> None:
+        """Keep serving ``linger`` seconds, then stop the server."""
+        if self.linger_s > 0:
+            time.sleep(self.linger_s)
+        self.close()
+
+    def close(self) -> None:
+        """Stop the server (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self.server.stop()
+
+    def __enter__(self) -> LiveDisplay:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
