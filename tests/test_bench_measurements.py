@@ -17,7 +17,9 @@ from ground.bench.measurements import (
     parse_range,
     raster_points,
 )
-from ground.mission.loop import MissionConfig, SceneSource, run_mission
+from ground.mission.config import MissionConfig
+from ground.mission.loop import run_mission
+from ground.mission.sources import SceneSource
 from ground.science.models import Data, Field, Levels
 from ground.science.oracle import oracle
 

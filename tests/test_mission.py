@@ -13,19 +13,16 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
+from ground.mission.config import MissionConfig
 from ground.mission.loop import (
     PURPOSE_CONFIRM,
     PURPOSE_INFER,
-    Measurement,
-    MissionConfig,
-    SceneSource,
     Step,
     StepRecorder,
-    prior_scene,
     run_mission,
-    simulated_scene,
     step_rng,
 )
+from ground.mission.sources import Measurement, SceneSource, prior_scene, simulated_scene
 from ground.mission.summary import (
     SUMMARY_VERSION,
     build_summary,

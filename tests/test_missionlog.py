@@ -380,7 +380,7 @@ class EdgeBytesSource:
             self.inbox.put(data)
 
     def measure(self, x_cm: float, y_cm: float):
-        from ground.mission.loop import Measurement
+        from ground.mission.sources import Measurement
 
         self.n += 1
         rid = f"{self.mission}-{self.n}"
@@ -407,7 +407,9 @@ def test_mission_through_edge_logs_protocol_and_matches_journal(tmp_path: Path) 
     from edge.executor import Executor
     from edge.journal import Journal
     from edge.sim_driver import SimDriver
-    from ground.mission.loop import MissionConfig, run_mission, simulated_scene
+    from ground.mission.config import MissionConfig
+    from ground.mission.loop import run_mission
+    from ground.mission.sources import simulated_scene
     from ground.science.inquiry import InquiryConfig
     from ground.science.models import Field, Levels
 

@@ -27,12 +27,9 @@ from ground.logs.missionlog import (
     unpack,
 )
 from ground.logs.replay import DECISION_KEYS, config_from_dict, replay
-from ground.mission.loop import (
-    MissionConfig,
-    SceneSource,
-    run_mission,
-    simulated_scene,
-)
+from ground.mission.config import MissionConfig
+from ground.mission.loop import run_mission
+from ground.mission.sources import SceneSource, simulated_scene
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import Field, Levels
 from sim.scene import Sensor

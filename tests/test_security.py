@@ -664,7 +664,8 @@ def test_mission_runs_through_the_secured_router(pki: Path, tmp_path: Path) -> N
     """`ii router` and `ii edge` (as `python -m ground.remote.router` / `python -m edge`) with the
     rendered configs, and the ground's Zenoh runtime in this process: a short mission gets every
     reading over TLS, passwords and access control, one round trip each."""
-    from ground.mission.loop import MissionConfig, run_mission
+    from ground.mission.config import MissionConfig
+    from ground.mission.loop import run_mission
     from ground.remote.runtime import ZenohReadingSource
 
     port = _free_port()

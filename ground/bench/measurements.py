@@ -46,16 +46,9 @@ from typing import Any
 import numpy as np
 
 from ground.cli.mission import levels_arg, make_levels
-from ground.mission.loop import (
-    DEFAULT_N_LIVE,
-    SCENE_PURPOSE,
-    MissionConfig,
-    SceneSource,
-    prior_scene,
-    run_mission,
-    simulated_scene,
-    step_rng,
-)
+from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
+from ground.mission.loop import run_mission, step_rng
+from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.science.models import Data, Field, Levels, make_model

@@ -15,18 +15,9 @@ import sys
 from typing import Any, TextIO
 
 from ground.cli.log import MissionOutputs, add_log_arguments
-from ground.mission.loop import (
-    DEFAULT_N_LIVE,
-    MissionConfig,
-    MissionResult,
-    SceneSource,
-    Step,
-    StepRecorder,
-    model_lead,
-    prior_scene,
-    run_mission,
-    simulated_scene,
-)
+from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
+from ground.mission.loop import MissionResult, Step, StepRecorder, model_lead, run_mission
+from ground.mission.sources import SceneSource, prior_scene, simulated_scene
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import Field, Levels
 

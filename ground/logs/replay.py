@@ -42,12 +42,12 @@ class _LogSource:
 
 
 def config_from_dict(d: dict[str, Any]) -> Any:
-    """Rebuild a :class:`ground.mission.loop.MissionConfig` from its ``to_dict()`` plain data.
+    """Rebuild a :class:`ground.mission.config.MissionConfig` from its ``to_dict()`` plain data.
 
     Raises ``ValueError`` naming the field that cannot be rebuilt (an unknown cost term or a
     workspace other than the field).
     """
-    from ground.mission.loop import MissionConfig
+    from ground.mission.config import MissionConfig
     from ground.science.inquiry import CostTerm, InquiryConfig, travel_distance
     from ground.science.models import Field, Levels
 

@@ -42,22 +42,20 @@ Lengths in cm, angles in degrees, log evidences in nats, times in seconds.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from dataclasses import field as dfield
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
+from ground.mission.config import MissionConfig
+from ground.mission.sources import Measurement, ReadingSource
 from ground.science import nested
 from ground.science.inquiry import (
     CostContext,
     Decision,
-    InquiryConfig,
     PosteriorStats,
-    Reachable,
     ScoringSet,
     StopDecision,
     choose_discriminating_point,
@@ -69,7 +67,7 @@ from ground.science.inquiry import (
     stop_rule,
     top_weight_points,
 )
-from ground.science.models import Data, Field, Levels, Model, make_model
+from ground.science.models import Data, Model
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
 PURPOSE_INFER = 0
@@ -80,7 +78,6 @@ PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 
-DEFAULT_N_LIVE = 400
 
 
 def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
@@ -89,244 +86,7 @@ def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
 
 
 # ----------------------------------------------------------------------------------------------
-# Readings
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """One reading.
-
-    value: the sensor reading (reading units).
-    x, y: where it was actually taken (cm); None means at the requested point.
-    requested_x, requested_y: the point the ground asked for (cm); the loop fills them in.
-    extras: anything else the source knows (request id, joint angles, ...), plain data.
-    """
-
-    value: float
-    x: float | None = None
-    y: float | None = None
-    requested_x: float | None = None
-    requested_y: float | None = None
-    extras: dict[str, Any] = dfield(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        for name in ("value", "x", "y", "requested_x", "requested_y"):
-            v = getattr(self, name)
-            if v is None:
-                if name == "value":
-                    raise ValueError("measurement: value is missing")
-                continue
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"measurement: {name} must be a number, got {v!r}") from None
-            if not math.isfinite(v):
-                raise ValueError(f"measurement: {name} must be finite, got {v}")
-            object.__setattr__(self, name, v)
-
-    @property
-    def point(self) -> tuple[float, float]:
-        """Where the reading was taken (cm): reached point, else the requested one."""
-        x = self.x if self.x is not None else self.requested_x
-        y = self.y if self.y is not None else self.requested_y
-        if x is None or y is None:
-            raise ValueError("measurement: neither a reached nor a requested point is known")
-        return float(x), float(y)
-
-    @classmethod
-    def from_any(cls, obj: Measurement | Mapping[str, Any]) -> Measurement:
-        """A Measurement from itself or from a plain map (e.g. a reading read back from a log);
-        unknown keys (``n``, ...) are ignored."""
-        if isinstance(obj, Measurement):
-            return obj
-        if not isinstance(obj, Mapping):
-            raise ValueError(f"prior reading must be a Measurement or a map, got "
-                             f"{type(obj).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        kw = {k: v for k, v in obj.items() if k in names}
-        if "value" not in kw:
-            raise ValueError("prior reading: value is missing")
-        kw["extras"] = dict(kw.get("extras") or {})
-        return cls(**kw)
-
-
-@runtime_checkable
-class ReadingSource(Protocol):
-    """Anything that takes a reading at a point: ``measure(x_cm, y_cm) -> Measurement``."""
-
-    def measure(self, x_cm: float, y_cm: float) -> Measurement:  # pragma: no cover - protocol
-        ...
-
-
-class SceneSource:
-    """The in-process source: a simulated scene's seeded sensor (:class:`sim.scene.Sensor`).
-
-    ``SceneSource(scene, seed)`` or ``SceneSource(sensor)``; reading k uses the sensor's own
-    ``default_rng([seed, k])``, so the noise does not depend on the ground's random choices.
-    """
-
-    def __init__(self, scene_or_sensor: Any, seed: int = 0) -> None:
-        from sim.scene import Scene, Sensor
-
-        if isinstance(scene_or_sensor, Sensor):
-            self.sensor = scene_or_sensor
-        elif isinstance(scene_or_sensor, Scene):
-            self.sensor = Sensor(scene_or_sensor, seed=int(seed))
-        else:
-            raise ValueError(f"SceneSource needs a sim.scene.Scene or Sensor, got "
-                             f"{type(scene_or_sensor).__name__}")
-        self.scene = self.sensor.scene
-
-    def measure(self, x_cm: float, y_cm: float) -> Measurement:
-        value = self.sensor.read(x_cm, y_cm)
-        return Measurement(value=float(value), x=float(x_cm), y=float(y_cm),
-                           extras={"reading_index": self.sensor.index - 1})
-
-
-SCENE_PURPOSE = 2**31 - 1
-"""Scenes drawn from the prior for seed s use ``default_rng([s, SCENE_PURPOSE])``."""
-
-
-def simulated_scene(model: str, theta: Sequence[float], levels: Levels | None = None,
-                    fld: Field | None = None) -> Any:
-    """A :class:`sim.scene.Scene` with a shape of ``model`` (``circle``: x0, y0, r;
-    ``square``: x0, y0, half, angle_deg) and the given levels and field."""
-    from sim.scene import CircleShape, Scene, SquareShape
-
-    lv = levels or Levels()
-    fld = fld or Field()
-    theta = [float(v) for v in theta]
-    if model == "circle":
-        shape: Any = CircleShape(*theta[:3])
-    elif model == "square":
-        shape = SquareShape(*theta[:4])
-    else:
-        raise ValueError(f"scene: unknown model {model!r} (circle or square)")
-    return Scene(shape, d_white=lv.d_white, d_black=lv.d_black, sigma=lv.sigma,
-                 field_x=tuple(fld.x), field_y=tuple(fld.y))
-
-
-def prior_scene(model: str, seed: int, levels: Levels | None = None,
-                fld: Field | None = None) -> Any:
-    """A scene whose shape is drawn from ``model``'s prior with ``default_rng([seed,
-    SCENE_PURPOSE])`` (independent of the mission's own random choices)."""
-    m = make_model(model, levels, fld)
-    theta = m.sample_prior(1, np.random.default_rng([int(seed), SCENE_PURPOSE]))[0]
-    return simulated_scene(model, theta, levels, fld)
-
-
-# ----------------------------------------------------------------------------------------------
 # Configuration, steps and result
-
-
-@dataclass(frozen=True)
-class MissionConfig:
-    """Everything that decides a mission (plain data except ``reachable``).
-
-    model: hypothesis family fitted (``circle`` or ``square``).
-    levels, field: sensor levels and noise (reading units), field (cm).
-    tolerance_cm: stop when every parameter's posterior sd is below this (angles: see
-        :func:`ground.science.inquiry.parameter_tolerances`); ``tolerances`` overrides by parameter
-        name.
-    max_measurements: stop after this many readings.
-    seed: mission seed (non-negative int); step n uses ``default_rng([seed, n, purpose])``.
-    n_live: nested-sampling live points per inference.
-    confirm_n_live: when a step's inference meets the stopping rule, it is redone with this many
-        live points (its own random stream) and the mission stops only if that finer posterior
-        meets the rule too; the finer posterior is the one reported, and the final evidences
-        use it as well.  0 disables the confirmation.  (Measured: with 400 live points the 95%
-        intervals came out a little narrower than an exact rejection sample's in 3 of 39
-        borderline parameter checks; the stop is also where the sd's own Monte Carlo noise is
-        selected on.)
-    confirm_margin: the finer run is also made, and decides, when every sd is below
-        ``confirm_margin`` times its tolerance without meeting the rule (the 400-point sd has a
-        Monte Carlo error of about 3 %, measured over 20 runs on final data sets, so a stop
-        that waits for both runs to agree is delayed; 1 confirms only stops the first run
-        meets).
-    decide_models: when every sd is below its tolerance, go on until the best of
-        ``compare_models`` leads the others' log evidence by this many nats (0: do not wait;
-        3 is about 20 to 1), with readings chosen to tell the models apart
-        (:func:`ground.science.inquiry.choose_discriminating_point`), or until no reading can.
-        Readings
-        chosen to pin down one model's parameters need not tell it from another: a square
-        whose corners were never probed fits a circle as well.
-    inquiry: candidate grid and scoring (see :class:`ground.science.inquiry.InquiryConfig`).
-    compare_models: models whose evidence is computed at the end (the fitted one at every step).
-    evidence_every_step: compute every compared model's evidence at every step (slower).
-    reachable: ``reachable(x, y) -> bool mask`` of the arm's workspace (default: the field);
-        ``reachable_name`` describes it in logs.
-    mission_id: optional id carried into logs.
-    scene: plain description of the simulated scene (``sim.scene.Scene.describe()``), carried
-        into logs and figures only; the loop never looks at it.
-    """
-
-    model: str = "circle"
-    levels: Levels = dfield(default_factory=Levels)
-    field: Field = dfield(default_factory=Field)
-    tolerance_cm: float = 0.25
-    tolerances: dict[str, float] = dfield(default_factory=dict)
-    max_measurements: int = 200
-    seed: int = 0
-    n_live: int = DEFAULT_N_LIVE
-    confirm_n_live: int = 4 * DEFAULT_N_LIVE
-    confirm_margin: float = 1.1
-    decide_models: float = 0.0
-    inquiry: InquiryConfig = dfield(default_factory=InquiryConfig)
-    compare_models: tuple[str, ...] = ("circle", "square")
-    evidence_every_step: bool = False
-    reachable: Reachable | None = None
-    reachable_name: str = "field"
-    mission_id: str | None = None
-    scene: dict[str, Any] | None = None
-
-    def __post_init__(self) -> None:
-        make_model(self.model)  # raises ValueError naming an unknown model
-        for m in self.compare_models:
-            make_model(m)
-        if not (math.isfinite(self.tolerance_cm) and self.tolerance_cm > 0):
-            raise ValueError(f"mission: tolerance_cm must be > 0, got {self.tolerance_cm}")
-        if int(self.max_measurements) != self.max_measurements or self.max_measurements < 0:
-            raise ValueError(
-                f"mission: max_measurements must be a non-negative integer, got "
-                f"{self.max_measurements}"
-            )
-        if int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"mission: seed must be a non-negative integer, got {self.seed}")
-        if self.n_live < 10:
-            raise ValueError(f"mission: n_live must be >= 10, got {self.n_live}")
-        if self.confirm_n_live != 0 and self.confirm_n_live < 10:
-            raise ValueError(f"mission: confirm_n_live must be 0 or >= 10, got "
-                             f"{self.confirm_n_live}")
-        if not (math.isfinite(self.decide_models) and self.decide_models >= 0):
-            raise ValueError(f"mission: decide_models must be >= 0 nats, got "
-                             f"{self.decide_models}")
-        if not (math.isfinite(self.confirm_margin) and self.confirm_margin >= 1):
-            raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
-
-    def make_model(self, name: str | None = None) -> Model:
-        return make_model(name or self.model, self.levels, self.field)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-data description (what ``on_start`` observers receive)."""
-        return {
-            "model": self.model,
-            "levels": dataclasses.asdict(self.levels),
-            "field": {"x": list(self.field.x), "y": list(self.field.y)},
-            "tolerance_cm": self.tolerance_cm,
-            "tolerances": dict(self.tolerances),
-            "max_measurements": int(self.max_measurements),
-            "seed": int(self.seed),
-            "n_live": int(self.n_live),
-            "confirm_n_live": int(self.confirm_n_live),
-            "confirm_margin": float(self.confirm_margin),
-            "decide_models": float(self.decide_models),
-            "inquiry": self.inquiry.to_dict(),
-            "compare_models": list(self.compare_models),
-            "evidence_every_step": self.evidence_every_step,
-            "reachable": self.reachable_name,
-            "mission_id": self.mission_id,
-            "scene": self.scene,
-        }
 
 
 @dataclass(frozen=True)
@@ -677,7 +437,6 @@ class StepRecorder:
 
 
 __all__ = [
-    "DEFAULT_N_LIVE", "Measurement", "MissionConfig", "MissionResult", "ReadingSource",
-    "SceneSource", "Step", "StepRecorder", "prior_scene", "run_mission", "simulated_scene",
+    "MissionResult", "Step", "StepRecorder", "model_lead", "models_decided", "run_mission",
     "step_rng",
 ]

@@ -1,4 +1,4 @@
-"""The ground's Zenoh runtime: a :class:`~ground.mission.loop.ReadingSource` that asks an edge.
+"""The ground's Zenoh runtime: a :class:`~ground.mission.sources.ReadingSource` that asks an edge.
 
 :class:`ZenohReadingSource` takes readings from the edge of one instrument over an open Zenoh
 session (several sources may share one session: a fleet, one ground serving several
@@ -48,7 +48,7 @@ from typing import Any
 import zenoh
 import zenoh.ext as zext
 
-from ground.mission.loop import Measurement
+from ground.mission.sources import Measurement
 from protocol import errors
 from protocol.keys import Keys, journal_selector, keys
 from protocol.messages import (
@@ -150,7 +150,7 @@ class LinkStats:
 
 
 class ZenohReadingSource:
-    """A :class:`~ground.mission.loop.ReadingSource` over Zenoh for one instrument and mission.
+    """A :class:`~ground.mission.sources.ReadingSource` over Zenoh for one instrument and mission.
 
     ``session``: an open Zenoh session (not closed here).  ``instrument``: edge name in the keys.
     ``mission_id``: id in every request and reading.  ``start_index``: readings already taken

@@ -1,0 +1,130 @@
+"""The mission's configuration: everything that decides a mission, as one frozen value.
+
+Lengths in cm, angles in degrees, log evidences in nats.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from dataclasses import field as dfield
+from typing import Any
+
+from ground.science.inquiry import InquiryConfig, Reachable
+from ground.science.models import Field, Levels, Model, make_model
+
+DEFAULT_N_LIVE = 400
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """Everything that decides a mission (plain data except ``reachable``).
+
+    model: hypothesis family fitted (``circle`` or ``square``).
+    levels, field: sensor levels and noise (reading units), field (cm).
+    tolerance_cm: stop when every parameter's posterior sd is below this (angles: see
+        :func:`ground.science.inquiry.parameter_tolerances`); ``tolerances`` overrides by parameter
+        name.
+    max_measurements: stop after this many readings.
+    seed: mission seed (non-negative int); step n uses ``default_rng([seed, n, purpose])``.
+    n_live: nested-sampling live points per inference.
+    confirm_n_live: when a step's inference meets the stopping rule, it is redone with this many
+        live points (its own random stream) and the mission stops only if that finer posterior
+        meets the rule too; the finer posterior is the one reported, and the final evidences
+        use it as well.  0 disables the confirmation.  (Measured: with 400 live points the 95%
+        intervals came out a little narrower than an exact rejection sample's in 3 of 39
+        borderline parameter checks; the stop is also where the sd's own Monte Carlo noise is
+        selected on.)
+    confirm_margin: the finer run is also made, and decides, when every sd is below
+        ``confirm_margin`` times its tolerance without meeting the rule (the 400-point sd has a
+        Monte Carlo error of about 3 %, measured over 20 runs on final data sets, so a stop
+        that waits for both runs to agree is delayed; 1 confirms only stops the first run
+        meets).
+    decide_models: when every sd is below its tolerance, go on until the best of
+        ``compare_models`` leads the others' log evidence by this many nats (0: do not wait;
+        3 is about 20 to 1), with readings chosen to tell the models apart
+        (:func:`ground.science.inquiry.choose_discriminating_point`), or until no reading can.
+        Readings
+        chosen to pin down one model's parameters need not tell it from another: a square
+        whose corners were never probed fits a circle as well.
+    inquiry: candidate grid and scoring (see :class:`ground.science.inquiry.InquiryConfig`).
+    compare_models: models whose evidence is computed at the end (the fitted one at every step).
+    evidence_every_step: compute every compared model's evidence at every step (slower).
+    reachable: ``reachable(x, y) -> bool mask`` of the arm's workspace (default: the field);
+        ``reachable_name`` describes it in logs.
+    mission_id: optional id carried into logs.
+    scene: plain description of the simulated scene (``sim.scene.Scene.describe()``), carried
+        into logs and figures only; the loop never looks at it.
+    """
+
+    model: str = "circle"
+    levels: Levels = dfield(default_factory=Levels)
+    field: Field = dfield(default_factory=Field)
+    tolerance_cm: float = 0.25
+    tolerances: dict[str, float] = dfield(default_factory=dict)
+    max_measurements: int = 200
+    seed: int = 0
+    n_live: int = DEFAULT_N_LIVE
+    confirm_n_live: int = 4 * DEFAULT_N_LIVE
+    confirm_margin: float = 1.1
+    decide_models: float = 0.0
+    inquiry: InquiryConfig = dfield(default_factory=InquiryConfig)
+    compare_models: tuple[str, ...] = ("circle", "square")
+    evidence_every_step: bool = False
+    reachable: Reachable | None = None
+    reachable_name: str = "field"
+    mission_id: str | None = None
+    scene: dict[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        make_model(self.model)  # raises ValueError naming an unknown model
+        for m in self.compare_models:
+            make_model(m)
+        if not (math.isfinite(self.tolerance_cm) and self.tolerance_cm > 0):
+            raise ValueError(f"mission: tolerance_cm must be > 0, got {self.tolerance_cm}")
+        if int(self.max_measurements) != self.max_measurements or self.max_measurements < 0:
+            raise ValueError(
+                f"mission: max_measurements must be a non-negative integer, got "
+                f"{self.max_measurements}"
+            )
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"mission: seed must be a non-negative integer, got {self.seed}")
+        if self.n_live < 10:
+            raise ValueError(f"mission: n_live must be >= 10, got {self.n_live}")
+        if self.confirm_n_live != 0 and self.confirm_n_live < 10:
+            raise ValueError(f"mission: confirm_n_live must be 0 or >= 10, got "
+                             f"{self.confirm_n_live}")
+        if not (math.isfinite(self.decide_models) and self.decide_models >= 0):
+            raise ValueError(f"mission: decide_models must be >= 0 nats, got "
+                             f"{self.decide_models}")
+        if not (math.isfinite(self.confirm_margin) and self.confirm_margin >= 1):
+            raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
+
+    def make_model(self, name: str | None = None) -> Model:
+        return make_model(name or self.model, self.levels, self.field)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data description (what ``on_start`` observers receive)."""
+        return {
+            "model": self.model,
+            "levels": dataclasses.asdict(self.levels),
+            "field": {"x": list(self.field.x), "y": list(self.field.y)},
+            "tolerance_cm": self.tolerance_cm,
+            "tolerances": dict(self.tolerances),
+            "max_measurements": int(self.max_measurements),
+            "seed": int(self.seed),
+            "n_live": int(self.n_live),
+            "confirm_n_live": int(self.confirm_n_live),
+            "confirm_margin": float(self.confirm_margin),
+            "decide_models": float(self.decide_models),
+            "inquiry": self.inquiry.to_dict(),
+            "compare_models": list(self.compare_models),
+            "evidence_every_step": self.evidence_every_step,
+            "reachable": self.reachable_name,
+            "mission_id": self.mission_id,
+            "scene": self.scene,
+        }
+
+
+__all__ = ["DEFAULT_N_LIVE", "MissionConfig"]
