@@ -1,4 +1,11 @@
-"""Shared pytest configuration: the `link` marker skips, with its reason, where root is missing."""
+"""Shared pytest configuration.
+
+* ``system``: every test of the modules in ``SYSTEM_MODULES`` (they start processes, Zenoh
+  sessions, servers or network namespaces) and every ``link`` test gets this marker, so that
+  ``pytest -m "not system and not slow"`` is the developers' fast subset (under a minute) and the
+  default command still runs everything.
+* ``link``: skipped, with its reason, where root is missing.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +23,18 @@ def _link_skip_reason() -> str | None:
     return None
 
 
+SYSTEM_MODULES = frozenset({
+    "test_edge_log", "test_edge_zenoh", "test_examples", "test_fleet", "test_fuzz_zenoh",
+    "test_link", "test_link_mission", "test_live", "test_runtime", "test_security",
+})
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    system = pytest.mark.system
+    for item in items:
+        module = item.module.__name__.rpartition(".")[2] if item.module else ""
+        if module in SYSTEM_MODULES or "link" in item.keywords:
+            item.add_marker(system)
     reason = _link_skip_reason()
     if reason is None:
         return

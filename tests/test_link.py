@@ -248,11 +248,11 @@ def test_outages_cut_traffic_then_it_resumes() -> None:
     interval, n = 0.01, 350
     with emulated_link(outages=[(2.0, 0.4)], static_neighbors=True) as link:
         t0 = time.monotonic() - control(link.state_dir, {"op": "ping"})["uptime_s"]
-        sink = HostProcess(link, "edge", [sys.executable, "-m", "sim.link.probe", "sink",
+        sink = HostProcess(link, "edge", [sys.executable, "-m", "sim.link", "sink",
                                           "--bind", link.addr("edge"), "--port", "47020",
                                           "--idle", "0.5", "--expect", str(n)])
         sink.wait_for("ready", 10)
-        sender = HostProcess(link, "ground", [sys.executable, "-m", "sim.link.probe", "send",
+        sender = HostProcess(link, "ground", [sys.executable, "-m", "sim.link", "send",
                                               "--to", link.addr("edge"), "--port", "47020",
                                               "--count", str(n), "--interval", str(interval)])
         time.sleep(max(0.0, t0 + 1.0 - time.monotonic()))
@@ -451,8 +451,8 @@ def test_cli_up_status_exec_cut_down_and_run() -> None:
 
     py = sys.executable
     run = _ii("link", "run", "--delay", "20ms", "--reverse-delay", "40ms", "--",
-              py, "-m", "sim.link.probe", "echo", "--bind", "{ground}", "--port", "47030",
-              ":::", "sh", "-c", f"sleep 0.5; {py} -m sim.link.probe probe --to "
+              py, "-m", "sim.link", "echo", "--bind", "{ground}", "--port", "47030",
+              ":::", "sh", "-c", f"sleep 0.5; {py} -m sim.link probe --to "
               "$II_LINK_ADDR_GROUND --port 47030 --count 5 --interval 0.1 --wait 0.5")
     assert run.returncode == 0, run.stderr
     res = json.loads([ln for ln in run.stdout.splitlines() if ln.startswith('{"sent"')][0])

@@ -24,7 +24,7 @@ forwarder and deletes the namespaces, also when the body raises)::
         link.outage(5.0)                       # cut both directions for 5 s, now
         print(link.stats()["ground->edge"].lost)
 
-The forwarder runs as ``python -m sim.link.emulator forward --state-dir DIR`` and enters the middle
+The forwarder runs as ``python -m sim.link forward --state-dir DIR`` and enters the middle
 namespace itself; a UNIX socket ``DIR/control.sock`` takes JSON-line commands (stats, cut,
 restore, outage, set, stop).  If the process that made the link dies without tearing it down, the
 forwarder notices within 0.5 s and tears the link down itself; :func:`cleanup_stale` removes any
@@ -33,7 +33,6 @@ leftovers of dead owners.  Needs root.
 
 from __future__ import annotations
 
-import argparse
 import atexit
 import dataclasses
 import gc
@@ -344,7 +343,7 @@ def _raise_stop(signum: int, frame: object) -> None:
     raise _Stop()
 
 
-def _forward(state_dir: Path) -> int:
+def run_forwarder(state_dir: Path) -> int:
     """Body of the forwarder process; returns the exit code."""
     cfg = json.loads((state_dir / "forwarder.json").read_text())
     name = cfg["name"]
@@ -890,7 +889,7 @@ class LinkEmulator:
         log = open(self.state_dir / "forwarder.log", "ab")
         try:
             self._forwarder = subprocess.Popen(
-                [self.python, "-m", "sim.link.emulator", "forward", "--state-dir",
+                [self.python, "-m", "sim.link", "forward", "--state-dir",
                  str(self.state_dir)],
                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                 start_new_session=True, env=env, cwd="/",
@@ -1045,24 +1044,3 @@ class LinkEmulator:
         if self._forwarder is not None and self._forwarder.poll() is None:
             out.append(f"forwarder {self._forwarder.pid}")
         return out
-
-
-# --------------------------------------------------------------------------- entry point
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m sim.link.emulator forward --state-dir DIR``: run a forwarder (used by
-    LinkEmulator).
-    """
-    parser = argparse.ArgumentParser(prog="python -m sim.link.emulator", description=main.__doc__)
-    sub = parser.add_subparsers(dest="cmd", required=True)
-    fwd = sub.add_parser("forward", help="run the frame forwarder of a link (internal)")
-    fwd.add_argument("--state-dir", required=True, type=Path)
-    args = parser.parse_args(argv)
-    if args.cmd == "forward":
-        return _forward(args.state_dir)
-    return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
 """Measure an emulated link from inside its namespaces: round trips, one-way delays, loss, rate.
 
-Small UDP/TCP tools run as ``python -m sim.link.probe TOOL ...`` in a host namespace, and Python
+Small UDP/TCP tools run as ``python -m sim.link TOOL ...`` in a host namespace, and Python
 helpers that start them through a :class:`sim.link.emulator.LinkEmulator` and parse their JSON
 output.
 All namespaces share the machine's ``CLOCK_MONOTONIC``, so a timestamp written by the sender and
@@ -19,14 +19,12 @@ Times are seconds (``time.monotonic``), sizes bytes.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import select
 import socket
 import struct
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +43,7 @@ def _out(obj: Any) -> None:
 # --------------------------------------------------------------------------- tools
 
 
-def _echo(bind: str, port: int, duration_s: float) -> int:
+def run_echo(bind: str, port: int, duration_s: float) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((bind, port))
         print("ready", flush=True)
@@ -67,7 +65,7 @@ def _echo(bind: str, port: int, duration_s: float) -> int:
     return 0
 
 
-def _probe(to: str, port: int, count: int, interval_s: float, size: int, wait_s: float) -> int:
+def run_probe(to: str, port: int, count: int, interval_s: float, size: int, wait_s: float) -> int:
     pad = b"\0" * max(0, size - _PROBE.size)
     rtt: dict[int, tuple[float, float]] = {}
     sent_at: dict[int, float] = {}
@@ -113,7 +111,7 @@ def _probe(to: str, port: int, count: int, interval_s: float, size: int, wait_s:
     return 0
 
 
-def _send(to: str, port: int, count: int, interval_s: float, size: int) -> int:
+def run_send(to: str, port: int, count: int, interval_s: float, size: int) -> int:
     pad = b"\0" * max(0, size - _PROBE.size)
     errors = 0
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -131,7 +129,7 @@ def _send(to: str, port: int, count: int, interval_s: float, size: int) -> int:
     return 0
 
 
-def _sink(bind: str, port: int, idle_s: float, duration_s: float, expect: int) -> int:
+def run_sink(bind: str, port: int, idle_s: float, duration_s: float, expect: int) -> int:
     seqs: list[int] = []
     t_send: list[float] = []
     t_recv: list[float] = []
@@ -160,7 +158,7 @@ def _sink(bind: str, port: int, idle_s: float, duration_s: float, expect: int) -
     return 0
 
 
-def _tcp_sink(bind: str, port: int, duration_s: float) -> int:
+def run_tcp_sink(bind: str, port: int, duration_s: float) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as ls:
         ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         ls.bind((bind, port))
@@ -184,7 +182,7 @@ def _tcp_sink(bind: str, port: int, duration_s: float) -> int:
     return 0
 
 
-def _tcp_send(to: str, port: int, nbytes: int, timeout_s: float) -> int:
+def run_tcp_send(to: str, port: int, nbytes: int, timeout_s: float) -> int:
     block = b"\x55" * 65536
     t0 = time.monotonic()
     with socket.create_connection((to, port), timeout=timeout_s) as s:
@@ -199,51 +197,11 @@ def _tcp_send(to: str, port: int, nbytes: int, timeout_s: float) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry: ``python -m sim.link.probe TOOL ...`` (see the module docstring)."""
-    p = argparse.ArgumentParser(prog="python -m sim.link.probe", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="tool", required=True)
-    for tool in ("echo", "sink", "tcp-sink"):
-        t = sub.add_parser(tool)
-        t.add_argument("--bind", required=True, help="address to listen on")
-        t.add_argument("--port", type=int, required=True)
-        t.add_argument("--duration", type=float, default=120.0, help="give up after, s")
-        if tool == "sink":
-            t.add_argument("--idle", type=float, default=2.0, help="stop after silence, s")
-            t.add_argument("--expect", type=int, default=0, help="stop after N datagrams")
-    for tool in ("probe", "send", "tcp-send"):
-        t = sub.add_parser(tool)
-        t.add_argument("--to", required=True, help="address of the server")
-        t.add_argument("--port", type=int, required=True)
-        if tool == "tcp-send":
-            t.add_argument("--bytes", type=int, required=True)
-            t.add_argument("--timeout", type=float, default=60.0, help="s")
-        else:
-            t.add_argument("--count", type=int, default=20)
-            t.add_argument("--interval", type=float, default=0.05, help="between datagrams, s")
-            t.add_argument("--size", type=int, default=64, help="datagram payload, bytes")
-        if tool == "probe":
-            t.add_argument("--wait", type=float, default=3.0, help="wait for late replies, s")
-    a = p.parse_args(argv)
-    if a.tool == "echo":
-        return _echo(a.bind, a.port, a.duration)
-    if a.tool == "probe":
-        return _probe(a.to, a.port, a.count, a.interval, a.size, a.wait)
-    if a.tool == "send":
-        return _send(a.to, a.port, a.count, a.interval, a.size)
-    if a.tool == "sink":
-        return _sink(a.bind, a.port, a.idle, a.duration, a.expect)
-    if a.tool == "tcp-sink":
-        return _tcp_sink(a.bind, a.port, a.duration)
-    return _tcp_send(a.to, a.port, a.bytes, a.timeout)
-
-
 # --------------------------------------------------------------------------- Python helpers
 
 
 def _tool_argv(link: LinkEmulator, tool: str, *args: Any) -> list[str]:
-    return [link.python, "-m", "sim.link.probe", tool, *map(str, args)]
+    return [link.python, "-m", "sim.link", tool, *map(str, args)]
 
 
 def _start_server(
@@ -405,6 +363,3 @@ def tcp_throughput(
     return {"bytes": float(rres["bytes"]), "seconds": seconds,
             "bytes_per_s": rres["bytes"] / seconds if seconds > 0 else float("inf")}
 
-
-if __name__ == "__main__":
-    sys.exit(main())
