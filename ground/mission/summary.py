@@ -18,7 +18,9 @@
     seed               int
 
 Fields may be added in a later version; none is removed or changes meaning without a new
-``version``.
+``version``.  The records are :class:`ground.records.Summary` and its parts.  ``scene.model``
+is the true shape's name, which the mission log and ``sim.scene.Scene.describe()`` call
+``shape``: the summary keeps its version 1 spelling (:data:`ground.records.SUMMARY_SCENE_SHAPE`).
 """
 
 from __future__ import annotations
@@ -32,7 +34,13 @@ from typing import Any
 
 import numpy as np
 
-SUMMARY_VERSION = 1
+from ground.records import (
+    STOP_REASONS,
+    SUMMARY_SCENE_SHAPE,
+    SUMMARY_VERSION,
+    Summary,
+    SummaryScene,
+)
 
 REQUIRED = {
     "version": int,
@@ -45,19 +53,20 @@ REQUIRED = {
     "measurements": list,
     "timing": dict,
 }
-STOP_REASONS = ("converged", "max_measurements", "uninformative")
 
 
-def scene_summary(scene: Any) -> dict[str, Any] | None:
-    """The ``scene`` field from a :class:`sim.scene.Scene` (or an already plain map, or None)."""
+def scene_summary(scene: Any) -> SummaryScene | None:
+    """The ``scene`` field from a :class:`sim.scene.Scene` (or an already plain map, its shape
+    named ``shape`` or ``model``; or None)."""
     if scene is None:
         return None
     if isinstance(scene, Mapping):
         d = dict(scene)
     else:
         d = scene.describe()
-    model = d.get("model", d.get("shape"))
-    out = {"model": model, "params": {k: float(v) for k, v in dict(d["params"]).items()}}
+    shape = d.get("shape", d.get(SUMMARY_SCENE_SHAPE))
+    out: dict[str, Any] = {SUMMARY_SCENE_SHAPE: shape,
+                           "params": {k: float(v) for k, v in dict(d["params"]).items()}}
     for k in ("d_white", "d_black", "sigma", "psf_width"):
         if k in d:
             out[k] = float(d[k])
@@ -69,7 +78,7 @@ def _median(values: Any) -> float:
     return float(np.median(v)) if v else 0.0
 
 
-def build_summary(result: Any, scene: Any = None) -> dict[str, Any]:
+def build_summary(result: Any, scene: Any = None) -> Summary:
     """The summary map of a :class:`ground.mission.loop.MissionResult` (and the true scene if
     known).
     """

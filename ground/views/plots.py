@@ -25,6 +25,8 @@ import numpy as np  # noqa: E402
 from matplotlib import patches  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
 
+from ground.records import FIELD_X, FIELD_Y  # noqa: E402
+
 HYP_COLOR = "#ff9f1c"
 TRUTH_COLOR = "white"
 CHOSEN_COLOR = "#e71d36"
@@ -103,7 +105,7 @@ def figure2(
     step: Any,
     path: str | os.PathLike,
     *,
-    field: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 20.0), (0.0, 30.0)),
+    field: tuple[tuple[float, float], tuple[float, float]] = (FIELD_X, FIELD_Y),
     truth: Mapping[str, Any] | None = None,
     readings: Sequence[Sequence[float]] = (),
     levels: Mapping[str, float] | None = None,
@@ -292,7 +294,7 @@ def mission_figures(
     readings: Sequence[Sequence[float]],
     out_dir: str | os.PathLike,
     *,
-    field: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 20.0), (0.0, 30.0)),
+    field: tuple[tuple[float, float], tuple[float, float]] = (FIELD_X, FIELD_Y),
     truth: Mapping[str, Any] | None = None,
     levels: Mapping[str, float] | None = None,
     tolerance: float | None = None,

@@ -1,0 +1,526 @@
+"""The records of a mission, their topics and fields, and the defaults: each named once, here.
+
+Modelled on bluesky/event-model's ``documents``: one ``TypedDict`` per record, every field
+documented with its unit.  These are the plain-data maps (msgpack in the MCAP mission log, JSON in
+the summary and on the Foxglove plot channels) that other programs read, so their names are a
+contract: a field may be added, but none is renamed or changes meaning without the reader
+(:mod:`ground.logs.reader`) still understanding the old spelling.
+
+This is the lowest layer of ``ground``: it imports nothing from the project.
+
+Spelling, one per quantity:
+
+* the log evidence of a model is ``log_evidence`` / ``log_evidence_err`` (nats) everywhere; logs
+  written before issue 11 spell it ``log_z`` / ``log_z_err`` in their steps
+  (:data:`OLD_EVIDENCE_KEYS`, upgraded when read);
+* the name of the true shape of a simulated scene is ``shape`` in the logs (as
+  ``sim.scene.Scene.describe()`` gives it; a scene map spelling it ``model`` is upgraded when
+  read, :data:`OLD_SCENE_KEYS`), and ``model`` in the summary JSON's ``scene`` field only
+  (:data:`SUMMARY_SCENE_SHAPE`): that file is a published contract (version 1) and keeps it.
+
+Units: lengths in cm, angles in degrees, log evidences and information in nats, times in
+seconds (``*_s``), wall-clock stamps in seconds (``time``) or nanoseconds (``*_ns``) since the
+Unix epoch, readings in the sensor's units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Literal, NotRequired, TypedDict
+
+# =============================================================================================
+# Defaults (lengths cm, readings in sensor units)
+
+FIELD_X = (0.0, 20.0)
+"""x range of the playing field, cm (the 20 cm side)."""
+FIELD_Y = (0.0, 30.0)
+"""y range of the playing field, cm (the 30 cm side)."""
+RADIUS = (1.0, 15.0)
+"""Prior range of a circle's radius, cm."""
+
+D_WHITE = 1.0
+"""Expected reading on white (sensor units)."""
+D_BLACK = 0.0
+"""Expected reading on black (sensor units)."""
+SIGMA = 0.1
+"""Sensor noise standard deviation (sensor units)."""
+
+MODEL = "circle"
+"""Hypothesis family fitted by default."""
+COMPARE_MODELS = ("circle", "square")
+"""Models whose evidences a mission compares by default."""
+SEED = 0
+"""Default mission seed."""
+TOLERANCE_CM = 0.25
+"""Stop when every parameter's posterior sd is below this, cm (angles: the rotation that moves
+the shape's edge by this much)."""
+MAX_MEASUREMENTS = 200
+"""Stop after this many readings."""
+N_LIVE = 400
+"""Nested-sampling live points of a step's inference."""
+CONFIRM_N_LIVE = 4 * N_LIVE
+"""Live points of the finer run that confirms a stop (0: no confirmation)."""
+CONFIRM_MARGIN = 1.1
+"""The finer run also decides when every sd is below this many times its tolerance."""
+DECIDE_MODELS = 0.0
+"""Lead in nats the best compared model must reach before a mission stops (0: do not wait)."""
+SPACING_CM = 1.0
+"""Spacing of the coarse candidate grid, cm."""
+SEARCH_SPACING_CM = 0.5
+"""Spacing of the candidate grid while the shape is still searched for, cm."""
+K_HYPOTHESES = 150
+"""K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
+
+LOG_DIR = "missions"
+"""Directory of a mission log whose path is not given."""
+
+# =============================================================================================
+# The MCAP mission log: topics and names
+
+MESSAGE_ENCODING = "msgpack"
+"""MCAP message encoding of the mission and protocol channels (the MCAP registry's ``msgpack``,
+schemaless: schema id 0)."""
+PROFILE = ""
+"""MCAP header profile (none of the registered profiles applies)."""
+LIBRARY = "intelligent-instrument missionlog"
+"""MCAP header library of the files this package writes."""
+METADATA_MISSION = "mission"
+"""Name of the MCAP metadata record holding :class:`MissionMetadata`."""
+
+TOPIC_CONFIG = "/mission/config"
+"""Once at the start: :class:`ConfigRecord`."""
+TOPIC_STEP = "/mission/step"
+"""Every step of the ground's reasoning: :class:`StepRecord`."""
+TOPIC_READING = "/mission/reading"
+"""Every reading the ground accepted: :class:`ReadingRecord`."""
+TOPIC_RESULT = "/mission/result"
+"""Once at the end: :class:`ResultRecord`."""
+TOPIC_EVENT = "/mission/event"
+"""Notes such as "resumed from a log": :class:`EventRecord`."""
+MISSION_TOPICS = (TOPIC_CONFIG, TOPIC_STEP, TOPIC_READING, TOPIC_RESULT, TOPIC_EVENT)
+PROTOCOL_PREFIX = "/protocol"
+"""``/protocol/<side>/<direction>/<key>``: protocol messages byte for byte (the protocol's own
+msgpack bytes)."""
+SIDES = ("ground", "edge")
+"""Who sent or received a logged protocol message."""
+DIRECTIONS = ("sent", "received")
+
+# Foxglove display channels (foxglove-sdk protobuf schemas; lengths in metres there, = cm / 100)
+TOPIC_FIELD = "/display/field"
+"""SceneUpdate: the black field."""
+TOPIC_TRUTH = "/display/truth"
+"""SceneUpdate: the true shape, when known (simulation)."""
+TOPIC_HYPOTHESES = "/display/hypotheses"
+"""SceneUpdate: outlines of the K posterior hypotheses and of the posterior mean."""
+TOPIC_READINGS = "/display/readings"
+"""SceneUpdate: every reading so far, a sphere shaded by its value."""
+TOPIC_NEXT = "/display/next"
+"""SceneUpdate: the point chosen for the next reading."""
+TOPIC_ENTROPY = "/display/entropy"
+"""Grid: entropy of the predicted reading over the candidate lattice (float32 ``entropy``)."""
+TOPIC_ENTROPY_POINTS = "/display/entropy_points"
+"""SceneUpdate: the entropy of candidates off a lattice, as coloured cubes."""
+TOPIC_ARM = "/display/arm"
+"""FrameTransforms: ``field`` -> ``sensor`` at the point of the last reading."""
+TOPIC_JOINTS = "/display/joints"
+"""JointStates: the arm's joint angles (radians) when the reading has them."""
+# schemaless JSON for Foxglove's Plot panel
+TOPIC_PLOT_POSTERIOR = "/plot/posterior"
+""":class:`PlotPosterior` every step."""
+TOPIC_PLOT_READING = "/plot/reading"
+""":class:`PlotReading` every reading."""
+DISPLAY_TOPICS = (TOPIC_FIELD, TOPIC_TRUTH, TOPIC_HYPOTHESES, TOPIC_READINGS, TOPIC_NEXT,
+                  TOPIC_ENTROPY, TOPIC_ENTROPY_POINTS, TOPIC_ARM, TOPIC_JOINTS,
+                  TOPIC_PLOT_POSTERIOR, TOPIC_PLOT_READING)
+
+# =============================================================================================
+# Old spellings (read, never written)
+
+OLD_EVIDENCE_KEYS = {"log_z": "log_evidence", "log_z_err": "log_evidence_err"}
+"""Old -> current keys of a :class:`ModelEvidence` in a step's ``models`` (logs before issue 11)."""
+OLD_SCENE_KEYS = {"model": "shape"}
+"""Old -> current keys of a :class:`SceneRecord` (a scene described as the summary does)."""
+SUMMARY_SCENE_SHAPE = "model"
+"""Key of the true shape's name in the summary's ``scene`` (version 1 contract; the logs say
+``shape``)."""
+
+# =============================================================================================
+# Records shared by several others
+
+StopReason = Literal["converged", "max_measurements", "uninformative"]
+"""Why a mission stopped."""
+STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative")
+
+
+class FieldRecord(TypedDict):
+    """The rectangular field, cm."""
+
+    #: x range [low, high], cm.
+    x: list[float]
+    #: y range [low, high], cm.
+    y: list[float]
+
+
+class LevelsRecord(TypedDict):
+    """Sensor levels (sensor units)."""
+
+    #: Expected reading on white.
+    d_white: float
+    #: Expected reading on black.
+    d_black: float
+    #: Noise standard deviation (> 0).
+    sigma: float
+
+
+class SceneRecord(TypedDict):
+    """A simulated scene as ``sim.scene.Scene.describe()`` gives it (the truth; None for a real
+    arm)."""
+
+    #: Name of the true shape: ``circle`` or ``square``.
+    shape: str
+    #: True parameters by name: circle ``x0``, ``y0``, ``r`` (cm); square ``x0``, ``y0``,
+    #: ``half`` (cm), ``angle`` (degrees).
+    params: dict[str, float]
+    #: Level on white (sensor units).
+    d_white: float
+    #: Level on black (sensor units).
+    d_black: float
+    #: Noise sd (sensor units).
+    sigma: float
+    #: FWHM of the sensor's Gaussian footprint, cm (0: a point sensor).
+    psf_width: NotRequired[float]
+    #: The field the scene lies on, cm.
+    field: NotRequired[FieldRecord]
+
+
+class ModelEvidence(TypedDict):
+    """The evidence of one model on the readings so far."""
+
+    #: Natural log of the evidence, nats.
+    log_evidence: float
+    #: Its standard error, nats.
+    log_evidence_err: float
+
+
+class MissionConfigRecord(TypedDict):
+    """``ground.mission.config.MissionConfig.to_dict()``: everything that decides a mission."""
+
+    #: Hypothesis family fitted (``circle`` or ``square``).
+    model: str
+    #: Sensor levels and noise.
+    levels: LevelsRecord
+    #: The field, cm.
+    field: FieldRecord
+    #: Stopping tolerance on every posterior sd, cm.
+    tolerance_cm: float
+    #: Per-parameter overrides of the tolerance (model units).
+    tolerances: dict[str, float]
+    #: Stop after this many readings.
+    max_measurements: int
+    #: Mission seed (step n draws from ``default_rng([seed, n, purpose])``).
+    seed: int
+    #: Live points of a step's inference.
+    n_live: int
+    #: Live points of the confirming run (0: none).
+    confirm_n_live: int
+    #: The confirming run also decides below this many tolerances.
+    confirm_margin: float
+    #: Lead (nats) the best model must reach before stopping (0: do not wait).
+    decide_models: float
+    #: ``ground.science.inquiry.InquiryConfig.to_dict()`` (grid spacings in cm, ...).
+    inquiry: dict[str, Any]
+    #: Models whose evidence is compared.
+    compare_models: list[str]
+    #: Compute every compared model's evidence at every step.
+    evidence_every_step: bool
+    #: Name of the arm's workspace (``field``: the whole field).
+    reachable: str
+    #: Mission id (12 hex digits) or None.
+    mission_id: str | None
+    #: The simulated scene carried into logs and figures (None for a real arm).
+    scene: SceneRecord | None
+
+
+# =============================================================================================
+# The mission log's records
+
+
+class ConfigRecord(TypedDict):
+    """``/mission/config``: once, at the start of a mission."""
+
+    #: Mission id (12 hex digits).
+    mission_id: str
+    #: The mission's configuration (with its seed).
+    config: MissionConfigRecord
+    #: Versions of this package and of the libraries that shape the results, and the git commit.
+    software: dict[str, str]
+    #: Start time, ISO 8601 UTC.
+    started_utc: str
+    #: Command line of the writing process.
+    argv: list[str]
+    #: The true scene when simulated, else None.
+    scene: SceneRecord | None
+    #: Other plain data worth keeping (source kind, instrument, host names).
+    context: dict[str, Any]
+
+
+class MissionMetadata(TypedDict):
+    """The MCAP metadata record :data:`METADATA_MISSION` (all values strings, as MCAP wants)."""
+
+    mission_id: str
+    #: Mission seed.
+    seed: str
+    #: Model fitted.
+    model: str
+    #: Version of this package.
+    software_version: str
+    #: Start time, ISO 8601 UTC.
+    started_utc: str
+
+
+class StepRecord(TypedDict):
+    """``/mission/step``: the ground's reasoning at one step (``ground.mission.loop.Step``)."""
+
+    #: Readings so far.
+    n: int
+    #: Fitted model and its parameters' names and units.
+    model: str
+    names: list[str]
+    units: list[str]
+    #: Posterior mean, sd and 95% interval per parameter (model units: cm, degrees).
+    mean: list[float]
+    sd: list[float]
+    lo95: list[float]
+    hi95: list[float]
+    #: The stopping rule's tolerance on each sd (model units).
+    tolerances: list[float]
+    #: Evidence per model computed at this step.
+    models: dict[str, ModelEvidence]
+    #: The K equally weighted posterior hypotheses, K rows of parameters (model units).
+    hypotheses: list[list[float]]
+    #: Every candidate scored (cm); the first ``n_coarse`` are the jittered coarse grid.
+    candidates_x: list[float]
+    candidates_y: list[float]
+    #: Entropy of the predicted reading at each candidate, nats.
+    entropy: list[float]
+    #: Expected information of each candidate, nats.
+    information: list[float]
+    #: How many of the candidates are the coarse grid (the entropy map).
+    n_coarse: int
+    #: The next reading's point (x, y), cm; None when the mission stops here.
+    chosen: list[float] | None
+    #: Its expected information, nats.
+    chosen_information: float | None
+    #: The stopping decision (``stop_reason`` None while going on).
+    stop: bool
+    converged: bool
+    stop_reason: str | None
+    #: Which hypotheses scored the candidates, and how many.
+    scoring_source: str
+    scoring_size: int
+    #: Inquiry criterion used (``entropy``, ``variance`` or ``discriminate``).
+    criterion: str
+    #: Compute time of this step's inference and inquiry, s.
+    inference_s: float
+    inquiry_s: float
+
+
+class ReadingRecord(TypedDict):
+    """``/mission/reading``: one reading the ground accepted (fsynced before the loop goes on)."""
+
+    #: Number of the reading, 1, 2, ... (also the MCAP sequence).
+    n: int
+    #: The reading (sensor units).
+    value: float
+    #: Where it was taken, cm (None: at the requested point).
+    x: float | None
+    y: float | None
+    #: Where the ground asked for it, cm.
+    requested_x: float | None
+    requested_y: float | None
+    #: What else the source knows (request id, joint angles in degrees, ...).
+    extras: dict[str, Any]
+
+
+class ParamEstimate(TypedDict):
+    """The posterior of one parameter (model units: cm, degrees)."""
+
+    mean: float
+    sd: float
+    #: 95% credible interval.
+    lo95: float
+    hi95: float
+    unit: str
+    #: The stopping rule's bound on sd.
+    tolerance: float
+    #: sd below the tolerance.
+    settled: bool
+    #: Period of a periodic parameter (a square's angle: 90 degrees).
+    period: NotRequired[float]
+
+
+class Estimate(TypedDict):
+    """The estimate of a mission: model fitted and the posterior of each parameter."""
+
+    model: str
+    params: dict[str, ParamEstimate]
+
+
+class ResultTiming(TypedDict):
+    """Times of a mission, s."""
+
+    #: Whole mission, wall clock.
+    wall_s: float
+    #: Compute time of every step's inference and inquiry.
+    inference_s: list[float]
+    inquiry_s: list[float]
+
+
+class ResultRecord(TypedDict):
+    """``/mission/result``: once, at the end (``ground.mission.loop.MissionResult``)."""
+
+    #: Every sd below its tolerance.
+    converged: bool
+    #: Why the mission stopped.
+    stop_reason: StopReason
+    #: Readings used (prior ones included).
+    n_measurements: int
+    estimate: Estimate
+    #: Evidence of every compared model on the final readings.
+    models: dict[str, ModelEvidence]
+    #: Every reading in order (the :class:`ReadingRecord` fields without ``n``).
+    measurements: list[dict[str, Any]]
+    timing: ResultTiming
+    #: Steps whose recomputed choice differed from a prior reading's request (resume).
+    resume_divergences: list[int]
+    seed: int
+    config: MissionConfigRecord
+
+
+class EventRecord(TypedDict):
+    """``/mission/event``: a note; other plain fields depend on the kind."""
+
+    #: ``resumed``, ``restart``, ``resume_mismatch``, ...
+    kind: str
+    #: When, s since the Unix epoch.
+    time: float
+
+
+# =============================================================================================
+# The summary JSON (``ii mission --summary``), version 1
+
+SUMMARY_VERSION = 1
+
+
+class SummaryScene(TypedDict):
+    """The summary's ``scene``: the true scene when simulated."""
+
+    #: Name of the true shape (the logs' ``shape``; see :data:`SUMMARY_SCENE_SHAPE`).
+    model: str
+    #: True parameters by name (cm, degrees).
+    params: dict[str, float]
+    d_white: NotRequired[float]
+    d_black: NotRequired[float]
+    sigma: NotRequired[float]
+    #: Footprint FWHM, cm.
+    psf_width: NotRequired[float]
+
+
+class SummaryParam(TypedDict):
+    """One parameter of the summary's estimate (model units)."""
+
+    mean: float
+    sd: float
+    lo95: float
+    hi95: float
+    unit: str
+    #: The stopping rule's bound on sd (added within version 1).
+    tolerance: NotRequired[float]
+    #: sd below it (added within version 1).
+    settled: NotRequired[bool]
+
+
+class SummaryEstimate(TypedDict):
+    model: str
+    params: dict[str, SummaryParam]
+
+
+class SummaryMeasurement(TypedDict):
+    """Where a reading was taken (cm) and what it read (sensor units)."""
+
+    x: float
+    y: float
+    value: float
+
+
+class SummaryTiming(TypedDict):
+    """Times, s."""
+
+    wall_s: float
+    inference_s_median: float
+    inquiry_s_median: float
+
+
+class Summary(TypedDict):
+    """The mission summary JSON, version :data:`SUMMARY_VERSION` (see ground.mission.summary)."""
+
+    version: int
+    scene: SummaryScene | None
+    converged: bool
+    stop_reason: StopReason
+    n_measurements: int
+    estimate: SummaryEstimate
+    #: Evidence per compared model, nats.
+    models: dict[str, ModelEvidence]
+    #: Every reading in order.
+    measurements: list[SummaryMeasurement]
+    timing: SummaryTiming
+    seed: int
+
+
+# =============================================================================================
+# The Foxglove plot channels (JSON)
+
+
+class PlotPosterior(TypedDict, total=False):
+    """``/plot/posterior`` every step (keys missing when not known at that step)."""
+
+    #: Readings so far.
+    n: int
+    #: Posterior mean and sd by parameter name (model units).
+    mean: dict[str, float]
+    sd: dict[str, float]
+    #: Log evidence by model, nats.
+    log_evidence: dict[str, float]
+    #: Largest entropy over the coarse candidates, nats.
+    max_entropy: float
+    #: Expected information of the chosen point, nats.
+    chosen_information: float
+
+
+class PlotReading(TypedDict):
+    """``/plot/reading`` every reading."""
+
+    n: int
+    #: Where it was taken, cm.
+    x: float
+    y: float
+    #: The reading (sensor units).
+    value: float
+
+
+# =============================================================================================
+# Field access that every reader of a reading needs
+
+_POINT_KEYS = (("x", "y"), ("reached_x", "reached_y"), ("requested_x", "requested_y"),
+               ("target_x", "target_y"))
+
+
+def reading_point(r: Mapping[str, Any]) -> tuple[float, float]:
+    """The point (cm) a reading record was taken at: the reached point if known, else the
+    requested one.  Raises ``ValueError`` if it has neither."""
+    for kx, ky in _POINT_KEYS:
+        if r.get(kx) is not None and r.get(ky) is not None:
+            return float(r[kx]), float(r[ky])
+    raise ValueError(f"mission log: reading {r.get('n')} has no point (x, y)")
+
