@@ -199,7 +199,7 @@ def journal_readings(path: Path | str, mission: str) -> dict[str, int]:
 
 def log_request_ids(path: Path | str) -> list[str]:
     """Request ids of the readings of a mission log, in order."""
-    from ground.logs.missionlog import read_readings
+    from ground.logs.reader import read_readings
 
     return [r.get("extras", {}).get("request_id") for r in read_readings(path)]
 

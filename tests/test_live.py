@@ -22,8 +22,8 @@ from pathlib import Path
 import pytest
 import websockets
 
-from ground.logs.missionlog import load_mission
-from ground.views import display
+from ground import records
+from ground.logs.reader import load_mission
 from ground.views.live import LiveDisplay
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
@@ -57,7 +57,7 @@ async def _subscribe_and_collect(url: str, topics: list[str], want_readings: int
             sid, log_time = struct.unpack_from("<IQ", frame, 1)
             assert log_time > 0
             got[sub_topic[sid]].append(frame[13:])
-            if len(got[display.TOPIC_PLOT_READING]) >= want_readings:
+            if len(got[records.TOPIC_PLOT_READING]) >= want_readings:
                 return channels, got
     raise AssertionError(f"timed out; received { {t: len(v) for t, v in got.items()} }")
 
@@ -81,7 +81,7 @@ def test_ii_mission_foxglove_serves_readings(tmp_path: Path) -> None:
             m = re.search(r"ws://127\.0\.0\.1:\d+", line)
             url = m.group(0) if m else None
         assert url
-        topics = [display.TOPIC_PLOT_READING, display.TOPIC_READINGS, display.TOPIC_ENTROPY]
+        topics = [records.TOPIC_PLOT_READING, records.TOPIC_READINGS, records.TOPIC_ENTROPY]
         channels, got = asyncio.run(_subscribe_and_collect(url, topics, want_readings=1))
         out, err = proc.communicate(timeout=120)
     finally:
@@ -89,11 +89,11 @@ def test_ii_mission_foxglove_serves_readings(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
-    assert channels[display.TOPIC_READINGS]["schemaName"] == "foxglove.SceneUpdate"
-    assert channels[display.TOPIC_READINGS]["encoding"] == "protobuf"
-    assert channels[display.TOPIC_ENTROPY]["schemaName"] == "foxglove.Grid"
-    first = json.loads(got[display.TOPIC_PLOT_READING][0])
-    assert got[display.TOPIC_READINGS], "scene update of the readings arrived"
+    assert channels[records.TOPIC_READINGS]["schemaName"] == "foxglove.SceneUpdate"
+    assert channels[records.TOPIC_READINGS]["encoding"] == "protobuf"
+    assert channels[records.TOPIC_ENTROPY]["schemaName"] == "foxglove.Grid"
+    first = json.loads(got[records.TOPIC_PLOT_READING][0])
+    assert got[records.TOPIC_READINGS], "scene update of the readings arrived"
     # what the viewer saw is what the log holds
     log = load_mission(log_path)
     r = log.readings[first["n"] - 1]
@@ -106,7 +106,7 @@ def test_live_display_advertises_before_first_reading_and_stops() -> None:
     readings = [{"value": 0.25 * k, "x": 1.0 + k, "y": 2.0} for k in range(3)]
 
     def mission() -> None:
-        for topic in (display.TOPIC_PLOT_READING, display.TOPIC_HYPOTHESES):
+        for topic in (records.TOPIC_PLOT_READING, records.TOPIC_HYPOTHESES):
             assert live.wait_subscribed(20, topic)
         live.on_start({"model": "circle", "field": {"x": [0, 20], "y": [0, 30]}})
         for n, r in enumerate(readings, start=1):
@@ -119,10 +119,10 @@ def test_live_display_advertises_before_first_reading_and_stops() -> None:
     t.start()
     try:
         _, got = asyncio.run(_subscribe_and_collect(
-            live.url, [display.TOPIC_PLOT_READING, display.TOPIC_HYPOTHESES], want_readings=3))
+            live.url, [records.TOPIC_PLOT_READING, records.TOPIC_HYPOTHESES], want_readings=3))
     finally:
         t.join(timeout=30)
         live.on_finish({})  # stops the server
     assert live.closed
-    assert [json.loads(p)["value"] for p in got[display.TOPIC_PLOT_READING]] == [0.0, 0.25, 0.5]
-    assert len(got[display.TOPIC_HYPOTHESES]) == 3
+    assert [json.loads(p)["value"] for p in got[records.TOPIC_PLOT_READING]] == [0.0, 0.25, 0.5]
+    assert len(got[records.TOPIC_HYPOTHESES]) == 3

@@ -5,6 +5,7 @@ Real MCAP files and real processes (SIGKILL), no mocks.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -21,18 +22,14 @@ from mcap.reader import make_reader
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from ground.logs.missionlog import (
-    TOPIC_READING,
-    TOPIC_STEP,
-    MissionLogWriter,
-    compare_records,
-    load_mission,
-    plain,
-    read_readings,
-    recover,
-    scan,
-)
+from ground import records
+from ground.logs.codec import compare_records, plain, unpack
+from ground.logs.reader import iter_topic, load_mission, read_readings, scan, upgrade_record
+from ground.logs.recover import recover
+from ground.logs.writer import MissionLogWriter
+from ground.records import TOPIC_READING, TOPIC_STEP
 from ground.views import display
+from ground.views.display import FoxgloveChannels
 from protocol import messages as pm
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,7 +49,8 @@ def synthetic_step(n: int, rng: np.random.Generator, stop: bool = False) -> dict
     return {
         "n": n, "model": "circle", "names": ["x0", "y0", "r"], "units": ["cm", "cm", "cm"],
         "mean": rng.random(3) * 10, "sd": rng.random(3), "lo95": rng.random(3),
-        "hi95": rng.random(3), "models": {"circle": {"log_z": -n * 1.5, "log_z_err": 0.1}},
+        "hi95": rng.random(3),
+        "models": {"circle": {"log_evidence": -n * 1.5, "log_evidence_err": 0.1}},
         "hypotheses": rng.random((150, 3)) * [20, 30, 5],
         "candidates_x": cx, "candidates_y": cy, "entropy": ent, "information": ent,
         "n_coarse": cx.size, "chosen": None if stop else (float(cx[0]), float(cy[0])),
@@ -65,7 +63,7 @@ def synthetic_step(n: int, rng: np.random.Generator, stop: bool = False) -> dict
 def write_synthetic(path: Path, n_readings: int = 12, seed: int = 0) -> list[dict]:
     """Write a synthetic mission (steps, readings, protocol messages); returns the readings."""
     rng = np.random.default_rng(seed)
-    w = MissionLogWriter(path, scene=SCENE)
+    w = MissionLogWriter(path, scene=SCENE, channels=[FoxgloveChannels()])
     w.on_start(CONFIG)
     seq = pm.Sequencer("ground/test")
     readings = []
@@ -142,12 +140,12 @@ def test_log_reads_back_with_standard_reader(tmp_path: Path) -> None:
     assert got_readings == readings
     assert protocol_kinds == ["measure", "reading"] * len(readings)
     for t in ("/mission/config", TOPIC_STEP, TOPIC_READING, "/mission/result",
-              display.TOPIC_FIELD, display.TOPIC_TRUTH, display.TOPIC_HYPOTHESES,
-              display.TOPIC_ENTROPY, display.TOPIC_READINGS, display.TOPIC_ARM,
-              display.TOPIC_JOINTS):
+              records.TOPIC_FIELD, records.TOPIC_TRUTH, records.TOPIC_HYPOTHESES,
+              records.TOPIC_ENTROPY, records.TOPIC_READINGS, records.TOPIC_ARM,
+              records.TOPIC_JOINTS):
         assert t in topics, t
-    assert topics[display.TOPIC_ENTROPY].schema_id
-    assert summary.schemas[topics[display.TOPIC_ENTROPY].schema_id].name == "foxglove.Grid"
+    assert topics[records.TOPIC_ENTROPY].schema_id
+    assert summary.schemas[topics[records.TOPIC_ENTROPY].schema_id].name == "foxglove.Grid"
     log = load_mission(path)
     assert log.complete and log.error is None
     assert log.readings == readings
@@ -162,7 +160,7 @@ def test_steps_round_trip_exactly(tmp_path: Path) -> None:
     path = tmp_path / "m.mcap"
     rng = np.random.default_rng(3)
     steps = [synthetic_step(n, rng) for n in range(3)]
-    with MissionLogWriter(path, display=False) as w:
+    with MissionLogWriter(path) as w:  # no channels plugged in: no display
         w.on_start(CONFIG)
         for s in steps:
             w.on_step(s)
@@ -243,7 +241,7 @@ CHILD = textwrap.dedent(
     sys.path.insert(0, {root!r})
     sys.path.insert(0, {tests!r})
     from test_missionlog import CONFIG, SCENE, synthetic_step
-    from ground.logs.missionlog import MissionLogWriter
+    from ground.logs.writer import MissionLogWriter
 
     w = MissionLogWriter({path!r}, scene=SCENE)
     w.on_start(CONFIG)
@@ -308,7 +306,7 @@ def test_resume_continues_the_same_file(tmp_path: Path) -> None:
     ends, upto = chunk_layout(full)
     cut = ends[upto.index(3)] + 100  # 3 readings, then part of the next record
     path.write_bytes(data[:cut])
-    w, log = MissionLogWriter.resume(path)
+    w, log = MissionLogWriter.resume(path, channels=[FoxgloveChannels()])
     assert len(log.readings) == 3 and not log.complete
     rng = np.random.default_rng(0)
     w.on_start(CONFIG)  # the loop starts again
@@ -326,6 +324,10 @@ def test_resume_continues_the_same_file(tmp_path: Path) -> None:
     assert [s["n"] for s in final.steps] == list(range(6))
     assert [e["kind"] for e in final.events] == ["resumed", "restart"]
     assert not path.with_name(path.name + ".resume-tmp").exists()
+    # the display plug-in goes on where the cut left it: one plot point per reading, none twice
+    assert final.channels[records.TOPIC_PLOT_READING][2] == 6
+    plot = [json.loads(m.data) for m in _raw_messages(path, records.TOPIC_PLOT_READING)]
+    assert [p["n"] for p in plot] == [1, 2, 3, 4, 5, 6]
 
 
 def test_resume_mismatch_is_reported(tmp_path: Path) -> None:
@@ -503,7 +505,7 @@ def test_entropy_grid_puts_each_candidate_in_its_cell() -> None:
         step[k] = np.asarray(step[k])[keep]
     step["n_coarse"] = int(keep.sum())
     msgs = display.DisplayState.from_config(CONFIG, SCENE).on_step(plain(step), 1)
-    grid = next(m for m in msgs if m.topic == display.TOPIC_ENTROPY)
+    grid = next(m for m in msgs if m.topic == records.TOPIC_ENTROPY)
     assert grid.schema_name == "foxglove.Grid" and grid.message_encoding == "protobuf"
     f = _pb_fields(grid.data)
     # Grid fields: 3 pose, 4 column_count, 5 cell_size, 6 row_stride, 7 cell_stride, 9 data
@@ -524,3 +526,143 @@ def test_entropy_grid_puts_each_candidate_in_its_cell() -> None:
     assert np.allclose(cells[row, col], e.astype(np.float32))
     assert np.isnan(cells).sum() == cells.size - len(e)
     assert abs(dx - 0.01) < 1e-12 and abs(dy - 0.01) < 1e-12  # 1 cm cells, in metres
+
+
+# --------------------------------------------------------------------------- records, plug-ins
+
+
+def _raw_messages(path: Path, topic: str) -> list[McapMessage]:
+    """Every MCAP message on ``topic`` (any encoding, bytes as written), in file order."""
+    s = scan(path)
+    cids = {cid for cid, ch in s.channels.items() if ch.topic == topic}
+    return [m for m in s.messages if m.channel_id in cids]
+
+
+OLD_SCENE = {"model": "circle", "params": {"x0": 12.0, "y0": 17.0, "r": 4.0},
+             "d_white": 1.0, "d_black": 0.0, "sigma": 0.1}
+
+
+def write_old_style(path: Path, n_readings: int = 3) -> list[dict]:
+    """A log as a writer before issue 11 left it: steps' evidences spelled ``log_z`` /
+    ``log_z_err``, the scene's shape under ``model``; written record by record through the raw
+    writer (no upgrade on the way).  Returns the old-style steps."""
+    rng = np.random.default_rng(5)
+    steps = []
+    with MissionLogWriter(path) as w:
+        cfg = {**CONFIG, "scene": OLD_SCENE}
+        w.write(records.TOPIC_CONFIG, {"mission_id": "m-old", "config": cfg, "software": {},
+                                       "started_utc": "2025-01-01T00:00:00+00:00", "argv": [],
+                                       "scene": OLD_SCENE, "context": {}})
+        for n in range(n_readings + 1):
+            step = plain(synthetic_step(n, rng, stop=n == n_readings))
+            step["models"] = {"circle": {"log_z": -1.5 * n, "log_z_err": 0.1},
+                              "square": {"log_z": -2.0 * n, "log_z_err": 0.2}}
+            w.write(TOPIC_STEP, step)
+            steps.append(step)
+            if n < n_readings:
+                w.write(TOPIC_READING, {"n": n + 1, "value": 0.5, "x": 1.0 * n, "y": 2.0})
+        w.write(records.TOPIC_RESULT, {"converged": True, "stop_reason": "converged",
+                                       "n_measurements": n_readings, "config": cfg})
+    return steps
+
+
+def test_a_log_in_old_spelling_reads_back_in_the_current_one(tmp_path: Path) -> None:
+    path = tmp_path / "old.mcap"
+    old_steps = write_old_style(path)
+    raw = [unpack(m.data) for m in _raw_messages(path, TOPIC_STEP)]
+    assert raw[1]["models"]["circle"] == {"log_z": -1.5, "log_z_err": 0.1}  # as written
+    log = load_mission(path)
+    assert len(log.steps) == len(old_steps) == 4
+    for got, old in zip(log.steps, old_steps, strict=True):
+        assert got["models"] == {
+            name: {"log_evidence": m["log_z"], "log_evidence_err": m["log_z_err"]}
+            for name, m in old["models"].items()}
+        rest = {k: v for k, v in got.items() if k != "models"}
+        assert compare_records(rest, {k: v for k, v in old.items() if k != "models"}) == []
+    assert log.scene == {"shape": "circle", **{k: v for k, v in OLD_SCENE.items()
+                                               if k != "model"}}
+    assert log.config["scene"] == log.scene and log.result["config"]["scene"] == log.scene
+    assert [r["models"] for _, r in iter_topic(path, TOPIC_STEP)] == [
+        s["models"] for s in log.steps]
+
+
+def test_a_record_already_current_is_left_as_it_is() -> None:
+    step = {"n": 0, "models": {"circle": {"log_evidence": 1.0, "log_evidence_err": 0.1}}}
+    assert upgrade_record(TOPIC_STEP, step) is step
+    assert upgrade_record(records.TOPIC_CONFIG, {"scene": SCENE, "config": CONFIG}) == {
+        "scene": SCENE, "config": CONFIG}
+    both = {"models": {"c": {"log_z": 1.0, "log_evidence": 2.0}}}  # the current key wins
+    assert upgrade_record(TOPIC_STEP, both)["models"]["c"] == {"log_evidence": 2.0}
+
+
+def test_the_writer_logs_one_spelling_whatever_it_is_given(tmp_path: Path) -> None:
+    """A step handed over in the old spelling (a mission loop before the rename) is logged,
+    checked on resume and drawn in the current one."""
+    path = tmp_path / "m.mcap"
+    rng = np.random.default_rng(2)
+    step = synthetic_step(0, rng)
+    step["models"] = {"circle": {"log_z": -3.0, "log_z_err": 0.2}}
+    with MissionLogWriter(path, scene=OLD_SCENE, channels=[FoxgloveChannels()]) as w:
+        w.on_start({**CONFIG, "scene": OLD_SCENE})
+        w.on_step(step)
+    (m,) = _raw_messages(path, TOPIC_STEP)
+    assert unpack(m.data)["models"] == {"circle": {"log_evidence": -3.0,
+                                                   "log_evidence_err": 0.2}}
+    (c,) = _raw_messages(path, records.TOPIC_CONFIG)
+    cfg = unpack(c.data)
+    assert cfg["scene"]["shape"] == "circle" and "model" not in cfg["scene"]
+    assert cfg["config"]["scene"]["shape"] == "circle"
+    (p,) = _raw_messages(path, records.TOPIC_PLOT_POSTERIOR)
+    assert json.loads(p.data)["log_evidence"] == {"circle": -3.0}
+    w2, log = MissionLogWriter.resume(path)
+    w2.on_start({**CONFIG, "scene": OLD_SCENE})
+    w2.on_step(step)  # the loop replays it, still in the old spelling: no mismatch
+    w2.close()
+    assert w2.resume_mismatches == []
+
+
+def test_foxglove_plug_in_writes_what_the_display_state_makes(tmp_path: Path) -> None:
+    """The log's display channels are exactly the messages of :class:`DisplayState` for the
+    logged records at their log times (topics, schemas, bytes), as before the plug-in."""
+    path = tmp_path / "m.mcap"
+    write_synthetic(path, n_readings=4)
+    s = scan(path)
+    log = load_mission(path)
+    state = display.DisplayState.from_config(log.config, log.scene)
+    want: list[tuple[str, str, bytes]] = []
+    steps, readings = iter(log.steps), iter(log.readings)
+    make = None  # the display messages of the last record, at a log time
+    for m in s.messages:
+        topic = s.channels[m.channel_id].topic
+        if topic == records.TOPIC_CONFIG:
+            make = state.on_start
+        elif topic == TOPIC_STEP:
+            make = functools.partial(state.on_step, next(steps))
+        elif topic == TOPIC_READING:
+            make = functools.partial(state.on_reading, next(readings))
+        elif topic in records.DISPLAY_TOPICS and make is not None:
+            want += [(d.topic, d.schema_name, d.data) for d in make(m.log_time)]
+            make = None
+    got = []
+    for m in s.messages:
+        ch = s.channels[m.channel_id]
+        if ch.topic in records.DISPLAY_TOPICS:
+            schema = s.schemas[ch.schema_id].name if ch.schema_id else ""
+            got.append((ch.topic, schema, m.data))
+    assert len(got) == len(want) > 20
+    assert got == want
+
+
+def test_the_logs_package_does_not_import_the_views() -> None:
+    """Layers: the logs import neither the views nor anything above them, and the records
+    module imports nothing of the project."""
+    code = ("import sys, ground.logs.missionlog, ground.logs.replay; "
+            "bad = sorted(m for m in sys.modules if m.startswith(('ground.views', "
+            "'ground.cli', 'ground.remote', 'ground.bench'))); "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+    code = ("import sys, ground.records; "
+            "mine = sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('ground', 'edge', 'sim', 'protocol')); "
+            "assert mine == ['ground', 'ground.records'], mine")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

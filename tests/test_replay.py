@@ -15,23 +15,18 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from ground.cli import main as ii
-from ground.logs.missionlog import (
-    TOPIC_READING,
-    MissionLogWriter,
-    compare_records,
-    load_mission,
-    pack,
-    plain,
-    recover,
-    scan,
-    unpack,
-)
+from ground.logs.codec import compare_records, pack, plain, unpack
+from ground.logs.reader import load_mission, scan
+from ground.logs.recover import recover
 from ground.logs.replay import DECISION_KEYS, config_from_dict, replay
+from ground.logs.writer import MissionLogWriter
 from ground.mission.config import MissionConfig
 from ground.mission.loop import run_mission
 from ground.mission.sources import SceneSource, simulated_scene
+from ground.records import TOPIC_CONFIG, TOPIC_READING, TOPIC_RESULT, TOPIC_STEP
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import Field, Levels
+from ground.views.display import FoxgloveChannels
 from sim.scene import Sensor
 
 # small and fast, yet a real mission: nested sampling + entropy inquiry on a 2 cm grid
@@ -44,7 +39,7 @@ def seeded_mission(path: Path, seed: int = 4, max_measurements: int = 10):
     config = MissionConfig(model="circle", seed=seed, n_live=80, max_measurements=max_measurements,
                            inquiry=InquiryConfig(spacing_cm=2.0), mission_id=f"seed{seed}",
                            scene=scene.describe())
-    w = MissionLogWriter(path, scene=scene.describe())
+    w = MissionLogWriter(path, scene=scene.describe(), channels=[FoxgloveChannels()])
     result = run_mission(config, SceneSource(scene, seed=seed), observers=[w])
     return config, result
 
@@ -76,8 +71,9 @@ def test_replay_reproduces_decisions_exactly(mission_log) -> None:
     assert ii(["replay", str(path)]) == 0
 
 
-def tamper(src: Path, dst: Path, n: int, delta: float) -> None:
-    """Copy a log, adding ``delta`` to the value of reading ``n``."""
+def rewrite(src: Path, dst: Path, change) -> None:
+    """Copy a log record by record; ``change(topic, obj)`` returns a mission record's new plain
+    data (or None: keep its bytes)."""
     s = scan(src)
     with open(dst, "wb") as f:
         w = Writer(f)
@@ -91,13 +87,65 @@ def tamper(src: Path, dst: Path, n: int, delta: float) -> None:
                                            ids.get(ch.schema_id, 0), dict(ch.metadata))
         for m in s.messages:
             data = m.data
-            if s.channels[m.channel_id].topic == TOPIC_READING:
-                obj = unpack(data)
-                if obj["n"] == n:
-                    obj["value"] += delta
-                    data = pack(obj)
+            topic = s.channels[m.channel_id].topic
+            if topic.startswith("/mission/"):
+                new = change(topic, unpack(data))
+                if new is not None:
+                    data = pack(new)
             w.add_message(cids[m.channel_id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
+
+
+def tamper(src: Path, dst: Path, n: int, delta: float) -> None:
+    """Copy a log, adding ``delta`` to the value of reading ``n``."""
+    def change(topic: str, obj: dict) -> dict | None:
+        if topic == TOPIC_READING and obj["n"] == n:
+            return {**obj, "value": obj["value"] + delta}
+        return None
+
+    rewrite(src, dst, change)
+
+
+def _old_scene(scene: dict | None) -> dict | None:
+    if scene is None:
+        return None
+    return {"model" if k == "shape" else k: v for k, v in scene.items()}
+
+
+def to_old_spelling(topic: str, obj: dict) -> dict | None:
+    """A record as it would have been spelled before issue 11 (and a scene in the summary's
+    spelling, which the reader accepts too)."""
+    if topic == TOPIC_STEP:
+        return {**obj, "models": {k: {"log_z": m["log_evidence"],
+                                      "log_z_err": m["log_evidence_err"]}
+                                  for k, m in obj["models"].items()}}
+    if topic == TOPIC_CONFIG:
+        return {**obj, "scene": _old_scene(obj["scene"]),
+                "config": {**obj["config"], "scene": _old_scene(obj["config"]["scene"])}}
+    if topic == TOPIC_RESULT:
+        return {**obj, "config": {**obj["config"], "scene": _old_scene(obj["config"]["scene"])}}
+    return None
+
+
+def test_a_log_in_old_spelling_replays_reports_and_reads(mission_log, tmp_path: Path,
+                                                         capsys) -> None:
+    """A log whose steps spell the evidence ``log_z`` (as before issue 11) replays without a
+    divergence, and ``ii log info`` and ``ii report`` read it."""
+    path, _, _ = mission_log
+    old = tmp_path / "old.mcap"
+    rewrite(path, old, to_old_spelling)
+    s = scan(old)
+    step = next(unpack(m.data) for m in s.messages if s.channels[m.channel_id].topic == TOPIC_STEP)
+    assert "log_z" in step["models"]["circle"]  # really the old spelling on disk
+    assert load_mission(old).steps == load_mission(path).steps
+    assert load_mission(old).scene == load_mission(path).scene
+    rep = replay(old)
+    assert rep.ok, rep.describe()
+    assert ii(["replay", str(old)]) == 0
+    assert ii(["log", "info", str(old)]) == 0
+    assert "scene: circle" in capsys.readouterr().out
+    assert ii(["report", str(old), "--out", str(tmp_path / "report")]) == 0
+    assert (tmp_path / "report" / "convergence.png").exists()
 
 
 def test_replay_reports_divergence(mission_log, tmp_path: Path) -> None:
@@ -185,7 +233,7 @@ def test_sigkill_real_mission_recover_and_resume(tmp_path: Path) -> None:
     assert n == len(log.readings)
 
     # ground restart: resume the killed log in place
-    writer, prior = MissionLogWriter.resume(killed)
+    writer, prior = MissionLogWriter.resume(killed, channels=[FoxgloveChannels()])
     config = config_from_dict(prior.config)
     sc = prior.scene
     scene = simulated_scene(sc["shape"], list(sc["params"].values()),

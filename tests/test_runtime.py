@@ -368,7 +368,7 @@ def test_ground_rejects_bad_options() -> None:
 
 @pytest.mark.slow
 def test_ground_stops_cleanly_on_sigterm_while_waiting_for_its_edge(tmp_path: Path) -> None:
-    from ground.logs.missionlog import load_mission
+    from ground.logs.reader import load_mission
 
     endpoint = free_endpoint()
     with processes() as procs:

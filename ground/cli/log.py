@@ -210,6 +210,7 @@ class MissionOutputs:
         import dataclasses
 
         from ground.logs.missionlog import MissionLogWriter, default_log_path, new_mission_id
+        from ground.views.display import FoxgloveChannels
 
         if getattr(config, "mission_id", None) is None:
             config = dataclasses.replace(config, mission_id=new_mission_id())
@@ -226,7 +227,7 @@ class MissionOutputs:
             path = getattr(args, "log", None) or default_log_path(
                 config.mission_id, getattr(args, "log_dir", None) or "missions")
             self.writer = MissionLogWriter(path, scene=scene_d, context=context,
-                                           close_on_finish=False)
+                                           close_on_finish=False, channels=[FoxgloveChannels()])
             self.observers.append(self.writer)
         if getattr(args, "foxglove", False):
             from ground.views.live import LiveDisplay

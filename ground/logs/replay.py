@@ -1,16 +1,17 @@
 """Replay a mission log: re-run inference and inquiry on the logged readings, check the decisions.
 
 The mission loop is deterministic for a seed (step n draws only from
-``default_rng([seed, n, purpose])``), so running :func:`ground.mission.loop.run_mission` again with
-the
-logged configuration and the logged readings as ``prior_readings`` must reproduce every logged
-step: the same posterior, the same candidates and entropies, the same chosen point and the same
-stopping decision.  :func:`replay` does that and lists every divergence.  *Decisions* (chosen
-point, stop, converged, stop reason, model) are always compared exactly; the other numbers
-exactly by default, or within a relative tolerance ``rtol`` (for a log made on another machine,
-whose floating-point library may round differently).
+``default_rng([seed, n, purpose])``), so running :func:`ground.mission.loop.run_mission` again
+with the logged configuration and the logged readings as ``prior_readings`` must reproduce every
+logged step: the same posterior, the same candidates and entropies, the same chosen point and
+the same stopping decision.  :func:`replay` does that and lists every divergence.  *Decisions*
+(chosen point, stop, converged, stop reason, model) are always compared exactly; the other
+numbers exactly by default, or within a relative tolerance ``rtol`` (for a log made on another
+machine, whose floating-point library may round differently).
 
-A log cut short by a crash is replayed up to its last reading.
+A log cut short by a crash is replayed up to its last reading.  A log written before a field
+was renamed (:mod:`ground.records`) replays too: the reader upgrades the logged records, and each
+replayed record is compared in the same spelling.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ground.logs.missionlog import IGNORED_KEYS, MissionLog, compare_records, load_mission, plain
+from ground.logs.codec import IGNORED_KEYS, compare_records, plain
+from ground.logs.reader import MissionLog, load_mission, upgrade_record
+from ground.records import FIELD_X, FIELD_Y, TOPIC_RESULT, TOPIC_STEP
 
 DECISION_KEYS = ("chosen", "stop", "converged", "stop_reason", "model")
 """Step fields that are the ground's decisions (compared exactly, always)."""
@@ -76,7 +79,7 @@ def config_from_dict(d: dict[str, Any]) -> Any:
         kw["compare_models"] = tuple(kw["compare_models"])
     return MissionConfig(
         levels=Levels(**levels),
-        field=Field(tuple(fld.get("x", (0.0, 20.0))), tuple(fld.get("y", (0.0, 30.0)))),
+        field=Field(tuple(fld.get("x", FIELD_X)), tuple(fld.get("y", FIELD_Y))),
         inquiry=InquiryConfig(costs=tuple(costs), **inq),
         reachable=reachable,
         reachable_name=reachable_name or "field",
@@ -157,7 +160,7 @@ class _Comparer:
         self.i = 0
 
     def on_step(self, step: Any) -> None:
-        rec = plain(step)
+        rec = upgrade_record(TOPIC_STEP, plain(step))  # spelled as the log read back is
         i = self.i
         self.i += 1
         if i >= len(self.log.steps):
@@ -212,6 +215,7 @@ def replay(path: str | Path, *, rtol: float = 0.0) -> ReplayReport:
                 f"step n={n}: replayed choice differs from the point reading {n + 1} was "
                 f"requested at")
         if log.result is not None:
-            d = compare_records(log.result, plain(result), ignore=REPLAY_IGNORED, rtol=rtol)
+            d = compare_records(log.result, upgrade_record(TOPIC_RESULT, plain(result)),
+                                ignore=REPLAY_IGNORED, rtol=rtol)
             report.result_divergences.extend(d)
     return report

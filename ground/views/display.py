@@ -1,9 +1,12 @@
 """Foxglove display channels of a mission, built from plain mission data.
 
-Both the MCAP log (``ground/missionlog.py``) and the live WebSocket server (``ground/live.py``)
-write the same :class:`DisplayMessage` objects: a foxglove-sdk message type encoded with its own
-protobuf schema (``foxglove.SceneUpdate``, ``foxglove.Grid``, ``foxglove.FrameTransforms``,
-``foxglove.JointStates``) or a schemaless JSON map for Foxglove's Plot panel.
+Both the MCAP log and the live WebSocket server (:mod:`ground.views.live`) write the same
+:class:`DisplayMessage` objects: a foxglove-sdk message type encoded with its own protobuf schema
+(``foxglove.SceneUpdate``, ``foxglove.Grid``, ``foxglove.FrameTransforms``,
+``foxglove.JointStates``) or a schemaless JSON map for Foxglove's Plot panel.  The log gets them
+from :class:`FoxgloveChannels`, a plug-in of the log writer
+(``MissionLogWriter(path, channels=[FoxgloveChannels()])``, see
+:class:`ground.logs.writer.LogChannels`): the logs do not import the views.
 
 Topics (frame ``field``: origin at the field's (0, 0) corner, x along the 20 cm side, y along the
 30 cm side, z up; **Foxglove works in metres, so every length here is cm / 100**):
@@ -19,37 +22,52 @@ Topics (frame ``field``: origin at the field's (0, 0) corner, x along the 20 cm 
   regular lattice are drawn instead as coloured cubes on ``/display/entropy_points``;
 * ``/display/arm`` FrameTransforms -- ``field`` -> ``sensor`` at the point of the last reading;
 * ``/display/joints`` JointStates -- the arm's joint angles (radians) when the reading has them;
-* ``/plot/posterior`` and ``/plot/reading`` JSON -- numbers for the Plot panel.
+* ``/plot/posterior`` and ``/plot/reading`` JSON -- numbers for the Plot panel
+  (:class:`ground.records.PlotPosterior`, :class:`ground.records.PlotReading`).
+
+The topic names are :mod:`ground.records`'.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from foxglove import messages as fm
 
+from ground.records import (
+    D_BLACK,
+    D_WHITE,
+    FIELD_X,
+    FIELD_Y,
+    K_HYPOTHESES,
+    TOPIC_ARM,
+    TOPIC_ENTROPY,
+    TOPIC_ENTROPY_POINTS,
+    TOPIC_FIELD,
+    TOPIC_HYPOTHESES,
+    TOPIC_JOINTS,
+    TOPIC_NEXT,
+    TOPIC_PLOT_POSTERIOR,
+    TOPIC_PLOT_READING,
+    TOPIC_READINGS,
+    TOPIC_TRUTH,
+    MissionConfigRecord,
+    ReadingRecord,
+    SceneRecord,
+    StepRecord,
+    reading_point,
+)
+
 CM = 0.01
 """Metres per cm (Foxglove's unit of length is the metre)."""
 
 FRAME = "field"
 SENSOR_FRAME = "sensor"
-
-TOPIC_FIELD = "/display/field"
-TOPIC_TRUTH = "/display/truth"
-TOPIC_HYPOTHESES = "/display/hypotheses"
-TOPIC_READINGS = "/display/readings"
-TOPIC_NEXT = "/display/next"
-TOPIC_ENTROPY = "/display/entropy"
-TOPIC_ENTROPY_POINTS = "/display/entropy_points"
-TOPIC_ARM = "/display/arm"
-TOPIC_JOINTS = "/display/joints"
-TOPIC_PLOT_POSTERIOR = "/plot/posterior"
-TOPIC_PLOT_READING = "/plot/reading"
 
 
 @dataclass(frozen=True)
@@ -170,15 +188,16 @@ def _first(d: dict | None, *keys: str, default: Any = None) -> Any:
 def _field_ranges(cfg: dict) -> tuple[tuple[float, float], tuple[float, float]]:
     f = _first(cfg, "field", default=None)
     if isinstance(f, dict):
-        fx = _first(f, "x", default=(0.0, 20.0))
-        fy = _first(f, "y", default=(0.0, 30.0))
+        fx = _first(f, "x", default=FIELD_X)
+        fy = _first(f, "y", default=FIELD_Y)
         return (float(fx[0]), float(fx[1])), (float(fy[0]), float(fy[1]))
-    return (0.0, 20.0), (0.0, 30.0)
+    return FIELD_X, FIELD_Y
 
 
 def _levels(cfg: dict) -> tuple[float, float]:
     lv = _first(cfg, "levels", default={})
-    return float(_first(lv, "d_black", default=0.0)), float(_first(lv, "d_white", default=1.0))
+    return (float(_first(lv, "d_black", default=D_BLACK)),
+            float(_first(lv, "d_white", default=D_WHITE)))
 
 
 def _truth(t: dict | None) -> tuple[str, list[float]] | None:
@@ -271,17 +290,18 @@ def regular_lattice(x: np.ndarray, y: np.ndarray):
 class DisplayState:
     """Turns the mission's plain records into display messages (keeps the readings so far)."""
 
-    field_x: tuple[float, float] = (0.0, 20.0)
-    field_y: tuple[float, float] = (0.0, 30.0)
-    d_black: float = 0.0
-    d_white: float = 1.0
+    field_x: tuple[float, float] = FIELD_X
+    field_y: tuple[float, float] = FIELD_Y
+    d_black: float = D_BLACK
+    d_white: float = D_WHITE
     model: str | None = None
     truth: tuple[str, list[float]] | None = None
     readings: list[tuple[float, float, float]] = field(default_factory=list)
-    max_hypotheses: int = 150
+    max_hypotheses: int = K_HYPOTHESES
 
     @classmethod
-    def from_config(cls, cfg: dict, scene: dict | None = None) -> DisplayState:
+    def from_config(cls, cfg: Mapping[str, Any],
+                    scene: Mapping[str, Any] | None = None) -> DisplayState:
         """Build from the mission config's plain data (field, levels, model) and the scene's
         description (the true shape; default ``cfg["scene"]``; None for a real arm)."""
         fx, fy = _field_ranges(cfg)
@@ -318,7 +338,8 @@ class DisplayState:
                 out.append(encode(TOPIC_TRUTH, fm.SceneUpdate(entities=[ent])))
         return out
 
-    def on_step(self, step: dict, t_ns: int = 0, emit: bool = True) -> list[DisplayMessage]:
+    def on_step(self, step: Mapping[str, Any], t_ns: int = 0,
+                emit: bool = True) -> list[DisplayMessage]:
         """Hypotheses, entropy map, next point and posterior numbers of one step."""
         model = _first(step, "model", default=self.model)
         if isinstance(model, str):
@@ -364,9 +385,10 @@ class DisplayState:
                              if isinstance(x, int | float) and math.isfinite(x)}
         models = step.get("models")
         if isinstance(models, dict):
-            plot["log_z"] = {str(k): float(m["log_z"]) for k, m in models.items()
-                             if isinstance(m, dict) and isinstance(m.get("log_z"), int | float)
-                             and math.isfinite(m["log_z"])}
+            plot["log_evidence"] = {
+                str(k): float(m["log_evidence"]) for k, m in models.items()
+                if isinstance(m, dict) and isinstance(m.get("log_evidence"), int | float)
+                and math.isfinite(m["log_evidence"])}
         if cand is not None and np.isfinite(cand[2]).any():
             plot["max_entropy"] = float(np.max(cand[2][np.isfinite(cand[2])]))
         ci = step.get("chosen_information")
@@ -406,10 +428,9 @@ class DisplayState:
         ent = fm.SceneEntity(timestamp=ts, frame_id=FRAME, id="entropy", cubes=cubes)
         return encode(TOPIC_ENTROPY_POINTS, fm.SceneUpdate(entities=[ent]))
 
-    def on_reading(self, rec: dict, t_ns: int = 0, emit: bool = True) -> list[DisplayMessage]:
+    def on_reading(self, rec: Mapping[str, Any], t_ns: int = 0,
+                   emit: bool = True) -> list[DisplayMessage]:
         """All readings so far (spheres shaded by value), the sensor frame and joint angles."""
-        from ground.logs.missionlog import reading_point
-
         px, py = reading_point(rec)
         value = float(rec["value"])
         self.readings.append((px, py, value))
@@ -450,3 +471,43 @@ class DisplayState:
         out.append(encode(TOPIC_PLOT_READING, {"n": int(rec.get("n", len(self.readings))),
                                                "x": px, "y": py, "value": value}))
         return out
+
+
+# --------------------------------------------------------------------------- log plug-in
+
+
+class FoxgloveChannels:
+    """The display channels as a plug-in of the mission log writer
+    (:class:`ground.logs.writer.LogChannels`): ``MissionLogWriter(path,
+    channels=[FoxgloveChannels()])`` writes, next to each mission record, the display messages
+    :class:`DisplayState` makes of it.  One instance per log (it keeps the readings so far)."""
+
+    def __init__(self) -> None:
+        self.state: DisplayState | None = None
+
+    def on_start(self, config: MissionConfigRecord, scene: SceneRecord | None,
+                 log_time_ns: int) -> list[DisplayMessage]:
+        """The field and the true shape; starts the display state."""
+        self.state = DisplayState.from_config(config, scene)
+        return self.state.on_start(log_time_ns)
+
+    def on_step(self, step: StepRecord, log_time_ns: int) -> list[DisplayMessage]:
+        """Hypotheses, entropy map, next point and posterior numbers (none before the start)."""
+        if self.state is None:
+            return []
+        return self.state.on_step(step, log_time_ns)
+
+    def on_reading(self, reading: ReadingRecord, log_time_ns: int) -> list[DisplayMessage]:
+        """The readings so far, the sensor frame and the joints (none before the start)."""
+        if self.state is None:
+            return []
+        return self.state.on_reading(reading, log_time_ns)
+
+    def on_resume(self, config: MissionConfigRecord, scene: SceneRecord | None,
+                  steps: Sequence[StepRecord], readings: Sequence[ReadingRecord]) -> None:
+        """Rebuild the display state of a log being resumed (nothing is written)."""
+        self.state = DisplayState.from_config(config, scene)
+        for s in steps:
+            self.state.on_step(s, emit=False)
+        for r in readings:
+            self.state.on_reading(r, emit=False)

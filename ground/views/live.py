@@ -1,8 +1,8 @@
 """Live Foxglove view of a running mission: foxglove-sdk's WebSocket server on localhost.
 
 :class:`LiveDisplay` is a mission observer.  It serves the display channels of
-``ground/display.py`` (the same messages the MCAP log holds) over the Foxglove WebSocket protocol
-(subprotocol ``foxglove.websocket.v1``), so an operator can open Foxglove, connect to
+:mod:`ground.views.display` (the same messages the MCAP log holds) over the Foxglove WebSocket
+protocol (subprotocol ``foxglove.websocket.v1``), so an operator can open Foxglove, connect to
 ``ws://127.0.0.1:<port>`` and watch the field, the posterior hypotheses, the entropy map and the
 readings as they arrive.  All channels are advertised when the server starts, so a client can
 subscribe before the first reading.  The server binds to 127.0.0.1 by default; pass another
@@ -18,8 +18,9 @@ from typing import Any
 import foxglove
 from foxglove import messages as fm
 
-from ground.logs.missionlog import plain
-from ground.views import display
+from ground import records
+from ground.logs.codec import plain
+from ground.logs.reader import upgrade_config, upgrade_scene, upgrade_step
 from ground.views.display import DisplayMessage, DisplayState
 
 DEFAULT_PORT = 8765
@@ -27,17 +28,17 @@ SUBSCRIBE_GRACE_S = 0.3
 """Seconds :meth:`LiveDisplay.on_start` waits after the first subscription for the others."""
 
 _CHANNEL_TYPES: dict[str, type | None] = {
-    display.TOPIC_FIELD: fm.SceneUpdate,
-    display.TOPIC_TRUTH: fm.SceneUpdate,
-    display.TOPIC_HYPOTHESES: fm.SceneUpdate,
-    display.TOPIC_READINGS: fm.SceneUpdate,
-    display.TOPIC_NEXT: fm.SceneUpdate,
-    display.TOPIC_ENTROPY: fm.Grid,
-    display.TOPIC_ENTROPY_POINTS: fm.SceneUpdate,
-    display.TOPIC_ARM: fm.FrameTransforms,
-    display.TOPIC_JOINTS: fm.JointStates,
-    display.TOPIC_PLOT_POSTERIOR: None,  # JSON
-    display.TOPIC_PLOT_READING: None,  # JSON
+    records.TOPIC_FIELD: fm.SceneUpdate,
+    records.TOPIC_TRUTH: fm.SceneUpdate,
+    records.TOPIC_HYPOTHESES: fm.SceneUpdate,
+    records.TOPIC_READINGS: fm.SceneUpdate,
+    records.TOPIC_NEXT: fm.SceneUpdate,
+    records.TOPIC_ENTROPY: fm.Grid,
+    records.TOPIC_ENTROPY_POINTS: fm.SceneUpdate,
+    records.TOPIC_ARM: fm.FrameTransforms,
+    records.TOPIC_JOINTS: fm.JointStates,
+    records.TOPIC_PLOT_POSTERIOR: None,  # JSON
+    records.TOPIC_PLOT_READING: None,  # JSON
 }
 
 
@@ -89,7 +90,7 @@ class LiveDisplay:
             server_listener=self._listener,
         )
         self.host = host
-        self.scene = plain(scene) if scene is not None else None
+        self.scene = upgrade_scene(plain(scene)) if scene is not None else None
         self._state: DisplayState | None = None
         self._closed = False
         self._lock = threading.Lock()
@@ -148,7 +149,7 @@ class LiveDisplay:
 
     def on_start(self, config: Any) -> None:
         """Show the field and truth; optionally wait for a viewer to subscribe."""
-        cfg = plain(config)
+        cfg = upgrade_config(plain(config))
         with self._lock:
             self._state = DisplayState.from_config(cfg if isinstance(cfg, dict) else {},
                                                    self.scene)
@@ -165,7 +166,7 @@ class LiveDisplay:
             return
         now = time.time_ns()
         with self._lock:
-            msgs = self._state.on_step(plain(step), now)
+            msgs = self._state.on_step(upgrade_step(plain(step)), now)
         for m in msgs:
             self.send(m, now)
 

@@ -1,9 +1,9 @@
 """``ii report``: the mission's figures from its MCAP log alone (no simulator, no re-run).
 
-Reads the logged steps and readings (:func:`ground.logs.missionlog.load_mission`, which also works
-on a log cut short by a crash) and draws, with the mission helper's :mod:`ground.views.plots`, the
-paper's Figure 2 panels for a few steps and the convergence plot, plus ``log_info.json`` (what
-``ii log info --json`` prints).  Lengths in cm, information in nats.
+Reads the logged steps and readings (:func:`ground.logs.reader.load_mission`, which also works
+on a log cut short by a crash, and on logs in old spellings) and draws, with the mission helper's
+:mod:`ground.views.plots`, the paper's Figure 2 panels for a few steps and the convergence plot,
+plus ``log_info.json`` (what ``ii log info --json`` prints).  Lengths in cm, information in nats.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from ground.logs.missionlog import load_mission, reading_point
+from ground.logs.reader import load_mission
+from ground.records import FIELD_X, FIELD_Y, reading_point
 
 
 def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
@@ -30,7 +31,7 @@ def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
     if not log.steps:
         raise ValueError(f"report: {path} holds no mission step to draw")
     cfg = log.config or {}
-    fld = cfg.get("field") or {"x": [0.0, 20.0], "y": [0.0, 30.0]}
+    fld = cfg.get("field") or {"x": FIELD_X, "y": FIELD_Y}
     field = ((float(fld["x"][0]), float(fld["x"][1])), (float(fld["y"][0]), float(fld["y"][1])))
     readings = [(*reading_point(r), float(r["value"])) for r in log.readings]
     truth = log.scene if isinstance(log.scene, dict) and log.scene.get("params") else None
