@@ -21,9 +21,10 @@ import secrets
 import sys
 from pathlib import Path
 
+from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
 from protocol.kinematics import ArmGeometry, Kinematics
-from protocol.session import add_zenoh_arguments, config_from_args, stop_on_signals
+from protocol.session import config_from_options, stop_on_signals
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
 log = logging.getLogger("edge")
@@ -195,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     try:
-        cfg = config_from_args(args)
+        cfg = config_from_options(zenoh_options(args))
         session = zenoh.open(cfg)
     except Exception as exc:  # zenoh.ZError, config errors
         print(f"ii edge: cannot open the zenoh session: {exc}", file=sys.stderr)

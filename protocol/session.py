@@ -1,4 +1,4 @@
-"""One Zenoh ``Config`` builder for every process (router, edge, ground) and its CLI flags.
+"""One Zenoh ``Config`` builder for every process (router, edge, ground).
 
 Start from a Zenoh config file (``--config FILE.json5``, Zenoh's own format, e.g. the TLS/ACL
 configs under ``deploy/zenoh``) or from Zenoh's defaults, then apply the common overrides:
@@ -11,17 +11,19 @@ configs under ``deploy/zenoh``) or from Zenoh's defaults, then apply the common 
   *client* whose router is down fails at open unless this says to wait; a *peer* opens anyway
   and keeps retrying its connect endpoints.
 
-This module imports zenoh but neither ``edge`` nor ``ground`` (nor ``sim``).
+The options come as a typed :class:`ZenohOptions` (:func:`config_from_options`); their
+command-line flags are in :mod:`protocol.cli`.  This module imports zenoh but neither ``edge``
+nor ``ground`` (nor ``sim``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import signal
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -89,58 +91,42 @@ def zenoh_config(
     return cfg
 
 
-def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None = None) -> None:
-    """Add the common Zenoh flags (``--config``, ``--mode``, ``--connect``, ``--listen``,
-    ``--connect-timeout``, ``--multicast-scouting``) to ``p``."""
-    z = p.add_argument_group("zenoh")
-    z.add_argument("--config", metavar="FILE.json5", help="Zenoh config file (Zenoh's format)")
-    z.add_argument(
-        "--mode",
-        choices=MODES,
-        default=None,
-        help=f"zenoh mode (default: the config file's, else {default_mode or 'zenoh default'})",
-    )
-    z.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable, or comma-separated)",
-    )
-    z.add_argument(
-        "--listen",
-        action="append",
-        metavar="ENDPOINT",
-        help="endpoint to listen on (repeatable, or comma-separated)",
-    )
-    z.add_argument(
-        "--connect-timeout",
-        type=float,
-        default=None,
-        metavar="S",
-        help="seconds a client waits at open for its router (-1 = forever)",
-    )
-    z.add_argument(
-        "--multicast-scouting",
-        action="store_true",
-        help="enable multicast scouting (off by default)",
-    )
-    p.set_defaults(_zenoh_default_mode=default_mode)
+@dataclass(frozen=True)
+class ZenohOptions:
+    """The common Zenoh options of a process (what ``--config``, ``--mode``, ``--connect``,
+    ``--listen``, ``--connect-timeout`` and ``--multicast-scouting`` say).
+
+    config_file: Zenoh config file (JSON5, Zenoh's format), or None for Zenoh's defaults.
+    mode: ``peer``, ``client`` or ``router``; None keeps the file's (or Zenoh's default).
+    connect, listen: endpoints such as ``tcp/127.0.0.1:7447`` (an item may hold several,
+        comma-separated).
+    multicast_scouting: enable multicast scouting (off by default).
+    connect_timeout_s: seconds a client waits at open for its router (-1 = forever; None: the
+        file's or Zenoh's default).
+    """
+
+    config_file: str | None = None
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    connect_timeout_s: float | None = None
 
 
-def config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """The Zenoh config of flags added by :func:`add_zenoh_arguments` (ValueError if bad).
+def config_from_options(options: ZenohOptions) -> zenoh.Config:
+    """The Zenoh config of ``options`` (ValueError naming a bad option; zenoh errors from a bad
+    config file).
 
     Also turns on Zenoh's own log (to stdout) when ``RUST_LOG`` is set, e.g. ``RUST_LOG=info``,
     so a service's journal shows why a link was refused."""
     zenoh.try_init_log_from_env()
-    mode = args.mode or (None if args.config else getattr(args, "_zenoh_default_mode", None))
     return zenoh_config(
-        args.config,
-        mode=mode,
-        connect=args.connect or (),
-        listen=args.listen or (),
-        multicast_scouting=bool(args.multicast_scouting),
-        connect_timeout=args.connect_timeout,
+        options.config_file,
+        mode=options.mode,
+        connect=options.connect,
+        listen=options.listen,
+        multicast_scouting=options.multicast_scouting,
+        connect_timeout=options.connect_timeout_s,
     )
 
 
@@ -167,5 +153,5 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-__all__ = ["MODES", "add_zenoh_arguments", "config_from_args", "free_port", "stop_on_signals",
+__all__ = ["MODES", "ZenohOptions", "config_from_options", "free_port", "stop_on_signals",
            "zenoh_config"]

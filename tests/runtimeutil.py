@@ -51,7 +51,7 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
 
 
 def router_argv(listen: str, *extra: str) -> list[str]:
-    return [PYTHON, "-m", "ground.remote.router", "--listen", listen, *extra]
+    return [PYTHON, "-m", "ground.cli.router", "--listen", listen, *extra]
 
 
 def edge_argv(connect: str, journal: Path | str, *, instrument: str = "sim",

@@ -14,9 +14,9 @@ from ground.bench.measurements import (
     bench_scene,
     final_bits,
     fixed_raster,
-    parse_range,
     raster_points,
 )
+from ground.cli.bench import parse_range
 from ground.mission.config import MissionConfig
 from ground.mission.loop import run_mission
 from ground.mission.sources import SceneSource

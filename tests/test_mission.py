@@ -372,7 +372,7 @@ def test_measurement_from_log_map() -> None:
 
 
 def test_model_verdict_says_whether_the_models_were_decided() -> None:
-    from ground.cli.mission import model_verdict
+    from ground.views.console import model_verdict
 
     def ev(c: float, s: float) -> dict:
         return {"circle": {"log_evidence": c}, "square": {"log_evidence": s}}

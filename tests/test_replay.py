@@ -26,7 +26,7 @@ from ground.logs.missionlog import (
     scan,
     unpack,
 )
-from ground.logs.replay import DECISION_KEYS, config_from_dict, replay
+from ground.logs.replay import DECISION_KEYS, replay
 from ground.mission.config import MissionConfig
 from ground.mission.loop import run_mission
 from ground.mission.sources import SceneSource, simulated_scene
@@ -64,7 +64,7 @@ def test_log_matches_mission_result(mission_log) -> None:
     for rec, m in zip(log.readings, result.measurements, strict=True):
         assert compare_records({k: v for k, v in rec.items() if k != "n"}, plain(m)) == []
     assert log.result["stop_reason"] == result.stop_reason
-    assert config_from_dict(log.config) == config
+    assert MissionConfig.from_dict(log.config) == config
 
 
 def test_replay_reproduces_decisions_exactly(mission_log) -> None:
@@ -186,7 +186,7 @@ def test_sigkill_real_mission_recover_and_resume(tmp_path: Path) -> None:
 
     # ground restart: resume the killed log in place
     writer, prior = MissionLogWriter.resume(killed)
-    config = config_from_dict(prior.config)
+    config = MissionConfig.from_dict(prior.config)
     sc = prior.scene
     scene = simulated_scene(sc["shape"], list(sc["params"].values()),
                             Levels(**prior.config["levels"]), Field())

@@ -230,8 +230,11 @@ def _procs_with_marker(marker: str) -> list[int]:
 @pytest.mark.slow
 def test_default_mission_runs_over_zenoh_like_inproc(tmp_path: Path) -> None:
     """``ii mission`` (router, edge, ground processes) prints the same progress and writes the
-    same summary as ``ii mission --inproc``; every process is gone afterwards."""
-    args = ["--scene", SCENE, "--seed", "2", *FAST, *TOL]
+    same summary as ``ii mission --inproc``; every process is gone afterwards.  Non-default
+    sensor levels and inquiry options check that the ground child runs the very MissionConfig
+    it was handed (``--mission-config``) and the edge senses with the same levels."""
+    args = ["--scene", SCENE, "--seed", "2", *FAST, *TOL, "--levels", "0.9,0.05",
+            "--search-spacing", "0.75", "--confirm-n-live", "240"]
     marker = f"II_TEST_MARK={uuid.uuid4().hex}"
     key, value = marker.split("=")
     runs = {}

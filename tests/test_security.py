@@ -661,7 +661,7 @@ def test_site_router_meshes_with_the_ground_router_and_enforces_roles(
 
 @pytest.mark.slow
 def test_mission_runs_through_the_secured_router(pki: Path, tmp_path: Path) -> None:
-    """`ii router` and `ii edge` (as `python -m ground.remote.router` / `python -m edge`) with the
+    """`ii router` and `ii edge` (as `python -m ground.cli.router` / `python -m edge`) with the
     rendered configs, and the ground's Zenoh runtime in this process: a short mission gets every
     reading over TLS, passwords and access control, one round trip each."""
     from ground.mission.config import MissionConfig
@@ -680,7 +680,7 @@ def test_mission_runs_through_the_secured_router(pki: Path, tmp_path: Path) -> N
     session = None
     try:
         router = subprocess.Popen(
-            [sys.executable, "-m", "ground.remote.router", "--config", str(configs["router"])],
+            [sys.executable, "-m", "ground.cli.router", "--config", str(configs["router"])],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
         )
         procs.append(router)

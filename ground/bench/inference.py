@@ -22,7 +22,6 @@ For ``circle`` the truth is (x0, y0, r) = (9.3, 16.2, 4.2) cm; for ``square`` it
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 import warnings
@@ -198,48 +197,34 @@ def _run_dynesty(
     return st
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``ii bench inference``."""
-    parser.add_argument(
-        "--seeds", type=int, default=30, help="runs of our sampler per data set (default 30)"
-    )
-    parser.add_argument(
-        "--n-live",
-        type=int,
-        default=700,
-        help="live points of our sampler (default 700: about the ln Z error bar of dynesty's "
-        "default 500 live points)",
-    )
-    parser.add_argument(
-        "--dynesty-seeds",
-        type=int,
-        default=2,
-        help="dynesty runs per data set; 0 skips dynesty (default 2; 1-60 s each)",
-    )
-    parser.add_argument(
-        "--dynesty-n-live",
-        type=int,
-        default=None,
-        help="dynesty live points (default: dynesty's own default, 500)",
-    )
-    parser.add_argument(
-        "--cases",
-        nargs="*",
-        default=None,
-        help="data sets to run (default all: circle-plateau circle-found "
-        "square-plateau square-found)",
-    )
+@dataclass(frozen=True)
+class InferenceBenchConfig:
+    """Options of ``ii bench inference``.
+
+    seeds: runs of our sampler per data set.
+    n_live: live points of our sampler (700: about the ln Z error bar of dynesty's default 500
+        live points).
+    dynesty_seeds: dynesty runs per data set (0 skips dynesty; 1-60 s each).
+    dynesty_n_live: dynesty live points (None: dynesty's own default, 500).
+    cases: data sets to run (None: all of :func:`datasets`).
+    """
+
+    seeds: int = 30
+    n_live: int = 700
+    dynesty_seeds: int = 2
+    dynesty_n_live: int | None = None
+    cases: tuple[str, ...] | None = None
 
 
-def run(args: argparse.Namespace) -> int:
+def run(config: InferenceBenchConfig) -> int:
     """Run the benchmark and print its figures; returns 0 (2 on a bad option)."""
     cases = datasets()
-    names = args.cases or list(cases)
+    names = list(config.cases or cases)
     unknown = [n for n in names if n not in cases]
     if unknown:
         print(f"unknown case(s) {unknown}; choose from {sorted(cases)}")
         return 2
-    if args.seeds < 2 or args.n_live < 2 or args.dynesty_seeds < 0:
+    if config.seeds < 2 or config.n_live < 2 or config.dynesty_seeds < 0:
         print("--seeds and --n-live must be >= 2 and --dynesty-seeds >= 0")
         return 2
     print("ii bench inference: wall and cpu time per inference (s), likelihood calls per")
@@ -255,10 +240,10 @@ def run(args: argparse.Namespace) -> int:
             f"\n{name}: {len(data)} readings ({white} white); oracle ln Z = {orc.log_z:.4f} "
             f"+- {orc.log_z_err:.1e} ({t_orc:.1f} s)"
         )
-        ours = _run_ours(model, data, orc.log_z, args.seeds, args.n_live)
-        print(ours.line(f"ours/{args.n_live}"))
-        if args.dynesty_seeds:
-            dyn = _run_dynesty(model, data, orc.log_z, args.dynesty_seeds, args.dynesty_n_live)
+        ours = _run_ours(model, data, orc.log_z, config.seeds, config.n_live)
+        print(ours.line(f"ours/{config.n_live}"))
+        if config.dynesty_seeds:
+            dyn = _run_dynesty(model, data, orc.log_z, config.dynesty_seeds, config.dynesty_n_live)
             if dyn is None:
                 print("  dynesty  not installed (pip install '.[bench]')")
             else:

@@ -19,7 +19,6 @@ Benchmarks print figures; they assert nothing about time.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -32,6 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ground.remote.launcher import Child, router_argv
+from protocol.session import free_port
+
 PROFILES: dict[str, dict[str, Any]] = {
     "loopback": {"link": None},
     "lan-5ms": {"link": {"delay_s": 0.005}},
@@ -43,22 +45,30 @@ PROFILES: dict[str, dict[str, Any]] = {
 started when half of the readings are in."""
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``ii bench link``."""
-    p.add_argument("--profiles", default=",".join(PROFILES),
-                   help=f"comma-separated profiles (default all: {', '.join(PROFILES)})")
-    p.add_argument("--scene", default="circle:11,16,4.5", help="true shape (cm), edge side")
-    p.add_argument("--seed", type=int, default=1, help="mission and sensor seed")
-    p.add_argument("--tolerance", type=float, default=0.7, metavar="CM",
-                   help="mission stopping tolerance, cm (default 0.7: about 10 readings)")
-    p.add_argument("--n-live", type=int, default=120, help="nested-sampling live points")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
-                   help="give up a profile after this many seconds")
-    p.add_argument("--edge-heartbeat", type=float, default=None, metavar="S",
-                   help="seconds between the edge's status messages (edge default if unset)")
-    p.add_argument("--json", metavar="PATH", default=None, help="also write the rows as JSON")
-    p.add_argument("--keep", metavar="DIR", default=None,
-                   help="keep each run's logs, journal and mission log under DIR")
+@dataclass(frozen=True)
+class LinkBenchConfig:
+    """Options of ``ii bench link``.
+
+    profiles: names of :data:`PROFILES` to run, in this order.
+    scene: the edge's true shape, as its ``--scene`` text (cm, degrees).
+    seed: mission and sensor seed.
+    tolerance_cm: mission stopping tolerance, cm (0.7: about 10 readings).
+    n_live: nested-sampling live points.
+    timeout_s: give up a profile after this many seconds.
+    edge_heartbeat_s: seconds between the edge's status messages (None: the edge's default).
+    json_path: also write the rows as JSON here.
+    keep_dir: keep each run's logs, journal and mission log under this directory.
+    """
+
+    profiles: tuple[str, ...] = tuple(PROFILES)
+    scene: str = "circle:11,16,4.5"
+    seed: int = 1
+    tolerance_cm: float = 0.7
+    n_live: int = 120
+    timeout_s: float = 600.0
+    edge_heartbeat_s: float | None = None
+    json_path: Path | None = None
+    keep_dir: Path | None = None
 
 
 @dataclass
@@ -103,12 +113,8 @@ def _wait_progress(log_path: Path, n: int, child: Any, timeout_s: float) -> None
         time.sleep(0.05)
 
 
-def run_profile(name: str, args: argparse.Namespace, run_dir: Path) -> Row:
+def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
     """Run one mission under profile ``name``; return its figures (RuntimeError on failure)."""
-    from ground.remote.launcher import Child
-    from ground.remote.router import DEFAULT_LISTEN  # noqa: F401 - documents the port used below
-    from protocol.session import free_port
-
     prof = PROFILES[name]
     link_kw = prof["link"]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -125,39 +131,41 @@ def run_profile(name: str, args: argparse.Namespace, run_dir: Path) -> Row:
         else:
             from sim.link.emulator import LinkEmulator
 
-            link = LinkEmulator(static_neighbors=True, seed=args.seed, **link_kw).start()
+            link = LinkEmulator(static_neighbors=True, seed=config.seed, **link_kw).start()
             endpoint = f"tcp/{link.addr('ground')}:7447"
 
             def argv_on(h: str, argv: list[str]) -> list[str]:
                 return link.exec_argv(h, argv)  # type: ignore[union-attr]
 
         zopts = ["--mode", "client", "--connect", endpoint, "--connect-timeout", "-1"]
-        router = Child("router", argv_on("ground", [py, "-m", "ground.remote.router", "--listen",
-                                                    endpoint]), run_dir / "router.log")
+        router = Child("router", argv_on("ground", router_argv(endpoint)), run_dir / "router.log")
         children.append(router)
         router.wait_line("router ready", 60)
         edge = Child("edge", argv_on("edge", [
             py, "-m", "edge", *zopts, "--journal", str(run_dir / "edge.journal"),
-            "--scene", args.scene, "--seed", str(args.seed), "--log-level", "WARNING",
-            *([] if args.edge_heartbeat is None else ["--heartbeat", str(args.edge_heartbeat)]),
+            "--scene", config.scene, "--seed", str(config.seed), "--log-level", "WARNING",
+            *([] if config.edge_heartbeat_s is None
+              else ["--heartbeat", str(config.edge_heartbeat_s)]),
         ]), run_dir / "edge.log")
         children.append(edge)
         stats_path = run_dir / "stats.json"
         ground_log = run_dir / "ground.log"
         ground = Child("ground", argv_on("ground", [
-            py, "-m", "ground", "ground", *zopts, "--scene", args.scene, "--seed",
-            str(args.seed), "--tolerance", str(args.tolerance), "--n-live", str(args.n_live),
+            py, "-m", "ground", "ground", *zopts, "--scene", config.scene, "--seed",
+            str(config.seed), "--tolerance", str(config.tolerance_cm), "--n-live",
+            str(config.n_live),
             "--no-log", "--stats", str(stats_path), "--edge-wait", "120",
         ]), ground_log)
         children.append(ground)
         if prof.get("outage_s") and link is not None:
-            _wait_progress(ground_log, 5, ground, args.timeout)
+            _wait_progress(ground_log, 5, ground, config.timeout_s)
             link.outage(float(prof["outage_s"]))
-        deadline = time.monotonic() + args.timeout
+        deadline = time.monotonic() + config.timeout_s
         while ground.alive() and time.monotonic() < deadline:
             time.sleep(0.1)
         if ground.alive():
-            raise RuntimeError(f"{name}: the mission did not finish within {args.timeout:.0f} s")
+            raise RuntimeError(f"{name}: the mission did not finish within "
+                               f"{config.timeout_s:.0f} s")
         if ground.proc.returncode != 0:
             raise RuntimeError(f"{name}: ground exited with {ground.proc.returncode}\n"
                                f"{ground.tail()}\n{edge.tail()}")
@@ -200,9 +208,9 @@ def format_rows(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> int:
+def run(config: LinkBenchConfig) -> int:
     """``ii bench link``: run the profiles, print the table; exit code."""
-    names = [n.strip() for n in str(args.profiles).split(",") if n.strip()]
+    names = list(config.profiles)
     unknown = [n for n in names if n not in PROFILES]
     if unknown:
         print(f"ii bench link: --profiles: unknown {', '.join(unknown)} "
@@ -216,25 +224,27 @@ def run(args: argparse.Namespace) -> int:
             print(f"ii bench link: link emulation {why}; skipping {', '.join(dropped)}",
                   file=sys.stderr)
     rows: list[Row] = []
-    base = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ii-bench-link-"))
+    keep = config.keep_dir
+    base = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="ii-bench-link-"))
     try:
         for name in names:
             print(f"running {name} ...", file=sys.stderr, flush=True)
             try:
-                rows.append(run_profile(name, args, base / name))
+                rows.append(run_profile(name, config, base / name))
             except RuntimeError as exc:
                 print(f"ii bench link: {exc}", file=sys.stderr)
                 return 1
     finally:
-        if not args.keep:
+        if not keep:
             shutil.rmtree(base, ignore_errors=True)
-    print(f"mission: scene {args.scene}, seed {args.seed}, tolerance {args.tolerance} cm, "
-          f"n_live {args.n_live}; ideal = readings x 2 x one-way delay + ground compute "
+    print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
+          f"cm, n_live {config.n_live}; ideal = readings x 2 x one-way delay + ground compute "
           f"(+ outage)")
     print(format_rows(rows))
-    if args.json:
-        Path(args.json).write_text(json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+    if config.json_path:
+        Path(config.json_path).write_text(
+            json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
     return 0
 
 
-__all__ = ["PROFILES", "Row", "add_arguments", "format_rows", "run", "run_profile"]
+__all__ = ["PROFILES", "LinkBenchConfig", "Row", "format_rows", "run", "run_profile"]

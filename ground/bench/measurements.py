@@ -33,19 +33,17 @@ region, the second by how evenly each reading splits the hypotheses.  Nothing is
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ground.cli.mission import levels_arg, make_levels
 from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
 from ground.mission.loop import run_mission, step_rng
 from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
@@ -66,31 +64,51 @@ RASTER_SPACINGS = (2.0, 1.75, 1.5, 1.25, 1.0, 0.85, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2
 _RANDOM_PURPOSE = 77
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of ``ii bench measurements``."""
-    p.add_argument("--scenes", type=int, default=50, help="number of scenes (default 50)")
-    p.add_argument("--seed", type=int, default=0, help="base seed of the scenes (default 0)")
-    p.add_argument("--strategies", default=",".join(STRATEGIES),
-                   help=f"comma-separated subset of {','.join(STRATEGIES)} (default all)")
-    p.add_argument("--model", choices=("circle", "square"), default="circle",
-                   help="scene prior and fitted model (default circle)")
-    p.add_argument("--scene-size", default=None, metavar="LO,HI",
-                   help="draw the scenes' size (circle r, square half, cm) uniformly in [LO, HI] "
-                        "instead of from the prior, e.g. 1,2 for tiny circles; the fitted "
-                        "model's prior is unchanged")
-    p.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
-                   help="posterior sd tolerance, cm (default 0.25)")
-    p.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
-                   help="sensor noise sd (default 0.1)")
-    p.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
-                   help="reading on white and on black (default 1,0)")
-    p.add_argument("--max-measurements", type=int, default=200, metavar="N",
-                   help="cap for the adaptive strategies (default 200)")
-    p.add_argument("--random-max", type=int, default=1500, metavar="N",
-                   help="cap for random points (default 1500)")
-    p.add_argument("--n-live", type=int, default=DEFAULT_N_LIVE, help="nested-sampling live points")
-    p.add_argument("--json", metavar="PATH", default=None, help="also write per-scene results")
-    p.add_argument("--quiet", action="store_true", help="no per-scene lines")
+@dataclass(frozen=True)
+class MeasurementsBenchConfig:
+    """Options of ``ii bench measurements``.
+
+    scenes: number of scenes; seed: base seed of the scenes (:func:`scene_seed`).
+    strategies: subset of :data:`STRATEGIES`, run in this order.
+    model: scene prior and fitted model.
+    scene_size: draw the scenes' size (circle r, square half, cm) uniformly in [lo, hi] instead
+        of from the prior (the fitted model's prior is unchanged); None: the prior.
+    tolerance_cm: posterior sd tolerance, cm.
+    levels: sensor levels and noise sd (reading units).
+    max_measurements: cap for the adaptive strategies; random_max: cap for random points.
+    n_live: nested-sampling live points.
+    json_path: also write per-scene results here.
+    quiet: no per-scene lines.
+    """
+
+    scenes: int = 50
+    seed: int = 0
+    strategies: tuple[str, ...] = STRATEGIES
+    model: str = "circle"
+    scene_size: tuple[float, float] | None = None
+    tolerance_cm: float = 0.25
+    levels: Levels = field(default_factory=Levels)
+    max_measurements: int = 200
+    random_max: int = 1500
+    n_live: int = DEFAULT_N_LIVE
+    json_path: Path | None = None
+    quiet: bool = False
+
+    def __post_init__(self) -> None:
+        bad = [s for s in self.strategies if s not in STRATEGIES]
+        if bad:
+            raise ValueError(f"bench measurements: unknown strategies {bad}; choose from "
+                             f"{list(STRATEGIES)}")
+        if self.scenes < 1:
+            raise ValueError(f"bench measurements: scenes must be >= 1, got {self.scenes}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (the ``args`` of the ``--json`` file)."""
+        d = asdict(self)
+        d["strategies"] = list(self.strategies)
+        d["scene_size"] = None if self.scene_size is None else list(self.scene_size)
+        d["json_path"] = None if self.json_path is None else str(self.json_path)
+        return d
 
 
 @dataclass
@@ -105,17 +123,6 @@ class SceneResult:
     covered: dict[str, bool]
     step_s: list[float] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-def parse_range(text: str, option: str) -> tuple[float, float]:
-    """``LO,HI`` as two finite floats with LO < HI (ValueError naming ``option``)."""
-    try:
-        lo, hi = (float(v) for v in str(text).split(","))
-    except ValueError:
-        raise ValueError(f"{option}: expected LO,HI, got {text!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-        raise ValueError(f"{option}: need 0 < LO < HI, got {text!r}")
-    return lo, hi
 
 
 def bench_scene(model: str, seed: int, levels: Levels,
@@ -143,12 +150,14 @@ def _covers(model: Any, theta: np.ndarray, weights: np.ndarray, truth: Sequence[
     return dict(zip(model.names, map(bool, cov), strict=True)), st.sd
 
 
-def run_adaptive(name: str, scene: Any, i: int, seed: int, args: argparse.Namespace,
-                 levels: Levels) -> SceneResult:
+def run_adaptive(name: str, scene: Any, i: int, seed: int, config: MeasurementsBenchConfig
+                 ) -> SceneResult:
     """An adaptive strategy on one scene: a full mission."""
-    cfg = MissionConfig(model=args.model, levels=levels, tolerance_cm=args.tolerance,
-                        max_measurements=args.max_measurements, seed=seed, n_live=args.n_live,
-                        inquiry=ADAPTIVE[name], compare_models=(args.model,))
+    cfg = MissionConfig(model=config.model, levels=config.levels,
+                        tolerance_cm=config.tolerance_cm,
+                        max_measurements=config.max_measurements, seed=seed,
+                        n_live=config.n_live, inquiry=ADAPTIVE[name],
+                        compare_models=(config.model,))
     res = run_mission(cfg, SceneSource(scene, seed=seed))
     truth = list(scene.shape.params)
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
@@ -183,15 +192,14 @@ def _infer_check(model: Any, data: Data, seed: int, n: int, tol_cm: float, n_liv
     return bool(np.all(st.sd < tol)), res, w, time.perf_counter() - t
 
 
-def run_random(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: Levels
-               ) -> SceneResult:
+def run_random(scene: Any, i: int, seed: int, config: MeasurementsBenchConfig) -> SceneResult:
     """Uniform random points: geometric schedule of counts, then bisection."""
     from sim.scene import Sensor
 
-    model = make_model(args.model, levels, Field())
+    model = make_model(config.model, config.levels, Field())
     fld = model.field
     rng = np.random.default_rng([seed, _RANDOM_PURPOSE])
-    cap = int(args.random_max)
+    cap = int(config.random_max)
     xy = np.column_stack([rng.uniform(*fld.x, cap), rng.uniform(*fld.y, cap)])
     sensor = Sensor(scene, seed=seed)
     values = np.array([sensor.read(x, y) for x, y in xy])
@@ -202,7 +210,7 @@ def run_random(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: 
     def check(n: int) -> bool:
         if n not in cache:
             ok, res, w, dt = _infer_check(model, Data(xy[:n, 0], xy[:n, 1], values[:n]), seed,
-                                          n, args.tolerance, args.n_live)
+                                          n, config.tolerance_cm, config.n_live)
             times.append(dt)
             cache[n] = (ok, res, w)
         return cache[n][0]
@@ -240,12 +248,11 @@ def raster_points(fld: Field, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     return gx.ravel(), gy.ravel()
 
 
-def run_raster(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: Levels
-               ) -> SceneResult:
+def run_raster(scene: Any, i: int, seed: int, config: MeasurementsBenchConfig) -> SceneResult:
     """The coarsest raster whose posterior meets the tolerance."""
     from sim.scene import Sensor
 
-    model = make_model(args.model, levels, Field())
+    model = make_model(config.model, config.levels, Field())
     truth = list(scene.shape.params)
     times: list[float] = []
     last = None
@@ -253,8 +260,8 @@ def run_raster(scene: Any, i: int, seed: int, args: argparse.Namespace, levels: 
         x, y = raster_points(model.field, s)
         sensor = Sensor(scene, seed=seed)
         v = np.array([sensor.read(a, b) for a, b in zip(x, y, strict=True)])
-        ok, res, w, dt = _infer_check(model, Data(x, y, v), seed, len(x), args.tolerance,
-                                      args.n_live)
+        ok, res, w, dt = _infer_check(model, Data(x, y, v), seed, len(x), config.tolerance_cm,
+                                      config.n_live)
         times.append(dt)
         last = (len(x), res, w, s)
         if ok:
@@ -302,42 +309,32 @@ def _num(v: float, width: int, digits: int) -> str:
     return f"{v:{width}.{digits}f}" if math.isfinite(v) else f"{'-':>{width}s}"
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run the benchmark and print the table; exit code 0 (2 on bad options)."""
-    try:
-        levels = make_levels(args)
-        dw, db = levels.d_white, levels.d_black
-        wanted = [s.strip() for s in args.strategies.split(",") if s.strip()]
-        bad = [s for s in wanted if s not in STRATEGIES]
-        if bad:
-            raise ValueError(f"--strategies: unknown {bad}; choose from {list(STRATEGIES)}")
-        if args.scenes < 1:
-            raise ValueError("--scenes must be >= 1")
-        size = parse_range(args.scene_size, "--scene-size") if args.scene_size else None
-    except ValueError as exc:
-        print(f"ii bench measurements: {exc}", file=sys.stderr)
-        return 2
-    scenes = [bench_scene(args.model, scene_seed(args.seed, i), levels, size)
-              for i in range(args.scenes)]
+def run(config: MeasurementsBenchConfig) -> int:
+    """Run the benchmark and print the table; exit code 0."""
+    levels = config.levels
+    dw, db = levels.d_white, levels.d_black
+    size = config.scene_size
+    scenes = [bench_scene(config.model, scene_seed(config.seed, i), levels, size)
+              for i in range(config.scenes)]
     what = "from the prior" if size is None else f"from the prior, size in {list(size)} cm"
-    print(f"# {args.scenes} {args.model} scenes {what} (base seed {args.seed}), "
-          f"tolerance {args.tolerance} cm, sigma {args.noise}, levels {dw},{db}, "
-          f"n_live {args.n_live}, {os.cpu_count()} cpus")
+    print(f"# {config.scenes} {config.model} scenes {what} (base seed {config.seed}), "
+          f"tolerance {config.tolerance_cm} cm, sigma {levels.sigma}, levels {dw},{db}, "
+          f"n_live {config.n_live}, {os.cpu_count()} cpus")
     results: dict[str, list[SceneResult]] = {}
     t_all = time.perf_counter()
-    for name in wanted:
+    for name in config.strategies:
         rows = []
         t0 = time.perf_counter()
         for i, sc in enumerate(scenes):
-            seed = scene_seed(args.seed, i)
+            seed = scene_seed(config.seed, i)
             if name in ADAPTIVE:
-                r = run_adaptive(name, sc, i, seed, args, levels)
+                r = run_adaptive(name, sc, i, seed, config)
             elif name == "random":
-                r = run_random(sc, i, seed, args, levels)
+                r = run_random(sc, i, seed, config)
             else:
-                r = run_raster(sc, i, seed, args, levels)
+                r = run_raster(sc, i, seed, config)
             rows.append(r)
-            if not args.quiet:
+            if not config.quiet:
                 truth = ", ".join(f"{v:.2f}" for v in r.truth)
                 print(f"  {name:9s} scene {i:3d} ({truth}): {r.n:5d} readings "
                       f"{'converged' if r.converged else 'NOT converged'} "
@@ -373,9 +370,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{count / table['ours']['median']:.1f}x ours' median, "
                   f"{count / table['ours']['mean']:.1f}x ours' mean")
     print(f"total {time.perf_counter() - t_all:.1f} s")
-    if args.json:
-        out = {"args": {k: v for k, v in vars(args).items() if k != "func"}, "table": table,
+    if config.json_path:
+        out = {"args": config.to_dict(), "table": table,
                "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
-        with open(args.json, "w") as f:
+        with open(config.json_path, "w") as f:
             json.dump(out, f, indent=1, default=float)
     return 0

@@ -1,6 +1,8 @@
 """The ``ii`` command line.
 
 Each subcommand lives in the module that holds its job; this file only wires them together.
+Only these command-line modules see ``argparse``: each turns its ``Namespace`` into typed
+configs once and calls the libraries with them.
 A module listed in ``SUBCOMMANDS`` provides ``add_parser(subparsers)``, which registers its
 parser and sets ``func`` (a callable taking the parsed ``argparse.Namespace`` and returning an
 exit code).  Subcommands that belong to the edge side (``ii edge``) run the ``edge`` package
@@ -19,6 +21,7 @@ SUBCOMMANDS: list[str] = [
     "ground.cli.bench",
     "ground.cli.log",
     "sim.link.cli",
+    "ground.cli.router",
     "ground.cli.runtime",
 ]
 

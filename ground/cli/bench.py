@@ -1,24 +1,187 @@
-"""``ii bench``: benchmarks that print figures (they assert nothing about time)."""
+"""``ii bench``: benchmarks that print figures (they assert nothing about time).
+
+Each bench's options are turned into its typed config here
+(:class:`ground.bench.inference.InferenceBenchConfig`,
+:class:`ground.bench.measurements.MeasurementsBenchConfig`,
+:class:`ground.bench.link.LinkBenchConfig`) and its ``run(config)`` is called with it.
+"""
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
 
-# name -> (module, help).  Each module provides add_arguments(parser) and run(args) -> int.
-BENCHES: dict[str, tuple[str, str]] = {
+from ground.bench import inference, link, measurements
+from ground.bench.inference import InferenceBenchConfig
+from ground.bench.link import PROFILES, LinkBenchConfig
+from ground.bench.measurements import STRATEGIES, MeasurementsBenchConfig
+from ground.cli.mission import levels_arg, make_levels
+from ground.mission.config import DEFAULT_N_LIVE
+
+# --------------------------------------------------------------------------- inference
+
+
+def add_inference_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench inference``."""
+    parser.add_argument(
+        "--seeds", type=int, default=30, help="runs of our sampler per data set (default 30)"
+    )
+    parser.add_argument(
+        "--n-live",
+        type=int,
+        default=700,
+        help="live points of our sampler (default 700: about the ln Z error bar of dynesty's "
+        "default 500 live points)",
+    )
+    parser.add_argument(
+        "--dynesty-seeds",
+        type=int,
+        default=2,
+        help="dynesty runs per data set; 0 skips dynesty (default 2; 1-60 s each)",
+    )
+    parser.add_argument(
+        "--dynesty-n-live",
+        type=int,
+        default=None,
+        help="dynesty live points (default: dynesty's own default, 500)",
+    )
+    parser.add_argument(
+        "--cases",
+        nargs="*",
+        default=None,
+        help="data sets to run (default all: circle-plateau circle-found "
+        "square-plateau square-found)",
+    )
+
+
+def run_inference(args: argparse.Namespace) -> int:
+    """``ii bench inference``."""
+    return inference.run(InferenceBenchConfig(
+        seeds=args.seeds, n_live=args.n_live, dynesty_seeds=args.dynesty_seeds,
+        dynesty_n_live=args.dynesty_n_live,
+        cases=None if args.cases is None else tuple(args.cases)))
+
+
+# --------------------------------------------------------------------------- measurements
+
+
+def add_measurements_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench measurements``."""
+    strategies = ",".join(STRATEGIES)
+    p.add_argument("--scenes", type=int, default=50, help="number of scenes (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the scenes (default 0)")
+    p.add_argument("--strategies", default=strategies,
+                   help=f"comma-separated subset of {strategies} (default all)")
+    p.add_argument("--model", choices=("circle", "square"), default="circle",
+                   help="scene prior and fitted model (default circle)")
+    p.add_argument("--scene-size", default=None, metavar="LO,HI",
+                   help="draw the scenes' size (circle r, square half, cm) uniformly in [LO, HI] "
+                        "instead of from the prior, e.g. 1,2 for tiny circles; the fitted "
+                        "model's prior is unchanged")
+    p.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
+                   help="posterior sd tolerance, cm (default 0.25)")
+    p.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
+                   help="sensor noise sd (default 0.1)")
+    p.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
+                   help="reading on white and on black (default 1,0)")
+    p.add_argument("--max-measurements", type=int, default=200, metavar="N",
+                   help="cap for the adaptive strategies (default 200)")
+    p.add_argument("--random-max", type=int, default=1500, metavar="N",
+                   help="cap for random points (default 1500)")
+    p.add_argument("--n-live", type=int, default=DEFAULT_N_LIVE, help="nested-sampling live points")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write per-scene results")
+    p.add_argument("--quiet", action="store_true", help="no per-scene lines")
+
+
+def parse_range(text: str, option: str) -> tuple[float, float]:
+    """``LO,HI`` as two finite floats with LO < HI (ValueError naming ``option``)."""
+    try:
+        lo, hi = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ValueError(f"{option}: expected LO,HI, got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"{option}: need 0 < LO < HI, got {text!r}")
+    return lo, hi
+
+
+def measurements_config(args: argparse.Namespace) -> MeasurementsBenchConfig:
+    """The bench's config of the options (ValueError naming a bad option)."""
+    levels = make_levels(args)
+    wanted = tuple(s.strip() for s in args.strategies.split(",") if s.strip())
+    bad = [s for s in wanted if s not in STRATEGIES]
+    if bad:
+        raise ValueError(f"--strategies: unknown {bad}; choose from {list(STRATEGIES)}")
+    if args.scenes < 1:
+        raise ValueError("--scenes must be >= 1")
+    size = parse_range(args.scene_size, "--scene-size") if args.scene_size else None
+    return MeasurementsBenchConfig(
+        scenes=args.scenes, seed=args.seed, strategies=wanted, model=args.model,
+        scene_size=size, tolerance_cm=args.tolerance, levels=levels,
+        max_measurements=args.max_measurements, random_max=args.random_max, n_live=args.n_live,
+        json_path=None if args.json is None else Path(args.json), quiet=args.quiet)
+
+
+def run_measurements(args: argparse.Namespace) -> int:
+    """``ii bench measurements`` (exit code 2 on bad options)."""
+    try:
+        config = measurements_config(args)
+    except ValueError as exc:
+        print(f"ii bench measurements: {exc}", file=sys.stderr)
+        return 2
+    return measurements.run(config)
+
+
+# --------------------------------------------------------------------------- link
+
+
+def add_link_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench link``."""
+    p.add_argument("--profiles", default=",".join(PROFILES),
+                   help=f"comma-separated profiles (default all: {', '.join(PROFILES)})")
+    p.add_argument("--scene", default="circle:11,16,4.5", help="true shape (cm), edge side")
+    p.add_argument("--seed", type=int, default=1, help="mission and sensor seed")
+    p.add_argument("--tolerance", type=float, default=0.7, metavar="CM",
+                   help="mission stopping tolerance, cm (default 0.7: about 10 readings)")
+    p.add_argument("--n-live", type=int, default=120, help="nested-sampling live points")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="give up a profile after this many seconds")
+    p.add_argument("--edge-heartbeat", type=float, default=None, metavar="S",
+                   help="seconds between the edge's status messages (edge default if unset)")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write the rows as JSON")
+    p.add_argument("--keep", metavar="DIR", default=None,
+                   help="keep each run's logs, journal and mission log under DIR")
+
+
+def run_link(args: argparse.Namespace) -> int:
+    """``ii bench link``."""
+    return link.run(LinkBenchConfig(
+        profiles=tuple(n.strip() for n in str(args.profiles).split(",") if n.strip()),
+        scene=args.scene, seed=args.seed, tolerance_cm=args.tolerance, n_live=args.n_live,
+        timeout_s=args.timeout, edge_heartbeat_s=args.edge_heartbeat,
+        json_path=None if args.json is None else Path(args.json),
+        keep_dir=None if args.keep is None else Path(args.keep)))
+
+
+# --------------------------------------------------------------------------- ii bench
+
+# name -> (add its options, run it, help)
+BENCHES: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
+                         Callable[[argparse.Namespace], int], str]] = {
     "inference": (
-        "ground.bench.inference",
+        add_inference_arguments, run_inference,
         "nested sampling vs grid-quadrature oracle (and dynesty when installed): "
         "wall time, likelihood calls, log Z error and calibration over seeds",
     ),
     "measurements": (
-        "ground.bench.measurements",
+        add_measurements_arguments, run_measurements,
         "readings needed per inquiry strategy (ours, the paper's histogram, random, raster) "
         "over seeded scenes from the prior: median/mean/p90/max, converged, coverage, compute",
     ),
     "link": (
-        "ground.bench.link",
+        add_link_arguments, run_link,
         "a mission over Zenoh (router, edge, ground processes) under emulated links: wall "
         "time and round trips per reading, as a ratio to the ideal (readings x RTT + compute)",
     ),
@@ -26,16 +189,11 @@ BENCHES: dict[str, tuple[str, str]] = {
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``ii bench`` and its benches."""
     p = subparsers.add_parser("bench", help="benchmarks that print figures")
     sub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
-    for name, (module, help_) in BENCHES.items():
+    for name, (add_arguments, run, help_) in BENCHES.items():
         bp = sub.add_parser(name, help=help_, description=help_)
-        importlib.import_module(module).add_arguments(bp)
-        bp.set_defaults(func=_runner(module))
+        add_arguments(bp)
+        bp.set_defaults(func=run)
 
-
-def _runner(module: str):
-    def run(args: argparse.Namespace) -> int:
-        return importlib.import_module(module).run(args)
-
-    return run

@@ -8,6 +8,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ground.logs.info import info_dict
+from ground.logs.missionlog import reading_point, recover
+from ground.logs.replay import replay
+from ground.views.report import write_report
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register ``log`` (with ``info`` and ``recover``), ``replay`` and ``report``."""
@@ -43,43 +48,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     rr.set_defaults(func=_report)
 
 
-def info_dict(path: Path) -> dict[str, Any]:
-    """Plain summary of a log (what ``ii log info --json`` prints)."""
-    from ground.logs.missionlog import load_mission
-
-    log = load_mission(path)
-    cfg = log.config or {}
-    protocol: dict[str, int] = {}
-    for p in log.protocol:
-        protocol[p["topic"]] = protocol.get(p["topic"], 0) + 1
-    result = log.result
-    res_summary = None
-    if result is not None:
-        res_summary = {k: result.get(k) for k in ("converged", "stop_reason", "n_measurements",
-                                                   "estimate", "models")}
-    return {
-        "file": str(path),
-        "complete": log.complete,
-        "truncated_at": log.error,
-        "bytes": log.bytes_total,
-        "mission_id": log.mission_id,
-        "started_utc": log.started_utc,
-        "software": log.software,
-        "config": {k: cfg.get(k) for k in ("model", "seed", "max_measurements", "tolerance_cm",
-                                           "n_live", "compare_models", "reachable")},
-        "scene": log.scene,
-        "readings": len(log.readings),
-        "steps": len(log.steps),
-        "last_reading": log.readings[-1] if log.readings else None,
-        "result": res_summary,
-        "events": [e.get("kind") for e in log.events],
-        "protocol_messages": protocol,
-        "messages": log.n_messages,
-        "channels": {t: {"encoding": e, "schema": s, "messages": n}
-                     for t, (e, s, n) in sorted(log.channels.items())},
-    }
-
-
 def _info(args: argparse.Namespace) -> int:
     try:
         d = info_dict(args.file)
@@ -106,8 +74,6 @@ def _info(args: argparse.Namespace) -> int:
     print(f"readings: {d['readings']}  steps: {d['steps']}")
     r = d["last_reading"]
     if r:
-        from ground.logs.missionlog import reading_point
-
         x, y = reading_point(r)
         print(f"  last reading n={r.get('n')}: value {r.get('value'):.4g} at "
               f"({x:.3f}, {y:.3f}) cm")
@@ -137,8 +103,6 @@ def _json_default(o: Any) -> Any:
 
 
 def _recover(args: argparse.Namespace) -> int:
-    from ground.logs.missionlog import recover
-
     try:
         rep = recover(args.broken, args.fixed)
     except (OSError, ValueError) as exc:
@@ -149,8 +113,6 @@ def _recover(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from ground.logs.replay import replay
-
     try:
         rep = replay(args.file, rtol=args.rtol)
     except (OSError, ValueError) as exc:
@@ -161,8 +123,6 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from ground.views.report import write_report
-
     try:
         files = write_report(args.file, args.out)
     except (OSError, ValueError) as exc:
@@ -171,75 +131,3 @@ def _report(args: argparse.Namespace) -> int:
     for f in files:
         print(f)
     return 0
-
-
-# --------------------------------------------------------------------------- ii mission hooks
-
-
-def add_log_arguments(p: argparse.ArgumentParser) -> None:
-    """``--log``, ``--no-log``, ``--foxglove`` and friends, for ``ii mission`` / ``ii ground``."""
-    g = p.add_argument_group("mission log and live view")
-    g.add_argument("--log", metavar="PATH.mcap", type=Path, default=None,
-                   help="write the MCAP mission log here (default: a new file under "
-                        "--log-dir named by UTC time and mission id)")
-    g.add_argument("--log-dir", metavar="DIR", type=Path, default=Path("missions"),
-                   help="directory of the default log file (default: missions)")
-    g.add_argument("--no-log", action="store_true", help="do not write a mission log")
-    g.add_argument("--foxglove", action="store_true",
-                   help="serve the display channels live to Foxglove over WebSocket "
-                        "(ws://HOST:PORT)")
-    g.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
-                   help="address of the live view server (default 127.0.0.1: this host only)")
-    g.add_argument("--foxglove-port", type=int, default=8765, metavar="PORT",
-                   help="port of the live view server (default 8765; 0 picks a free one)")
-    g.add_argument("--foxglove-wait", type=float, default=0.0, metavar="SECONDS",
-                   help="wait up to this long for a viewer to subscribe before starting")
-
-
-class MissionOutputs:
-    """The log writer and live view of one mission, made from the ``add_log_arguments`` options.
-
-    ``config``: the mission config with a mission id (one is made if it had none);
-    ``observers``: put them first in the mission's observer list (the log fsyncs each reading
-    before later observers run); :meth:`close` after the mission prints the log's path.
-    ``writer``: an already open log (a resumed one) to use instead of opening a new file.
-    """
-
-    def __init__(self, args: argparse.Namespace, config: Any, scene: Any = None,
-                 context: dict[str, Any] | None = None, writer: Any = None) -> None:
-        import dataclasses
-
-        from ground.logs.missionlog import MissionLogWriter, default_log_path, new_mission_id
-
-        if getattr(config, "mission_id", None) is None:
-            config = dataclasses.replace(config, mission_id=new_mission_id())
-        self.config = config
-        self.observers: list[Any] = []
-        self.writer: MissionLogWriter | None = None
-        self.live: Any = None
-        scene_d = scene.describe() if hasattr(scene, "describe") else scene
-        if writer is not None:  # e.g. MissionLogWriter.resume(...) of a restarted ground
-            writer.close_on_finish = False  # close() does it, after the runtime's last message
-            self.writer = writer
-            self.observers.append(writer)
-        elif not getattr(args, "no_log", False):
-            path = getattr(args, "log", None) or default_log_path(
-                config.mission_id, getattr(args, "log_dir", None) or "missions")
-            self.writer = MissionLogWriter(path, scene=scene_d, context=context,
-                                           close_on_finish=False)
-            self.observers.append(self.writer)
-        if getattr(args, "foxglove", False):
-            from ground.views.live import LiveDisplay
-
-            self.live = LiveDisplay(args.foxglove_host, args.foxglove_port,
-                                    wait_for_subscriber=args.foxglove_wait, scene=scene_d)
-            print(f"live view: open Foxglove, connect to {self.live.url}", file=sys.stderr)
-            self.observers.append(self.live)
-
-    def close(self) -> None:
-        """Finish the log (if the mission did not) and stop the live view; print the path."""
-        if self.live is not None:
-            self.live.close()
-        if self.writer is not None:
-            self.writer.close()
-            print(f"mission log: {self.writer.path}")

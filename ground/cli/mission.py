@@ -1,10 +1,13 @@
 """``ii mission``: locate and characterize a shape on a simulated scene in few readings.
 
-By default the mission runs between separate router, edge (simulated arm) and ground processes
-over Zenoh on loopback (:func:`ground.remote.launcher.run_orchestrated`); ``--inproc`` runs it in
-this
-process (:func:`run_inproc`: the simulated sensor is read directly), for benchmarks.  Both print
-the same progress and write the same summary.
+The options are turned into typed configs once (:func:`make_scene`, :func:`make_config`: a
+:class:`ground.mission.config.MissionConfig`; :func:`output_config`: a
+:class:`ground.views.outputs.OutputConfig`).  By default the mission runs between separate
+router, edge (simulated arm) and ground processes over Zenoh on loopback
+(:func:`ground.remote.launcher.run_orchestrated`); ``--inproc`` runs it in this process
+(:func:`run_inproc`: the simulated sensor is read directly), for benchmarks.  Both print the
+same progress and write the same summary.  ``ii ground`` shares these options
+(:mod:`ground.cli.runtime`).
 """
 
 from __future__ import annotations
@@ -12,14 +15,17 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from typing import Any, TextIO
+from pathlib import Path
+from typing import Any
 
-from ground.cli.log import MissionOutputs, add_log_arguments
 from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
-from ground.mission.loop import MissionResult, Step, StepRecorder, model_lead, run_mission
+from ground.mission.loop import StepRecorder, run_mission
 from ground.mission.sources import SceneSource, prior_scene, simulated_scene
+from ground.remote.launcher import run_orchestrated
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import Field, Levels
+from ground.views.console import ProgressPrinter, print_report, scene_line
+from ground.views.outputs import MissionOutputs, OutputConfig, write_outputs
 
 
 def levels_arg(text: str) -> tuple[float, float]:
@@ -106,7 +112,27 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--inproc", action="store_true",
                    help="run the mission in this process against the simulator (default: "
                         "router, edge and ground processes over Zenoh on loopback)")
-    add_log_arguments(p)  # --log, --no-log, --foxglove... (ground/cli_log.py)
+    add_log_arguments(p)  # --log, --no-log, --foxglove...
+
+
+def add_log_arguments(p: argparse.ArgumentParser) -> None:
+    """``--log``, ``--no-log``, ``--foxglove`` and friends, for ``ii mission`` / ``ii ground``."""
+    g = p.add_argument_group("mission log and live view")
+    g.add_argument("--log", metavar="PATH.mcap", type=Path, default=None,
+                   help="write the MCAP mission log here (default: a new file under "
+                        "--log-dir named by UTC time and mission id)")
+    g.add_argument("--log-dir", metavar="DIR", type=Path, default=Path("missions"),
+                   help="directory of the default log file (default: missions)")
+    g.add_argument("--no-log", action="store_true", help="do not write a mission log")
+    g.add_argument("--foxglove", action="store_true",
+                   help="serve the display channels live to Foxglove over WebSocket "
+                        "(ws://HOST:PORT)")
+    g.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address of the live view server (default 127.0.0.1: this host only)")
+    g.add_argument("--foxglove-port", type=int, default=8765, metavar="PORT",
+                   help="port of the live view server (default 8765; 0 picks a free one)")
+    g.add_argument("--foxglove-wait", type=float, default=0.0, metavar="SECONDS",
+                   help="wait up to this long for a viewer to subscribe before starting")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -169,137 +195,57 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     )
 
 
-def _fmt_params(step: Step) -> str:
-    return "  ".join(
-        f"{name}={m:6.2f}±{s:5.2f}" for name, m, s in zip(step.names, step.mean, step.sd,
-                                                         strict=True)
+def output_config(args: argparse.Namespace) -> OutputConfig:
+    """The outputs of the ``output`` and log options (ValueError naming a bad option)."""
+    plot_steps = None
+    if args.plot_steps:
+        try:
+            plot_steps = tuple(int(v) for v in args.plot_steps.split(",") if v.strip())
+        except ValueError:
+            raise ValueError(f"--plot-steps: expected readings counts N,N,..., got "
+                             f"{args.plot_steps!r}") from None
+    return OutputConfig(
+        summary=None if args.summary is None else Path(args.summary),
+        plot_dir=None if args.plot is None else Path(args.plot),
+        plot_steps=plot_steps, progress=not args.quiet, write_log=not args.no_log,
+        log_path=args.log, log_dir=args.log_dir or Path("missions"), foxglove=args.foxglove,
+        foxglove_host=args.foxglove_host, foxglove_port=args.foxglove_port,
+        foxglove_wait_s=args.foxglove_wait,
     )
 
 
-class ProgressPrinter:
-    """Observer printing one line per step: readings, estimate ± sd, next point."""
-
-    def __init__(self, stream: TextIO | None = None) -> None:
-        self.stream = stream or sys.stderr
-
-    def on_step(self, step: Step) -> None:
-        if step.chosen is not None:
-            nxt = (f"next ({step.chosen[0]:5.2f}, {step.chosen[1]:5.2f}) "
-                   f"{step.chosen_information:.2f} nats")
-        else:
-            nxt = f"stop: {step.stop_reason}"
-        t = step.inference_s + step.inquiry_s
-        print(f"[{step.n:3d} readings] {step.model} {_fmt_params(step)} | {nxt} | {t:.2f} s",
-              file=self.stream, flush=True)
-
-
-def model_verdict(models: dict[str, dict[str, float]], decide_nats: float = 0.0,
-                  decisive_nats: float = 3.0) -> str:
-    """Which compared model the evidences favour, and whether that is decided: ``decided``
-    when the mission was asked to wait for a lead of ``decide_nats`` and got it, ``favoured``
-    for a lead of ``decisive_nats`` (about 20 to 1) without being asked, else ``NOT decided``.
-    Empty for a single model."""
-    ranked = model_lead({k: v["log_evidence"] for k, v in models.items()})
-    if ranked is None:
-        return ""
-    best, second, lead = ranked
-    if decide_nats and lead >= decide_nats:
-        verdict, hint = "decided", ""
-    elif not decide_nats and lead >= decisive_nats:
-        verdict, hint = "favoured", ""
-    else:
-        verdict = "NOT decided by these readings"
-        hint = "" if decide_nats else (
-            f"; --decide-models {decisive_nats:g} goes on with readings chosen to tell the "
-            "models apart")
-    return f"{best} {verdict} (leads {second} by {lead:.2f} nats){hint}"
-
-
-def report(result: MissionResult, stream: TextIO | None = None) -> None:
-    """Print the outcome of a mission (estimate, evidences, timing)."""
-    out = stream or sys.stdout
-    state = "converged" if result.converged else "not converged"
-    print(f"mission {state} after {result.n_measurements} readings "
-          f"(stop: {result.stop_reason})", file=out)
-    for name, p in result.estimate["params"].items():
-        unsettled = "" if p.get("settled", True) else (
-            f"  NOT settled: sd above the tolerance {p['tolerance']:.3f}")
-        print(f"  {name:6s} = {p['mean']:8.3f} ± {p['sd']:.3f} {p['unit']}  "
-              f"(95%: {p['lo95']:.3f} .. {p['hi95']:.3f}){unsettled}", file=out)
-    ev = ", ".join(f"{k} {v['log_evidence']:.2f} ± {v['log_evidence_err']:.2f}"
-                   for k, v in result.models.items())
-    print(f"  log evidence (nats): {ev}", file=out)
-    verdict = model_verdict(result.models, float(result.config.get("decide_models") or 0.0))
-    if verdict:
-        print(f"  model: {verdict}", file=out)
-    t = result.timing
-    print(f"  wall time {t['wall_s']:.2f} s", file=out)
-
-
-def run_inproc(args: argparse.Namespace) -> int:
-    """Run the mission of ``args`` in this process against the simulated scene; exit code."""
-    try:
-        scene = make_scene(args)
-        config = make_config(args, scene)
-    except ValueError as exc:
-        print(f"ii mission: {exc}", file=sys.stderr)
-        return 2
-    print(scene_line(scene), file=sys.stderr)
+def run_inproc(config: MissionConfig, scene: Any, outputs: OutputConfig) -> int:
+    """Run the mission ``config`` in this process against the simulated ``scene`` (a
+    :class:`sim.scene.Scene`), writing ``outputs``; exit code."""
+    print(scene_line(scene.describe()), file=sys.stderr)
     recorder = StepRecorder()
-    try:  # the MCAP log and live view (ground/cli_log.py); the log observes first
-        outputs = MissionOutputs(args, config, scene)
+    try:  # the MCAP log and live view; the log observes first
+        opened = MissionOutputs(outputs, config, scene)
     except (OSError, ValueError) as exc:
         print(f"ii mission: {exc}", file=sys.stderr)
         return 2
-    config = outputs.config
-    observers: list[Any] = [*outputs.observers, recorder]
-    if not args.quiet:
+    config = opened.config
+    observers: list[Any] = [*opened.observers, recorder]
+    if outputs.progress:
         observers.append(ProgressPrinter())
-    result = run_mission(config, SceneSource(scene, seed=args.seed), observers)
-    report(result)
-    write_outputs(args, config, result, recorder.steps, scene)
-    outputs.close()
+    result = run_mission(config, SceneSource(scene, seed=config.seed), observers)
+    print_report(result)
+    write_outputs(outputs, config, result, recorder.steps, scene)
+    opened.close()
     return 0
 
 
-def scene_line(scene: Any) -> str:
-    """One line naming a simulated scene's shape and true parameters (cm, degrees)."""
-    shape = scene.describe()
-    return f"scene: {shape['shape']} " + ", ".join(
-        f"{k}={v:.3f}" for k, v in shape["params"].items())
-
-
-def write_outputs(args: argparse.Namespace, config: MissionConfig, result: MissionResult,
-                  steps: list[Step], scene: Any = None, stream: TextIO | None = None) -> None:
-    """After a mission: the summary JSON (``--summary``) and Figure 2 panels (``--plot``,
-    ``--plot-steps``), each path printed to ``stream`` (default stdout)."""
-    out = stream or sys.stdout
-    if args.summary:
-        from ground.mission.summary import build_summary, write_summary
-
-        path = write_summary(args.summary, build_summary(result, scene))
-        print(f"summary: {path}", file=out)
-    if args.plot:
-        from ground.views.plots import mission_figures
-
-        readings = [(*m.point, m.value) for m in result.measurements]
-        which = None
-        if args.plot_steps:
-            which = [int(v) for v in args.plot_steps.split(",") if v.strip()]
-        paths = mission_figures(
-            steps, readings, args.plot, field=(config.field.x, config.field.y),
-            truth=None if scene is None else scene.describe(),
-            levels={"d_white": config.levels.d_white, "d_black": config.levels.d_black},
-            tolerance=config.tolerance_cm, which=which,
-        )
-        print(f"figures: {', '.join(str(p) for p in paths)}", file=out)
-
-
 def run(args: argparse.Namespace) -> int:
-    """``ii mission`` entry point: router, edge and ground processes over Zenoh
-    (:mod:`ground.remote.launcher`), or in this process with ``--inproc``."""
+    """``ii mission`` entry point: the options become a scene, a mission config and an output
+    config, then router, edge and ground processes over Zenoh
+    (:mod:`ground.remote.launcher`), or this process with ``--inproc``, run the mission."""
+    try:
+        scene = make_scene(args)
+        config = make_config(args, scene)
+        outputs = output_config(args)
+    except ValueError as exc:
+        print(f"ii mission: {exc}", file=sys.stderr)
+        return 2
     if args.inproc:
-        return run_inproc(args)
-    from ground.remote.launcher import run_orchestrated
-
-    return run_orchestrated(args)
+        return run_inproc(config, scene, outputs)
+    return run_orchestrated(config, outputs)

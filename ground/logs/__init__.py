@@ -1,1 +1,1 @@
-"""MCAP mission logs: writer, reader, recovery and replay."""
+"""MCAP mission logs: writer, reader, recovery, replay and what a log holds (info)."""

@@ -15,7 +15,6 @@ A log cut short by a crash is replayed up to its last reading.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ground.logs.missionlog import IGNORED_KEYS, MissionLog, compare_records, load_mission, plain
+from ground.mission.config import MissionConfig
 
 DECISION_KEYS = ("chosen", "stop", "converged", "stop_reason", "model")
 """Step fields that are the ground's decisions (compared exactly, always)."""
@@ -39,62 +39,6 @@ class _LogSource:
 
     def measure(self, x_cm: float, y_cm: float) -> Any:
         raise _EndOfLog(f"log holds no reading for ({x_cm}, {y_cm})")
-
-
-def config_from_dict(d: dict[str, Any]) -> Any:
-    """Rebuild a :class:`ground.mission.config.MissionConfig` from its ``to_dict()`` plain data.
-
-    Raises ``ValueError`` naming the field that cannot be rebuilt (an unknown cost term or a
-    workspace other than the field).
-    """
-    from ground.mission.config import MissionConfig
-    from ground.science.inquiry import CostTerm, InquiryConfig, travel_distance
-    from ground.science.models import Field, Levels
-
-    d = dict(d)
-    inq = dict(d.pop("inquiry", {}) or {})
-    costs = []
-    for c in inq.pop("costs", []) or []:
-        name = c.get("name")
-        if name in ("travel", "travel_distance", "distance"):
-            costs.append(CostTerm(name, travel_distance, float(c["weight"])))
-        else:
-            raise ValueError(f"replay: config.inquiry.costs: unknown cost term {name!r}")
-    reachable_name = d.pop("reachable", "field")
-    reachable = None
-    if reachable_name not in (None, "field"):
-        reachable = _workspace(reachable_name)
-    fld = d.pop("field", None) or {}
-    levels = d.pop("levels", None) or {}
-    names = {f.name for f in dataclasses.fields(MissionConfig)}
-    unknown = sorted(k for k in d if k not in names)
-    if unknown:
-        raise ValueError(f"replay: config: field(s) {', '.join(unknown)} unknown to this "
-                         f"version's MissionConfig")
-    kw: dict[str, Any] = dict(d)
-    if "compare_models" in kw:
-        kw["compare_models"] = tuple(kw["compare_models"])
-    return MissionConfig(
-        levels=Levels(**levels),
-        field=Field(tuple(fld.get("x", (0.0, 20.0))), tuple(fld.get("y", (0.0, 30.0)))),
-        inquiry=InquiryConfig(costs=tuple(costs), **inq),
-        reachable=reachable,
-        reachable_name=reachable_name or "field",
-        **kw,
-    )
-
-
-def _workspace(name: str) -> Any:
-    """The reachable(x, y) mask a logged workspace name stands for (ground.mission.loop hook)."""
-    try:
-        from ground.mission import loop as mission
-
-        resolve = getattr(mission, "workspace_from_name", None)
-    except ImportError:  # pragma: no cover
-        resolve = None
-    if resolve is None:
-        raise ValueError(f"replay: config.reachable: cannot rebuild workspace {name!r}")
-    return resolve(name)
 
 
 @dataclass
@@ -191,7 +135,7 @@ def replay(path: str | Path, *, rtol: float = 0.0) -> ReplayReport:
     log = load_mission(path)
     if log.config is None:
         raise ValueError(f"replay: {path} holds no mission configuration")
-    config = config_from_dict(log.config)
+    config = MissionConfig.from_dict(log.config)
     report = ReplayReport(path=Path(path), readings=len(log.readings),
                           steps_logged=len(log.steps), log_complete=log.complete)
     comparer = _Comparer(log, report, rtol)

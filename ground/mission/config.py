@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from dataclasses import field as dfield
 from typing import Any
 
-from ground.science.inquiry import InquiryConfig, Reachable
+from ground.science.inquiry import CostTerm, InquiryConfig, Reachable, travel_distance
 from ground.science.models import Field, Levels, Model, make_model
 
 DEFAULT_N_LIVE = 400
@@ -125,6 +125,47 @@ class MissionConfig:
             "mission_id": self.mission_id,
             "scene": self.scene,
         }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> MissionConfig:
+        """Rebuild a config from its :meth:`to_dict` plain data (a mission log's config, or the
+        JSON file ``ii mission`` hands its ground process): ``from_dict(c.to_dict()) == c`` for
+        a config whose workspace is the field and whose costs are arm travel.
+
+        Raises ``ValueError`` naming the field that cannot be rebuilt (an unknown cost term, a
+        workspace other than the field, or a field unknown to this version).
+        """
+        d = dict(d)
+        inq = dict(d.pop("inquiry", {}) or {})
+        costs = []
+        for c in inq.pop("costs", []) or []:
+            name = c.get("name")
+            if name in ("travel", "travel_distance", "distance"):
+                costs.append(CostTerm(name, travel_distance, float(c["weight"])))
+            else:
+                raise ValueError(f"mission config: inquiry.costs: unknown cost term {name!r}")
+        reachable_name = d.pop("reachable", "field")
+        if reachable_name not in (None, "field"):
+            raise ValueError(f"mission config: reachable: cannot rebuild workspace "
+                             f"{reachable_name!r}")
+        fld = d.pop("field", None) or {}
+        levels = d.pop("levels", None) or {}
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(k for k in d if k not in names)
+        if unknown:
+            raise ValueError(f"mission config: field(s) {', '.join(unknown)} unknown to this "
+                             f"version's MissionConfig")
+        kw: dict[str, Any] = dict(d)
+        if "compare_models" in kw:
+            kw["compare_models"] = tuple(kw["compare_models"])
+        return cls(
+            levels=Levels(**levels),
+            field=Field(tuple(fld.get("x", (0.0, 20.0))), tuple(fld.get("y", (0.0, 30.0)))),
+            inquiry=InquiryConfig(costs=tuple(costs), **inq),
+            reachable=None,
+            reachable_name=reachable_name or "field",
+            **kw,
+        )
 
 
 __all__ = ["DEFAULT_N_LIVE", "MissionConfig"]

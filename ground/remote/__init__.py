@@ -1,1 +1,2 @@
-"""The remote side: the Zenoh reading source, the router and the launcher of local processes."""
+"""The remote side: the Zenoh reading source, the ground process, the router and the launcher of
+local processes."""

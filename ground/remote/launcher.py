@@ -2,11 +2,14 @@
 
 :func:`run_orchestrated` picks a free TCP port on 127.0.0.1, starts
 
-1. a Zenoh router (``python -m ground.remote.router --listen tcp/127.0.0.1:PORT``) and waits for its
-   ``router ready`` line,
+1. a Zenoh router (``python -m ground.cli.router --listen tcp/127.0.0.1:PORT``) and waits for
+   its ``router ready`` line,
 2. the edge with a simulated arm (``python -m edge --mode client ...``) over the mission's scene,
    noise, levels and seed, with a fresh journal in a temporary directory, and
-3. the ground (``python -m ground ground --mode client ...``) with the same mission options,
+3. the ground (``python -m ground ground --mode client --mission-config mission.json ...``),
+   handed the :class:`ground.mission.config.MissionConfig` itself as JSON in the run directory
+   (:func:`write_mission_config`, read back with ``MissionConfig.from_dict``) and the output
+   options (:func:`output_argv`),
 
 then waits for the ground; its stdout and stderr are this process's, so what is printed (scene
 line, progress, report, ``summary:``, ``mission log:``) is what ``ii mission --inproc`` prints.
@@ -20,9 +23,9 @@ Times in seconds.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
+import json
 import os
 import signal
 import subprocess
@@ -30,9 +33,13 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
+
+from ground.mission.config import MissionConfig
+from ground.views.outputs import OutputConfig
+from protocol.session import free_port
 
 PYTHON = sys.executable
 READY_TIMEOUT_S = 60.0
@@ -45,6 +52,11 @@ def _set_pdeathsig() -> None:  # runs in the child between fork and exec
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+
+
+def router_argv(listen: str) -> list[str]:
+    """``ii router`` (as ``python -m ground.cli.router``) listening on ``listen``."""
+    return [PYTHON, "-m", "ground.cli.router", "--listen", listen]
 
 
 def child_env() -> dict[str, str]:
@@ -143,76 +155,105 @@ def _fmt(v: float) -> str:
     return repr(float(v))
 
 
-def scene_arg(scene: Any) -> str:
-    """``--scene`` text of a :class:`sim.scene.Scene` (exact floats)."""
-    d = scene.describe()
-    return f"{d['shape']}:" + ",".join(_fmt(v) for v in d["params"].values())
+def scene_arg(scene: Mapping[str, Any]) -> str:
+    """``--scene`` text of a scene description (:meth:`sim.scene.Scene.describe`, exact
+    floats)."""
+    return f"{scene['shape']}:" + ",".join(_fmt(v) for v in scene["params"].values())
 
 
-def mission_argv(args: argparse.Namespace, parser: argparse.ArgumentParser,
-                 skip: Sequence[str] = ("inproc",)) -> list[str]:
-    """Re-create the command-line options of ``args`` for the options of ``parser`` (only those
-    that differ from their default; ``--scene`` and ``--levels`` formatted back)."""
+def write_mission_config(config: MissionConfig, path: Path) -> Path:
+    """Write ``config`` as the JSON of :meth:`MissionConfig.to_dict` to ``path``, for the ground
+    child's ``--mission-config``; returns ``path``.  Raises ``ValueError`` if the file would not
+    give back ``config`` (:meth:`MissionConfig.from_dict`: e.g. a custom workspace)."""
+    text = json.dumps(config.to_dict(), indent=2, allow_nan=False) + "\n"
+    if MissionConfig.from_dict(json.loads(text)) != config:
+        raise ValueError("launcher: the mission config does not survive its JSON form "
+                         "(a custom workspace or cost term?)")
+    path = Path(path)
+    path.write_text(text)
+    return path
+
+
+def output_argv(outputs: OutputConfig) -> list[str]:
+    """``ii ground`` options for ``outputs`` (those that differ from the defaults)."""
+    d = OutputConfig()
     out: list[str] = []
-    for action in parser._actions:  # noqa: SLF001 - argparse has no public iterator
-        if not action.option_strings or action.dest in skip or action.dest == "help":
-            continue
-        if not hasattr(args, action.dest):
-            continue
-        value = getattr(args, action.dest)
-        if value == action.default or value is None:
-            continue
-        flag = action.option_strings[-1] if action.option_strings[-1].startswith("--") \
-            else action.option_strings[0]
-        if isinstance(action, argparse._StoreTrueAction):  # noqa: SLF001
-            if value:
-                out.append(flag)
-            continue
-        if action.dest == "scene":
-            kind, values = value
-            out += [flag, f"{kind}:" + ",".join(_fmt(v) for v in values)]
-        elif action.dest == "levels":
-            out += [flag, ",".join(_fmt(v) for v in value)]
-        elif isinstance(value, list):
-            for v in value:
-                out += [flag, str(v)]
-        else:
-            out += [flag, str(value)]
+    if outputs.summary is not None:
+        out += ["--summary", str(outputs.summary)]
+    if outputs.plot_dir is not None:
+        out += ["--plot", str(outputs.plot_dir)]
+    if outputs.plot_steps is not None:
+        out += ["--plot-steps", ",".join(str(int(n)) for n in outputs.plot_steps)]
+    if not outputs.progress:
+        out.append("--quiet")
+    if outputs.log_path is not None:
+        out += ["--log", str(outputs.log_path)]
+    if outputs.log_dir != d.log_dir:
+        out += ["--log-dir", str(outputs.log_dir)]
+    if not outputs.write_log:
+        out.append("--no-log")
+    if outputs.foxglove:
+        out.append("--foxglove")
+    if outputs.foxglove_host != d.foxglove_host:
+        out += ["--foxglove-host", outputs.foxglove_host]
+    if outputs.foxglove_port != d.foxglove_port:
+        out += ["--foxglove-port", str(int(outputs.foxglove_port))]
+    if outputs.foxglove_wait_s != d.foxglove_wait_s:
+        out += ["--foxglove-wait", _fmt(outputs.foxglove_wait_s)]
     return out
 
 
-def _mission_parser() -> argparse.ArgumentParser:
-    from ground.cli.mission import add_mission_arguments
+def edge_argv(config: MissionConfig, *, instrument: str, journal: Path,
+              zenoh_opts: Sequence[str] = (), extra: Sequence[str] = ()) -> list[str]:
+    """``python -m edge`` with a simulated arm over the scene, noise, levels and seed of
+    ``config`` (whose ``scene`` must be set)."""
+    if config.scene is None:
+        raise ValueError("launcher: the mission config names no scene for the simulated edge")
+    lv = config.levels
+    return [
+        PYTHON, "-m", "edge", *zenoh_opts, "--instrument", instrument,
+        "--journal", str(journal), "--scene", scene_arg(config.scene),
+        "--seed", str(config.seed), "--noise", _fmt(lv.sigma),
+        "--levels", f"{_fmt(lv.d_white)},{_fmt(lv.d_black)}",
+        "--log-level", "WARNING", *extra,
+    ]
 
-    p = argparse.ArgumentParser(add_help=False)
-    add_mission_arguments(p)
-    return p
+
+def ground_argv(config_path: Path, outputs: OutputConfig, *, instrument: str,
+                zenoh_opts: Sequence[str] = (), extra: Sequence[str] = ()) -> list[str]:
+    """``ii ground`` (as ``python -m ground ground``) running the mission of the
+    :func:`write_mission_config` file ``config_path`` with ``outputs``."""
+    return [
+        PYTHON, "-m", "ground", "ground", *zenoh_opts, "--instrument", instrument,
+        "--mission-config", str(config_path), *output_argv(outputs), *extra,
+    ]
 
 
-def run_orchestrated(args: argparse.Namespace, *, instrument: str = "sim",
+def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument: str = "sim",
                      ground_extra: Sequence[str] = (), edge_extra: Sequence[str] = (),
                      keep_dir: Path | None = None) -> int:
-    """Run the mission of ``args`` (``ii mission`` options) through router, edge and ground
-    processes on loopback; return the ground's exit code (2 for bad options, 1 on a failure of
-    the runtime).  ``ground_extra``/``edge_extra``: more options for those processes;
-    ``keep_dir``: run directory to keep (edge journal, process logs) instead of a temporary one.
+    """Run the mission ``config`` (whose ``scene`` is the simulated edge's) through router,
+    edge and ground processes on loopback, writing ``outputs``; return the ground's exit code
+    (2 for a config that cannot be handed over, 1 on a failure of the runtime).  The ground gets
+    ``config`` as a JSON file in the run directory (:func:`write_mission_config`).
+    ``ground_extra``/``edge_extra``: more options for those processes; ``keep_dir``: run
+    directory to keep (edge journal, process logs, mission config) instead of a temporary one.
     """
-    from ground.cli.mission import make_config, make_scene
-    from protocol.session import free_port
-
-    try:
-        scene = make_scene(args)
-        make_config(args, scene)  # validate the options here, before starting anything
-    except ValueError as exc:
-        print(f"ii mission: {exc}", file=sys.stderr)
+    if config.scene is None:
+        print("ii mission: the mission config names no scene for the simulated edge",
+              file=sys.stderr)
         return 2
-    levels = ",".join(_fmt(v) for v in args.levels)
     with contextlib.ExitStack() as stack:
         if keep_dir is None:
             run_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ii-mission-")))
         else:
             run_dir = Path(keep_dir)
             run_dir.mkdir(parents=True, exist_ok=True)
+        try:  # before anything starts
+            config_path = write_mission_config(config, run_dir / "mission.json")
+        except ValueError as exc:
+            print(f"ii mission: {exc}", file=sys.stderr)
+            return 2
         children: list[Child] = []
         failed = False
         try:
@@ -220,9 +261,7 @@ def run_orchestrated(args: argparse.Namespace, *, instrument: str = "sim",
             for _attempt in range(3):  # the free port may be taken before the router binds it
                 port = free_port()
                 endpoint = f"tcp/127.0.0.1:{port}"
-                router = Child("router",
-                               [PYTHON, "-m", "ground.remote.router", "--listen", endpoint],
-                               run_dir / "router.log")
+                router = Child("router", router_argv(endpoint), run_dir / "router.log")
                 try:
                     router.wait_line("router ready", READY_TIMEOUT_S)
                     break
@@ -234,21 +273,15 @@ def run_orchestrated(args: argparse.Namespace, *, instrument: str = "sim",
                 return 1
             children.append(router)
             zenoh_opts = ["--mode", "client", "--connect", endpoint, "--connect-timeout", "-1"]
-            edge = Child("edge", [
-                PYTHON, "-m", "edge", *zenoh_opts, "--instrument", instrument,
-                "--journal", str(run_dir / "edge.journal"), "--scene", scene_arg(scene),
-                "--seed", str(args.seed), "--noise", _fmt(args.noise), "--levels", levels,
-                "--log-level", "WARNING", *edge_extra,
-            ], run_dir / "edge.log")
+            edge = Child("edge", edge_argv(config, instrument=instrument,
+                                           journal=run_dir / "edge.journal",
+                                           zenoh_opts=zenoh_opts, extra=edge_extra),
+                         run_dir / "edge.log")
             children.append(edge)
-            ground_argv = [
-                PYTHON, "-m", "ground", "ground", *zenoh_opts, "--instrument", instrument,
-                *mission_argv(args, _mission_parser()), *ground_extra,
-            ]
-            if args.scene is None:
-                ground_argv += ["--scene", scene_arg(scene)]
+            ground_cmd = ground_argv(config_path, outputs, instrument=instrument,
+                                     zenoh_opts=zenoh_opts, extra=ground_extra)
             # the ground starts at once: it waits for the edge's liveliness token itself
-            ground = Child("ground", ground_argv, None, passthrough=True)
+            ground = Child("ground", ground_cmd, None, passthrough=True)
             children.append(ground)
             while ground.alive():
                 for c in (router, edge):
@@ -288,4 +321,5 @@ def run_orchestrated(args: argparse.Namespace, *, instrument: str = "sim",
     return 1  # pragma: no cover - unreachable
 
 
-__all__ = ["Child", "child_env", "mission_argv", "run_orchestrated", "scene_arg"]
+__all__ = ["Child", "child_env", "edge_argv", "ground_argv", "output_argv", "router_argv",
+           "run_orchestrated", "scene_arg", "write_mission_config"]

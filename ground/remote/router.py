@@ -5,35 +5,50 @@ with ``--connect`` (a router per site: each site's edge and ground talk to their
 routers route between sites).
 
 :func:`serve` prints one line ``router ready zid=<id> listen=<endpoints>`` on stdout once the
-session is open, then waits until ``stop`` is set (SIGTERM/SIGINT in :func:`main`), then closes
-the session (a session left open hangs interpreter exit).
+session is open, then waits until ``stop`` is set (SIGTERM/SIGINT in :func:`run_router`), then
+closes the session (a session left open hangs interpreter exit).  The command line is
+:mod:`ground.cli.router`.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import logging
 import sys
 import threading
-from collections.abc import Sequence
+from dataclasses import dataclass
+
+import zenoh
+
+from protocol.session import ZenohOptions, config_from_options, stop_on_signals
 
 log = logging.getLogger("ground.remote.router")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
-def add_router_arguments(p: argparse.ArgumentParser) -> None:
-    """Flags of ``ii router`` (the common Zenoh flags; mode defaults to router)."""
-    from protocol.session import add_zenoh_arguments
+@dataclass(frozen=True)
+class RouterConfig:
+    """A router's options.
 
-    add_zenoh_arguments(p, default_mode="router")
-    p.add_argument("--log-level", default="WARNING", help="Python log level (default WARNING)")
+    zenoh: its Zenoh options (mode router; with neither listen endpoints nor a config file it
+        listens on :data:`DEFAULT_LISTEN`).
+    quiet: do not print the ``router ready`` line.
+    """
+
+    zenoh: ZenohOptions = ZenohOptions(mode="router")
+    quiet: bool = False
+
+    def zenoh_options(self) -> ZenohOptions:
+        """:attr:`zenoh`, listening on :data:`DEFAULT_LISTEN` when it says nowhere to listen."""
+        z = self.zenoh
+        if not z.listen and not z.config_file:
+            z = dataclasses.replace(z, listen=(DEFAULT_LISTEN,))
+        return z
 
 
 def serve(cfg: object, stop: threading.Event, *, quiet: bool = False) -> int:
     """Open a router session with Zenoh config ``cfg``, serve until ``stop`` is set; exit code."""
-    import zenoh
-
     try:
         session = zenoh.open(cfg)  # type: ignore[arg-type]
     except Exception as exc:  # zenoh.ZError: port in use, bad config ...
@@ -55,29 +70,16 @@ def serve(cfg: object, stop: threading.Event, *, quiet: bool = False) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
-    """``ii router``: run until SIGTERM/SIGINT; returns the exit code."""
-    from protocol.session import config_from_args, stop_on_signals
-
-    logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if not args.listen and not args.config:
-        args.listen = [DEFAULT_LISTEN]
+def run_router(config: RouterConfig) -> int:
+    """Run a router until SIGTERM/SIGINT (call from the main thread); returns the exit code
+    (2 for a bad option, 1 if the router cannot open)."""
     try:
-        cfg = config_from_args(args)
+        cfg = config_from_options(config.zenoh_options())
     except Exception as exc:  # ValueError, zenoh.ZError on a bad file
         print(f"ii router: {exc}", file=sys.stderr)
         return 2
     stop = stop_on_signals(log)
-    return serve(cfg, stop)
+    return serve(cfg, stop, quiet=config.quiet)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m ground.remote.router``: same as ``ii router``."""
-    p = argparse.ArgumentParser(prog="ii router", description="Run a Zenoh router.")
-    add_router_arguments(p)
-    return run(p.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+__all__ = ["DEFAULT_LISTEN", "RouterConfig", "run_router", "serve"]

@@ -13,6 +13,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from ground.logs.info import info_dict
 from ground.logs.missionlog import load_mission, reading_point
 
 
@@ -23,7 +24,6 @@ def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
 
     Raises ``ValueError`` if the log holds no step.
     """
-    from ground.cli.log import info_dict
     from ground.views import plots
 
     log = load_mission(path)

@@ -1,0 +1,325 @@
+"""The ground process of a mission over Zenoh (what ``ii ground`` runs): :func:`run_ground`.
+
+One mission per instrument of :class:`GroundRuntimeConfig` (a fleet: several at once, in
+threads, on one Zenoh session), taking readings from each instrument's edge through
+:class:`ground.remote.runtime.ZenohReadingSource`.  With one instrument its output is that of
+``ii mission --inproc`` (scene line and progress on stderr, the report, ``summary:``,
+``figures:`` and ``mission log:`` lines on stdout); with several, lines are prefixed with
+``[<instrument>]`` and the log, summary and plot paths are made per instrument
+(:func:`per_instrument`).
+
+Restart: ``resume`` with ``OutputConfig.log_path``: if that file exists, the mission it holds is
+resumed (its readings become the mission loop's ``prior_readings``; its mission id is reused, so
+pending requests are re-asked with the same ids and answered from the edge's journal); else a
+new mission starts there.  Lengths cm, angles degrees, times seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import zenoh
+
+from ground.logs.missionlog import new_mission_id
+from ground.mission.config import MissionConfig
+from ground.mission.loop import StepRecorder, run_mission
+from ground.remote.runtime import LinkError, ZenohReadingSource
+from ground.views.console import ProgressPrinter, print_report, scene_line
+from ground.views.outputs import MissionOutputs, OutputConfig, resume_log, write_outputs
+from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
+from protocol.session import ZenohOptions, config_from_options
+
+log = logging.getLogger("ground.remote.ground")
+
+MOTIONS = ("home", "direct")
+
+
+@dataclass(frozen=True)
+class GroundRuntimeConfig:
+    """How the ground process reaches its edges (the ``ii ground`` runtime and Zenoh options).
+
+    instruments: instruments to run a mission on (several: a fleet, one mission each).
+    mission_id: mission id (None: a new one; with several instruments ``<id>-<instrument>``).
+    resume: if ``OutputConfig.log_path`` exists, resume the mission it holds.
+    retry_s: seconds before a request is sent again (backs off to 8 s).
+    reading_timeout_s: give up a reading after this many seconds.
+    edge_wait_s: seconds to wait for the edge to appear before the first request.
+    motion: arm motion per reading, ``home`` (as in the paper) or ``direct``.
+    stats_path: write link statistics (requests, retries, latencies) here as JSON.
+    zenoh: the Zenoh session's options.
+    """
+
+    instruments: tuple[str, ...] = (DEFAULT_INSTRUMENT,)
+    mission_id: str | None = None
+    resume: bool = False
+    retry_s: float = 2.0
+    reading_timeout_s: float = 600.0
+    edge_wait_s: float = 30.0
+    motion: str = "home"
+    stats_path: Path | None = None
+    zenoh: ZenohOptions = ZenohOptions(mode="client")
+
+    def __post_init__(self) -> None:
+        if not self.instruments:
+            raise ValueError("ground: no instrument to run a mission on")
+        for n in self.instruments:
+            validate_instrument(n)
+        if len(set(self.instruments)) != len(self.instruments):
+            raise ValueError(f"ground: an instrument is named twice in {list(self.instruments)}")
+        if self.motion not in MOTIONS:
+            raise ValueError(f"ground: motion must be one of {', '.join(MOTIONS)}, got "
+                             f"{self.motion!r}")
+
+    @property
+    def fleet(self) -> bool:
+        """More than one instrument."""
+        return len(self.instruments) > 1
+
+
+def per_instrument(path: Path | None, instrument: str, fleet: bool) -> Path | None:
+    """``path`` for ``instrument``: as is for one instrument, else with ``{instrument}``
+    replaced, or else ``stem.<instrument>.ext``."""
+    if path is None or not fleet:
+        return path
+    text = str(path)
+    if "{instrument}" in text:
+        return Path(text.replace("{instrument}", instrument))
+    p = Path(text)
+    return p.with_name(f"{p.stem}.{instrument}{p.suffix}")
+
+
+class _LinePrefixer(io.TextIOBase):
+    """A text stream writing whole lines to ``stream`` with ``prefix`` (thread-safe)."""
+
+    _lock = threading.Lock()
+
+    def __init__(self, stream: TextIO, prefix: str) -> None:
+        self.stream = stream
+        self.prefix = prefix
+        self._buf = ""
+
+    def write(self, text: str) -> int:
+        self._buf += text
+        *lines, self._buf = self._buf.split("\n")
+        if lines:
+            with self._lock:
+                for line in lines:
+                    self.stream.write(f"{self.prefix}{line}\n")
+                self.stream.flush()
+        return len(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+@dataclasses.dataclass
+class _Mission:
+    """One instrument's mission in this ground process."""
+
+    instrument: str
+    config: MissionConfig
+    outputs: OutputConfig
+    runtime: GroundRuntimeConfig
+    mission_id: str | None
+    out: TextIO
+    err: TextIO
+    source: Any = None
+    result: Any = None
+    error: BaseException | None = None
+    exit_code: int = 0
+    writer: Any = None
+    opened: MissionOutputs | None = None
+    prior: list[dict] = dataclasses.field(default_factory=list)
+
+    def close_outputs(self) -> None:
+        """Close the source and the log/live view once (prints the log's path)."""
+        if self.source is not None:
+            self.source.close()
+        opened, self.opened = self.opened, None
+        if opened is not None:
+            opened.close()
+
+
+def _prepare(m: _Mission, session: Any) -> None:
+    """Open the log (new or resumed), the live view and the reading source of one mission."""
+    config, outputs, runtime = m.config, m.outputs, m.runtime
+    scene = config.scene
+    prior: list[dict] = []
+    log_path = outputs.log_path
+    resuming = bool(runtime.resume and log_path is not None and log_path.exists())
+    if runtime.resume and log_path is None and outputs.write_log:
+        raise ValueError("--resume needs --log PATH (the mission log to resume)")
+    mission_id = m.mission_id
+    if resuming:
+        writer, old = resume_log(log_path)  # type: ignore[arg-type]
+        if mission_id and old.mission_id and mission_id != old.mission_id:
+            writer.close()
+            raise ValueError(f"--mission-id {mission_id} differs from the log's "
+                             f"{old.mission_id}")
+        mission_id = old.mission_id or mission_id
+        prior = list(old.readings)
+        m.writer = writer
+        opened = MissionOutputs(outputs, dataclasses.replace(config, mission_id=mission_id),
+                                scene, writer=writer)
+        print(f"resuming mission {mission_id} from {log_path} ({len(prior)} readings)",
+              file=m.err, flush=True)
+    else:
+        opened = MissionOutputs(
+            outputs, dataclasses.replace(config, mission_id=mission_id or new_mission_id()),
+            scene, context={"source": "zenoh", "instrument": m.instrument})
+        m.writer = opened.writer
+    m.opened = opened
+    m.prior = prior
+    writer = opened.writer
+    m.source = ZenohReadingSource(
+        session, m.instrument, opened.config.mission_id, start_index=len(prior),
+        retry_s=runtime.retry_s, timeout_s=runtime.reading_timeout_s,
+        edge_wait_s=runtime.edge_wait_s, motion=runtime.motion, sender=f"ground/{m.instrument}",
+        protocol_log=None if writer is None else writer.log_protocol,
+        event_log=None if writer is None else writer.log_event,
+    )
+
+
+def _run_one(m: _Mission) -> None:
+    """Run one prepared mission to its end (result or error stored in ``m``)."""
+    assert m.opened is not None
+    opened = m.opened
+    config = opened.config
+    scene = config.scene
+    try:
+        if scene is not None:
+            print(scene_line(scene), file=m.err, flush=True)
+        recorder = StepRecorder()
+        observers: list[Any] = [*opened.observers, recorder]
+        if m.outputs.progress:
+            observers.append(ProgressPrinter(m.err))
+        m.source.start()
+        m.source.begin_mission(note=f"ground mission on {m.instrument}")
+        result = run_mission(config, m.source, observers, prior_readings=m.prior)
+        m.result = result
+        m.source.end_mission()
+        print_report(result, m.out)
+        write_outputs(m.outputs, config, result, recorder.steps, scene, m.out)
+    except LinkError as exc:
+        m.error = exc
+        m.exit_code = 1
+        print(f"ii ground: {m.instrument}: {exc}", file=m.err, flush=True)
+    except BaseException as exc:  # noqa: BLE001 - reported by the caller
+        m.error = exc
+        m.exit_code = 1
+        if not isinstance(exc, KeyboardInterrupt | SystemExit):
+            log.exception("%s: mission failed", m.instrument)
+    finally:
+        m.close_outputs()
+        try:
+            m.out.flush()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def _stats(m: _Mission) -> dict[str, Any]:
+    """Link statistics of one mission plus its readings count, wall and compute time (s)."""
+    out: dict[str, Any] = {"mission_id": m.source.mission_id, **m.source.stats.to_dict()}
+    r = m.result
+    out["n_measurements"] = None if r is None else r.n_measurements
+    out["prior_readings"] = len(m.prior)
+    out["mission_wall_s"] = None if r is None else r.timing["wall_s"]
+    out["compute_s"] = None if r is None else float(
+        sum(r.timing["inference_s"]) + sum(r.timing["inquiry_s"]))
+    return out
+
+
+class _Terminated(SystemExit):
+    """SIGTERM received."""
+
+
+def run_ground(config: MissionConfig, outputs: OutputConfig,
+               runtime: GroundRuntimeConfig) -> int:
+    """Run the mission ``config`` on every instrument of ``runtime`` with readings from their
+    edges over Zenoh, writing ``outputs``; close everything.  Call from the main thread (SIGTERM
+    ends the missions).  Returns the exit code: 0 ok, 1 a mission or the session failed, 2 a
+    bad option (Zenoh config, log to resume), 130 / 128 + signal when interrupted."""
+    try:
+        cfg = config_from_options(runtime.zenoh)
+    except Exception as exc:  # ValueError, KeyExprError, zenoh errors from a config file
+        print(f"ii ground: {exc}", file=sys.stderr)
+        return 2
+    fleet = runtime.fleet
+    missions: list[_Mission] = []
+    for name in runtime.instruments:
+        mine = dataclasses.replace(
+            outputs, log_path=per_instrument(outputs.log_path, name, fleet),
+            summary=per_instrument(outputs.summary, name, fleet),
+            plot_dir=per_instrument(outputs.plot_dir, name, fleet))
+        mission_id = runtime.mission_id
+        if fleet and runtime.mission_id:
+            mission_id = f"{runtime.mission_id}-{name}"
+        out: TextIO = _LinePrefixer(sys.stdout, f"[{name}] ") if fleet else sys.stdout
+        err: TextIO = _LinePrefixer(sys.stderr, f"[{name}] ") if fleet else sys.stderr
+        missions.append(_Mission(name, config, mine, runtime, mission_id, out, err))
+
+    def on_term(signum: int, _frame: object) -> None:
+        raise _Terminated(128 + signum)
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    session = None
+    code = 0
+    try:
+        try:
+            session = zenoh.open(cfg)
+        except Exception as exc:  # zenoh.ZError
+            print(f"ii ground: cannot open the zenoh session: {exc}", file=sys.stderr)
+            return 1
+        for m in missions:
+            try:
+                _prepare(m, session)
+            except (OSError, ValueError) as exc:
+                print(f"ii ground: {m.instrument}: {exc}", file=sys.stderr)
+                for done in missions:
+                    done.close_outputs()
+                return 2
+        if not fleet:
+            _run_one(missions[0])
+        else:
+            threads = [threading.Thread(target=_run_one, args=(m,), name=f"mission-{m.instrument}",
+                                        daemon=True) for m in missions]
+            for t in threads:
+                t.start()
+            for t in threads:
+                while t.is_alive():
+                    t.join(0.2)
+        for m in missions:
+            if m.error is not None and isinstance(m.error, SystemExit):
+                raise m.error
+        code = max((m.exit_code for m in missions), default=0)
+        if runtime.stats_path:
+            stats = {m.instrument: _stats(m) for m in missions if m.source is not None}
+            Path(runtime.stats_path).write_text(json.dumps(stats, indent=2) + "\n")
+    except _Terminated as exc:
+        print("ii ground: terminated", file=sys.stderr)
+        code = int(exc.code or 143)
+    except KeyboardInterrupt:
+        print("ii ground: interrupted", file=sys.stderr)
+        code = 130
+    finally:
+        for m in missions:
+            m.close_outputs()
+        if session is not None:
+            t0 = time.monotonic()
+            session.close()
+            log.debug("session closed in %.3f s", time.monotonic() - t0)
+        signal.signal(signal.SIGTERM, old)
+    return code
+
+
+__all__ = ["GroundRuntimeConfig", "MOTIONS", "per_instrument", "run_ground"]
