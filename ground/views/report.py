@@ -13,6 +13,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from ground.logs.info import info_dict
 from ground.logs.reader import load_mission
 from ground.records import FIELD_X, FIELD_Y, reading_point
 
@@ -24,7 +25,6 @@ def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
 
     Raises ``ValueError`` if the log holds no step.
     """
-    from ground.cli.log import info_dict
     from ground.views import plots
 
     log = load_mission(path)
