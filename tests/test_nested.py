@@ -17,8 +17,16 @@ import pytest
 from scipy.stats import chi2
 
 from ground.bench.inference import comparison_datasets, datasets
+from ground.science.bounds import cluster_union
 from ground.science.models import Data, Levels, make_model
-from ground.science.nested import NestedResult, log_z_from_counts, run_nested
+from ground.science.nested import (
+    Likelihood,
+    NestedResult,
+    TwoLevelLikelihood,
+    is_two_level,
+    log_z_from_counts,
+    run_nested,
+)
 from ground.science.oracle import OracleResult, oracle
 
 N_RUNS = 40
@@ -107,6 +115,52 @@ def test_no_data_is_the_prior() -> None:
     # the posterior is the prior: sample means within 4 standard errors
     se = (model.high - model.low) / math.sqrt(12 * 200)
     np.testing.assert_array_less(np.abs(r.mean() - 0.5 * (model.low + model.high)), 4 * se)
+
+
+class _Gaussian:
+    """Not a Model: only what the sampler's Likelihood interface asks for (nestle's
+    loglikelihood, prior_transform and ndim, plus the parameter names)."""
+
+    ndim = 2
+    names = ("a", "b")
+
+    def from_unit(self, u: np.ndarray) -> np.ndarray:
+        return 10.0 * np.asarray(u) - 5.0  # uniform prior on [-5, 5]^2
+
+    def log_likelihood(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        return -0.5 * np.sum(np.asarray(theta) ** 2, axis=1) - math.log(2.0 * math.pi)
+
+
+def test_any_object_with_the_likelihood_interface_can_be_sampled() -> None:
+    g: Likelihood = _Gaussian()
+    assert not is_two_level(g)
+    r = run_nested(g, Data.empty(), n_live=300, seed=2)
+    # a unit Gaussian over a prior of area 100 (its mass outside +-5 is ~1e-6): ln Z = -ln 100
+    assert abs(r.log_z + math.log(100.0)) < 4 * r.log_z_err + 0.01
+    assert r.names == ("a", "b") and r.theta.shape[1] == 2
+    np.testing.assert_array_less(np.abs(r.mean()), 0.2)
+
+
+def test_models_take_the_plateau_path_unless_they_bring_their_own_likelihood() -> None:
+    circle: TwoLevelLikelihood = make_model("circle")
+    assert is_two_level(circle)
+
+    class Tilted(type(circle)):
+        def log_likelihood(self, theta, data):
+            return super().log_likelihood(theta, data)
+
+    assert not is_two_level(Tilted())
+
+
+def test_cluster_union_covers_the_points_it_was_built_from() -> None:
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.normal(0.25, 0.03, (60, 3)), rng.normal(0.7, 0.05, (60, 3))])
+    pts = np.clip(pts, 0.0, 1.0)
+    region = cluster_union(pts, rng, pad=0.35, min_leaf=8, split=True, enlarge=1.5, n_boot=5)
+    assert region.n == 2, "two well separated groups make two clusters"
+    assert np.all(region.count(pts) >= 1)
+    drawn = region.sample(2000, rng)
+    assert np.all(region.count(drawn) >= 1) and region.volume < 0.5
 
 
 @pytest.mark.parametrize(

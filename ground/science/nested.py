@@ -1,21 +1,34 @@
 """Nested sampling over hypotheses (Skilling 2006), exact on likelihood plateaus.
 
 Nested sampling turns the evidence ``Z = int L(theta) pi(theta) dtheta`` into a one-dimensional
-integral over the enclosed prior mass ``X(lambda) = pi{L > lambda}`` (Skilling 2006, Bayesian
-Analysis 1, 833): ``Z = int_0^1 L(X) dX``. Live points drawn uniformly from the prior under a hard
-constraint ``L > L*`` are removed from the bottom; each removal shrinks the enclosed mass by a
-factor ``t ~ Beta(n, 1)`` (density ``n t^(n-1)``) when ``n`` points are live, so ``E[ln t] = -1/n``
-and ``Var[ln t] = 1/n^2``.
+integral over the enclosed prior mass ``X(lambda) = pi{L > lambda}`` (Skilling 2006, "Nested
+sampling for general Bayesian computation", Bayesian Analysis 1, 833): ``Z = int_0^1 L(X) dX``.
+Live points drawn uniformly from the prior under a hard constraint ``L > L*`` are removed from the
+bottom; each removal shrinks the enclosed mass by a factor ``t ~ Beta(n, 1)`` (density
+``n t^(n-1)``) when ``n`` points are live, so ``E[ln t] = -1/n`` and ``Var[ln t] = 1/n^2``; the
+evidence is the weighted sum ``Z = sum_i L_i w_i`` with ``w_i = X_{i-1} - X_i`` and the posterior
+weight of dead point ``i`` is ``p_i = L_i w_i / Z`` (Skilling 2006).
 
-Plateaus (Fowlie, Handley & Su 2021)
+What the sampler needs of a model is the small interface :class:`Likelihood`: ``ndim``, the prior
+transform ``from_unit`` (unit cube to parameters), ``log_likelihood(theta, data)`` and the
+parameter ``names`` -- nestle's ``sample(loglikelihood, prior_transform, ndim)`` as one object.
+For the two-level likelihood of :class:`ground.science.models.Model` (a reading is ``d_white`` or
+``d_black`` plus Gaussian noise: Knuth, Erner & Frasso 2007, eq. 8) it also uses
+:class:`TwoLevelLikelihood` (``inside``, ``reading_log_likelihoods``, ``max_log_likelihood``):
+to stop on the highest plateau the data allow and to screen proposals reading by reading.
+
+Plateaus (Fowlie, Handley & Su 2020)
 ------------------------------------
-The light-sensor likelihood is piecewise constant: it depends only on which readings fall inside the
-shape, so huge regions of hypotheses tie. A sampler that breaks ties arbitrarily with a fixed live
-count, or accepts ``L >= L*``, mis-estimates the enclosed mass (Fowlie, Handley & Su 2021, "Nested
-sampling with plateaus", MNRAS 503, 1199). Here every point carries, besides its likelihood, an
-independent uniform *label* ``m`` in [0, 1), and points are ordered by ``(L, m)`` lexicographically.
-The extended likelihood has no ties, so nested sampling on it is exact, and it is the same problem:
-the label has a uniform prior and does not enter ``L``.
+The light-sensor likelihood is piecewise constant: it depends only on which readings fall inside
+the shape, so huge regions of hypotheses tie. A sampler that breaks ties arbitrarily with a fixed
+live count, or accepts ``L >= L*``, mis-estimates the enclosed mass (Fowlie, Handley & Su 2020,
+"Nested sampling with plateaus", arXiv:2010.13884; MNRAS 503, 1199, 2021). Here every point
+carries, besides its likelihood, an independent uniform *label* ``m`` in [0, 1), and points are
+ordered by ``(L, m)`` lexicographically. The extended likelihood has no ties, so nested sampling on
+it is exact, and it is the same problem: the label has a uniform prior and does not enter ``L``.
+Removing the ``q`` points tied on a plateau from ``n`` live ones one at a time then shrinks the
+enclosed mass by ``E[ln(X_after / X_before)] = -sum_{j=0}^{q-1} 1 / (n - j)`` (Fowlie et al.
+2020, their prescription for plateaus), not by the ``-q/n`` of a fixed live count.
 
 * Removal: the ``q`` lowest points (in that order) are removed one at a time *without replacement*,
   the live count dropping ``n, n-1, ..., n-q+1``, each removal with its own compression ``t_i ~
@@ -46,15 +59,14 @@ non-convex here, which defeats random walks).
 
 * Bound: the unit cube (the prior, always safe) while the estimated enclosed mass is above
   ``cube_until`` (default 0.2: the cube's acceptance is then above ~20 %). Below that, a union of
-  clusters of the live (and cached) points in unit-cube coordinates, found by recursive bisection
-  (2-means or a median cut, see :func:`_clusters`; after the multi-ellipsoid decomposition of Feroz,
-  Hobson & Bridges 2009), each cluster's region the intersection of an ellipsoid (covariance scaled
-  to enclose its points, expanded by a bootstrap over ``n_boot = 5`` resamples, then by the volume
-  factor ``enlarge = 1.15**ndim``, 15 % per axis) and a box (the points' extent pushed out by
-  ``max(pad, 2/(k-1))`` of itself per side, ``pad = 0.35``), clipped to the cube. The proposal for a
-  cluster is the smaller of its ellipsoid and box; overlaps of clusters are corrected by keeping a
-  point with probability ``1/(number of clusters holding it)``. The bound is rebuilt every round
-  from the current points, so it adapts as the constrained region shrinks.
+  clusters of the live (and cached) points in unit-cube coordinates
+  (:func:`ground.science.bounds.cluster_union`: recursive bisection after the multi-ellipsoid
+  decomposition of Feroz, Hobson & Bridges 2009, each cluster's region the intersection of an
+  ellipsoid, expanded by a bootstrap over ``n_boot = 5`` resamples and then by the volume factor
+  ``enlarge = 1.15**ndim``, 15 % per axis, and a box pushed out by ``max(pad, 2/(k-1))`` of the
+  points' extent per side, ``pad = 0.35``), clipped to the cube; see :mod:`ground.science.bounds`.
+  The bound is rebuilt every round from the current points, so it adapts as the constrained
+  region shrinks.
 * Coverage guard: a fraction ``probe`` (default 10 %) of each batch is drawn from an outer bound
   (ellipsoid axes doubled, boxes pushed out by their extent); a probe outside the bound that still
   passes the threshold proves the bound misses part of the region: the cache is flushed, the
@@ -73,7 +85,8 @@ non-convex here, which defeats random walks).
 * Staged likelihood (two-level models only): the readings the live points agree on are checked first
   and a proposal is dropped as soon as its accumulated loss proves it below threshold; the survivors
   get the model's own ``log_likelihood``, so values, and hence ties, are the model's. Any other
-  :class:`~ground.science.models.Model` subclass is evaluated whole, still vectorized.
+  :class:`Likelihood` (a :class:`~ground.science.models.Model` subclass with its own
+  ``log_likelihood``, or any object with the interface) is evaluated whole, still vectorized.
 * Adaptation: the batch size is the number of points still needed divided by the acceptance measured
   on the previous batch (times 1.3, at least 256, at most ``max_batch``).
 
@@ -107,12 +120,68 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from ground.science.bounds import Region, cluster_union
 from ground.science.models import Data, Model
 
-__all__ = ["NestedResult", "run_nested", "log_z_from_counts"]
+__all__ = [
+    "Likelihood", "NestedResult", "TwoLevelLikelihood", "is_two_level", "log_z_from_counts",
+    "run_nested",
+]
+
+
+class Likelihood(Protocol):
+    """What :func:`run_nested` uses of a model: nestle's ``sample(loglikelihood,
+    prior_transform, ndim)`` as one object.
+
+    ``ndim``: number of parameters.  ``names``: their names (copied into the result).
+    ``from_unit(u)``: the prior transform, points of the unit cube (n, ndim) to parameters
+    (n, ndim), so that a uniform ``u`` is a draw from the prior.  ``log_likelihood(theta, data)``:
+    ``ln L`` of each hypothesis (n,) given the readings (nats; no NaN, ``-inf`` allowed).
+    """
+
+    @property
+    def ndim(self) -> int: ...  # pragma: no cover - protocol
+
+    @property
+    def names(self) -> Sequence[str]: ...  # pragma: no cover - protocol
+
+    def from_unit(self, u: np.ndarray) -> np.ndarray: ...  # pragma: no cover - protocol
+
+    def log_likelihood(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        ...  # pragma: no cover - protocol
+
+
+class TwoLevelLikelihood(Likelihood, Protocol):
+    """The plateau path: a :class:`Likelihood` whose ``ln L`` is the two-level one of
+    :meth:`ground.science.models.Model.log_likelihood` (Knuth, Erner & Frasso 2007, eq. 8:
+    ``ln L = sum_j [inside_j ln N(d_j; d_W, s) + (1 - inside_j) ln N(d_j; d_B, s)]``).
+
+    ``inside(theta, x, y)``: bool (n, m), point j inside hypothesis i's shape.
+    ``reading_log_likelihoods(value)``: (lw, lb), each (m,), the per-reading ``ln N`` on white and
+    on black.  ``max_log_likelihood(data)``: ``sum_j max(lw_j, lb_j)``, the highest plateau.
+    With them the sampler stops once every live point is on that plateau and screens proposals
+    reading by reading (see the module docstring).  It takes this path only for a model whose
+    class keeps ``Model.log_likelihood`` itself (:func:`is_two_level`), so the decomposition is
+    known to be exact.
+    """
+
+    def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        ...  # pragma: no cover - protocol
+
+    def reading_log_likelihoods(self, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ...  # pragma: no cover - protocol
+
+    def max_log_likelihood(self, data: Data) -> float: ...  # pragma: no cover - protocol
+
+
+def is_two_level(model: Likelihood) -> bool:
+    """Does ``model`` use the two-level likelihood of :class:`ground.science.models.Model`
+    (so that :class:`TwoLevelLikelihood`'s plateau path applies)?"""
+    return getattr(type(model), "log_likelihood", None) is Model.log_likelihood
 
 
 def _logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray | float:
@@ -277,222 +346,6 @@ class NestedResult:
         }
 
 
-def _box(p: np.ndarray, pad: float, outer: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding box of points ``p`` (k, d) pushed out per side and clipped to the unit cube.
-
-    The push per side is ``max(pad, 2/(k-1))`` times the points' extent along each axis (``k``
-    uniform points on an interval leave about ``1/(k-1)`` of their extent empty beyond each
-    extreme).  The outer (probe) box is pushed by twice that plus half the extent.
-    """
-    lo = p.min(axis=0)
-    hi = p.max(axis=0)
-    w = np.maximum(hi - lo, 1e-9)
-    f = max(pad, 2.0 / max(len(p) - 1, 1))
-    if outer:
-        f = 2.0 * f + 0.5
-    return np.clip(lo - f * w, 0.0, 1.0), np.clip(hi + f * w, 0.0, 1.0)
-
-
-def _ellipsoid(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest scaled-covariance ellipsoid ``(u - c)^T A^{-1} (u - c) <= 1`` enclosing ``p``."""
-    k, d = p.shape
-    c = p.mean(axis=0)
-    x = p - c
-    cov = x.T @ x / max(k - 1, 1)
-    cov += 1e-12 * max(float(np.trace(cov)), 1e-12) * np.eye(d)
-    inv = np.linalg.inv(cov)
-    scale = float(np.einsum("ni,ij,nj->n", x, inv, x).max())
-    return c, cov * max(scale, 1e-12)
-
-
-def _bootstrap_expansion(p: np.ndarray, rng: np.random.Generator, n_boot: int) -> float:
-    """Factor on ``A`` (squared axes) that makes the ellipsoid of ``p`` cover left-out points.
-
-    As in MultiNest (Feroz, Hobson & Bridges 2009) and Buchner (2016): fit the ellipsoid on each of
-    ``n_boot`` resamples (with replacement) and measure how far out, in units of its own scale,
-    the points left out of the resample fall; the largest such ratio (at least 1) is returned.
-    All resamples are processed at once.
-    """
-    k, d = p.shape
-    if n_boot <= 0 or k <= d + 1:
-        return 1.0
-    idx = rng.integers(k, size=(n_boot, k))
-    counts = np.zeros((n_boot, k))
-    np.add.at(counts, (np.arange(n_boot)[:, None], idx), 1.0)
-    cb = counts @ p / k
-    x = p[None, :, :] - cb[:, None, :]
-    cov = np.einsum("bk,bki,bkj->bij", counts, x, x) / (k - 1)
-    cov += 1e-12 * np.eye(d) * np.maximum(np.trace(cov, axis1=1, axis2=2), 1e-12)[:, None, None]
-    m2 = np.einsum("bki,bij,bkj->bk", x, np.linalg.inv(cov), x)
-    inside = counts > 0
-    out_max = np.where(inside, -np.inf, m2).max(axis=1)
-    in_max = np.where(inside, m2, -np.inf).max(axis=1)
-    ok = np.isfinite(out_max) & (in_max > 0)
-    if not ok.any():
-        return 1.0
-    return max(1.0, float((out_max[ok] / in_max[ok]).max()))
-
-
-class _Region:
-    """A union of clusters, each ``R_b = ellipsoid_b & box_b & unit cube`` (unit-cube coords).
-
-    Uniform sampling on the union: pick cluster ``b`` with probability ``V_b / sum V``, where
-    ``V_b`` is the volume of the smaller of its ellipsoid and its box, draw uniformly in that
-    one, keep the point if it lies in ``R_b``; the kept points have density proportional to the
-    number ``c(u)`` of clusters containing them, so a point is finally kept with probability
-    ``1/c(u)``.  That thinning does not depend on the likelihood and is applied only to points
-    that passed ``L > L*``.
-    """
-
-    def __init__(self, centres: np.ndarray, shapes: np.ndarray, lo: np.ndarray, hi: np.ndarray):
-        self.c = np.asarray(centres, dtype=float)
-        self.a = np.asarray(shapes, dtype=float)
-        self.lo = np.asarray(lo, dtype=float)
-        self.hi = np.asarray(hi, dtype=float)
-        self.chol = np.linalg.cholesky(self.a)
-        self.inv = np.linalg.inv(self.a)
-        ell = _log_ball(self.c.shape[1]) + np.log(np.diagonal(self.chol, axis1=1, axis2=2)).sum(
-            axis=1
-        )
-        with np.errstate(divide="ignore"):
-            box = np.log(self.hi - self.lo).sum(axis=1)
-        self.from_box = box <= ell
-        self.log_vol = np.minimum(box, ell)
-        w = np.exp(self.log_vol - self.log_vol.max())
-        self.prob = w / w.sum()
-
-    @property
-    def n(self) -> int:
-        return len(self.c)
-
-    @property
-    def volume(self) -> float:
-        """Sum of the proposal volumes (an upper bound of the union's volume, unit-cube units)."""
-        return float(np.exp(self.log_vol).sum())
-
-    def outer(self) -> _Region:
-        """Probe region: ellipsoid axes doubled, boxes pushed out as in :func:`_box` (outer)."""
-        w = self.hi - self.lo
-        return _Region(
-            self.c, 4.0 * self.a, np.clip(self.lo - w, 0.0, 1.0), np.clip(self.hi + w, 0.0, 1.0)
-        )
-
-    def _inside(self, u: np.ndarray, b: int) -> np.ndarray:
-        """Mask of points inside cluster ``b``'s ellipsoid and box."""
-        x = u - self.c[b]
-        ok = np.einsum("ni,ij,nj->n", x, self.inv[b], x) <= 1.0
-        return ok & np.all((u >= self.lo[b]) & (u <= self.hi[b]), axis=1)
-
-    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Up to ``n`` points from the mixture, in random order (those outside R_b dropped)."""
-        d = self.c.shape[1]
-        counts = [n] if self.n == 1 else rng.multinomial(n, self.prob)
-        out = []
-        for b, nb in enumerate(counts):
-            if nb == 0:
-                continue
-            if self.from_box[b]:
-                u = self.lo[b] + rng.random((nb, d)) * (self.hi[b] - self.lo[b])
-            else:
-                z = rng.standard_normal((nb, d))
-                z *= (rng.random(nb) ** (1.0 / d) / np.linalg.norm(z, axis=1))[:, None]
-                u = self.c[b] + z @ self.chol[b].T
-                u = u[np.all((u >= 0.0) & (u <= 1.0), axis=1)]
-            out.append(u[self._inside(u, b)])
-        if len(out) == 1:
-            return out[0]
-        u = np.concatenate(out)
-        return u[rng.permutation(len(u))]
-
-    def count(self, u: np.ndarray) -> np.ndarray:
-        """Number of clusters whose region contains each point, shape (n,)."""
-        c = np.zeros(len(u), dtype=int)
-        for b in range(self.n):
-            c += self._inside(u, b)
-        return c
-
-
-def _log_ball(d: int) -> float:
-    """log volume of the unit ball in ``d`` dimensions."""
-    return 0.5 * d * math.log(math.pi) - math.lgamma(0.5 * d + 1.0)
-
-
-def _fit_cluster(
-    p: np.ndarray, pad: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """(centre, shape, box lo, box hi, log proposal volume) of one cluster, not yet expanded."""
-    c, a = _ellipsoid(p)
-    lo, hi = _box(p, pad)
-    ell = _log_ball(p.shape[1]) + 0.5 * float(np.linalg.slogdet(a)[1])
-    with np.errstate(divide="ignore"):
-        box = float(np.log(hi - lo).sum())
-    return c, a, lo, hi, min(ell, box)
-
-
-def _two_means(p: np.ndarray) -> np.ndarray | None:
-    """Labels (0/1) of a 2-means split in coordinates whitened by the points' covariance."""
-    k, d = p.shape
-    x = p - p.mean(axis=0)
-    cov = x.T @ x / (k - 1) + 1e-12 * np.eye(d)
-    z = x @ np.linalg.cholesky(np.linalg.inv(cov))
-    _, _, vt = np.linalg.svd(z, full_matrices=False)
-    proj = z @ vt[0]
-    cen = np.stack([z[np.argmin(proj)], z[np.argmax(proj)]])
-    lab = np.zeros(k, dtype=int)
-    for it in range(20):
-        new = np.argmin(((z[:, None, :] - cen[None]) ** 2).sum(axis=2), axis=1)
-        if it and np.array_equal(new, lab):
-            break
-        lab = new
-        if lab.min() == lab.max():
-            return None
-        cen = np.stack([z[lab == j].mean(axis=0) for j in (0, 1)])
-    return lab
-
-
-def _clusters(
-    p: np.ndarray,
-    pad: float,
-    min_leaf: int,
-    split: bool,
-    shrink: float = 0.5,
-    depth: int = 0,
-    here: tuple | None = None,
-) -> list[np.ndarray]:
-    """Recursive bisection of points into clusters (after Feroz et al. 2009).
-
-    Candidate bisections: 2-means (started from the ends of the principal axis, in coordinates
-    whitened by the cluster's covariance), and a cut at the median of the parameter with the
-    largest spread (which follows regions curved along one parameter, e.g. a square's position
-    drifting with its angle).  The candidate whose children's proposal volumes (smaller of
-    ellipsoid and box) sum lowest is kept if that sum is below ``shrink`` times the cluster's
-    own; then recurse.  Returns the point sets.
-    """
-    here = here or _fit_cluster(p, pad)
-    k, d = p.shape
-    if not split or k < 2 * min_leaf or depth >= 5:
-        return [p]
-    j = int(np.argmax(p.std(axis=0)))
-    cands = [_two_means(p), (p[:, j] > np.median(p[:, j])).astype(int)]
-    best = None
-    for lab in cands:
-        if lab is None:
-            continue
-        n1 = int(lab.sum())
-        if min(n1, k - n1) < min_leaf:
-            continue
-        p0, p1 = p[lab == 0], p[lab == 1]
-        f0, f1 = _fit_cluster(p0, pad), _fit_cluster(p1, pad)
-        v = float(np.logaddexp(f0[4], f1[4]))
-        if best is None or v < best[0]:
-            best = (v, p0, p1, f0, f1)
-    if best is None or best[0] >= math.log(shrink) + here[4]:
-        return [p]
-    _, p0, p1, f0, f1 = best
-    args = (pad, min_leaf, split, shrink, depth + 1)
-    return _clusters(p0, *args, here=f0) + _clusters(p1, *args, here=f1)
-
-
 class _OutOfCalls(Exception):
     """The likelihood-call budget ran out inside a draw."""
 
@@ -502,7 +355,7 @@ class _ConstrainedSampler:
 
     def __init__(
         self,
-        model: Model,
+        model: Likelihood,
         data: Data,
         rng: np.random.Generator,
         *,
@@ -535,11 +388,11 @@ class _ConstrainedSampler:
         self.n_calls = 0
         self.n_failures = 0
         self.acceptance = 1.0
-        self.region: _Region | None = None
+        self.region: Region | None = None
         self._flush()
         # staged evaluation for the two-level likelihood of ground.science.models.Model (see
         # _screen)
-        self.staged = type(model).log_likelihood is Model.log_likelihood and len(data) >= 8
+        self.staged = is_two_level(model) and len(data) >= 8
         if self.staged:
             lw, lb = model.reading_log_likelihoods(data.value)
             self.l_top = float(np.maximum(lw, lb).sum())
@@ -594,7 +447,7 @@ class _ConstrainedSampler:
         score = np.minimum(p, 1.0 - p) - 1e-3 * np.minimum(wrong, 1e3)
         self.order = np.argsort(score, kind="stable")
 
-    def _make_region(self, points: np.ndarray, log_x: float) -> _Region | None:
+    def _make_region(self, points: np.ndarray, log_x: float) -> Region | None:
         """The region to propose from, or None for the unit cube (the prior)."""
         if log_x > self.log_cube_until:
             return None
@@ -602,19 +455,9 @@ class _ConstrainedSampler:
             return self.region  # too few points to trust a new bound: keep the previous one
         if self.round_failures >= 4:
             return None  # the bound keeps missing parts of the region: the prior for this round
-        split = self.split and self.single_rounds == 0
-        groups = _clusters(points, self.pad, self.min_leaf, split)
-        cs, shapes, los, his = [], [], [], []
-        d = points.shape[1]
-        for g in groups:
-            c, a = _ellipsoid(g)
-            grow = _bootstrap_expansion(g, self.rng, self.n_boot) * self.enlarge ** (2.0 / d)
-            lo, hi = _box(g, self.pad)
-            cs.append(c)
-            shapes.append(a * grow)
-            los.append(lo)
-            his.append(hi)
-        return _Region(np.array(cs), np.array(shapes), np.array(los), np.array(his))
+        return cluster_union(points, self.rng, pad=self.pad, min_leaf=self.min_leaf,
+                             split=self.split and self.single_rounds == 0,
+                             enlarge=self.enlarge, n_boot=self.n_boot)
 
     def _failed(self) -> None:
         """Coverage failure: grow the bound, one cluster, flush the cache (see module doc)."""
@@ -695,14 +538,14 @@ class _ConstrainedSampler:
         return out
 
 
-def _max_log_likelihood(model: Model, data: Data) -> float | None:
+def _max_log_likelihood(model: Likelihood, data: Data) -> float | None:
     """Largest log-likelihood any hypothesis could reach (every reading explained), or None.
 
-    Known only for models using the two-level likelihood of :class:`ground.science.models.Model`.
+    Known only for models using the two-level likelihood (:func:`is_two_level`).
     """
-    if type(model).log_likelihood is not Model.log_likelihood:
+    if not is_two_level(model):
         return None
-    return model.max_log_likelihood(data)
+    return model.max_log_likelihood(data)  # type: ignore[attr-defined]
 
 
 def _make_rng(seed, rng) -> np.random.Generator:
@@ -716,7 +559,7 @@ def _make_rng(seed, rng) -> np.random.Generator:
 
 
 def run_nested(
-    model: Model,
+    model: Likelihood,
     data: Data,
     *,
     n_live: int = 500,
@@ -737,7 +580,9 @@ def run_nested(
     """Nested sampling of ``model``'s posterior given ``data`` (see the module docstring).
 
     Args:
-        model: the hypotheses (uniform prior over ``model.params``).
+        model: the hypotheses: any :class:`Likelihood` (prior transform, log-likelihood, ndim,
+            names), e.g. a :class:`ground.science.models.Model` (uniform prior over its
+            ``params``); the plateau path needs a :class:`TwoLevelLikelihood`.
         data: the readings.
         n_live: live points after each replenishment (>= 2).
         seed, rng: source of randomness (one of them); same seed, bit-identical result.
