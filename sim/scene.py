@@ -16,6 +16,11 @@ fraction of the sensor's footprint that sees white:
   square's frame and half-side ``h``,
   ``f = [Phi((h-u)/s) - Phi((-h-u)/s)] * [Phi((h-v)/s) - Phi((-h-v)/s)]``.
 
+Shapes are registered by name (:func:`register_shape`, :data:`SHAPES`): :func:`parse_shape` and
+:func:`make_shape` look them up, so a new simulated shape is one new registered class (any frozen
+dataclass whose fields are its parameters, in the order of the ground's model of the same name,
+with ``name``, ``params``, ``inside`` and, for a point-spread function, ``coverage``).
+
 A reading is the level plus Gaussian noise of standard deviation ``sigma``.  :class:`Sensor` makes
 reading number ``k`` from ``numpy.random.default_rng([seed, k])``, so the same seed gives the same
 readings in the same order whatever process takes them (an edge restarted from its journal resumes
@@ -24,8 +29,11 @@ the same noise sequence).
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol, TypeVar
 
 import numpy as np
 from scipy.special import ndtr
@@ -41,6 +49,65 @@ def _finite(name: str, value: float) -> float:
     return value
 
 
+class Shape(Protocol):
+    """A white shape on the field (cm, degrees): what :class:`Scene` uses of it."""
+
+    name: str
+
+    @property
+    def params(self) -> tuple[float, ...]: ...  # pragma: no cover - protocol
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray: ...  # pragma: no cover
+
+    def coverage(self, x: np.ndarray, y: np.ndarray, s: float) -> np.ndarray:
+        ...  # pragma: no cover - protocol
+
+
+S = TypeVar("S", bound=type)
+
+SHAPES: dict[str, type] = {}
+"""The registered simulated shapes by name (:func:`register_shape`), in registration order."""
+
+
+def register_shape(cls: S) -> S:
+    """Register a shape class (a frozen dataclass) under its ``name``; a class decorator.
+    The same class again is a no-op; another class under a taken name is refused."""
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not name or ":" in name:
+        raise ValueError(f"scene: shape class {cls.__name__} needs a name")
+    if not dataclasses.is_dataclass(cls):
+        raise ValueError(f"scene: shape class {cls.__name__} must be a dataclass")
+    known = SHAPES.get(name)
+    if known is not None and known is not cls:
+        raise ValueError(f"scene: the shape name {name!r} is taken by {known.__name__}")
+    SHAPES[name] = cls
+    return cls
+
+
+def _syntax(cls: type) -> str:
+    """``name:FIELD1,FIELD2,...`` (a class may set its own ``syntax``)."""
+    own = getattr(cls, "syntax", None)
+    if isinstance(own, str):
+        return own
+    return f"{cls.name}:" + ",".join(f.name.upper() for f in dataclasses.fields(cls))
+
+
+def _or_list(items: Sequence[str]) -> str:
+    items = list(items)
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " or " + items[-1]
+
+
+def make_shape(name: str, params: Sequence[float]) -> Shape:
+    """The registered shape ``name`` with its parameters (extra trailing values ignored, as the
+    ground's parameter vectors may carry more)."""
+    cls = SHAPES.get(name)
+    if cls is None:
+        raise ValueError(f"scene: unknown model {name!r} ({_or_list(list(SHAPES))})")
+    n = len(dataclasses.fields(cls))
+    return cls(*[float(v) for v in params][:n])
+
+
+@register_shape
 @dataclass(frozen=True)
 class CircleShape:
     """White disc of centre (x0, y0) and radius r, cm."""
@@ -78,6 +145,7 @@ class CircleShape:
         return np.clip(ncx2.cdf((self.r / s) ** 2, 2, nc), 0.0, 1.0)
 
 
+@register_shape
 @dataclass(frozen=True)
 class SquareShape:
     """White square of centre (x0, y0), half-side ``half`` (cm), rotated ``angle`` degrees."""
@@ -94,6 +162,7 @@ class SquareShape:
             raise ValueError(f"scene: square half-side must be > 0 cm, got {self.half}")
 
     name = "square"
+    syntax = "square:X0,Y0,HALF,ANGLE_DEG"
 
     @property
     def params(self) -> tuple[float, ...]:
@@ -119,9 +188,6 @@ class SquareShape:
         fu = ndtr((h - u) / s) - ndtr((-h - u) / s)
         fv = ndtr((h - v) / s) - ndtr((-h - v) / s)
         return np.clip(fu * fv, 0.0, 1.0)
-
-
-Shape = CircleShape | SquareShape
 
 
 @dataclass(frozen=True)
@@ -191,11 +257,7 @@ class Scene:
 
     def describe(self) -> dict:
         """Plain-data description (for logs and summaries)."""
-        names = (
-            ("x0", "y0", "r")
-            if isinstance(self.shape, CircleShape)
-            else ("x0", "y0", "half", "angle")
-        )
+        names = [f.name for f in dataclasses.fields(self.shape)]
         return {
             "shape": self.shape.name,
             "params": dict(zip(names, self.shape.params, strict=True)),
@@ -233,20 +295,23 @@ class Sensor:
 
 
 def parse_shape(text: str) -> Shape:
-    """Parse ``circle:X0,Y0,R`` or ``square:X0,Y0,HALF[,ANGLE_DEG]`` (cm, degrees)."""
+    """Parse a registered shape's text form, e.g. ``circle:X0,Y0,R`` or
+    ``square:X0,Y0,HALF[,ANGLE_DEG]`` (cm, degrees; trailing parameters with a default may be
+    left out)."""
     kind, sep, rest = str(text).partition(":")
     try:
         values = [float(v) for v in rest.split(",")] if sep else []
     except ValueError:
         raise ValueError(f"scene: bad numbers in {text!r}") from None
-    kind = kind.strip().lower()
-    if kind == "circle" and len(values) == 3:
-        return CircleShape(*values)
-    if kind == "square" and len(values) in (3, 4):
-        return SquareShape(*values)
-    raise ValueError(
-        f"scene: {text!r} is not circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, degrees)"
-    )
+    cls = SHAPES.get(kind.strip().lower())
+    if cls is not None:
+        fields = dataclasses.fields(cls)
+        required = sum(1 for f in fields if f.default is dataclasses.MISSING
+                       and f.default_factory is dataclasses.MISSING)
+        if required <= len(values) <= len(fields):
+            return cls(*values)
+    forms = _or_list([_syntax(c) for c in SHAPES.values()])
+    raise ValueError(f"scene: {text!r} is not {forms} (cm, degrees)")
 
 
 DEFAULT_SHAPE = CircleShape(12.0, 17.0, 4.0)

@@ -19,7 +19,7 @@ from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
 from ground.mission.loop import MissionResult, Step, StepRecorder, model_lead, run_mission
 from ground.mission.sources import SceneSource, prior_scene, simulated_scene
 from ground.science.inquiry import InquiryConfig
-from ground.science.models import Field, Levels
+from ground.science.models import MODELS, Field, Levels, parse_scene
 
 
 def levels_arg(text: str) -> tuple[float, float]:
@@ -34,18 +34,11 @@ def levels_arg(text: str) -> tuple[float, float]:
 
 
 def _scene_arg(text: str) -> tuple[str, list[float]]:
-    kind, sep, rest = text.partition(":")
-    kind = kind.strip().lower()
+    """``--scene NAME:V1,...`` as (model name, parameters), for any registered shape."""
     try:
-        values = [float(v) for v in rest.split(",")] if sep else []
-    except ValueError:
-        values = []
-    if (kind == "circle" and len(values) == 3) or (kind == "square" and len(values) == 4):
-        return kind, values
-    raise argparse.ArgumentTypeError(
-        f"--scene: expected circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, degrees), "
-        f"got {text!r}"
-    )
+        return parse_scene(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--scene: {exc}") from None
 
 
 def add_mission_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,7 +53,7 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                    help="expected reading on white and on black (default 1,0)")
     g = p.add_argument_group("mission")
     g.add_argument("--seed", type=int, default=0, help="mission seed (default 0)")
-    g.add_argument("--model", choices=("circle", "square"), default="circle",
+    g.add_argument("--model", choices=tuple(MODELS), default="circle",
                    help="hypothesis family fitted (default circle)")
     g.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
                    help="stop when every parameter's posterior sd is below this, cm "

@@ -121,19 +121,14 @@ SCENE_PURPOSE = 2**31 - 1
 
 def simulated_scene(model: str, theta: Sequence[float], levels: Levels | None = None,
                     fld: Field | None = None) -> Any:
-    """A :class:`sim.scene.Scene` with a shape of ``model`` (``circle``: x0, y0, r;
-    ``square``: x0, y0, half, angle_deg) and the given levels and field."""
-    from sim.scene import CircleShape, Scene, SquareShape
+    """A :class:`sim.scene.Scene` with the simulated shape registered under ``model``'s name
+    (:func:`sim.scene.make_shape`; ``circle``: x0, y0, r; ``square``: x0, y0, half, angle_deg;
+    the parameters in the order of the ground's model) and the given levels and field."""
+    from sim.scene import Scene, make_shape
 
     lv = levels or Levels()
     fld = fld or Field()
-    theta = [float(v) for v in theta]
-    if model == "circle":
-        shape: Any = CircleShape(*theta[:3])
-    elif model == "square":
-        shape = SquareShape(*theta[:4])
-    else:
-        raise ValueError(f"scene: unknown model {model!r} (circle or square)")
+    shape = make_shape(model, [float(v) for v in theta])
     return Scene(shape, d_white=lv.d_white, d_black=lv.d_black, sigma=lv.sigma,
                  field_x=tuple(fld.x), field_y=tuple(fld.y))
 

@@ -5,6 +5,14 @@ over a box (Knuth, Erner & Frasso 2007, eqs. 5-7).  A hypothesis predicts the li
 point: ``d_white`` inside the shape and ``d_black`` outside, and a reading is that level plus
 Gaussian noise of standard deviation ``sigma`` (eq. 8).
 
+Shape knowledge lives with the shape: a model class answers "draw me" (:meth:`Model.outlines`,
+outline points in cm), "parse me" (:meth:`Model.parse` reads ``circle:X0,Y0,R``-style text;
+:meth:`Model.syntax` writes the form), "my period" (:attr:`Model.periods`, e.g. a square's
+quarter turn) and which parameter is its size (:attr:`Model.size_parameter`).  Classes are
+registered by name with :func:`register_model`; :func:`make_model`, :func:`model_class` and
+:func:`parse_scene` look them up, so a new shape is one new registered class here (plus, for
+simulated missions, its counterpart registered with :func:`sim.scene.register_shape`).
+
 Everything is vectorized: ``theta`` has shape ``(n, ndim)`` (n hypotheses) and the measurement
 points ``x``, ``y`` have shape ``(m,)``; predictions have shape ``(n, m)``.
 Lengths are in cm, angles in degrees.
@@ -13,7 +21,9 @@ Lengths are in cm, angles in degrees.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 
@@ -227,7 +237,116 @@ class Model:
             "field": {"x": list(self.field.x), "y": list(self.field.y)},
         }
 
+    # ---- shape knowledge: draw me, parse me, my period
 
+    def outlines(self, theta: np.ndarray, n: int = 24) -> np.ndarray:
+        """Outlines of hypotheses ``theta`` (K, ndim) as closed polygons (K, k, 2), cm: ``k``
+        points in order around each shape (``n`` for a curved outline; a polygon may use its own
+        corners).  Used by the Foxglove display and the figures."""
+        raise NotImplementedError(f"model {self.name!r} does not draw its outline")
+
+    def outline(self, theta: Sequence[float], n: int = 48) -> np.ndarray:
+        """Outline of one hypothesis as (k, 2) points in cm (see :meth:`outlines`)."""
+        return self.outlines(np.asarray(theta, dtype=float)[None, :], n)[0]
+
+    @property
+    def periods(self) -> np.ndarray:
+        """Period of each parameter (nan when not periodic), model units: an angle (deg) whose
+        prior spans a full turn has period 360.  A shape with a rotational symmetry overrides
+        this (a square repeats every 90 degrees)."""
+        out = np.full(self.ndim, np.nan)
+        for i, p in enumerate(self.params):
+            if p.unit == "deg" and math.isclose(p.width, 360.0):
+                out[i] = p.width
+        return out
+
+    @property
+    def size_parameter(self) -> str | None:
+        """Name of the parameter that is the shape's reach from its centre (cm), the lever arm
+        that turns an angle tolerance into an edge displacement; None if it has none."""
+        return None
+
+    @classmethod
+    def syntax(cls) -> str:
+        """The text form of one shape, e.g. ``circle:X0,Y0,R`` (parameter names in capitals,
+        ``_DEG`` for degrees, in the order of :attr:`params`)."""
+        return f"{cls.name}:" + ",".join(
+            p.name.upper() + ("_DEG" if p.unit == "deg" else "") for p in cls().params)
+
+    @classmethod
+    def parse(cls, text: str) -> list[float]:
+        """The parameters (model units) of a shape written as :meth:`syntax` says, e.g.
+        ``circle:12,17,4``; ValueError naming the expected form otherwise."""
+        kind, values = _split_scene(text)
+        if kind == cls.name and values is not None and len(values) == len(cls().params):
+            return values
+        raise ValueError(f"expected {cls.syntax()} (cm, degrees), got {text!r}")
+
+
+M = TypeVar("M", bound=type[Model])
+
+MODELS: dict[str, type[Model]] = {}
+"""The registered model classes by name (:func:`register_model`), in registration order."""
+
+
+def register_model(cls: M) -> M:
+    """Register a model class under its ``name`` (a class decorator; returns the class).
+
+    Registering the same class again is a no-op; another class under a taken name, or a class
+    without its own name, is refused (ValueError)."""
+    name = getattr(cls, "name", None)
+    if not isinstance(name, str) or not name or name == Model.name or ":" in name:
+        raise ValueError(f"model: {cls.__name__} needs its own name (a dataclass field default)")
+    known = MODELS.get(name)
+    if known is not None and known is not cls:
+        raise ValueError(f"model: the name {name!r} is taken by {known.__name__}")
+    MODELS[name] = cls
+    return cls
+
+
+def _split_scene(text: str) -> tuple[str, list[float] | None]:
+    """``NAME:V1,V2,...`` as (lower-case name, values); values None when they are not numbers."""
+    kind, sep, rest = str(text).partition(":")
+    try:
+        values = [float(v) for v in rest.split(",")] if sep else []
+    except ValueError:
+        values = None
+    return kind.strip().lower(), values
+
+
+def _or_list(items: Sequence[str]) -> str:
+    """``a``, ``a or b``, ``a, b or c``."""
+    items = list(items)
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " or " + items[-1]
+
+
+def scene_forms() -> str:
+    """The text forms of every registered shape, e.g. ``circle:X0,Y0,R or square:...``."""
+    return _or_list([cls.syntax() for cls in MODELS.values()])
+
+
+def parse_scene(text: str) -> tuple[str, list[float]]:
+    """(model name, parameters) of a shape written as its class's :meth:`Model.syntax`, e.g.
+    ``square:9,14,4,25``; ValueError ``expected <every form> (cm, degrees), got <text>``."""
+    kind, _ = _split_scene(text)
+    cls = MODELS.get(kind)
+    if cls is not None:
+        try:
+            return kind, cls.parse(text)
+        except ValueError:
+            pass
+    raise ValueError(f"expected {scene_forms()} (cm, degrees), got {text!r}")
+
+
+def model_class(name: str) -> type[Model]:
+    """The registered model class called ``name`` (ValueError naming the known ones)."""
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise ValueError(f"model: unknown model {name!r}; choose one of {sorted(MODELS)}") from None
+
+
+@register_model
 @dataclass(frozen=True)
 class Circle(Model):
     """White disc of centre (x0, y0) and radius r, in cm.  The disc may stick out of the field."""
@@ -249,7 +368,20 @@ class Circle(Model):
         dy = np.asarray(y, dtype=float)[None, :] - theta[:, 1:2]
         return dx * dx + dy * dy <= theta[:, 2:3] ** 2
 
+    def outlines(self, theta: np.ndarray, n: int = 24) -> np.ndarray:
+        """``n`` points on each circle (x0, y0, r), (K, n, 2) cm."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        x = theta[:, 0:1] + theta[:, 2:3] * np.cos(a)
+        y = theta[:, 1:2] + theta[:, 2:3] * np.sin(a)
+        return np.stack([x, y], axis=-1)
 
+    @property
+    def size_parameter(self) -> str | None:
+        return "r"
+
+
+@register_model
 @dataclass(frozen=True)
 class Square(Model):
     """White square of centre (x0, y0), half-side ``half`` (cm), rotated by ``angle`` degrees.
@@ -282,14 +414,32 @@ class Square(Model):
         h = theta[:, 2:3]
         return (np.abs(u) <= h) & (np.abs(v) <= h)
 
+    def outlines(self, theta: np.ndarray, n: int = 24) -> np.ndarray:
+        """The 4 corners of each square (x0, y0, half, angle_deg), (K, 4, 2) cm (``n`` unused)."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        h = theta[:, 2:3]
+        ang = np.deg2rad(theta[:, 3:4])
+        c, s = np.cos(ang), np.sin(ang)
+        u = np.array([-1.0, 1.0, 1.0, -1.0]) * h
+        v = np.array([-1.0, -1.0, 1.0, 1.0]) * h
+        return np.stack([theta[:, 0:1] + c * u - s * v, theta[:, 1:2] + s * u + c * v], axis=-1)
 
-MODELS = {"circle": Circle, "square": Square}
+    @property
+    def periods(self) -> np.ndarray:
+        """The angle repeats every quarter turn: period 90 when its prior spans 90 degrees
+        (360 for a full-turn prior, as any angle)."""
+        out = super().periods
+        for i, p in enumerate(self.params):
+            if p.unit == "deg" and math.isclose(p.width, 90.0):
+                out[i] = p.width
+        return out
+
+    @property
+    def size_parameter(self) -> str | None:
+        return "half"
 
 
 def make_model(name: str, levels: Levels | None = None, field: Field | None = None) -> Model:
-    """Build a model by name (``circle`` or ``square``) with the given levels and field."""
-    try:
-        cls = MODELS[name]
-    except KeyError:
-        raise ValueError(f"model: unknown model {name!r}; choose one of {sorted(MODELS)}") from None
-    return cls(levels=levels or Levels(), field=field or Field())
+    """Build a registered model by name (``circle``, ``square``, ...: :data:`MODELS`) with the
+    given levels and field."""
+    return model_class(name)(levels=levels or Levels(), field=field or Field())

@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 from foxglove import messages as fm
 
+from ground.science.models import MODELS
+
 CM = 0.01
 """Metres per cm (Foxglove's unit of length is the metre)."""
 
@@ -100,25 +102,18 @@ def _stamp(t_ns: int) -> fm.Timestamp:
 
 
 def outlines(model: str, theta: np.ndarray, n: int = 24) -> np.ndarray | None:
-    """Outlines of hypotheses ``theta`` (K, d) as (K, k, 2) points in cm (None: unknown model).
-
-    ``circle``: theta rows (x0, y0, r), k = ``n`` points; ``square``: (x0, y0, half,
-    angle_deg), k = 4 corners.
+    """Outlines of hypotheses ``theta`` (K, d) as (K, k, 2) points in cm, drawn by the registered
+    model class (:meth:`ground.science.models.Model.outlines`; ``circle``: k = ``n`` points,
+    ``square``: its 4 corners); None for an unknown model or too few parameters.
     """
+    cls = MODELS.get(model)
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
-    if model == "circle" and theta.shape[1] >= 3:
-        a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-        x = theta[:, 0:1] + theta[:, 2:3] * np.cos(a)
-        y = theta[:, 1:2] + theta[:, 2:3] * np.sin(a)
-        return np.stack([x, y], axis=-1)
-    if model == "square" and theta.shape[1] >= 4:
-        h = theta[:, 2:3]
-        ang = np.deg2rad(theta[:, 3:4])
-        c, s = np.cos(ang), np.sin(ang)
-        u = np.array([-1.0, 1.0, 1.0, -1.0]) * h
-        v = np.array([-1.0, -1.0, 1.0, 1.0]) * h
-        return np.stack([theta[:, 0:1] + c * u - s * v, theta[:, 1:2] + s * u + c * v], axis=-1)
-    return None
+    if cls is None:
+        return None
+    shape = cls()
+    if theta.shape[1] < shape.ndim:
+        return None
+    return shape.outlines(theta, n)
 
 
 def outline(model: str, theta: Sequence[float], n: int = 48) -> np.ndarray | None:
