@@ -21,7 +21,8 @@ DEFAULT_N_LIVE = 400
 class MissionConfig:
     """Everything that decides a mission (plain data except ``reachable``).
 
-    model: hypothesis family fitted (``circle`` or ``square``).
+    model: hypothesis family fitted (a registered model: ``circle``, ``square``, ...; see
+        :func:`ground.science.models.register_model`).
     levels, field: sensor levels and noise (reading units), field (cm).
     tolerance_cm: stop when every parameter's posterior sd is below this (angles: see
         :func:`ground.science.inquiry.parameter_tolerances`); ``tolerances`` overrides by parameter

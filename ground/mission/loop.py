@@ -1,40 +1,55 @@
 """The mission loop: prior -> choose a point -> reading -> inference -> repeat.
 
 This is the cycle of learning of Knuth, Erner & Frasso (2007): the inference engine (nested
-sampling, :mod:`ground.science.nested`) turns the readings into posterior hypotheses and evidences;
-the
-inquiry engine (:mod:`ground.science.inquiry`) picks the reading with the most expected information
-(eq. 14) while the shape is searched for, and the one that most reduces the tolerance-scaled
-posterior variances once it is found (``hybrid`` criterion); the loop stops when every
-parameter's posterior sd is below its tolerance.
+sampling, :mod:`ground.science.nested`) turns the readings into posterior hypotheses and
+evidences; the inquiry engine (:mod:`ground.science.inquiry`) picks the reading with the most
+expected information (eq. 14) while the shape is searched for, and the one that most reduces the
+tolerance-scaled posterior variances once it is found (``hybrid`` criterion); the loop stops when
+every parameter's posterior sd is below its tolerance.
 
 One step n (readings so far): nested sampling on readings 1..n (``n_live`` live points) gives
 the posterior mean/sd/95% interval, the evidence and K = 150 equally weighted hypotheses (for
 figures and logs); the stopping rule is checked (a stop, or sds within ``confirm_margin`` of
 their tolerances, is redone by a finer run with ``confirm_n_live`` live points, which then
-decides and is the posterior used and reported); otherwise the
-candidates are scored with thousands of weighted posterior samples (see
-:mod:`ground.science.inquiry`) and the best is measured.  When the mission stops, the evidence of
-every
-model in ``compare_models`` is computed on the final readings.  With ``decide_models``, a step
-whose parameters are settled but whose best model does not yet lead by that many nats measures
-the point that best tells the models apart instead of stopping (criterion ``discriminate``).
+decides and is the posterior used and reported); otherwise the candidates are scored with
+thousands of weighted posterior samples (see :mod:`ground.science.inquiry`) and the best is
+measured.  When the mission stops, the evidence of every model in ``compare_models`` is computed
+on the final readings.  With ``decide_models``, a step whose parameters are settled but whose
+best model does not yet lead by that many nats measures the point that best tells the models
+apart instead of stopping (criterion ``discriminate``).
 
-Contract (PLAN.md, "Mission loop contract"):
+Two ways to run it
+------------------
+* Ask/tell: :class:`Mission` is the stepper.  ``next_point()`` runs the next step and returns the
+  point to measure, ``tell(x, y, value)`` hands it the reading; the caller takes the readings
+  however it likes (a person with a hand-held sensor, a notebook, another event loop)::
 
-* ``run_mission(config, source, observers=(), prior_readings=()) -> MissionResult``.
+      mission = Mission(MissionConfig(seed=7))
+      while (point := mission.next_point()) is not None:
+          mission.tell(*point, read_the_sensor_at(*point))
+      print(mission.result.estimate)
+
+* ``run_mission(config, source, observers=(), prior_readings=()) -> MissionResult`` is that
+  loop with a :class:`~ground.mission.sources.ReadingSource` answering the points.
+
+Contract
+--------
 * ``source`` is any :class:`ReadingSource`: ``measure(x_cm, y_cm) -> Measurement``.  The loop never
-  knows how a reading arrives (in-process simulator, Zenoh, ...).
+  knows how a reading arrives (in-process simulator, Zenoh, a person, ...).
 * ``prior_readings``: readings already taken (resume after a ground restart).  The loop replays
   them: step n is recomputed from readings 1..n exactly as in the original run and the prior
-  reading n+1 is used instead of asking the source, so observers (the mission log) see the same
+  reading n+1 is used instead of asking for one, so observers (the mission log) see the same
   steps and readings again and the loop continues with the same decisions an uninterrupted run
   would make.  Where a recomputed choice differs from the point a prior reading was requested at,
   the step number is listed in ``MissionResult.resume_divergences``.
 * Determinism: every random choice of step n uses ``np.random.default_rng([seed, n, purpose])``
-  (no RNG state carried across steps).
-* Observers get ``on_start(config_dict)``, ``on_step(step)``, ``on_reading(n, measurement)``
-  (n = 1, 2, ...) and ``on_finish(result)``; any of these methods may be missing.
+  (:func:`step_rng`; no RNG state carried across steps), so the same seed and readings give the
+  same steps and result, bit for bit, through either way of running.
+* Observers (:class:`MissionObserver`) get ``on_start(config_dict)``, ``on_step(step)``,
+  ``on_reading(n, measurement)`` (n = 1, 2, ...) and ``on_finish(result)``, in that order
+  (a step, then the reading at the point it chose); any of these methods may be missing.
+* Evidences are named ``log_evidence`` and ``log_evidence_err`` (nats) everywhere: in
+  ``Step.models``, :class:`Posterior` and ``MissionResult.models``.
 
 Lengths in cm, angles in degrees, log evidences in nats, times in seconds.
 """
@@ -42,10 +57,11 @@ Lengths in cm, angles in degrees, log evidences in nats, times in seconds.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -79,7 +95,6 @@ PURPOSE_DISCRIMINATE = 5
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 
 
-
 def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
     """The random generator of step ``n`` (readings so far) for ``purpose`` (see PURPOSE_*)."""
     return np.random.default_rng([int(seed), int(n), int(purpose)])
@@ -96,7 +111,7 @@ class Step:
     n: readings so far.  model, names, units: fitted model and its parameters.
     mean, sd, lo95, hi95: posterior summary per parameter (model units).
     tolerances: the stopping rule's tolerance on each sd (model units).
-    models: per model ``{"log_z", "log_z_err"}`` (nats) computed at this step.
+    models: per model ``{"log_evidence", "log_evidence_err"}`` (nats) computed at this step.
     hypotheses: the K equally weighted posterior hypotheses (K, d).
     candidates_x, candidates_y, entropy: every candidate scored (cm, nats); the first
         ``n_coarse`` are the jittered coarse grid (the entropy map), the rest refinements.
@@ -228,18 +243,18 @@ def _assess(model: Model, res: Any, config: MissionConfig, n: int
     return stats, tol, stop_rule(stats.sd, tol, n, config.max_measurements)
 
 
-def model_lead(log_z: Mapping[str, float]) -> tuple[str, str, float] | None:
+def model_lead(log_evidence: Mapping[str, float]) -> tuple[str, str, float] | None:
     """The best model, the runner-up and by how many nats the best one's log evidence leads
-    (None for fewer than two models)."""
-    z = sorted(((v, k) for k, v in log_z.items()), reverse=True)
+    (None for fewer than two models); ``log_evidence``: nats by model name."""
+    z = sorted(((v, k) for k, v in log_evidence.items()), reverse=True)
     if len(z) < 2:
         return None
     return z[0][1], z[1][1], z[0][0] - z[1][0]
 
 
 def models_decided(models: Mapping[str, Mapping[str, float]], nats: float) -> bool:
-    """Does the best model's log evidence (``log_z``) lead every other's by ``nats`` or more?"""
-    lead = model_lead({k: v["log_z"] for k, v in models.items()})
+    """Does the best model's ``log_evidence`` lead every other's by ``nats`` or more?"""
+    lead = model_lead({k: v["log_evidence"] for k, v in models.items()})
     return lead is None or lead[2] >= nats
 
 
@@ -260,14 +275,15 @@ def _discriminate(runs: Mapping[str, tuple[Model, Any]], models: Mapping[str, Ma
                                                  step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         sets.append(_scoring_set(m, data, r, hyp, config, n))
     return choose_discriminating_point(
-        [runs[k][0] for k in names], sets, [models[k]["log_z"] for k in names],
+        [runs[k][0] for k in names], sets, [models[k]["log_evidence"] for k in names],
         step_rng(config.seed, n, PURPOSE_DISCRIMINATE), config.inquiry,
         reachable=config.reachable, context=CostContext(position=last, n=n),
     )
 
 
 def _evidence(res: Any) -> dict[str, float]:
-    return {"log_z": float(res.log_z), "log_z_err": float(res.log_z_err)}
+    """``{"log_evidence", "log_evidence_err"}`` (nats) of a nested-sampling run."""
+    return {"log_evidence": float(res.log_z), "log_evidence_err": float(res.log_z_err)}
 
 
 def _notify(observers: Sequence[Any], method: str, *args: Any) -> None:
@@ -277,31 +293,218 @@ def _notify(observers: Sequence[Any], method: str, *args: Any) -> None:
             fn(*args)
 
 
-def run_mission(
-    config: MissionConfig,
-    source: ReadingSource | None,
-    observers: Iterable[Any] = (),
-    prior_readings: Iterable[Measurement | Mapping[str, Any]] = (),
-) -> MissionResult:
-    """Run a mission: choose points, take readings from ``source``, infer, until stopped.
+class MissionObserver(Protocol):
+    """What a mission tells its observers (bluesky's document subscribers, here plain calls).
 
-    ``source`` may be None only if the prior readings already end the mission.
-    Returns a :class:`MissionResult`; observers see every step and reading (see module doc).
+    Every method is optional: an observer may define any subset, and the missing ones are not
+    called.  ``on_start(config)``: the plain configuration (:meth:`MissionConfig.to_dict`), once,
+    when the mission is created.  ``on_step(step)``: every :class:`Step`, ``n = 0, 1, ...``,
+    including the final one.  ``on_reading(n, measurement)``: reading ``n = 1, 2, ...``, right
+    after the step that asked for it.  ``on_finish(result)``: the :class:`MissionResult`, once.
     """
-    observers = list(observers)
-    prior = [Measurement.from_any(r) for r in prior_readings]
-    model = config.make_model()
-    t_start = time.perf_counter()
-    _notify(observers, "on_start", config.to_dict())
 
-    data = Data.empty()
-    measurements: list[Measurement] = []
-    inference_s: list[float] = []
-    inquiry_s: list[float] = []
-    divergences: list[int] = []
-    other_models = [m for m in config.compare_models if m != config.model]
-    n = 0
-    while True:
+    def on_start(self, config: dict[str, Any]) -> None: ...  # pragma: no cover - protocol
+
+    def on_step(self, step: Step) -> None: ...  # pragma: no cover - protocol
+
+    def on_reading(self, n: int, measurement: Measurement) -> None: ...  # pragma: no cover
+
+    def on_finish(self, result: MissionResult) -> None: ...  # pragma: no cover - protocol
+
+
+def _notify(observers: Sequence[Any], method: str, *args: Any) -> None:
+    for obs in observers:
+        fn = getattr(obs, method, None)
+        if fn is not None:
+            fn(*args)
+
+
+def _finite(name: str, v: Any) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"tell: {name} must be a finite number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise ValueError(f"tell: {name} must be a finite number, got {v!r}")
+    return f
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """The posterior of one step, given its first ``n`` readings (model units: cm, degrees).
+
+    n: readings it is conditioned on.  model, names, units: the fitted model and its parameters.
+    mean, sd, lo95, hi95: per parameter (d,): mean, sd and central 95% interval (periodic
+        parameters, e.g. a square's angle, use circular statistics: see ``periods``).
+    tolerances: the stopping rule's bound on each sd (d,); ``settled``: sd below it (d,).
+    periods: period of each parameter (nan when not periodic).
+    samples: K equally weighted posterior hypotheses (K, d) (``InquiryConfig.k_hypotheses``,
+        150: the ones figures and logs show).
+    theta, weights: every weighted point of the nested-sampling run (N, d) and (N,), weights
+        summing to 1 (dead points and final live points; the full posterior).
+    models: per model ``{"log_evidence", "log_evidence_err"}`` (nats) computed at this step (the
+        fitted model always; the others when the mission stops or compares them).
+    """
+
+    n: int
+    model: str
+    names: list[str]
+    units: list[str]
+    mean: np.ndarray
+    sd: np.ndarray
+    lo95: np.ndarray
+    hi95: np.ndarray
+    tolerances: np.ndarray
+    settled: np.ndarray
+    periods: np.ndarray
+    samples: np.ndarray
+    theta: np.ndarray
+    weights: np.ndarray
+    models: dict[str, dict[str, float]]
+
+
+class Mission:
+    """The ask/tell mission stepper: ``next_point()`` -> measure there -> ``tell(x, y, value)``.
+
+    ``Mission(config, observers=(), prior_readings=())``: the mission of ``config`` (a
+    :class:`MissionConfig`), seen by ``observers`` (:class:`MissionObserver`; ``on_start`` is
+    called here), resuming from ``prior_readings`` (Measurements or maps, as
+    :func:`run_mission` takes them: they are replayed by the first ``next_point()``).
+
+    * ``next_point() -> (x_cm, y_cm) | None``: runs the next step (inference on the readings
+      told so far, then the choice of the next reading) and returns the point to measure, in
+      cm.  It returns None once the mission has stopped (then :attr:`done` is True and
+      :attr:`result` is set), and None again on every later call.  Asking twice without telling
+      returns the same point without recomputing it.
+    * ``tell(x_cm, y_cm, value)``: the reading (reading units) taken at (x, y) cm for the point
+      last returned by ``next_point()`` (x, y: where it was actually taken, which may differ
+      from the point asked for; the request is kept in the Measurement).  ``tell(measurement)``
+      takes a :class:`Measurement` instead.  ValueError for a non-finite number; RuntimeError
+      when no point is waiting for a reading (call ``next_point()`` first) or the mission is
+      done.
+    * ``posterior() -> Posterior``: the posterior given every reading told so far (when a
+      reading was told since the last step, this runs that next step first, exactly as
+      ``next_point()`` would, whose point ``next_point()`` then returns).
+    * :attr:`done`, :attr:`result` (the :class:`MissionResult` once done, else None),
+      :attr:`step` (the latest :class:`Step`), :attr:`measurements`, :attr:`readings`.
+
+    The same config, readings and seed give the same steps and result as :func:`run_mission`,
+    bit for bit (it runs on this class).  ``result.timing["wall_s"]`` counts from the creation of
+    the Mission, the time readings took included.
+    """
+
+    def __init__(self, config: MissionConfig, observers: Iterable[MissionObserver] = (),
+                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = ()) -> None:
+        self.config = config
+        self._observers = list(observers)
+        self._prior = [Measurement.from_any(r) for r in prior_readings]
+        self._model = config.make_model()
+        self._t_start = time.perf_counter()
+        _notify(self._observers, "on_start", config.to_dict())
+        self._data = Data.empty()
+        self._measurements: list[Measurement] = []
+        self._inference_s: list[float] = []
+        self._inquiry_s: list[float] = []
+        self._divergences: list[int] = []
+        self._other_models = [m for m in config.compare_models if m != config.model]
+        self._step: Step | None = None
+        self._posterior: Posterior | None = None
+        self._pending: tuple[float, float] | None = None
+        self._result: MissionResult | None = None
+
+    # ---- state
+
+    @property
+    def done(self) -> bool:
+        """True once the mission has stopped (:attr:`result` is then set)."""
+        return self._result is not None
+
+    @property
+    def result(self) -> MissionResult | None:
+        """The :class:`MissionResult` once :attr:`done`, else None."""
+        return self._result
+
+    @property
+    def step(self) -> Step | None:
+        """The latest step computed (None before the first ``next_point()``)."""
+        return self._step
+
+    @property
+    def n(self) -> int:
+        """Readings taken so far (prior readings included)."""
+        return len(self._measurements)
+
+    @property
+    def measurements(self) -> list[Measurement]:
+        """Every reading so far, in order (a copy)."""
+        return list(self._measurements)
+
+    @property
+    def readings(self) -> list[tuple[float, float, float]]:
+        """Every reading so far as (x_cm, y_cm, value), where it was taken (for figures)."""
+        return [(*m.point, m.value) for m in self._measurements]
+
+    # ---- ask / tell
+
+    def next_point(self) -> tuple[float, float] | None:
+        """The next point to measure, (x_cm, y_cm), or None once the mission has stopped."""
+        self._advance()
+        return self._pending
+
+    def tell(self, x_cm: float | Measurement, y_cm: float | None = None,
+             value: float | None = None) -> None:
+        """Hand over the reading ``value`` taken at (``x_cm``, ``y_cm``) for the point last
+        returned by :meth:`next_point` (or one :class:`Measurement`)."""
+        if self._result is not None:
+            raise RuntimeError(f"tell: the mission is done (stop: {self._result.stop_reason}); "
+                               "no reading is wanted")
+        if self._pending is None:
+            raise RuntimeError("tell: no point is waiting for a reading; call next_point() first")
+        cx, cy = self._pending
+        if isinstance(x_cm, Measurement):
+            if y_cm is not None or value is not None:
+                raise TypeError("tell: give a Measurement alone, or x_cm, y_cm and value")
+            meas = dataclasses.replace(x_cm, requested_x=cx, requested_y=cy)
+        else:
+            meas = Measurement(value=_finite("value", value), x=_finite("x_cm", x_cm),
+                               y=_finite("y_cm", y_cm), requested_x=cx, requested_y=cy)
+        self._record(meas)
+
+    def posterior(self) -> Posterior:
+        """The posterior given every reading told so far (see the class docstring)."""
+        self._advance()
+        assert self._posterior is not None
+        return self._posterior
+
+    # ---- the loop
+
+    def _advance(self) -> None:
+        """Run steps until a point waits for a reading or the mission stops (prior readings
+        answer the points they can)."""
+        while self._result is None and self._pending is None:
+            self._run_step()
+            if self._pending is not None and self.n < len(self._prior):
+                cx, cy = self._pending
+                n = self.n
+                meas = self._prior[n]
+                if meas.requested_x is None or meas.requested_y is None:
+                    meas = dataclasses.replace(meas, requested_x=cx, requested_y=cy)
+                elif (meas.requested_x, meas.requested_y) != (cx, cy):
+                    self._divergences.append(n)
+                self._record(meas)
+
+    def _record(self, meas: Measurement) -> None:
+        px, py = meas.point
+        self._data = self._data.append(px, py, meas.value)
+        self._measurements.append(meas)
+        self._pending = None
+        _notify(self._observers, "on_reading", self.n, meas)
+
+    def _run_step(self) -> None:
+        """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
+        config, model, data = self.config, self._model, self._data
+        n = self.n
+        other_models = self._other_models
         # ---- inference on the readings so far
         t0 = time.perf_counter()
         res = _infer(model, data, config, n, PURPOSE_INFER)
@@ -321,7 +524,7 @@ def run_mission(
         # ---- inquiry
         choice: Decision | None = None
         scoring = None
-        last = measurements[-1].point if measurements else None
+        last = self._measurements[-1].point if self._measurements else None
         if not final:
             scoring = _scoring_set(model, data, res, hyp, config, n)
             choice = choose_point(
@@ -351,8 +554,8 @@ def run_mission(
                 decision = StopDecision(False, True, None)
                 final = False
         t4 = time.perf_counter()
-        inference_s.append((t1 - t0) + (t3 - t2))
-        inquiry_s.append((t2 - t1) + (t4 - t3))
+        self._inference_s.append((t1 - t0) + (t3 - t2))
+        self._inquiry_s.append((t2 - t1) + (t4 - t3))
 
         empty = np.empty(0)
         step = Step(
@@ -371,59 +574,75 @@ def run_mission(
             scoring_source=scoring.source if scoring else "",
             scoring_size=scoring.weights.size if scoring else 0,
             criterion=choice.criterion if choice else "",
-            inference_s=inference_s[-1], inquiry_s=inquiry_s[-1],
+            inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
         )
-        _notify(observers, "on_step", step)
+        self._step = step
+        self._posterior = Posterior(
+            n=n, model=config.model, names=list(model.names), units=list(step.units),
+            mean=stats.mean, sd=stats.sd, lo95=stats.lo, hi95=stats.hi, tolerances=tol,
+            settled=np.asarray(stats.sd < tol), periods=stats.periods, samples=hyp,
+            theta=np.asarray(res.theta), weights=np.exp(np.asarray(res.log_w)),
+            models={k: dict(v) for k, v in models.items()},
+        )
+        _notify(self._observers, "on_step", step)
         if final:
-            break
-
-        # ---- the reading
-        assert choice is not None
-        cx, cy = choice.chosen
-        if n < len(prior):
-            meas = prior[n]
-            if meas.requested_x is None or meas.requested_y is None:
-                meas = dataclasses.replace(meas, requested_x=cx, requested_y=cy)
-            elif (meas.requested_x, meas.requested_y) != (cx, cy):
-                divergences.append(n)
+            self._finish(stats, tol, decision, models)
         else:
-            if source is None:
-                raise ValueError("mission: no reading source and the prior readings ran out")
-            meas = source.measure(cx, cy)
-            if not isinstance(meas, Measurement):
-                meas = Measurement.from_any(meas)
-            meas = dataclasses.replace(meas, requested_x=cx, requested_y=cy)
-        px, py = meas.point
-        data = data.append(px, py, meas.value)
-        measurements.append(meas)
-        n += 1
-        _notify(observers, "on_reading", n, meas)
+            assert choice is not None
+            self._pending = choice.chosen
 
-    periods = stats.periods
-    params = {}
-    for i, p in enumerate(model.params):
-        entry = {"mean": float(stats.mean[i]), "sd": float(stats.sd[i]),
-                 "lo95": float(stats.lo[i]), "hi95": float(stats.hi[i]), "unit": p.unit,
-                 "tolerance": float(tol[i]), "settled": bool(stats.sd[i] < tol[i])}
-        if np.isfinite(periods[i]):
-            entry["period"] = float(periods[i])
-        params[p.name] = entry
-    result = MissionResult(
-        converged=decision.converged,
-        stop_reason=str(decision.reason),
-        n_measurements=len(measurements),
-        estimate={"model": config.model, "params": params},
-        models={k: {"log_evidence": v["log_z"], "log_evidence_err": v["log_z_err"]}
-                for k, v in models.items()},
-        measurements=measurements,
-        timing={"wall_s": time.perf_counter() - t_start, "inference_s": inference_s,
-                "inquiry_s": inquiry_s},
-        resume_divergences=divergences,
-        seed=int(config.seed),
-        config=config.to_dict(),
-    )
-    _notify(observers, "on_finish", result)
-    return result
+    def _finish(self, stats: PosteriorStats, tol: np.ndarray, decision: StopDecision,
+                models: Mapping[str, Mapping[str, float]]) -> None:
+        model, config = self._model, self.config
+        periods = stats.periods
+        params = {}
+        for i, p in enumerate(model.params):
+            entry = {"mean": float(stats.mean[i]), "sd": float(stats.sd[i]),
+                     "lo95": float(stats.lo[i]), "hi95": float(stats.hi[i]), "unit": p.unit,
+                     "tolerance": float(tol[i]), "settled": bool(stats.sd[i] < tol[i])}
+            if np.isfinite(periods[i]):
+                entry["period"] = float(periods[i])
+            params[p.name] = entry
+        self._result = MissionResult(
+            converged=decision.converged,
+            stop_reason=str(decision.reason),
+            n_measurements=len(self._measurements),
+            estimate={"model": config.model, "params": params},
+            models={k: {"log_evidence": v["log_evidence"],
+                        "log_evidence_err": v["log_evidence_err"]} for k, v in models.items()},
+            measurements=self._measurements,
+            timing={"wall_s": time.perf_counter() - self._t_start,
+                    "inference_s": self._inference_s, "inquiry_s": self._inquiry_s},
+            resume_divergences=self._divergences,
+            seed=int(config.seed),
+            config=config.to_dict(),
+        )
+        _notify(self._observers, "on_finish", self._result)
+
+
+def run_mission(
+    config: MissionConfig,
+    source: ReadingSource | None,
+    observers: Iterable[MissionObserver] = (),
+    prior_readings: Iterable[Measurement | Mapping[str, Any]] = (),
+) -> MissionResult:
+    """Run a mission: choose points, take readings from ``source``, infer, until stopped.
+
+    The :class:`Mission` stepper, each point it asks for answered by ``source.measure(x_cm,
+    y_cm)`` (a Measurement, or a map :meth:`Measurement.from_any` reads).  ``source`` may be None
+    only if the prior readings already end the mission.  Returns a :class:`MissionResult`;
+    observers see every step and reading (see the module docstring).
+    """
+    mission = Mission(config, observers, prior_readings)
+    while (point := mission.next_point()) is not None:
+        if source is None:
+            raise ValueError("mission: no reading source and the prior readings ran out")
+        meas = source.measure(*point)
+        if not isinstance(meas, Measurement):
+            meas = Measurement.from_any(meas)
+        mission.tell(meas)
+    assert mission.result is not None
+    return mission.result
 
 
 class StepRecorder:
@@ -437,6 +656,6 @@ class StepRecorder:
 
 
 __all__ = [
-    "MissionResult", "Step", "StepRecorder", "model_lead", "models_decided", "run_mission",
-    "step_rng",
+    "Mission", "MissionObserver", "MissionResult", "Posterior", "Step", "StepRecorder",
+    "model_lead", "models_decided", "run_mission", "step_rng",
 ]

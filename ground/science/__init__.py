@@ -1,3 +1,3 @@
-"""The science: hypotheses (shape models), nested sampling, the oracle, entropy and the design of
-the next reading.
+"""The science: hypotheses (shape models), nested sampling and its bounds, the oracle, entropy
+and the design of the next reading.
 """

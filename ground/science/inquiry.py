@@ -52,7 +52,7 @@ from typing import Literal
 import numpy as np
 
 from ground.science.entropy import MixtureEntropy, histogram_entropy
-from ground.science.models import Data, Field, Model, Square
+from ground.science.models import Data, Field, Model
 from ground.science.nested import weighted_quantile
 
 Reachable = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -726,7 +726,7 @@ def model_information(table: MixtureEntropy, w: np.ndarray, p: np.ndarray) -> np
 def choose_discriminating_point(
     models: Sequence[Model],
     scorings: Sequence[ScoringSet],
-    log_z: Sequence[float],
+    log_evidence: Sequence[float],
     rng: np.random.Generator,
     config: InquiryConfig,
     *,
@@ -734,14 +734,15 @@ def choose_discriminating_point(
     context: CostContext | None = None,
 ) -> Decision:
     """The point whose reading best tells the ``models`` apart (:func:`model_information`, each
-    model's posterior given by its scoring set, the models weighted by their evidences ``log_z``,
-    nats), on the jittered coarse grid refined around the best, minus the configured costs.
+    model's posterior given by its scoring set, the models weighted by their log evidences
+    ``log_evidence``, nats), on the jittered coarse grid refined around the best, minus the
+    configured costs.
     All models must share one field.  Raises ValueError when no candidate is reachable."""
-    if len(models) < 2 or len(models) != len(scorings) or len(models) != len(log_z):
+    if len(models) < 2 or len(models) != len(scorings) or len(models) != len(log_evidence):
         raise ValueError("choose_discriminating_point: need one scoring set and one evidence "
                          "for each of at least two models")
     context = context or CostContext()
-    lz = np.asarray(log_z, dtype=float)
+    lz = np.asarray(log_evidence, dtype=float)
     p = np.exp(lz - lz.max())
     p /= p.sum()
     table = MixtureEntropy(models[0].levels)
@@ -777,23 +778,10 @@ def found_probability(model: Model, scoring: ScoringSet, data: Data) -> float:
 
 
 def parameter_periods(model: Model) -> np.ndarray:
-    """Period of each parameter (nan when not periodic).
-
-    A model may declare ``periods`` (sequence, nan for none).  Otherwise a square's angle whose
-    prior spans 90 degrees is periodic with period 90 (the square is symmetric under a quarter
-    turn), and any angle whose prior spans 360 degrees has period 360.
-    """
-    declared = getattr(model, "periods", None)
-    if declared is not None:
-        return np.asarray(declared, dtype=float)
-    out = np.full(model.ndim, np.nan)
-    for i, p in enumerate(model.params):
-        if p.unit == "deg" and (
-            (isinstance(model, Square) and math.isclose(p.width, 90.0)) or
-            math.isclose(p.width, 360.0)
-        ):
-            out[i] = p.width
-    return out
+    """Period of each parameter (nan when not periodic), model units: the model's own
+    :attr:`~ground.science.models.Model.periods` (a square's angle repeats every 90 degrees, any
+    angle whose prior spans a full turn every 360)."""
+    return np.asarray(model.periods, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -857,10 +845,11 @@ def parameter_tolerances(
 ) -> np.ndarray:
     """Tolerance on each parameter's posterior sd: ``tolerance_cm`` for lengths; for an angle
     (degrees) the rotation that moves the shape's edge by ``tolerance_cm`` at the distance of its
-    size parameter (``half`` or ``r``) from the centre.  ``overrides`` set values by name."""
+    :attr:`~ground.science.models.Model.size_parameter` (a square's ``half``) from the centre
+    (1 cm if it has none).  ``overrides`` set values by name."""
     tol = np.full(model.ndim, float(tolerance_cm))
     names = model.names
-    size = next((i for i, n in enumerate(names) if n in ("half", "r")), None)
+    size = names.index(model.size_parameter) if model.size_parameter in names else None
     for i, p in enumerate(model.params):
         if p.unit == "deg":
             scale = max(float(mean[size]), tolerance_cm) if size is not None else 1.0

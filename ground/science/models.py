@@ -204,7 +204,8 @@ class Model:
         return lw, lb
 
     def log_likelihood(self, theta: np.ndarray, data: Data) -> np.ndarray:
-        """Gaussian log-likelihood of ``data`` under each hypothesis, shape (n,)."""
+        """Gaussian log-likelihood of ``data`` under each hypothesis, shape (n,) (nats; eq. 8:
+        ``sum_j ln N(d_j; d_W or d_B, sigma)``, the level by whether point j is inside)."""
         theta = np.atleast_2d(np.asarray(theta, dtype=float))
         if len(data) == 0:
             return np.zeros(theta.shape[0])

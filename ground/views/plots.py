@@ -5,31 +5,39 @@ K posterior hypotheses overlaid and crosses at past readings; right, the entropy
 candidate experiments (lighter = more expected information) with the chosen point marked.
 
 Everything here works from plain data (a :class:`ground.mission.loop.Step` or the same fields as a
-map, e.g. read back from a mission log), so figures can be redrawn without the simulator.
-Matplotlib with the Agg backend, PNG files.  Lengths in cm, information in nats.
+map, e.g. read back from a mission log), so figures can be redrawn without the simulator.  Shapes
+are drawn by their model class (:meth:`ground.science.models.Model.outlines`), so any registered
+shape can be drawn.  Figures are made with :class:`matplotlib.figure.Figure` directly (no pyplot
+state, no backend chosen here): :func:`figure2` returns its Figure, draws on Axes it is given,
+and saves PNG files.  Lengths in cm, information in nats.
 """
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import matplotlib
+import numpy as np
+from matplotlib import patches
+from matplotlib.axes import Axes
+from matplotlib.collections import PolyCollection
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import patches  # noqa: E402
-from matplotlib.collections import PatchCollection  # noqa: E402
+from ground.science.models import model_class
 
 HYP_COLOR = "#ff9f1c"
 TRUTH_COLOR = "white"
 CHOSEN_COLOR = "#e71d36"
 CROSS_WHITE = "#2ec4b6"
 CROSS_BLACK = "#ff4fa3"
+OUTLINE_POINTS = 96
+"""Points on a curved outline (a circle's) in the figures."""
+
+FieldRanges = tuple[tuple[float, float], tuple[float, float]]
+Panel = Literal["field", "entropy"]
 
 
 def _get(obj: Any, key: str, default: Any = None) -> Any:
@@ -38,27 +46,28 @@ def _get(obj: Any, key: str, default: Any = None) -> Any:
     return getattr(obj, key, default)
 
 
+def _shape_of(model: str) -> Any:
+    try:
+        return model_class(model)()
+    except ValueError:
+        raise ValueError(f"plot: unknown model {model!r}") from None
+
+
 def shape_patch(model: str, params: Sequence[float], **kw: Any) -> patches.Patch:
-    """A matplotlib patch for a circle (x0, y0, r) or a square (x0, y0, half, angle_deg)."""
-    if model == "circle":
-        x0, y0, r = params[:3]
-        return patches.Circle((x0, y0), r, **kw)
-    if model == "square":
-        x0, y0, h, a = params[:4]
-        t = math.radians(a)
-        c, s = math.cos(t), math.sin(t)
-        corners = [(x0 + c * u - s * v, y0 + s * u + c * v)
-                   for u, v in ((-h, -h), (h, -h), (h, h), (-h, h))]
-        return patches.Polygon(corners, closed=True, **kw)
-    raise ValueError(f"plot: unknown model {model!r}")
+    """A matplotlib patch (a closed polygon, cm) for one shape of a registered model, e.g. a
+    circle (x0, y0, r) or a square (x0, y0, half, angle_deg); ``kw`` go to the patch."""
+    xy = _shape_of(model).outline(params, OUTLINE_POINTS)
+    return patches.Polygon(xy, closed=True, **kw)
 
 
 def _truth_params(truth: Mapping[str, Any]) -> tuple[str, list[float]]:
-    model = truth.get("model", truth.get("shape"))
+    model = str(truth.get("model", truth.get("shape")))
     p = truth["params"]
-    names = ("x0", "y0", "r") if model == "circle" else ("x0", "y0", "half", "angle")
-    vals = [float(p[n]) for n in names] if isinstance(p, Mapping) else [float(v) for v in p]
-    return str(model), vals
+    if isinstance(p, Mapping):
+        vals = [float(p[n]) for n in _shape_of(model).names]
+    else:
+        vals = [float(v) for v in p]
+    return model, vals
 
 
 def _lattice(x: np.ndarray, y: np.ndarray
@@ -77,7 +86,7 @@ def _lattice(x: np.ndarray, y: np.ndarray
     return float(ux[0]), float(uy[0]), dx, dy, np.zeros((ny, nx))
 
 
-def _setup_field(ax: plt.Axes, fld: tuple[tuple[float, float], tuple[float, float]]) -> None:
+def _setup_field(ax: Axes, fld: FieldRanges) -> None:
     (x0, x1), (y0, y1) = fld
     pad = 0.03 * max(x1 - x0, y1 - y0)
     ax.set_xlim(x0 - pad, x1 + pad)
@@ -99,26 +108,54 @@ def _readings_split(readings: Sequence[Sequence[float]], levels: Mapping[str, fl
     return r, white
 
 
-def figure2(
-    step: Any,
-    path: str | os.PathLike,
-    *,
-    field: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 20.0), (0.0, 30.0)),
-    truth: Mapping[str, Any] | None = None,
-    readings: Sequence[Sequence[float]] = (),
-    levels: Mapping[str, float] | None = None,
-    title: str | None = None,
-) -> Path:
-    """Draw the paper's Figure 2 pair for one step and save it as PNG; returns the path.
+def _field_rect(fld: FieldRanges, **kw: Any) -> patches.Rectangle:
+    (fx0, fx1), (fy0, fy1) = fld
+    return patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, **kw)
 
-    ``step``: a Step (or map with its fields: n, model, hypotheses, candidates_x/_y,
-    information (or entropy), n_coarse, chosen).  ``readings``: (x, y, value) of the readings
-    taken before this step (cm).  ``truth``: ``{"model", "params"}`` of the true shape, if known.
-    ``levels``: ``{"d_white", "d_black"}`` to colour the crosses by what they read.
-    """
+
+def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] | None,
+                r: np.ndarray, white: np.ndarray) -> None:
+    """The left panel: field, true shape, posterior hypotheses, past readings, next point."""
     n = int(_get(step, "n", 0))
     model = str(_get(step, "model", "circle"))
     hyp = np.asarray(_get(step, "hypotheses", np.empty((0, 3))), dtype=float)
+    chosen = _get(step, "chosen", None)
+    _setup_field(ax, fld)
+    ax.add_patch(_field_rect(fld, color="black", zorder=0))
+    clip = _field_rect(fld, transform=ax.transData)
+    if truth is not None:
+        tm, tp = _truth_params(truth)
+        t = shape_patch(tm, tp, facecolor=TRUTH_COLOR, edgecolor="none", zorder=1)
+        ax.add_patch(t)
+        t.set_clip_path(clip)
+    if len(hyp):
+        alpha = float(np.clip(40.0 / len(hyp), 0.25, 0.8))
+        polys = _shape_of(model).outlines(hyp, OUTLINE_POINTS)
+        pc = PolyCollection(list(polys), closed=True, facecolor="none", edgecolor=HYP_COLOR,
+                            linewidth=0.8, alpha=alpha, zorder=2)
+        ax.add_collection(pc)
+        pc.set_clip_path(clip)
+    if len(r):
+        ax.scatter(r[~white, 0], r[~white, 1], marker="x", s=45, linewidths=1.8,
+                   color=CROSS_BLACK, zorder=4, label="reading: black")
+        ax.scatter(r[white, 0], r[white, 1], marker="x", s=45, linewidths=1.8,
+                   color=CROSS_WHITE, zorder=4, label="reading: white")
+    if chosen is not None:
+        ax.scatter([chosen[0]], [chosen[1]], marker="o", s=70, facecolor=CHOSEN_COLOR,
+                   edgecolor="white", linewidth=1.2, zorder=5, label="next reading")
+    ax.plot([], [], color=HYP_COLOR, lw=1.2, label=f"{len(hyp)} posterior hypotheses")
+    if truth is not None:
+        ax.add_patch(patches.Rectangle((0, 0), 0, 0, facecolor="white", edgecolor="k",
+                                       label="true shape"))
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, fontsize=8,
+              frameon=False)
+    ax.set_title(f"{n} reading{'s' if n != 1 else ''}: field and posterior hypotheses")
+
+
+def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
+                  white: np.ndarray) -> None:
+    """The right panel: entropy map of the coarse candidate grid, refinements, readings and the
+    chosen point."""
     cx = np.asarray(_get(step, "candidates_x", []), dtype=float)
     cy = np.asarray(_get(step, "candidates_y", []), dtype=float)
     info = _get(step, "information", None)
@@ -128,49 +165,13 @@ def figure2(
     info = np.asarray(info, dtype=float)
     n_coarse = int(_get(step, "n_coarse", len(cx)) or len(cx))
     chosen = _get(step, "chosen", None)
-    r, white = _readings_split(readings, levels)
-
-    fig, (axl, axr) = plt.subplots(1, 2, figsize=(10.5, 7.2), constrained_layout=True)
-    (fx0, fx1), (fy0, fy1) = field
-
-    # ---- left: field, truth, hypotheses, past readings
-    _setup_field(axl, field)
-    axl.add_patch(patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, color="black", zorder=0))
-    clip = patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, transform=axl.transData)
-    if truth is not None:
-        tm, tp = _truth_params(truth)
-        t = shape_patch(tm, tp, facecolor=TRUTH_COLOR, edgecolor="none", zorder=1)
-        axl.add_patch(t)
-        t.set_clip_path(clip)
-    if len(hyp):
-        alpha = float(np.clip(40.0 / len(hyp), 0.25, 0.8))
-        pc = PatchCollection([shape_patch(model, h) for h in hyp], facecolor="none",
-                             edgecolor=HYP_COLOR, linewidth=0.8, alpha=alpha, zorder=2)
-        axl.add_collection(pc)
-        pc.set_clip_path(clip)
-    if len(r):
-        axl.scatter(r[~white, 0], r[~white, 1], marker="x", s=45, linewidths=1.8,
-                    color=CROSS_BLACK, zorder=4, label="reading: black")
-        axl.scatter(r[white, 0], r[white, 1], marker="x", s=45, linewidths=1.8,
-                    color=CROSS_WHITE, zorder=4, label="reading: white")
-    if chosen is not None:
-        axl.scatter([chosen[0]], [chosen[1]], marker="o", s=70, facecolor=CHOSEN_COLOR,
-                    edgecolor="white", linewidth=1.2, zorder=5, label="next reading")
-    axl.plot([], [], color=HYP_COLOR, lw=1.2, label=f"{len(hyp)} posterior hypotheses")
-    if truth is not None:
-        axl.add_patch(patches.Rectangle((0, 0), 0, 0, facecolor="white", edgecolor="k",
-                                        label="true shape"))
-    axl.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, fontsize=8,
-               frameon=False)
-    axl.set_title(f"{n} reading{'s' if n != 1 else ''}: field and posterior hypotheses")
-
-    # ---- right: entropy map of the coarse candidate grid
-    _setup_field(axr, field)
-    axr.add_patch(patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, color="black", zorder=0))
+    (fx0, fx1), (fy0, fy1) = fld
+    _setup_field(ax, fld)
+    ax.add_patch(_field_rect(fld, color="black", zorder=0))
     if n_coarse >= 3:
         gx, gy, gi = cx[:n_coarse], cy[:n_coarse], info[:n_coarse]
         vmax = max(float(np.max(info)) if info.size else 0.0, 1e-3)
-        cmap = plt.get_cmap("gray").with_extremes(bad="#3b4a6b")
+        cmap = matplotlib.colormaps["gray"].with_extremes(bad="#3b4a6b")
         lat = _lattice(gx, gy)
         if lat is not None:
             x0, y0, dx, dy, img = lat
@@ -180,49 +181,105 @@ def figure2(
             grid[iy, ix] = gi
             # one more cell on each side (nearest value) so the map reaches the field's edges
             grid = np.pad(grid, 1, mode="edge")
-            im = axr.imshow(grid, origin="lower", cmap=cmap, vmin=0.0, vmax=vmax,
-                            extent=(x0 - 1.5 * dx, x0 + dx * (grid.shape[1] - 1.5),
-                                    y0 - 1.5 * dy, y0 + dy * (grid.shape[0] - 1.5)),
-                            interpolation="nearest", zorder=1)
-            im.set_clip_path(patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0,
-                                               transform=axr.transData))
+            im = ax.imshow(grid, origin="lower", cmap=cmap, vmin=0.0, vmax=vmax,
+                           extent=(x0 - 1.5 * dx, x0 + dx * (grid.shape[1] - 1.5),
+                                   y0 - 1.5 * dy, y0 + dy * (grid.shape[0] - 1.5)),
+                           interpolation="nearest", zorder=1)
+            im.set_clip_path(_field_rect(fld, transform=ax.transData))
         else:  # not a lattice (e.g. a hand-made candidate set): coloured dots
-            im = axr.scatter(gx, gy, c=gi, cmap=cmap, vmin=0.0, vmax=vmax, s=12, zorder=1)
-        cb = fig.colorbar(im, ax=axr, shrink=0.8, pad=0.02)
+            im = ax.scatter(gx, gy, c=gi, cmap=cmap, vmin=0.0, vmax=vmax, s=12, zorder=1)
+        cb = ax.figure.colorbar(im, ax=ax, shrink=0.8, pad=0.02)
         cb.set_label("expected information of a reading (nats)")
         if len(cx) > n_coarse:
-            axr.scatter(cx[n_coarse:], cy[n_coarse:], c=info[n_coarse:], cmap=cmap, vmin=0.0,
-                        vmax=vmax, s=7, marker="s", edgecolors="#4da3ff", linewidths=0.4,
-                        zorder=2, label="refined candidates")
+            ax.scatter(cx[n_coarse:], cy[n_coarse:], c=info[n_coarse:], cmap=cmap, vmin=0.0,
+                       vmax=vmax, s=7, marker="s", edgecolors="#4da3ff", linewidths=0.4,
+                       zorder=2, label="refined candidates")
     if len(r):
-        axr.scatter(r[~white, 0], r[~white, 1], marker="x", s=30, linewidths=1.3,
-                    color=CROSS_BLACK, zorder=3, label="reading: black")
-        axr.scatter(r[white, 0], r[white, 1], marker="x", s=30, linewidths=1.3,
-                    color=CROSS_WHITE, zorder=3, label="reading: white")
+        ax.scatter(r[~white, 0], r[~white, 1], marker="x", s=30, linewidths=1.3,
+                   color=CROSS_BLACK, zorder=3, label="reading: black")
+        ax.scatter(r[white, 0], r[white, 1], marker="x", s=30, linewidths=1.3,
+                   color=CROSS_WHITE, zorder=3, label="reading: white")
     if chosen is not None:
         x, y = chosen
-        axr.scatter([x], [y], marker="o", s=60, facecolor=CHOSEN_COLOR, edgecolor="white",
-                    linewidth=1.2, zorder=5, label="chosen point")
+        ax.scatter([x], [y], marker="o", s=60, facecolor=CHOSEN_COLOR, edgecolor="white",
+                   linewidth=1.2, zorder=5, label="chosen point")
         span = 0.12 * (fx1 - fx0)
         sx = -1.0 if x > (fx0 + fx1) / 2 else 1.0  # arrows come from the field's inner side
         sy = -1.0 if y > (fy0 + fy1) / 2 else 1.0
         for dx, dy in ((sx * span, sy * span), (sx * span, -sy * span)):
-            axr.annotate("", xy=(x, y), xytext=(x + dx, y + dy), zorder=5,
-                         arrowprops={"arrowstyle": "->", "color": CHOSEN_COLOR, "lw": 1.8})
-    axr.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3, fontsize=8,
-               frameon=False)
+            ax.annotate("", xy=(x, y), xytext=(x + dx, y + dy), zorder=5,
+                        arrowprops={"arrowstyle": "->", "color": CHOSEN_COLOR, "lw": 1.8})
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3, fontsize=8,
+              frameon=False)
     ci = _get(step, "chosen_information", None)
     crit = _get(step, "criterion", "") or ""
     how = "; chosen by variance reduction" if crit == "variance" else ""
     sub = f" (chosen: {ci:.2f} nats{how})" if ci is not None and chosen is not None else ""
-    axr.set_title(f"entropy map{sub}")
-    if title:
-        fig.suptitle(title)
+    ax.set_title(f"entropy map{sub}")
+
+
+def _save(fig: Figure, path: str | os.PathLike) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
     return out
+
+
+def figure2(
+    step: Any,
+    path: str | os.PathLike | None = None,
+    *,
+    ax: Axes | Sequence[Axes] | None = None,
+    panel: Panel | None = None,
+    field: FieldRanges = ((0.0, 20.0), (0.0, 30.0)),
+    truth: Mapping[str, Any] | None = None,
+    readings: Sequence[Sequence[float]] = (),
+    levels: Mapping[str, float] | None = None,
+    title: str | None = None,
+) -> Figure:
+    """The paper's Figure 2 for one step: the field with the posterior hypotheses, the readings
+    and the next point, and the entropy map of the candidates with the chosen point.
+
+    ``step``: a Step (or map with its fields: n, model, hypotheses, candidates_x/_y,
+    information (or entropy), n_coarse, chosen), e.g. ``Mission.step``.  ``readings``: (x, y,
+    value) of the readings taken before this step (cm).  ``truth``: ``{"model", "params"}`` (or
+    ``{"shape", "params"}``, as ``sim.scene.Scene.describe()`` gives) of the true shape, if known.
+    ``levels``: ``{"d_white", "d_black"}`` to colour the crosses by what they read.  ``field``:
+    its x and y ranges (cm).
+
+    Where it draws: ``ax=None`` makes a new Figure with both panels side by side; ``ax`` a pair
+    of Axes draws the field panel on the first and the entropy map on the second; ``ax`` one
+    Axes draws one panel, ``panel="field"`` (default) or ``"entropy"``.  ``title``: the
+    figure's suptitle.  ``path``: also save the figure there as PNG (110 dpi; folders made).
+
+    Returns the Figure drawn on (``ax``'s own figure when ``ax`` is given).
+    """
+    r, white = _readings_split(readings, levels)
+    if ax is None:
+        fig = Figure(figsize=(10.5, 7.2), layout="constrained")
+        axl, axr = fig.subplots(1, 2)
+        panels: list[tuple[Axes, Panel]] = [(axl, "field"), (axr, "entropy")]
+    elif isinstance(ax, Axes):
+        if panel not in (None, "field", "entropy"):
+            raise ValueError(f"figure2: panel must be 'field' or 'entropy', got {panel!r}")
+        panels = [(ax, panel or "field")]
+        fig = ax.figure
+    else:
+        axes = list(np.asarray(ax, dtype=object).ravel())
+        if len(axes) != 2 or not all(isinstance(a, Axes) for a in axes):
+            raise ValueError("figure2: ax must be one Axes or a pair of Axes")
+        panels = [(axes[0], "field"), (axes[1], "entropy")]
+        fig = axes[0].figure
+    for a, which in panels:
+        if which == "field":
+            _draw_field(a, step, field, truth, r, white)
+        else:
+            _draw_entropy(a, step, field, r, white)
+    if title:
+        fig.suptitle(title)
+    if path is not None:
+        _save(fig, path)
+    return fig
 
 
 def convergence_plot(
@@ -240,7 +297,8 @@ def convergence_plot(
     n = np.array([int(_get(s, "n")) for s in steps])
     sd = np.array([np.asarray(_get(s, "sd"), dtype=float) for s in steps])
     tols = [_get(s, "tolerances", None) for s in steps]
-    fig, ax = plt.subplots(figsize=(7.5, 4.6), constrained_layout=True)
+    fig = Figure(figsize=(7.5, 4.6), layout="constrained")
+    ax = fig.subplots()
     for i, name in enumerate(names):
         (line,) = ax.plot(n, np.maximum(sd[:, i], 1e-4), marker="o", ms=3.5, lw=1.5,
                           label=f"{name} ({units[i]})")
@@ -258,11 +316,7 @@ def convergence_plot(
     last = steps[-1]
     ax.set_title(title or f"{_get(last, 'model')}: {int(_get(last, 'n'))} readings, "
                  f"stop: {_get(last, 'stop_reason')}")
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, path)
 
 
 def pick_steps(steps: Sequence[Any], readings: Sequence[Sequence[float]],
@@ -292,7 +346,7 @@ def mission_figures(
     readings: Sequence[Sequence[float]],
     out_dir: str | os.PathLike,
     *,
-    field: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 20.0), (0.0, 30.0)),
+    field: FieldRanges = ((0.0, 20.0), (0.0, 30.0)),
     truth: Mapping[str, Any] | None = None,
     levels: Mapping[str, float] | None = None,
     tolerance: float | None = None,
@@ -310,7 +364,8 @@ def mission_figures(
     for i in idx:
         s = steps[i]
         k = int(_get(s, "n"))
-        paths.append(figure2(s, out / f"figure2_step{k:03d}.png", field=field, truth=truth,
-                             readings=list(readings)[:k], levels=levels))
+        png = out / f"figure2_step{k:03d}.png"
+        figure2(s, png, field=field, truth=truth, readings=list(readings)[:k], levels=levels)
+        paths.append(png)
     paths.append(convergence_plot(steps, out / "convergence.png", tolerance=tolerance))
     return paths
