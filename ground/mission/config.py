@@ -11,10 +11,21 @@ from dataclasses import dataclass
 from dataclasses import field as dfield
 from typing import Any
 
+from ground.records import (
+    COMPARE_MODELS,
+    CONFIRM_MARGIN,
+    CONFIRM_N_LIVE,
+    DECIDE_MODELS,
+    MAX_MEASUREMENTS,
+    MODEL,
+    N_LIVE,
+    SEED,
+    TOLERANCE_CM,
+)
 from ground.science.inquiry import InquiryConfig, Reachable
 from ground.science.models import Field, Levels, Model, make_model
 
-DEFAULT_N_LIVE = 400
+DEFAULT_N_LIVE = N_LIVE
 
 
 @dataclass(frozen=True)
@@ -58,19 +69,19 @@ class MissionConfig:
         into logs and figures only; the loop never looks at it.
     """
 
-    model: str = "circle"
+    model: str = MODEL
     levels: Levels = dfield(default_factory=Levels)
     field: Field = dfield(default_factory=Field)
-    tolerance_cm: float = 0.25
+    tolerance_cm: float = TOLERANCE_CM
     tolerances: dict[str, float] = dfield(default_factory=dict)
-    max_measurements: int = 200
-    seed: int = 0
-    n_live: int = DEFAULT_N_LIVE
-    confirm_n_live: int = 4 * DEFAULT_N_LIVE
-    confirm_margin: float = 1.1
-    decide_models: float = 0.0
+    max_measurements: int = MAX_MEASUREMENTS
+    seed: int = SEED
+    n_live: int = N_LIVE
+    confirm_n_live: int = CONFIRM_N_LIVE
+    confirm_margin: float = CONFIRM_MARGIN
+    decide_models: float = DECIDE_MODELS
     inquiry: InquiryConfig = dfield(default_factory=InquiryConfig)
-    compare_models: tuple[str, ...] = ("circle", "square")
+    compare_models: tuple[str, ...] = COMPARE_MODELS
     evidence_every_step: bool = False
     reachable: Reachable | None = None
     reachable_name: str = "field"

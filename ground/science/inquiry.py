@@ -51,6 +51,7 @@ from typing import Literal
 
 import numpy as np
 
+from ground.records import K_HYPOTHESES, SEARCH_SPACING_CM, SPACING_CM
 from ground.science.entropy import MixtureEntropy, histogram_entropy
 from ground.science.models import Data, Field, Model, Square
 from ground.science.nested import weighted_quantile
@@ -161,20 +162,20 @@ class InquiryConfig:
     costs: cost terms of the utility (default none: pure information).
     """
 
-    spacing_cm: float = 1.0
+    spacing_cm: float = SPACING_CM
     refine_levels: int = 2
     refine_factor: int = 4
     refine_top: int = 6
     estimator: Estimator = "exact"
     criterion: Criterion = "hybrid"
     found_probability: float = 0.9
-    search_spacing_cm: float | None = 0.5
+    search_spacing_cm: float | None = SEARCH_SPACING_CM
     search_max_w: float = 0.3
     search_refine_top: int = 12
     variance_power: float = 1.0
     stop_aware: bool = True
     scoring: Scoring = "weighted"
-    k_hypotheses: int = 150
+    k_hypotheses: int = K_HYPOTHESES
     rejection_target: int = 4000
     rejection_budget: int = 3_000_000
     rejection_min: int = 1000

@@ -17,9 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FIELD_X = (0.0, 20.0)
-FIELD_Y = (0.0, 30.0)
-RADIUS = (1.0, 15.0)
+from ground.records import D_BLACK, D_WHITE, FIELD_X, FIELD_Y, RADIUS, SIGMA
 
 
 @dataclass(frozen=True)
@@ -50,9 +48,9 @@ class Parameter:
 class Levels:
     """Sensor levels: expected reading on white and on black, and the noise sd (reading units)."""
 
-    d_white: float = 1.0
-    d_black: float = 0.0
-    sigma: float = 0.1
+    d_white: float = D_WHITE
+    d_black: float = D_BLACK
+    sigma: float = SIGMA
 
     def __post_init__(self) -> None:
         for name in ("d_white", "d_black", "sigma"):
