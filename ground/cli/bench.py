@@ -14,12 +14,12 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from ground import records as R
 from ground.bench import inference, link, measurements
 from ground.bench.inference import InferenceBenchConfig
 from ground.bench.link import PROFILES, LinkBenchConfig
 from ground.bench.measurements import STRATEGIES, MeasurementsBenchConfig
 from ground.cli.mission import levels_arg, make_levels
-from ground.mission.config import DEFAULT_N_LIVE
 
 # --------------------------------------------------------------------------- inference
 
@@ -81,17 +81,17 @@ def add_measurements_arguments(p: argparse.ArgumentParser) -> None:
                    help="draw the scenes' size (circle r, square half, cm) uniformly in [LO, HI] "
                         "instead of from the prior, e.g. 1,2 for tiny circles; the fitted "
                         "model's prior is unchanged")
-    p.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
-                   help="posterior sd tolerance, cm (default 0.25)")
-    p.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
-                   help="sensor noise sd (default 0.1)")
-    p.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
-                   help="reading on white and on black (default 1,0)")
-    p.add_argument("--max-measurements", type=int, default=200, metavar="N",
-                   help="cap for the adaptive strategies (default 200)")
+    p.add_argument("--tolerance", type=float, default=R.TOLERANCE_CM, metavar="CM",
+                   help=f"posterior sd tolerance, cm (default {R.TOLERANCE_CM:g})")
+    p.add_argument("--noise", type=float, default=R.SIGMA, metavar="SIGMA",
+                   help=f"sensor noise sd (default {R.SIGMA:g})")
+    p.add_argument("--levels", type=levels_arg, default=(R.D_WHITE, R.D_BLACK), metavar="DW,DB",
+                   help=f"reading on white and on black (default {R.D_WHITE:g},{R.D_BLACK:g})")
+    p.add_argument("--max-measurements", type=int, default=R.MAX_MEASUREMENTS, metavar="N",
+                   help=f"cap for the adaptive strategies (default {R.MAX_MEASUREMENTS})")
     p.add_argument("--random-max", type=int, default=1500, metavar="N",
                    help="cap for random points (default 1500)")
-    p.add_argument("--n-live", type=int, default=DEFAULT_N_LIVE, help="nested-sampling live points")
+    p.add_argument("--n-live", type=int, default=R.N_LIVE, help="nested-sampling live points")
     p.add_argument("--json", metavar="PATH", default=None, help="also write per-scene results")
     p.add_argument("--quiet", action="store_true", help="no per-scene lines")
 

@@ -18,7 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
+from ground import records as R
+from ground.mission.config import MissionConfig
 from ground.mission.loop import StepRecorder, run_mission
 from ground.mission.sources import SceneSource, prior_scene, simulated_scene
 from ground.remote.launcher import run_orchestrated
@@ -53,37 +54,41 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--scene", type=_scene_arg, default=None, metavar="SHAPE",
                    help="true shape: circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, deg); "
                         "default: drawn from the --model prior with --seed")
-    g.add_argument("--noise", type=float, default=0.1, metavar="SIGMA",
-                   help="sensor noise sd, reading units (default 0.1)")
-    g.add_argument("--levels", type=levels_arg, default=(1.0, 0.0), metavar="DW,DB",
-                   help="expected reading on white and on black (default 1,0)")
+    g.add_argument("--noise", type=float, default=R.SIGMA, metavar="SIGMA",
+                   help=f"sensor noise sd, reading units (default {R.SIGMA:g})")
+    g.add_argument("--levels", type=levels_arg, default=(R.D_WHITE, R.D_BLACK), metavar="DW,DB",
+                   help="expected reading on white and on black "
+                        f"(default {R.D_WHITE:g},{R.D_BLACK:g})")
     g = p.add_argument_group("mission")
-    g.add_argument("--seed", type=int, default=0, help="mission seed (default 0)")
-    g.add_argument("--model", choices=tuple(MODELS), default="circle",
-                   help="hypothesis family fitted (default circle)")
-    g.add_argument("--tolerance", type=float, default=0.25, metavar="CM",
+    g.add_argument("--seed", type=int, default=R.SEED, help=f"mission seed (default {R.SEED})")
+    g.add_argument("--model", choices=tuple(MODELS), default=R.MODEL,
+                   help=f"hypothesis family fitted (default {R.MODEL})")
+    g.add_argument("--tolerance", type=float, default=R.TOLERANCE_CM, metavar="CM",
                    help="stop when every parameter's posterior sd is below this, cm "
-                        "(angles: the rotation moving the edge by this much; default 0.25)")
-    g.add_argument("--max-measurements", type=int, default=200, metavar="N",
-                   help="stop after N readings (default 200)")
-    g.add_argument("--n-live", type=int, default=DEFAULT_N_LIVE, metavar="N",
-                   help=f"nested-sampling live points (default {DEFAULT_N_LIVE})")
-    g.add_argument("--confirm-n-live", type=int, default=4 * DEFAULT_N_LIVE, metavar="N",
+                        f"(angles: the rotation moving the edge by this much; default "
+                        f"{R.TOLERANCE_CM:g})")
+    g.add_argument("--max-measurements", type=int, default=R.MAX_MEASUREMENTS, metavar="N",
+                   help=f"stop after N readings (default {R.MAX_MEASUREMENTS})")
+    g.add_argument("--n-live", type=int, default=R.N_LIVE, metavar="N",
+                   help=f"nested-sampling live points (default {R.N_LIVE})")
+    g.add_argument("--confirm-n-live", type=int, default=R.CONFIRM_N_LIVE, metavar="N",
                    help="live points of the run that confirms a stop and gives the reported "
-                        f"posterior (default {4 * DEFAULT_N_LIVE}; 0: no confirmation)")
-    g.add_argument("--confirm-margin", type=float, default=1.1, metavar="F",
+                        f"posterior (default {R.CONFIRM_N_LIVE}; 0: no confirmation)")
+    g.add_argument("--confirm-margin", type=float, default=R.CONFIRM_MARGIN, metavar="F",
                    help="also run the confirming inference, and let it decide, when every sd "
-                        "is below F times its tolerance (default 1.1; 1: only when the first "
+                        f"is below F times its tolerance (default {R.CONFIRM_MARGIN:g}; 1: only "
+                        "when the first "
                         "run meets the stopping rule)")
-    g.add_argument("--decide-models", type=float, default=0.0, metavar="NATS",
+    g.add_argument("--decide-models", type=float, default=R.DECIDE_MODELS, metavar="NATS",
                    help="once the parameters are settled, go on until the best compared model "
                         "leads the others' log evidence by NATS, with readings chosen to tell "
-                        "them apart (default 0: stop on the parameters alone)")
-    g.add_argument("--spacing", type=float, default=1.0, metavar="CM",
-                   help="candidate grid spacing, cm (jittered each step; default 1)")
-    g.add_argument("--search-spacing", type=float, default=0.5, metavar="CM",
+                        f"them apart (default {R.DECIDE_MODELS:g}: stop on the parameters alone)")
+    g.add_argument("--spacing", type=float, default=R.SPACING_CM, metavar="CM",
+                   help="candidate grid spacing, cm "
+                        f"(jittered each step; default {R.SPACING_CM:g})")
+    g.add_argument("--search-spacing", type=float, default=R.SEARCH_SPACING_CM, metavar="CM",
                    help="candidate grid spacing while the shape is still searched for, cm "
-                        "(default 0.5; 0 = same as --spacing)")
+                        f"(default {R.SEARCH_SPACING_CM:g}; 0 = same as --spacing)")
     g.add_argument("--estimator", choices=("exact", "histogram"), default="exact",
                    help="entropy of the predicted reading: exact mixture entropy (default) or "
                         "the paper's sample-and-histogram estimate")
@@ -93,7 +98,7 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
                         "(entropy while searching for the shape, variance once found; default)")
     g.add_argument("--scoring", choices=("weighted", "resampled"), default="weighted",
                    help="hypotheses that score candidates: all weighted posterior samples "
-                        "(default) or the K = 150 resampled ones, as in the paper")
+                        f"(default) or the K = {R.K_HYPOTHESES} resampled ones, as in the paper")
     g = p.add_argument_group("output")
     g.add_argument("--summary", metavar="PATH.json", default=None,
                    help="write the mission summary (versioned JSON) here")
@@ -114,8 +119,8 @@ def add_log_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--log", metavar="PATH.mcap", type=Path, default=None,
                    help="write the MCAP mission log here (default: a new file under "
                         "--log-dir named by UTC time and mission id)")
-    g.add_argument("--log-dir", metavar="DIR", type=Path, default=Path("missions"),
-                   help="directory of the default log file (default: missions)")
+    g.add_argument("--log-dir", metavar="DIR", type=Path, default=Path(R.LOG_DIR),
+                   help=f"directory of the default log file (default: {R.LOG_DIR})")
     g.add_argument("--no-log", action="store_true", help="do not write a mission log")
     g.add_argument("--foxglove", action="store_true",
                    help="serve the display channels live to Foxglove over WebSocket "
@@ -201,7 +206,7 @@ def output_config(args: argparse.Namespace) -> OutputConfig:
         summary=None if args.summary is None else Path(args.summary),
         plot_dir=None if args.plot is None else Path(args.plot),
         plot_steps=plot_steps, progress=not args.quiet, write_log=not args.no_log,
-        log_path=args.log, log_dir=args.log_dir or Path("missions"), foxglove=args.foxglove,
+        log_path=args.log, log_dir=args.log_dir or Path(R.LOG_DIR), foxglove=args.foxglove,
         foxglove_host=args.foxglove_host, foxglove_port=args.foxglove_port,
         foxglove_wait_s=args.foxglove_wait,
     )

@@ -21,6 +21,7 @@ from ground.logs.missionlog import MissionLog, MissionLogWriter, default_log_pat
 from ground.mission.config import MissionConfig
 from ground.mission.loop import MissionResult, Step
 from ground.mission.summary import build_summary, write_summary
+from ground.records import LOG_DIR
 from ground.views.display import FoxgloveChannels
 
 
@@ -48,7 +49,7 @@ class OutputConfig:
     progress: bool = True
     write_log: bool = True
     log_path: Path | None = None
-    log_dir: Path = Path("missions")
+    log_dir: Path = Path(LOG_DIR)
     foxglove: bool = False
     foxglove_host: str = "127.0.0.1"
     foxglove_port: int = 8765
