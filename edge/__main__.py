@@ -5,6 +5,14 @@ Example, a simulated arm serving instrument ``bench`` through a router on loopba
     python -m edge --instrument bench --connect tcp/127.0.0.1:7447 \\
         --journal /var/lib/ii/bench.journal --scene circle:12,17,4 --noise 0.1 --seed 7
 
+The real LEGO NXT arm: ``--driver nxt`` finds the brick by nxt-python's usual configuration
+(USB, Bluetooth, ``~/.nxt-python.conf``) or, with ``--nxt-server HOST:PORT``, through its socket
+backend (``nxt-server``, or the emulator ``python -m sim.nxt``).  ``ii edge --driver nxt
+calibrate`` measures the light sensor on white and black -- over the reference patches of
+``--arm-config`` (or ``--reference-white/--reference-black``), else by asking the operator to
+place them -- prints the levels and noise and writes them to ``--driver-config`` (default
+``ii-edge-<instrument>.nxt.json``), which ``ii edge --driver nxt`` then reads.
+
 Prints one line ``edge ready instrument=<name> journal=<path> log=<path>`` on stdout once
 serving; logs go to stderr.  SIGTERM or SIGINT shut it down cleanly (exit code 0), finishing the
 MCAP protocol log (``--log``, default ``<journal>.mcap``; an existing file is never overwritten,
@@ -19,11 +27,13 @@ import logging
 import os
 import secrets
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
-from protocol.kinematics import ArmGeometry, Kinematics
+from protocol.kinematics import ArmConfig, Kinematics, load_arm_config
 from protocol.session import config_from_options, stop_on_signals
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
@@ -38,6 +48,85 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     if len(values) != n:
         raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers")
     return values
+
+
+def _nxt_options(args: argparse.Namespace, path: Path,
+                 levels: tuple[float, float]) -> tuple[Any, Any]:
+    """The NXT driver's settings (options over the driver config file) and calibration."""
+    from edge.nxt_driver import LightCalibration, NxtSettings
+
+    stored: dict[str, Any] = {}
+    if path.exists():
+        try:
+            stored = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from None
+        if not isinstance(stored, dict):
+            raise ValueError(f"{path}: expected a JSON object")
+    server = None
+    if args.nxt_server:
+        host, sep, port = args.nxt_server.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise ValueError(f"--nxt-server: expected HOST:PORT, got {args.nxt_server!r}")
+        server = (host, int(port))
+    kw: dict[str, Any] = {k: stored[k] for k in ("power", "ports", "sensor_port",
+                                                 "min_battery_mv", "stall_s",
+                                                 "telegram_timeout_s") if k in stored}
+    if "ports" in kw:
+        kw["ports"] = tuple(kw["ports"])
+    if args.nxt_power is not None:
+        kw["power"] = args.nxt_power
+    settings = NxtSettings(server=server, brick_name=args.nxt_name, bt_host=args.nxt_host,
+                           levels=levels, **kw)
+    cal = stored.get("calibration")
+    calibration = LightCalibration.from_dict(cal) if cal else None
+    return settings, calibration
+
+
+def _calibrate(kin: Kinematics, settings: Any, references: dict[str, tuple[float, ...]],
+               path: Path, samples: int) -> int:
+    """``ii edge --driver nxt calibrate``: measure, report, write the driver config."""
+    from edge.driver import DriverError
+    from edge.nxt_driver import NxtDriver, calibrate
+
+    def ask(message: str) -> None:
+        print(message, flush=True)
+        sys.stdin.readline()
+
+    refs = {k: (float(v[0]), float(v[1])) for k, v in references.items()}
+    try:
+        driver = NxtDriver(kin, settings=settings)
+    except DriverError as exc:
+        print(f"ii edge: {exc}", file=sys.stderr)
+        return 1
+    try:
+        where = ", ".join(f"{k} at ({x:g}, {y:g}) cm" for k, (x, y) in refs.items())
+        print(f"calibrating over {where}" if refs else "calibrating by hand", flush=True)
+        cal = calibrate(driver, references=refs or None, samples=samples, ask=ask)
+    except (DriverError, ValueError) as exc:
+        print(f"ii edge: calibration failed: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        driver.close()
+    stored: dict[str, Any] = {}
+    if path.exists():
+        try:
+            stored = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            stored = {}
+    stored["calibration"] = cal.to_dict()
+    stored["calibrated_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(stored, indent=2) + "\n")
+    os.replace(tmp, path)
+    print(f"white: light {cal.white:.1f} +- {cal.white_sd:.2f} (raw ADC {cal.white_raw:.1f} "
+          f"+- {cal.white_raw_sd:.2f})")
+    print(f"black: light {cal.black:.1f} +- {cal.black_sd:.2f} (raw ADC {cal.black_raw:.1f} "
+          f"+- {cal.black_raw_sd:.2f})")
+    print(f"contrast {cal.contrast:.1f}; noise {cal.noise():.4f} of the contrast "
+          f"(n = {cal.n} each)")
+    print(f"calibration written to {path}", flush=True)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,11 +153,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     log_group.add_argument("--no-log", action="store_true", help="write no protocol log")
     p.add_argument(
+        "action",
+        nargs="?",
+        choices=("serve", "calibrate"),
+        default="serve",
+        help="serve (default): run the edge; calibrate: measure the light sensor on white and "
+        "black and write the levels to --driver-config (--driver nxt)",
+    )
+    p.add_argument(
         "--driver",
         choices=("sim", "nxt"),
         default="sim",
         help="sim (default) or nxt (needs nxt-python and a brick)",
     )
+    g = p.add_argument_group("LEGO NXT (--driver nxt)")
+    g.add_argument(
+        "--nxt-server",
+        metavar="HOST:PORT",
+        help="reach the brick through nxt-python's socket backend (nxt-server or the emulator "
+        "python -m sim.nxt); default: nxt-python's usual search (USB, Bluetooth, config file)",
+    )
+    g.add_argument("--nxt-name", metavar="NAME", help="brick name to look for (e.g. NXT)")
+    g.add_argument("--nxt-host", metavar="ADDRESS", help="brick Bluetooth address to look for")
+    g.add_argument(
+        "--driver-config",
+        metavar="FILE.json",
+        help="the NXT driver's settings and light calibration (default "
+        "ii-edge-<instrument>.nxt.json; written by calibrate)",
+    )
+    g.add_argument("--nxt-power", type=int, default=None, metavar="P",
+                   help="top motor power of moves, 1-100 (default 60: about 600 deg/s)")
+    g.add_argument("--samples", type=int, default=30,
+                   help="readings on each of white and black (calibrate; default 30)")
+    g.add_argument("--reference-white", metavar="X,Y",
+                   help="white reference patch, cm (calibrate; default: from --arm-config)")
+    g.add_argument("--reference-black", metavar="X,Y",
+                   help="black reference patch, cm (calibrate; default: from --arm-config)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed (sim)")
     p.add_argument(
         "--scene",
@@ -98,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--arm-config",
         metavar="FILE.json",
-        help="arm geometry as JSON (keys of protocol.kinematics.ArmGeometry)",
+        help="arm geometry, limits and reference patches as JSON (protocol.kinematics."
+        "load_arm_config; example deploy/nxt-arm.json)",
     )
     p.add_argument(
         "--field",
@@ -143,13 +264,27 @@ def main(argv: list[str] | None = None) -> int:
             field_x=(fx0, fx1),
             field_y=(fy0, fy1),
         )
-        geometry = ArmGeometry()
-        if args.arm_config:
-            geometry = ArmGeometry.from_dict(json.loads(Path(args.arm_config).read_text()))
+        arm = load_arm_config(args.arm_config) if args.arm_config else ArmConfig()
+        references = dict(arm.references)
+        for name, text in (("white", args.reference_white), ("black", args.reference_black)):
+            if text:
+                references[name] = _floats(text, 2, f"--reference-{name}")
+        driver_config = Path(args.driver_config or f"ii-edge-{instrument}.nxt.json")
+        nxt_settings = None
+        calibration = None
+        if args.driver == "nxt":
+            nxt_settings, calibration = _nxt_options(args, driver_config, (dw, db))
+            if args.action == "serve" and calibration is None:
+                raise ValueError(f"no light calibration in {driver_config}: run "
+                                 "`ii edge --driver nxt calibrate` first (same options)")
+        elif args.action == "calibrate":
+            raise ValueError("calibrate needs --driver nxt")
     except (ValueError, argparse.ArgumentTypeError, OSError) as exc:
         print(f"ii edge: {exc}", file=sys.stderr)
         return 2
-    kin = Kinematics(geometry)
+    kin = Kinematics(arm.geometry)
+    if args.action == "calibrate":
+        return _calibrate(kin, nxt_settings, references, driver_config, args.samples)
     journal_path = Path(args.journal or f"ii-edge-{instrument}.journal")
 
     # Imports that pull in zenoh and the drivers come after argument checking.
@@ -185,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.driver == "nxt":
             from edge.nxt_driver import NxtDriver
 
-            driver = NxtDriver(kin)
+            driver = NxtDriver(kin, settings=nxt_settings, calibration=calibration)
         else:
             from edge.sim_driver import SimDriver
 

@@ -12,9 +12,25 @@ from __future__ import annotations
 
 import abc
 
+from protocol.messages import Reason
+
 
 class DriverError(RuntimeError):
-    """The arm or sensor failed (communication lost, motor stalled, ...)."""
+    """The arm or sensor failed (communication lost, motor stalled, ...).
+
+    :attr:`reason` is the protocol :class:`~protocol.messages.Reason` the request is rejected
+    with; a :attr:`transient` error (the brick may come back) is not a final answer: the
+    executor tells the ground, waits for :meth:`Driver.recover` and runs the request again.
+    """
+
+    reason: Reason = Reason.DRIVER_ERROR
+    transient: bool = False
+
+
+class TransientDriverError(DriverError):
+    """A fault the hardware recovers from (link timeout, disconnection, stall, low battery)."""
+
+    transient = True
 
 
 class EmergencyStopped(DriverError):
@@ -63,6 +79,10 @@ class Driver(abc.ABC):
         The simulated driver continues its seeded noise sequence from there, so a restarted edge
         produces the same values an uninterrupted one would have.
         """
+
+    def recover(self) -> None:  # noqa: B027 - optional hook
+        """Re-establish the hardware after a :class:`TransientDriverError` (reconnect, check the
+        battery); raises one while it is still not usable (default: nothing to do)."""
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release the hardware (default: nothing to release)."""

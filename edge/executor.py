@@ -114,6 +114,7 @@ class Executor:
         self._queued_ids: set[str] = set()
         self._current: str | None = None
         self._last_done = ""
+        self._requeued: str | None = None  # a request queued again after a hardware fault
         self._mission = ""
         self._running = False
         self._thread: threading.Thread | None = None
@@ -395,9 +396,10 @@ class Executor:
                 log.exception("worker failed on %r", item)
             finally:
                 with self._cv:
-                    if isinstance(item, Accepted):
+                    if isinstance(item, Accepted) and self._requeued != item.request_id:
                         self._queued_ids.discard(item.request_id)
                         self._last_done = item.request_id
+                    self._requeued = None
                     self._current = None
                     self._cv.notify_all()
             if isinstance(item, Accepted):
@@ -440,7 +442,10 @@ class Executor:
             self._answer_rejection(acc, Reason.ABORTED, f"emergency stop during move: {exc}")
             return
         except DriverError as exc:
-            self._answer_rejection(acc, Reason.DRIVER_ERROR, str(exc))
+            if exc.transient:
+                self._retry_after_fault(acc, exc)
+                return
+            self._answer_rejection(acc, exc.reason, str(exc))
             return
         if not math.isfinite(value):
             self._answer_rejection(acc, Reason.DRIVER_ERROR, f"sensor returned {value}")
@@ -467,6 +472,35 @@ class Executor:
             self._publish_raw(stamped)
         except Exception:
             log.exception("publishing reading failed")
+
+    def _retry_after_fault(self, acc: Accepted, exc: DriverError) -> None:
+        """A transient hardware fault: tell the ground (a typed, unjournaled rejection), wait
+        until the driver recovers, and queue the request again at the front (it is answered
+        once, when it succeeds; the journal counts the attempts)."""
+        self._reject(acc.request_id, exc.reason, f"{exc}; retrying when the arm is back",
+                     acc.mission)
+        delay = 0.5
+        while True:
+            with self._cv:
+                if not self._running or self.journal.estop:
+                    break
+            try:
+                self.driver.recover()
+                break
+            except DriverError as again:
+                log.warning("arm still unavailable (%s); next try in %.1f s", again, delay)
+            with self._cv:
+                self._cv.wait(delay)
+            delay = min(5.0, delay * 1.5)
+        with self._cv:
+            if acc.mission in self.journal.aborted_missions:
+                self._answer_rejection(acc, Reason.ABORTED, f"mission {acc.mission!r} was "
+                                       "aborted while the arm was unavailable")
+            elif self.journal.answer_of(acc.request_id) is None:
+                self._queue.appendleft(acc)
+                self._queued_ids.add(acc.request_id)
+                self._requeued = acc.request_id
+            self._cv.notify_all()
 
     # ------------------------------------------------------------------ journal queries
 

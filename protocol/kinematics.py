@@ -33,8 +33,11 @@ Motor rotations are measured from the home pose (the NXT motors' encoders are re
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -150,6 +153,56 @@ class ArmGeometry:
             for f in self.__dataclass_fields__.values()
             if f.init
         }
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """An arm configuration file: the geometry and the reference patches beside the field.
+
+    ``references``: name -> (x, y) cm of calibration patches the sensor can be put over
+    (``white`` and ``black``), empty when the file names none.
+    """
+
+    geometry: ArmGeometry = field(default_factory=ArmGeometry)
+    references: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> ArmConfig:
+        """Build from the file's mapping: the keys of :class:`ArmGeometry`, optionally
+        ``reference_patches`` (``{"white": [x, y], "black": [x, y]}``, cm); keys starting with
+        ``_`` are documentation and ignored.  Raises ValueError naming what is wrong."""
+        if not isinstance(d, Mapping):
+            raise ValueError("arm: the configuration must be a JSON object")
+        body = {k: v for k, v in d.items() if not str(k).startswith("_")}
+        refs_in = body.pop("reference_patches", {}) or {}
+        if not isinstance(refs_in, Mapping):
+            raise ValueError("arm: reference_patches must map a name to [x, y] (cm)")
+        refs: dict[str, tuple[float, float]] = {}
+        for name, xy in refs_in.items():
+            try:
+                x, y = (float(v) for v in xy)
+            except (TypeError, ValueError):
+                raise ValueError(f"arm: reference patch {name!r} must be [x, y] in cm, "
+                                 f"got {xy!r}") from None
+            if not (math.isfinite(x) and math.isfinite(y)):
+                raise ValueError(f"arm: reference patch {name!r} is not finite: {xy!r}")
+            refs[str(name)] = (x, y)
+        return cls(geometry=ArmGeometry.from_dict(body), references=refs)
+
+
+def load_arm_config(path: str | Path) -> ArmConfig:
+    """Read an arm configuration JSON file (see :meth:`ArmConfig.from_dict` and the example
+    ``deploy/nxt-arm.json``).  Raises ValueError (bad content) or OSError (unreadable), with
+    the file's name in the message."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    try:
+        return ArmConfig.from_dict(data)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: {exc}") from None
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,11 @@ class Reason(StrEnum):
     ABORTED = "aborted"  # accepted, then dropped by an abort before it ran
     STOPPED = "stopped"  # emergency stop is latched; send Reset first
     QUEUE_FULL = "queue_full"  # too many requests waiting
+    BRICK_TIMEOUT = "brick_timeout"  # the arm's controller did not answer in time (retried)
+    BRICK_DISCONNECTED = "brick_disconnected"  # the arm's controller is unreachable (retried)
+    MOTOR_STALLED = "motor_stalled"  # a motor did not turn as driven (retried)
+    LOW_BATTERY = "low_battery"  # the arm's battery is too low to move (retried)
+    BRICK_ERROR = "brick_error"  # the arm's controller refused a command (error status)
     DRIVER_ERROR = "driver_error"  # the arm or sensor failed while executing
 
 

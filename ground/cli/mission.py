@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -22,11 +23,15 @@ from ground import records as R
 from ground.mission.config import MissionConfig
 from ground.mission.loop import StepRecorder, run_mission
 from ground.mission.sources import SceneSource, prior_scene, simulated_scene
-from ground.remote.launcher import run_orchestrated
+from ground.remote.launcher import DRIVERS, run_orchestrated
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import MODELS, Field, Levels, parse_scene
 from ground.views.console import ProgressPrinter, print_report, scene_line
 from ground.views.outputs import MissionOutputs, OutputConfig, write_outputs
+
+EMULATOR_SPEED_ENV = "II_NXT_EMULATOR_SPEED"
+"""Environment variable: simulated seconds per wall second of the emulated brick's motors
+(``--driver nxt-emulator``; default 1, real time)."""
 
 
 def levels_arg(text: str) -> tuple[float, float]:
@@ -107,6 +112,11 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plot-steps", default=None, metavar="N,N,...",
                    help="readings counts of the steps to draw (default: a few telling ones)")
     g.add_argument("--quiet", action="store_true", help="no progress lines")
+    g.add_argument("--driver", choices=DRIVERS, default=DRIVERS[0],
+                   help="the edge's arm: sim (default, the simulated arm) or nxt-emulator (the "
+                        "LEGO NXT driver through nxt-python over an emulated brick, calibrated "
+                        f"first; needs the nxt extra; motors at ${EMULATOR_SPEED_ENV} times "
+                        "real time, default 1)")
     g.add_argument("--inproc", action="store_true",
                    help="run the mission in this process against the simulator (default: "
                         "router, edge and ground processes over Zenoh on loopback)")
@@ -245,5 +255,19 @@ def run(args: argparse.Namespace) -> int:
         print(f"ii mission: {exc}", file=sys.stderr)
         return 2
     if args.inproc:
+        if args.driver != "sim":
+            print("ii mission: --inproc runs the simulated sensor only (no --driver)",
+                  file=sys.stderr)
+            return 2
         return run_inproc(config, scene, outputs)
-    return run_orchestrated(config, outputs)
+    if args.driver == "sim":
+        return run_orchestrated(config, outputs)
+    try:
+        speed = float(os.environ.get(EMULATOR_SPEED_ENV, "1"))
+    except ValueError:
+        speed = float("nan")
+    if not speed > 0:
+        print(f"ii mission: ${EMULATOR_SPEED_ENV} must be a number > 0, got "
+              f"{os.environ.get(EMULATOR_SPEED_ENV)!r}", file=sys.stderr)
+        return 2
+    return run_orchestrated(config, outputs, driver=args.driver, emulator_speed=speed)

@@ -11,7 +11,14 @@
    (:func:`write_mission_config`, read back with ``MissionConfig.from_dict``) and the output
    options (:func:`output_argv`),
 
-then waits for the ground; its stdout and stderr are this process's, so what is printed (scene
+With ``driver="nxt-emulator"`` the edge runs the real LEGO NXT driver (``--driver nxt``) over
+an emulated brick: the launcher first starts ``python -m sim.nxt`` (the brick emulator over the
+mission's scene, seed and noise, on a free loopback port; :func:`emulator_argv`), runs
+``python -m edge --driver nxt ... calibrate`` against it (the light levels, over the emulator's
+reference patches, into the run directory's driver config), then starts the edge with
+``--driver nxt --nxt-server 127.0.0.1:PORT`` (:func:`nxt_edge_argv`).
+
+It then waits for the ground; its stdout and stderr are this process's, so what is printed (scene
 line, progress, report, ``summary:``, ``mission log:``) is what ``ii mission --inproc`` prints.
 Edge and router output goes to files in the run directory and is shown only on failure.
 Finally edge and router get SIGTERM (SIGKILL after a grace period), every process is waited for,
@@ -219,6 +226,76 @@ def edge_argv(config: MissionConfig, *, instrument: str, journal: Path,
     ]
 
 
+DRIVERS = ("sim", "nxt-emulator")
+"""What ``ii mission --driver`` may run the edge with."""
+CALIBRATE_TIMEOUT_S = 120.0
+
+
+def emulator_argv(config: MissionConfig, *, speed: float = 1.0) -> list[str]:
+    """``python -m sim.nxt``: an emulated NXT brick over the scene, seed and noise of
+    ``config`` (noise in white-black contrasts), motors ``speed`` times faster than real time,
+    on free loopback ports."""
+    if config.scene is None:
+        raise ValueError("launcher: the mission config names no scene for the emulated brick")
+    lv = config.levels
+    contrast = abs(lv.d_white - lv.d_black)
+    return [
+        PYTHON, "-m", "sim.nxt", "--port", "0", "--control-port", "0",
+        "--scene", scene_arg(config.scene), "--seed", str(config.seed),
+        "--noise", _fmt(lv.sigma / contrast), "--speed", _fmt(speed), "--log-level", "WARNING",
+    ]
+
+
+def parse_emulator_ready(line: str) -> dict[str, str]:
+    """The ``key=value`` fields of the emulator's ``nxt emulator ready ...`` line."""
+    return dict(w.split("=", 1) for w in line.split() if "=" in w)
+
+
+def nxt_edge_argv(config: MissionConfig, *, instrument: str, server: str, driver_config: Path,
+                  journal: Path | None = None, zenoh_opts: Sequence[str] = (),
+                  extra: Sequence[str] = ()) -> list[str]:
+    """``python -m edge --driver nxt`` through the socket backend at ``server`` (HOST:PORT),
+    with the light calibration in ``driver_config`` and the levels of ``config``; without
+    ``journal`` (calibration) no Zenoh options are used."""
+    lv = config.levels
+    argv = [PYTHON, "-m", "edge", *zenoh_opts, "--instrument", instrument, "--driver", "nxt",
+            "--nxt-server", server, "--driver-config", str(driver_config),
+            "--levels", f"{_fmt(lv.d_white)},{_fmt(lv.d_black)}", "--log-level", "WARNING"]
+    if journal is not None:
+        argv += ["--journal", str(journal)]
+    return argv + list(extra)
+
+
+def _start_emulator(config: MissionConfig, run_dir: Path, instrument: str, speed: float,
+                    children: list[Child]) -> tuple[str, Path]:
+    """Start the emulated brick and calibrate the light sensor against it; returns the brick's
+    HOST:PORT and the driver config path.  RuntimeError on failure."""
+    emu = Child("emulator", emulator_argv(config, speed=speed), run_dir / "emulator.log")
+    children.append(emu)
+    ready = parse_emulator_ready(emu.wait_line("nxt emulator ready", READY_TIMEOUT_S))
+    server = f"127.0.0.1:{ready['port']}"
+    driver_config = run_dir / "nxt.json"
+    refs = []
+    for name in ("white", "black"):
+        if name in ready:
+            refs.append(f"--reference-{name}={ready[name]}")
+    argv = nxt_edge_argv(config, instrument=instrument, server=server,
+                         driver_config=driver_config, extra=[*refs, "calibrate"])
+    log_path = run_dir / "calibrate.log"
+    with open(log_path, "w") as out:
+        try:
+            proc = subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=out,
+                                  stderr=subprocess.STDOUT, env=child_env(),
+                                  timeout=CALIBRATE_TIMEOUT_S, check=False)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"calibration against the emulated brick took more than "
+                               f"{CALIBRATE_TIMEOUT_S:.0f} s") from None
+    if proc.returncode != 0:
+        raise RuntimeError("calibration against the emulated brick failed:\n"
+                           + log_path.read_text(errors="replace")[-2000:])
+    return server, driver_config
+
+
 def ground_argv(config_path: Path, outputs: OutputConfig, *, instrument: str,
                 zenoh_opts: Sequence[str] = (), extra: Sequence[str] = ()) -> list[str]:
     """``ii ground`` (as ``python -m ground ground``) running the mission of the
@@ -231,14 +308,24 @@ def ground_argv(config_path: Path, outputs: OutputConfig, *, instrument: str,
 
 def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument: str = "sim",
                      ground_extra: Sequence[str] = (), edge_extra: Sequence[str] = (),
-                     keep_dir: Path | None = None) -> int:
+                     keep_dir: Path | None = None, driver: str = "sim",
+                     emulator_speed: float = 1.0) -> int:
     """Run the mission ``config`` (whose ``scene`` is the simulated edge's) through router,
     edge and ground processes on loopback, writing ``outputs``; return the ground's exit code
     (2 for a config that cannot be handed over, 1 on a failure of the runtime).  The ground gets
     ``config`` as a JSON file in the run directory (:func:`write_mission_config`).
     ``ground_extra``/``edge_extra``: more options for those processes; ``keep_dir``: run
     directory to keep (edge journal, process logs, mission config) instead of a temporary one.
+    ``driver``: ``sim`` (the simulated arm) or ``nxt-emulator`` (the NXT driver over an emulated
+    brick whose motors run ``emulator_speed`` times faster than real time).
     """
+    if driver not in DRIVERS:
+        print(f"ii mission: unknown driver {driver!r} ({', '.join(DRIVERS)})", file=sys.stderr)
+        return 2
+    if not emulator_speed > 0:
+        print(f"ii mission: the emulator speed must be > 0, got {emulator_speed}",
+              file=sys.stderr)
+        return 2
     if config.scene is None:
         print("ii mission: the mission config names no scene for the simulated edge",
               file=sys.stderr)
@@ -273,10 +360,17 @@ def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument
                 return 1
             children.append(router)
             zenoh_opts = ["--mode", "client", "--connect", endpoint, "--connect-timeout", "-1"]
-            edge = Child("edge", edge_argv(config, instrument=instrument,
-                                           journal=run_dir / "edge.journal",
-                                           zenoh_opts=zenoh_opts, extra=edge_extra),
-                         run_dir / "edge.log")
+            if driver == "nxt-emulator":
+                server, driver_config = _start_emulator(config, run_dir, instrument,
+                                                        emulator_speed, children)
+                argv = nxt_edge_argv(config, instrument=instrument, server=server,
+                                     driver_config=driver_config,
+                                     journal=run_dir / "edge.journal", zenoh_opts=zenoh_opts,
+                                     extra=edge_extra)
+            else:
+                argv = edge_argv(config, instrument=instrument, journal=run_dir / "edge.journal",
+                                 zenoh_opts=zenoh_opts, extra=edge_extra)
+            edge = Child("edge", argv, run_dir / "edge.log")
             children.append(edge)
             ground_cmd = ground_argv(config_path, outputs, instrument=instrument,
                                      zenoh_opts=zenoh_opts, extra=ground_extra)
@@ -284,7 +378,7 @@ def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument
             ground = Child("ground", ground_cmd, None, passthrough=True)
             children.append(ground)
             while ground.alive():
-                for c in (router, edge):
+                for c in children[:-1]:
                     if not c.alive():
                         failed = True
                         print(f"ii mission: the {c.name} process exited early (code "
@@ -321,5 +415,6 @@ def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument
     return 1  # pragma: no cover - unreachable
 
 
-__all__ = ["Child", "child_env", "edge_argv", "ground_argv", "output_argv", "router_argv",
+__all__ = ["DRIVERS", "Child", "child_env", "edge_argv", "emulator_argv", "ground_argv",
+           "nxt_edge_argv", "output_argv", "parse_emulator_ready", "router_argv",
            "run_orchestrated", "scene_arg", "write_mission_config"]

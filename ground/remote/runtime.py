@@ -78,6 +78,10 @@ IGNORED_REASONS = frozenset({Reason.MALFORMED, Reason.BAD_VERSION, Reason.OVERSI
 """Rejections of a *payload* the ground never sends: they cannot be about its own requests."""
 TRANSIENT_REASONS = frozenset({Reason.QUEUE_FULL, Reason.STOPPED})
 """Rejections after which the same request is retried later."""
+HARDWARE_REASONS = frozenset({Reason.BRICK_TIMEOUT, Reason.BRICK_DISCONNECTED,
+                              Reason.MOTOR_STALLED, Reason.LOW_BATTERY})
+"""Hardware faults the edge reports while it keeps the request and runs it again once the arm
+is back: the ground logs them (and the mission log keeps them) and waits for the reading."""
 UNCONFIRMED_LIMIT = 3
 """Attempts of one request answered by final rejections unconfirmed by the edge journal, after
 which the request is given up."""
@@ -610,6 +614,12 @@ class ZenohReadingSource:
         if rej.reason in TRANSIENT_REASONS:
             log.warning("%s: %s refused for now (%s); will retry", self.instrument,
                         rej.request_id, rej.reason.value)
+            return
+        if rej.reason in HARDWARE_REASONS:
+            log.warning("%s: %s delayed by the arm: %s (%s); the edge retries it",
+                        self.instrument, rej.request_id, rej.reason.value, rej.message[:200])
+            self._event("hardware_fault", request_id=rej.request_id, reason=rej.reason.value,
+                        message=rej.message[:200])
             return
         if not via_query and self._attempt > self._unconfirmed_attempt:
             self._unconfirmed_attempt = self._attempt  # count at most one per attempt
