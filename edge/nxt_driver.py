@@ -259,11 +259,17 @@ class NxtDriver(Driver):
             kwargs["name"] = s.brick_name
         if s.bt_host:
             kwargs["host"] = s.bt_host
+        self._close_brick()  # first: a relay serves one client at a time
+        # nxt-python's socket backend connects and waits for the relay's hello without a
+        # timeout; bound it (the default applies to the sockets created meanwhile)
+        default = socket.getdefaulttimeout()
+        socket.setdefaulttimeout(3 * s.telegram_timeout_s)
         try:
             brick = nxt.locator.find(**kwargs)
         except Exception as exc:  # BrickNotFoundError, USB and socket errors
             raise BrickDisconnected(f"NXT brick not found ({exc})") from exc
-        self._close_brick()
+        finally:
+            socket.setdefaulttimeout(default)
         self._brick = brick
         _tune_transport(brick, s.telegram_timeout_s)
         try:
@@ -284,7 +290,12 @@ class NxtDriver(Driver):
             try:
                 brick.close()
             except Exception:  # noqa: BLE001 - a lost link may not close cleanly
-                pass
+                # nxt-python's close sends a goodbye byte first; on a dead link that raises
+                # before it forgets the transport, and Brick.__del__ would raise it again
+                inner = getattr(getattr(brick, "_sock", None), "_sock", None)
+                if inner is not None:
+                    inner.close()
+                brick._sock = None
 
     def _fault(self, exc: BaseException, what: str) -> DriverError:
         """The typed driver error for an exception raised by nxt-python (or its transport)."""

@@ -201,6 +201,7 @@ class Emulator:
                 conn, _ = self._listener.accept()
             except (TimeoutError, OSError):
                 continue
+            conn.settimeout(None)  # blocking, whatever the process's default timeout
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self.lock:
                 self._client = conn

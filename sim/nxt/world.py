@@ -25,7 +25,7 @@ photodiode ``light = r * FLOOD (floodlight on) + ambient * (AMBIENT_DIRECT + AMB
 * r)``; raw ADC ``raw = RAW_DARK - RAW_PER_LIGHT * light`` plus Gaussian noise, rounded and
 clipped to 0..1023 (the ADC reads *lower* for more light).  The ambient-light setting thus sets
 both levels: with the default ambient 0.3 and the floodlight on, white reads about 504 and black
-about 714 (normalized by the firmware, about 650 and 340); brighter rooms shrink the contrast,
+about 714 (normalized by the firmware, about 576 and 267); brighter rooms shrink the contrast,
 and without the floodlight the two are a few counts apart.  Noise: ``noise_raw`` ADC counts sd,
 or, with ``noise_levels``, that many white-black contrasts (the reading units of a mission).
 
