@@ -10,7 +10,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from edge.driver import Driver, DriverError
+from edge.driver import Driver, DriverError, TransientDriverError
 from edge.executor import Executor
 from edge.journal import Accepted, Journal
 from edge.sim_driver import SimDriver
@@ -274,6 +274,45 @@ def test_driver_failure_answered_and_journaled(tmp_path: Path) -> None:
     (rej,) = out.of(Rejection)
     assert rej.reason == Reason.DRIVER_ERROR and "unplugged" in rej.message
     assert j.answer_of("f1").reason == Reason.DRIVER_ERROR and j.executions("f1") == 0
+    ex.stop()
+
+
+class FlakyDriver(SimDriver):
+    """A simulated arm whose sensor link drops for the first two attempts: the executor must
+    report a typed, transient rejection, wait for ``recover``, and run the request again."""
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.failures = 2
+        self.recovered = 0
+
+    def read(self) -> float:
+        if self.failures:
+            self.failures -= 1
+            err = TransientDriverError("light sensor link lost")
+            err.reason = Reason.BRICK_DISCONNECTED
+            raise err
+        return super().read()
+
+    def recover(self) -> None:
+        self.recovered += 1
+
+
+def test_a_transient_driver_fault_is_reported_typed_and_the_request_runs_again(
+        tmp_path: Path) -> None:
+    out = Outbox()
+    j = Journal(tmp_path / "j")
+    drv = FlakyDriver(SCENE)
+    ex = Executor(drv, j, publish=out)
+    ex.start()
+    ex.handle("measure", measure("t1", 5.0, 5.0))
+    ex.handle("measure", measure("t1", 5.0, 5.0))  # the ground's retry meanwhile: ignored
+    reading = out.wait(lambda: out.of(Reading))[0]
+    ex.wait_idle()
+    rejs = out.of(Rejection)
+    assert [r.reason for r in rejs] == [Reason.BRICK_DISCONNECTED] * 2
+    assert reading.request_id == "t1" and j.answer_of("t1") == reading
+    assert j.executions("t1") == 1 and j.attempts("t1") == 3 and drv.recovered == 2
     ex.stop()
 
 

@@ -130,9 +130,9 @@ def test_the_launcher_refuses_a_config_its_ground_could_not_rebuild(tmp_path: Pa
 
 def test_only_command_line_modules_import_argparse() -> None:
     """Libraries take typed configs: argparse is for ``ground/cli/``, ``protocol/cli.py`` and
-    the ``main()`` entry points of ``python -m edge`` and the link tools."""
+    the ``main()`` entry points of ``python -m edge``, the link tools and the NXT emulator."""
     allowed = {"ground/__main__.py", "protocol/cli.py", "edge/__main__.py", "sim/link/cli.py",
-               "sim/link/__main__.py"}
+               "sim/link/__main__.py", "sim/nxt/__main__.py"}
     offenders = []
     for pkg in ("ground", "protocol", "edge", "sim"):
         for path in sorted((REPO / pkg).rglob("*.py")):
