@@ -246,6 +246,10 @@ def main(argv: list[str] | None = None) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    if args.log_level.upper() != "DEBUG":
+        # nxt-python logs a traceback for each backend that finds no brick; the driver says
+        # it in one line
+        logging.getLogger("nxt").setLevel(logging.CRITICAL)
     try:
         instrument = validate_instrument(args.instrument)
         if not args.heartbeat > 0:

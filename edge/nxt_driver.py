@@ -175,7 +175,9 @@ class NxtSettings:
     speed regulation makes it ``10 * power`` deg/s); ``tolerance``: motor degrees a move must
     land within; ``stall_s``: seconds without a count change while driven; ``move_timeout_s``:
     longest move; ``telegram_timeout_s``: longest wait for a reply; ``min_battery_mv``: no move
-    below it; ``levels``: (d_white, d_black), the readings on white and black.
+    below it; ``levels``: (d_white, d_black), the readings on white and black;
+    ``stall_pause_s``: after a stall, :meth:`NxtDriver.recover` refuses for this long, so the
+    arm does not push against the obstacle again at once.
     """
 
     server: tuple[str, int] | None = None
@@ -192,6 +194,7 @@ class NxtSettings:
     levels: tuple[float, float] = (1.0, 0.0)
     poll_s: float = 0.003
     settle_s: float = 0.03
+    stall_pause_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.power) <= 100:
@@ -243,6 +246,7 @@ class NxtDriver(Driver):
         self._coast_s = [0.05, 0.05, 0.05]  # learned coasting time constant per motor, s
         self.segments = 0
         """Tacho-limited segments run so far (all motors)."""
+        self._stalled_at: float | None = None
         self.last_errors: tuple[int, int, int] = (0, 0, 0)
         """Target minus count of each motor after the last move, degrees."""
         self._connect()
@@ -329,6 +333,11 @@ class NxtDriver(Driver):
 
     def recover(self) -> None:
         """Reconnect if the link was lost, then check the battery; raises while not usable."""
+        if self._stalled_at is not None:
+            left = self.settings.stall_pause_s - (time.monotonic() - self._stalled_at)
+            if left > 0:  # do not push against the obstacle again at once
+                raise MotorStalled(f"pausing {left:.1f} s after a stall")
+            self._stalled_at = None
         if not self._link_ok:
             log.warning("reconnecting to the NXT brick")
             self._connect()
@@ -454,8 +463,10 @@ class NxtDriver(Driver):
                         self._learn_coast(a)
                         a.phase = "ready"
                 time.sleep(s.poll_s)
-        except BaseException:
+        except BaseException as exc:
             self._brake_all()
+            if isinstance(exc, MotorStalled):
+                self._stalled_at = time.monotonic()
             raise
         finally:
             self.last_errors = tuple(a.target - a.count for a in axes)  # type: ignore[assignment]

@@ -139,7 +139,7 @@ def test_calibration_over_the_reference_patches_measures_levels_and_noise(emulat
 
 
 def test_each_brick_fault_raises_its_typed_error_and_recovers(emulator):
-    d = driver(emulator, telegram_timeout_s=0.3, stall_s=0.3)
+    d = driver(emulator, telegram_timeout_s=0.3, stall_s=0.3, stall_pause_s=1.0)
     try:
         control(emulator.control_port, "timeout 1")
         with pytest.raises(BrickTimeout) as exc:
@@ -161,7 +161,10 @@ def test_each_brick_fault_raises_its_typed_error_and_recovers(emulator):
         with pytest.raises(MotorStalled, match="motor B"):
             goto(d, 15.0, 25.0)
         assert all(w == 0.0 for w in emulator.status()["omega"])  # every motor braked
+        with pytest.raises(MotorStalled, match="pausing"):
+            d.recover()  # not straight back against the obstacle
         time.sleep(1.5)
+        d.recover()
         goto(d, 15.0, 25.0)
 
         control(emulator.control_port, "battery 5800")
