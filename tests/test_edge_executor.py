@@ -251,8 +251,12 @@ def test_recovery_executes_pending_once_and_continues_noise(tmp_path: Path) -> N
     ex.handle("measure", measure("p1", 4.0, 20.0))  # the ground's retry: ignored, still pending
     ex.handle("measure", measure("p3", 6.0, 20.0))
     ex.wait_idle()
-    got = out.of(Reading)
+    # the retry of p1 is either still pending (ignored) or, if the recovered p1 was answered
+    # first, answered again from the journal (replay): never executed twice
+    replays = [r for r in out.of(Reading) if r.replay]
+    got = [r for r in out.of(Reading) if not r.replay]
     assert [r.request_id for r in got] == ["p1", "p2", "p3"]
+    assert [(r.request_id, r.value) for r in replays] in ([], [("p1", got[0].value)])
     assert all(j.executions(f"p{i}") == 1 for i in range(4))
     assert j.attempts("p1") == 2
     assert [r.value for r in got] == expected[1:]  # same noise as the uninterrupted run
