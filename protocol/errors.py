@@ -16,6 +16,10 @@ class MalformedError(ProtocolError):
     """The bytes are not a msgpack map (garbage, truncated data, trailing bytes, ext types)."""
 
 
+class DuplicateKeyError(MalformedError):
+    """A msgpack map holds the same key twice (it is rejected, not "last one wins")."""
+
+
 class OversizeError(ProtocolError):
     """The payload (or a string / batch inside it) exceeds the protocol limits."""
 

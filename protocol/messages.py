@@ -15,10 +15,15 @@ Commands (:class:`MeasureRequest`, :class:`MeasureBatch` targets, :class:`Missio
 Lengths are in cm, angles in degrees, durations in seconds, times in Unix seconds.
 
 :func:`encode` turns a message into bytes; :func:`decode` turns bytes into a message and is strict:
-garbage bytes, oversize payloads, an unknown version or kind, a missing, extra or mistyped field,
-and NaN or infinite numbers each raise one :class:`~protocol.errors.ProtocolError` subclass whose
-message names the problem.  Construction validates the same way, so no invalid message can be
-encoded.
+garbage bytes, oversize payloads, a map with a key written twice, an unknown version or kind, a
+missing, extra or mistyped field, NaN or infinite numbers and numbers outside their documented
+range each raise one :class:`~protocol.errors.ProtocolError` subclass whose message names the
+problem.  Construction validates the same way, so no invalid message can be encoded.
+
+Ranges (what the hardware can produce; see the constants): every time (``time``,
+``t_received``, ``t_read``) within ``[0, MAX_TIME]`` (0 = not stamped); a reading's ``value``
+within :data:`VALUE_RANGE`; its ``joints`` within +-:data:`MAX_JOINT_DEG` and ``motors`` within
++-:data:`MAX_MOTOR_DEG`.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from typing import Any, ClassVar, TypeVar
 import msgpack
 
 from protocol.errors import (
+    DuplicateKeyError,
     FieldError,
     MalformedError,
     NonFiniteError,
@@ -68,6 +74,23 @@ SENDER_PATTERN = re.compile(r"[A-Za-z0-9_.:/\-]+")
 
 MAX_SEQ = 2**63 - 1
 
+MAX_TIME = 4102444800.0
+"""Latest time accepted in any time field, Unix s (2100-01-01T00:00:00Z); the earliest is 0
+(an unstamped message).  Bounds ``time``, ``t_received`` and ``t_read``."""
+
+VALUE_RANGE = (-1024.0, 2048.0)
+"""Range of a reading's ``value``, sensor units.  The NXT light sensor reads a raw 10-bit value,
+0..1023, which the NXT driver scales (by 1/1023 by default, so 0..1); the range keeps one whole
+raw range of margin below and above it for other scales and for simulated levels plus noise."""
+
+MAX_JOINT_DEG = 360.0
+"""Largest joint angle magnitude in a reading, deg: one full turn either way (the arm's own
+limits, ``protocol.kinematics.ArmGeometry``, are tighter; the defaults stay within +-170)."""
+
+MAX_MOTOR_DEG = 36000.0
+"""Largest motor rotation from home in a reading, deg of motor shaft: 100 turns, i.e. two full
+turns of a joint through a gear ratio of 50 (the default ratios are 7, 5 and 5)."""
+
 
 class Reason(StrEnum):
     """Machine-readable reason of a :class:`Rejection`."""
@@ -84,6 +107,8 @@ class Reason(StrEnum):
     STOPPED = "stopped"  # emergency stop is latched; send Reset first
     QUEUE_FULL = "queue_full"  # too many requests waiting
     DRIVER_ERROR = "driver_error"  # the arm or sensor failed while executing
+    STORAGE_ERROR = "storage_error"  # the edge could not write its journal (disk full?); it
+    # keeps the request and answers it once a write succeeds: not final, wait (or retry)
 
 
 class EdgeState(StrEnum):
@@ -94,6 +119,7 @@ class EdgeState(StrEnum):
     BUSY = "busy"
     STOPPED = "stopped"  # emergency stop latched
     STOPPING = "stopping"  # shutting down
+    UNHEALTHY = "unhealthy"  # its journal cannot be written (disk full?); requests wait
 
 
 class Motion(StrEnum):
@@ -142,6 +168,8 @@ def _check_float(where: str, value: Any, meta: dict) -> float:
         raise NonFiniteError(f"{where}: {value} is not finite")
     if "min" in meta and value < meta["min"]:
         raise FieldError(f"{where}: {value} is below the minimum {meta['min']}")
+    if "max" in meta and value > meta["max"]:
+        raise FieldError(f"{where}: {value} is above the maximum {meta['max']}")
     return value
 
 
@@ -278,7 +306,7 @@ class Message:
     mission: str = _meta("", **_MISSION)
     seq: int = _meta(0)
     sender: str = _meta("", pattern=SENDER_PATTERN)
-    time: float = _meta(0.0)
+    time: float = _meta(0.0, min=0.0, max=MAX_TIME)
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -335,6 +363,7 @@ class Reading(Message):
     base, elbow and wrist motors from home (deg).  ``move_time``: arm travel time for this
     reading (s, including the return home for ``motion=home``).  ``t_received``, ``t_read``:
     edge wall clock when the request was accepted and when the sensor was read (Unix s).
+    Ranges of ``value``, ``joints``, ``motors`` and the times: see the module docstring.
     ``replay``: true when this is a repeat answered from the journal (no new move).
     """
 
@@ -345,12 +374,12 @@ class Reading(Message):
     target_y: float
     x: float
     y: float
-    value: float
-    joints: tuple[float, float, float]
-    motors: tuple[float, float, float]
+    value: float = _meta(min=VALUE_RANGE[0], max=VALUE_RANGE[1])
+    joints: tuple[float, float, float] = _meta(min=-MAX_JOINT_DEG, max=MAX_JOINT_DEG)
+    motors: tuple[float, float, float] = _meta(min=-MAX_MOTOR_DEG, max=MAX_MOTOR_DEG)
     move_time: float = _meta(min=0.0)
-    t_received: float
-    t_read: float
+    t_received: float = _meta(min=0.0, max=MAX_TIME)
+    t_read: float = _meta(min=0.0, max=MAX_TIME)
     motion: Motion = Motion.HOME
     replay: bool = False
 
@@ -480,14 +509,27 @@ def _as_bytes(data: Any) -> bytes:
     raise MalformedError(f"payload: expected bytes, got {type(data).__name__}")
 
 
+def _unique_map(pairs: list[tuple[Any, Any]]) -> dict:
+    """A decoded msgpack map, refusing a key written twice (msgpack itself lets the last win)."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise DuplicateKeyError(f"payload: duplicate map key {str(key)[:40]!r}")
+            seen.add(key)
+    return out
+
+
 def decode(data: Any, expect: type[M] | tuple[type[Message], ...] | None = None) -> Message:
     """Parse msgpack bytes into a message, strictly.
 
     ``data`` may be ``bytes``, ``bytearray``, ``memoryview`` or a ``zenoh.ZBytes``.  ``expect``
     restricts the accepted classes (a message of another kind raises
     :class:`UnknownKindError`).  Every failure raises exactly one :class:`ProtocolError`
-    subclass: :class:`MalformedError`, :class:`OversizeError`, :class:`VersionError`,
-    :class:`UnknownKindError`, :class:`FieldError` or :class:`NonFiniteError`.
+    subclass: :class:`MalformedError` (:class:`DuplicateKeyError` for a map key written twice),
+    :class:`OversizeError`, :class:`VersionError`, :class:`UnknownKindError`,
+    :class:`FieldError` or :class:`NonFiniteError`.
     """
     raw = _as_bytes(data)
     if len(raw) > MAX_MESSAGE_BYTES:
@@ -495,7 +537,11 @@ def decode(data: Any, expect: type[M] | tuple[type[Message], ...] | None = None)
     if not raw:
         raise MalformedError("payload: empty")
     try:
-        wire = msgpack.unpackb(raw, raw=False, strict_map_key=True, use_list=True)
+        wire = msgpack.unpackb(
+            raw, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=_unique_map
+        )
+    except DuplicateKeyError:
+        raise
     except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError...)
         raise MalformedError(f"payload: not valid msgpack ({type(exc).__name__}: {exc})") from None
     if not isinstance(wire, dict):

@@ -32,11 +32,19 @@ from protocol.messages import (
 ids = st.from_regex(r"[A-Za-z0-9_.:\-]{1,20}", fullmatch=True)
 senders = st.from_regex(r"[A-Za-z0-9_.:/\-]{0,20}", fullmatch=True)
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-nonneg = st.floats(min_value=0.0, max_value=1e9, allow_nan=False)
 texts = st.text(max_size=50)
 
 
-def strategy_for(tp: typing.Any, f: dataclasses.Field | None) -> st.SearchStrategy:
+class _Bounds:
+    """The bounds of a tuple field, handed to the strategy of each of its items."""
+
+    name = ""
+
+    def __init__(self, metadata: typing.Mapping) -> None:
+        self.metadata = {k: v for k, v in metadata.items() if k in ("min", "max")}
+
+
+def strategy_for(tp: typing.Any, f: dataclasses.Field | _Bounds | None) -> st.SearchStrategy:
     meta = f.metadata if f is not None else {}
     name = f.name if f is not None else ""
     if tp is str:
@@ -48,7 +56,9 @@ def strategy_for(tp: typing.Any, f: dataclasses.Field | None) -> st.SearchStrate
             return st.one_of(st.just(""), ids)
         return ids
     if tp is float:
-        return nonneg if "min" in meta else finite
+        if "min" in meta or "max" in meta:  # a bounded field: values within its bounds
+            return st.floats(min_value=meta.get("min", -1e300), max_value=meta.get("max", 1e9))
+        return finite
     if tp is int:
         return st.integers(min_value=0, max_value=2**63 - 1)
     if tp is bool:
@@ -64,7 +74,7 @@ def strategy_for(tp: typing.Any, f: dataclasses.Field | None) -> st.SearchStrate
             return st.lists(items, min_size=1, max_size=5, unique_by=lambda t: t.request_id).map(
                 tuple
             )
-        return st.tuples(*(strategy_for(a, None) for a in args))
+        return st.tuples(*(strategy_for(a, _Bounds(f.metadata if f else {})) for a in args))
     raise AssertionError(tp)
 
 
@@ -375,3 +385,86 @@ def test_journal_selector_round_trip() -> None:
 def test_hostile_msgpack_is_malformed(data: bytes) -> None:
     with pytest.raises(errors.MalformedError):
         decode(data)
+
+
+# ------------------------------------------------------------------ strict decoding (issue 16)
+
+
+def _pack_pairs(pairs: list[tuple[object, object]]) -> bytes:
+    """A msgpack map written pair by pair, so that a key may appear twice."""
+    p = msgpack.Packer(use_bin_type=True)
+    return p.pack_map_header(len(pairs)) + b"".join(p.pack(k) + p.pack(v) for k, v in pairs)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(any_message, st.data())
+def test_a_duplicate_map_key_is_malformed(msg: messages.Message, data: st.DataObject) -> None:
+    """A repeated key (the last one used to win) is rejected, at the top level or nested."""
+    pairs = list(_wire(msg).items())
+    i = data.draw(st.integers(0, len(pairs) - 1))
+    key, value = pairs[i]
+    again = data.draw(st.sampled_from([value, 0, "x", 1.5]))
+    pairs.insert(data.draw(st.integers(0, len(pairs))), (key, again))
+    with pytest.raises(errors.MalformedError, match="duplicate"):
+        decode(_pack_pairs(pairs))
+
+
+def test_a_duplicate_key_inside_a_batch_target_is_malformed() -> None:
+    batch = MeasureBatch(points=(Target(request_id="a", x=1, y=2),))
+    wire = _wire(batch)
+    p = msgpack.Packer(use_bin_type=True)
+    point = _pack_pairs([("request_id", "a"), ("x", 1.0), ("x", 19.0), ("y", 2.0)])
+    body = b"".join(p.pack(k) + (p.pack_array_header(1) + point if k == "points" else p.pack(v))
+                    for k, v in wire.items())
+    with pytest.raises(errors.MalformedError, match="duplicate.*'x'"):
+        decode(p.pack_map_header(len(wire)) + body)
+
+
+def _reading(**changes: object) -> dict:
+    r = Reading(request_id="r", target_x=1, target_y=2, x=1, y=2, value=0.5, joints=(1, 2, 3),
+                motors=(4, 5, 6), move_time=1, t_received=1.7e9, t_read=1.7e9 + 1, time=1.7e9)
+    return dict(_wire(r), **changes)
+
+
+OUT_OF_RANGE = [
+    ("time", 1e308), ("time", -1e308), ("time", -1.0), ("time", messages.MAX_TIME + 1),
+    ("t_read", 1e300), ("t_received", -5.0),
+    ("value", 1e308), ("value", -1e9), ("value", messages.VALUE_RANGE[1] * 1.001),
+    ("joints", [0.0, 1e6, 0.0]), ("joints", [-361.0, 0.0, 0.0]),
+    ("motors", [0.0, 0.0, 1e12]), ("motors", [-messages.MAX_MOTOR_DEG - 1, 0.0, 0.0]),
+]
+
+
+@pytest.mark.parametrize(("name", "value"), OUT_OF_RANGE)
+def test_reading_fields_are_bounded_by_what_the_hardware_can_produce(name: str,
+                                                                      value: object) -> None:
+    with pytest.raises(errors.FieldError, match=name):
+        decode(msgpack.packb(_reading(**{name: value})))
+
+
+def test_times_of_every_message_are_bounded() -> None:
+    wire = _wire(MeasureRequest(request_id="r1", x=1.0, y=2.0))
+    for t in (1e308, -1e308, -0.5, 4.2e9):
+        with pytest.raises(errors.FieldError, match="measure.time"):
+            decode(msgpack.packb(dict(wire, time=t)))
+    assert decode(msgpack.packb(dict(wire, time=1.7e9))).time == 1.7e9
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(["time", "t_read", "t_received", "value", "joints", "motors"]),
+       st.floats(allow_nan=False, allow_infinity=False), st.integers(0, 2))
+def test_out_of_range_readings_never_decode(name: str, x: float, i: int) -> None:
+    lo, hi = {"time": (0.0, messages.MAX_TIME), "t_read": (0.0, messages.MAX_TIME),
+              "t_received": (0.0, messages.MAX_TIME), "value": messages.VALUE_RANGE,
+              "joints": (-messages.MAX_JOINT_DEG, messages.MAX_JOINT_DEG),
+              "motors": (-messages.MAX_MOTOR_DEG, messages.MAX_MOTOR_DEG)}[name]
+    assume(not lo <= x <= hi)
+    w = _reading()
+    if name in ("joints", "motors"):
+        v = list(w[name])
+        v[i] = x
+        w[name] = v
+    else:
+        w[name] = x
+    with pytest.raises(errors.FieldError):
+        decode(msgpack.packb(w))
