@@ -14,10 +14,23 @@ taken (once) on the retry: each request id gets at most one reading, ever
 (:meth:`Journal.executions` counts them; :meth:`Journal.attempts` counts ``started`` records).
 
 File format: a sequence of frames ``b"IJ" | u32 length | u32 crc32 | payload`` (little endian),
-the payload a msgpack map with ``t`` (record type) and the record's fields.  A frame cut short or
-with a bad CRC at the end of the file (a write torn by SIGKILL or power loss) is detected,
-ignored and truncated away on open; a bad frame followed by more data is corruption and raises
-:class:`JournalCorruptError` rather than guessing.
+the payload a msgpack map with ``t`` (record type) and the record's fields.  The first record is
+a ``header`` (format version, creation time).
+
+Damage (:func:`scan_journal`).  A record may be treated as *torn* -- the last write, cut short
+by SIGKILL or power loss, and truncated away on open with a warning -- only when it is provably
+the last thing written: no valid frame follows it anywhere in the file, and either fewer bytes
+than a frame header remain, or its header is intact (magic) and its length reaches the end of
+the file or points past it.  Every other damage (a bad magic, a length pointing into the file,
+a CRC mismatch with valid frames after it, a record that does not decode) raises
+:class:`JournalCorruptError` naming the byte offset, and the file is left as it is:
+``ii journal check|dump|salvage`` (:func:`check_journal`, :func:`iter_records`,
+:func:`salvage_journal`) inspect it and copy its valid records into a new file.
+
+Write failures (a full disk): a record that cannot be written and fsync'd raises
+:class:`JournalWriteError`; whatever part of it reached the file is truncated away first, so
+the file never holds a partial record followed by good ones, and the in-memory state is
+unchanged (the record counts as not written).
 """
 
 from __future__ import annotations
@@ -28,7 +41,8 @@ import struct
 import threading
 import time
 import zlib
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
@@ -41,6 +55,10 @@ MAGIC = b"IJ"
 HEADER = struct.Struct("<2sII")
 MAX_RECORD = 1 << 20
 JOURNAL_VERSION = 1
+RECORD_TYPES = frozenset(
+    {"header", "accepted", "started", "answer", "estop", "abort", "unabort", "conflict",
+     "new_journal"}
+)
 
 
 class JournalError(RuntimeError):
@@ -48,7 +66,24 @@ class JournalError(RuntimeError):
 
 
 class JournalCorruptError(JournalError):
-    """The journal file is damaged somewhere other than its last record."""
+    """The journal file is damaged somewhere other than a provably torn last record.
+
+    ``offset``: byte offset of the first damaged record; ``path``: the file.
+    """
+
+    def __init__(self, message: str, *, path: str | os.PathLike | None = None,
+                 offset: int | None = None) -> None:
+        super().__init__(message)
+        self.path = None if path is None else Path(path)
+        self.offset = offset
+
+
+class JournalWriteError(JournalError):
+    """A record could not be written and fsync'd (``errno``: e.g. ``ENOSPC``); not written."""
+
+    def __init__(self, message: str, *, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.errno = errno
 
 
 @dataclass(frozen=True)
@@ -63,17 +98,158 @@ class Accepted:
     t_received: float
 
 
+# --------------------------------------------------------------------------- scanning
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One intact frame: its byte ``offset``, total ``size`` (header included) and record."""
+
+    offset: int
+    size: int
+    record: dict
+
+
+@dataclass(frozen=True)
+class Damage:
+    """Bytes ``[offset, end)`` that are no intact frame; ``what`` says why; ``torn``: provably
+    the last thing written (see the module docstring)."""
+
+    offset: int
+    end: int
+    what: str
+    torn: bool = False
+
+    @property
+    def size(self) -> int:
+        return self.end - self.offset
+
+
+@dataclass(frozen=True)
+class JournalScan:
+    """What a journal file holds: its intact frames and its damaged byte ranges, in order."""
+
+    size: int
+    frames: tuple[Frame, ...]
+    damage: tuple[Damage, ...]
+
+    @property
+    def torn(self) -> Damage | None:
+        """The torn last record, if that is the only damage."""
+        if len(self.damage) == 1 and self.damage[0].torn:
+            return self.damage[0]
+        return None
+
+    @property
+    def corrupt(self) -> Damage | None:
+        """The first damage that is not a torn last record (the edge refuses such a file)."""
+        return next((d for d in self.damage if not d.torn), None)
+
+    def frames_after(self, offset: int) -> int:
+        """Intact frames starting after byte ``offset``."""
+        return sum(1 for f in self.frames if f.offset > offset)
+
+
+def _frame_at(data: bytes, pos: int) -> tuple[int, dict | None, str]:
+    """(end, record, problem) of the frame at ``pos``; ``problem`` is "" for an intact one."""
+    n = len(data)
+    if n - pos < HEADER.size:
+        return n, None, "truncated frame header"
+    magic, length, crc = HEADER.unpack_from(data, pos)
+    end = pos + HEADER.size + length
+    if magic != MAGIC:
+        return n, None, "bad frame magic"
+    if length > MAX_RECORD:
+        return n, None, f"record length {length} above the limit {MAX_RECORD}"
+    if end > n:
+        return n, None, f"record length {length} points past the end of the file"
+    payload = data[pos + HEADER.size : end]
+    if zlib.crc32(payload) != crc:
+        return end, None, "CRC mismatch"
+    try:
+        rec = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # noqa: BLE001 - any unpacking failure is damage
+        return end, None, f"unreadable record ({type(exc).__name__})"
+    if not isinstance(rec, dict) or rec.get("t") not in RECORD_TYPES:
+        return end, None, "unknown record"
+    return end, rec, ""
+
+
+def _next_frame(data: bytes, start: int) -> int | None:
+    """Offset of the first intact frame at or after ``start`` (a resynchronizing search)."""
+    pos = data.find(MAGIC, start)
+    while pos != -1:
+        if not _frame_at(data, pos)[2]:
+            return pos
+        pos = data.find(MAGIC, pos + 1)
+    return None
+
+
+def scan_journal(data: bytes) -> JournalScan:
+    """Every intact frame and every damaged range of a journal's bytes (read-only).
+
+    After a damaged record the scan resynchronizes on the next intact frame, so records after
+    damage are found (and a damaged record followed by any intact one is not torn).
+    """
+    frames: list[Frame] = []
+    damage: list[Damage] = []
+    pos, n = 0, len(data)
+    while pos < n:
+        end, rec, problem = _frame_at(data, pos)
+        if not problem:
+            frames.append(Frame(pos, end - pos, rec))  # type: ignore[arg-type]
+            pos = end
+            continue
+        nxt = _next_frame(data, pos + 1)
+        if nxt is None:
+            reaches_end = n - pos < HEADER.size or (
+                data[pos : pos + 2] == MAGIC
+                and pos + HEADER.size + HEADER.unpack_from(data, pos)[1] >= n
+            )
+            damage.append(Damage(pos, n, problem, torn=reaches_end))
+            break
+        damage.append(Damage(pos, nxt, problem))
+        pos = nxt
+    return JournalScan(n, tuple(frames), tuple(damage))
+
+
+def corrupt_message(path: str | os.PathLike, scan: JournalScan, bad: Damage) -> str:
+    """One line describing the first non-torn damage of a journal."""
+    after = scan.frames_after(bad.offset)
+    if after:
+        why = f"{after} valid record(s) follow it, so it is not a torn last record"
+    else:
+        why = "its frame does not reach the end of the file, so it is not a torn last record"
+    return (f"journal {path}: {bad.what} in the record at byte {bad.offset} ({bad.size} "
+            f"damaged bytes; {why}); refusing to guess")
+
+
+# --------------------------------------------------------------------------- the journal
+
+
 @dataclass
 class _Entry:
     accepted: Accepted | None = None
     target: tuple[float, float] | None = None
+    mission: str | None = None
+    motion: str | None = None
     attempts: int = 0
     answer: bytes | None = None
     readings: int = 0
+    conflicts: int = 0
+
+
+@dataclass
+class _State:
+    created: float | None = None
+    acknowledged: float | None = None
+    history: int = 0  # records other than header and new_journal
+    extra: dict = field(default_factory=dict)
 
 
 class Journal:
-    """Append-only journal at ``path`` (created if missing; parent directories too).
+    """Append-only journal at ``path`` (created if missing, parent directories too; an empty
+    file gets a header).  Raises :class:`JournalCorruptError` for a damaged file.
 
     ``fsync=False`` skips the fsync calls (only for throwaway benchmarks).  Thread-safe.
     """
@@ -85,75 +261,74 @@ class Journal:
         self._entries: dict[str, _Entry] = {}
         self._order: list[str] = []  # accepted request ids, in acceptance order
         self._answered: list[str] = []  # request ids in answer order
+        self._state = _State()
         self.n_readings = 0
         self.estop = False
         self.aborted_missions: set[str] = set()
         self.torn_bytes = 0
         """Bytes of a torn last record found and truncated when the file was opened."""
         self.n_records = 0
+        self.n_recovered = 0
+        """Answers in the journal that were recovered from the protocol log (see edge.recovery)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists()
-        self._load()
-        self._file = open(self.path, "ab")  # noqa: SIM115 - kept open for appends
-        if new:
+        self._size = self._load()
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._dirty = False  # a failed write may have left bytes past self._size
+        self._closed = False
+        if self._size == 0:
             self._append({"t": "header", "version": JOURNAL_VERSION, "created": time.time()})
-            self._fsync_dir()
+            if new:
+                self._fsync_dir()
 
     # ---------------------------------------------------------------- reading the file
 
-    def _load(self) -> None:
+    def _load(self) -> int:
+        """Apply every record of the file; returns the size kept (after a torn tail)."""
         if not self.path.exists():
-            return
+            return 0
         data = self.path.read_bytes()
-        pos, good = 0, 0
-        while pos < len(data):
-            if len(data) - pos < HEADER.size:
-                break  # torn header
-            magic, length, crc = HEADER.unpack_from(data, pos)
-            end = pos + HEADER.size + length
-            if magic != MAGIC or length > MAX_RECORD:
-                self._corrupt_or_torn(pos, end, len(data), "bad frame header")
-                break
-            if end > len(data):
-                break  # torn payload
-            payload = data[pos + HEADER.size : end]
-            if zlib.crc32(payload) != crc:
-                self._corrupt_or_torn(pos, end, len(data), "CRC mismatch")
-                break
+        scan = scan_journal(data)
+        bad = scan.corrupt
+        if bad is not None:
+            raise JournalCorruptError(corrupt_message(self.path, scan, bad), path=self.path,
+                                      offset=bad.offset)
+        for fr in scan.frames:
             try:
-                rec = msgpack.unpackb(payload, raw=False)
-                self._apply(rec)
-            except Exception as exc:
+                self._apply(fr.record)
+            except (KeyError, TypeError, ValueError) as exc:
                 raise JournalCorruptError(
-                    f"journal {self.path}: unreadable record at byte {pos}: {exc}"
+                    f"journal {self.path}: unusable {fr.record.get('t')!r} record at byte "
+                    f"{fr.offset} ({type(exc).__name__}: {exc})",
+                    path=self.path, offset=fr.offset,
                 ) from None
             self.n_records += 1
-            pos = good = end
-        if good < len(data):
-            self.torn_bytes = len(data) - good
-            log.warning(
-                "journal %s: ignoring a torn last record (%d bytes at offset %d)",
-                self.path,
-                self.torn_bytes,
-                good,
-            )
-            with open(self.path, "r+b") as f:
-                f.truncate(good)
-                f.flush()
-                os.fsync(f.fileno())
-
-    def _corrupt_or_torn(self, pos: int, end: int, size: int, what: str) -> None:
-        if end < size:  # more data follows: not a torn tail
-            raise JournalCorruptError(
-                f"journal {self.path}: {what} in the record at byte {pos}, with "
-                f"{size - end} more bytes after it (not a torn last record); refusing to guess"
-            )
+        torn = scan.torn
+        if torn is None:
+            return len(data)
+        self.torn_bytes = torn.size
+        log.warning(
+            "journal %s: ignoring a torn last record (%d bytes at offset %d: %s)",
+            self.path, torn.size, torn.offset, torn.what,
+        )
+        with open(self.path, "r+b") as f:
+            f.truncate(torn.offset)
+            f.flush()
+            os.fsync(f.fileno())
+        return torn.offset
 
     def _apply(self, rec: dict) -> None:
         t = rec["t"]
+        st = self._state
+        if t not in ("header", "new_journal"):
+            st.history += 1
         if t == "header":
             if rec.get("version") != JOURNAL_VERSION:
                 raise JournalCorruptError(f"unknown journal version {rec.get('version')}")
+            created = rec.get("created")
+            st.created = float(created) if isinstance(created, int | float) else None
+        elif t == "new_journal":
+            st.acknowledged = float(rec["time"])
         elif t == "accepted":
             acc = Accepted(
                 rec["rid"], rec["mission"], rec["x"], rec["y"], rec["motion"], rec["t_received"]
@@ -161,6 +336,7 @@ class Journal:
             e = self._entries.setdefault(acc.request_id, _Entry())
             e.accepted = acc
             e.target = (acc.x, acc.y)
+            e.mission, e.motion = acc.mission, acc.motion
             self._order.append(acc.request_id)
         elif t == "started":
             self._entries.setdefault(rec["rid"], _Entry()).attempts += 1
@@ -169,10 +345,16 @@ class Journal:
             e.answer = rec["msg"]
             if rec.get("x") is not None:
                 e.target = (rec["x"], rec["y"])
+            if e.mission is None and rec.get("mission") is not None:
+                e.mission = rec["mission"]
             if rec["kind"] == "reading":
                 e.readings += 1
                 self.n_readings += 1
+            if rec.get("recovered"):
+                self.n_recovered += 1
             self._answered.append(rec["rid"])
+        elif t == "conflict":
+            self._entries.setdefault(rec["rid"], _Entry()).conflicts += 1
         elif t == "estop":
             self.estop = bool(rec["on"])
         elif t == "abort":
@@ -188,12 +370,38 @@ class Journal:
         payload = msgpack.packb(rec, use_bin_type=True)
         frame = HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
         with self._lock:
-            self._file.write(frame)
-            self._file.flush()
-            if self.fsync:
-                os.fsync(self._file.fileno())
+            if self._closed:
+                raise JournalError(f"journal {self.path} is closed")
+            try:
+                if self._dirty:  # a failed write left a partial frame: drop it first
+                    os.ftruncate(self._fd, self._size)
+                    self._dirty = False
+                view = memoryview(frame)
+                while view:
+                    self._dirty = True
+                    view = view[os.write(self._fd, view) :]
+                if self.fsync:
+                    os.fsync(self._fd)
+            except OSError as exc:
+                self._undo_partial()
+                raise JournalWriteError(
+                    f"journal {self.path}: cannot write a {rec.get('t')} record "
+                    f"({exc.strerror or exc}); nothing was recorded",
+                    errno=exc.errno,
+                ) from exc
+            self._dirty = False
+            self._size += len(frame)
             self._apply(rec)
             self.n_records += 1
+
+    def _undo_partial(self) -> None:
+        try:
+            os.ftruncate(self._fd, self._size)
+            if self.fsync:
+                os.fsync(self._fd)
+            self._dirty = False
+        except OSError:  # retried before the next write
+            log.warning("journal %s: cannot truncate a failed write yet", self.path)
 
     def _fsync_dir(self) -> None:
         if not self.fsync:
@@ -235,11 +443,13 @@ class Journal:
             self._append({"t": "started", "rid": request_id, "time": time.time()})
             return e.attempts
 
-    def answer(self, msg: Reading | Rejection, target: tuple[float, float] | None = None) -> None:
+    def answer(self, msg: Reading | Rejection, target: tuple[float, float] | None = None, *,
+               recovered: bool = False) -> None:
         """Journal the final answer of a request (once per request id, or JournalError).
 
-        ``target`` (cm) is recorded for rejections of requests that were never accepted, so a
-        later duplicate with a different target is recognized as a conflict.
+        ``target`` (cm) is recorded for answers of requests that were never accepted, so a
+        later duplicate with a different target is recognized as a conflict.  ``recovered``
+        marks an answer taken from the protocol log after the journal lost it.
         """
         if not isinstance(msg, Reading | Rejection) or not msg.request_id:
             raise JournalError("only readings and rejections with a request id are journaled")
@@ -255,7 +465,24 @@ class Journal:
             }
             if target is not None:
                 rec["x"], rec["y"] = float(target[0]), float(target[1])
+                rec["mission"] = msg.mission
+            if recovered:
+                rec["recovered"] = True
             self._append(rec)
+
+    def conflict(self, request_id: str, mission: str, target: tuple[float, float],
+                 motion: str) -> bool:
+        """Journal the first reuse of a known ``request_id`` for another mission, target or
+        motion (later ones are not journaled again: at most one record per request id, so a
+        flood of conflicting duplicates cannot grow the file).  True if a record was written."""
+        with self._lock:
+            e = self._entries.get(request_id)
+            if e is None or e.conflicts:
+                return False
+            self._append({"t": "conflict", "rid": request_id, "mission": mission,
+                          "x": float(target[0]), "y": float(target[1]), "motion": motion,
+                          "time": time.time()})
+            return True
 
     def set_estop(self, on: bool) -> None:
         """Journal the emergency-stop latch (survives restarts)."""
@@ -271,7 +498,34 @@ class Journal:
             elif not aborted and mission in self.aborted_missions:
                 self._append({"t": "unabort", "mission": mission, "time": time.time()})
 
+    def acknowledge_new(self) -> None:
+        """Journal that the operator started this journal afresh (``--new-journal``) beside an
+        older protocol log: answers published before now belong to another journal."""
+        self._append({"t": "new_journal", "time": time.time()})
+
     # ---------------------------------------------------------------- queries
+
+    @property
+    def created(self) -> float | None:
+        """Creation time of the journal (Unix s, from its header), if known."""
+        return self._state.created
+
+    @property
+    def epoch(self) -> float | None:
+        """Start of this journal's history (Unix s): its creation, or the last ``new_journal``
+        acknowledgement; answers published before it belong to another journal."""
+        times = [t for t in (self._state.created, self._state.acknowledged) if t is not None]
+        return max(times) if times else None
+
+    @property
+    def acknowledged(self) -> bool:
+        """True if the journal was started afresh with ``--new-journal``."""
+        return self._state.acknowledged is not None
+
+    @property
+    def has_history(self) -> bool:
+        """True if the journal holds any record beyond its header."""
+        return self._state.history > 0
 
     def known(self, request_id: str) -> bool:
         """True if the request id was accepted or answered."""
@@ -283,6 +537,21 @@ class Journal:
         with self._lock:
             e = self._entries.get(request_id)
             return None if e is None else e.target
+
+    def identity_of(self, request_id: str) -> tuple[str | None, str | None]:
+        """(mission, motion) the request id was first seen with (None where not recorded)."""
+        with self._lock:
+            e = self._entries.get(request_id)
+            if e is None:
+                return None, None
+            mission, motion = e.mission, e.motion
+            raw = e.answer
+        if (mission is None or motion is None) and raw is not None:
+            msg = decode(raw, (Reading, Rejection))
+            mission = msg.mission if mission is None else mission
+            if motion is None and isinstance(msg, Reading):
+                motion = msg.motion.value
+        return mission, motion
 
     def answer_of(self, request_id: str) -> Reading | Rejection | None:
         """The journaled answer of ``request_id`` (as originally sent), or None."""
@@ -317,6 +586,17 @@ class Journal:
             e = self._entries.get(request_id)
             return 0 if e is None else e.attempts
 
+    def conflicts(self, request_id: str) -> int:
+        """``conflict`` records for ``request_id`` (0 or 1)."""
+        with self._lock:
+            e = self._entries.get(request_id)
+            return 0 if e is None else e.conflicts
+
+    def answered_ids(self) -> set[str]:
+        """Request ids that have an answer."""
+        with self._lock:
+            return {r for r, e in self._entries.items() if e.answer is not None}
+
     def answers(
         self, ids: tuple[str, ...] | list[str] = (), mission: str | None = None
     ) -> list[Reading | Rejection]:
@@ -334,13 +614,20 @@ class Journal:
         return out
 
     def close(self) -> None:
-        """Flush and close the file (idempotent)."""
+        """Fsync and close the file (idempotent)."""
         with self._lock:
-            if not self._file.closed:
-                self._file.flush()
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                if self._dirty:
+                    os.ftruncate(self._fd, self._size)
                 if self.fsync:
-                    os.fsync(self._file.fileno())
-                self._file.close()
+                    os.fsync(self._fd)
+            except OSError as exc:
+                log.error("journal %s: closing: %s", self.path, exc)
+            finally:
+                os.close(self._fd)
 
     def __enter__(self) -> Journal:
         return self
@@ -349,18 +636,69 @@ class Journal:
         self.close()
 
 
+# --------------------------------------------------------------------------- tools
+
+
 def read_records(path: str | os.PathLike) -> list[dict]:
-    """Every intact record of a journal file, in order (for tools and tests; read-only)."""
-    data = Path(path).read_bytes()
-    out, pos = [], 0
-    while pos + HEADER.size <= len(data):
-        magic, length, crc = HEADER.unpack_from(data, pos)
-        end = pos + HEADER.size + length
-        if magic != MAGIC or end > len(data):
-            break
-        payload = data[pos + HEADER.size : end]
-        if zlib.crc32(payload) != crc:
-            break
-        out.append(msgpack.unpackb(payload, raw=False))
-        pos = end
-    return out
+    """Every intact record of a journal file up to its first damage, in order (for tools and
+    tests; read-only)."""
+    scan = scan_journal(Path(path).read_bytes())
+    first_bad = scan.damage[0].offset if scan.damage else scan.size
+    return [f.record for f in scan.frames if f.offset < first_bad]
+
+
+def check_journal(path: str | os.PathLike) -> JournalScan:
+    """Scan a journal file read-only (raises OSError if it cannot be read)."""
+    return scan_journal(Path(path).read_bytes())
+
+
+def iter_records(path: str | os.PathLike) -> Iterator[Frame]:
+    """Every intact frame of a journal file, damage skipped (read-only)."""
+    yield from check_journal(path).frames
+
+
+@dataclass(frozen=True)
+class SalvageResult:
+    """What :func:`salvage_journal` copied: records, bytes, and the damage it skipped."""
+
+    source: Path
+    output: Path
+    records: int
+    bytes: int
+    skipped: tuple[Damage, ...]
+    header_added: bool
+
+
+def salvage_journal(source: str | os.PathLike, output: str | os.PathLike) -> SalvageResult:
+    """Copy every intact frame of ``source`` (byte for byte, in order) into the NEW file
+    ``output`` (never in place: raises FileExistsError if it exists) and fsync it.
+
+    If the source's header record is lost, a new header (creation time 0: unknown, so that
+    :mod:`edge.recovery` considers every answer of the protocol log) is written first.
+    """
+    source, output = Path(source), Path(output)
+    if output.resolve() == source.resolve():
+        raise FileExistsError(f"{output}: salvage writes a new file, never the journal itself")
+    scan = check_journal(source)
+    data = source.read_bytes()
+    frames = list(scan.frames)
+    header_added = not frames or frames[0].record.get("t") != "header"
+    chunks: list[bytes] = []
+    if header_added:
+        payload = msgpack.packb(
+            {"t": "header", "version": JOURNAL_VERSION, "created": 0.0,
+             "salvaged_from": str(source)}, use_bin_type=True)
+        chunks.append(HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload)
+    chunks += [data[f.offset : f.offset + f.size] for f in frames]
+    blob = b"".join(chunks)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(output, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        view = memoryview(blob)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    return SalvageResult(source, output, len(frames), len(blob), scan.damage, header_added)
+

@@ -178,3 +178,138 @@ def test_sigkill_of_a_writer_leaves_a_readable_journal(tmp_path: Path) -> None:
         # every record acknowledged (fsync'd before the print) is there, in order
         assert n >= acknowledged + 1
         assert [p.request_id for p in j.pending()] == [f"r{i}" for i in range(n)]
+
+
+# --------------------------------------------------------------------------- damage (issue 16)
+
+
+def thirteen_readings(path: Path) -> list[int]:
+    """A journal of 13 answered requests; returns the byte offset of every frame."""
+    with Journal(path) as j:
+        for i in range(13):
+            j.accept(acc(f"r{i}"))
+            j.start(f"r{i}")
+            j.answer(reading(f"r{i}", 0.01 * i))
+    data = path.read_bytes()
+    offsets, pos = [], 0
+    while pos < len(data):
+        offsets.append(pos)
+        (length,) = struct.unpack_from("<I", data, pos + 2)
+        pos += HEADER.size + length
+    assert pos == len(data) and len(offsets) == 1 + 3 * 13
+    return offsets
+
+
+@pytest.mark.parametrize("bit", range(32))
+def test_a_flipped_length_bit_in_a_middle_record_stops_the_edge_naming_the_offset(
+    tmp_path: Path, bit: int
+) -> None:
+    """Issue 16 case: one flipped bit in the length of frame 1 of a 13-reading journal must not
+    turn it into its bare header; it stops the edge with an error naming frame 1's offset."""
+    path = tmp_path / "j"
+    offsets = thirteen_readings(path)
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<I", data, offsets[1] + 2, struct.unpack_from("<I", data, offsets[1] + 2)[0]
+                     ^ (1 << bit))
+    path.write_bytes(bytes(data))
+    with pytest.raises(JournalCorruptError, match=f"byte {offsets[1]}\\b") as err:
+        Journal(path)
+    assert err.value.offset == offsets[1]
+    assert path.read_bytes() == bytes(data)  # nothing truncated
+
+
+@pytest.mark.parametrize("frame", [0, 1, 7, 20, 38])
+@pytest.mark.parametrize("where", ["magic", "length", "crc", "payload"])
+def test_damage_anywhere_but_the_last_record_stops_the_edge(
+    tmp_path: Path, frame: int, where: str
+) -> None:
+    path = tmp_path / "j"
+    offsets = thirteen_readings(path)
+    data = bytearray(path.read_bytes())
+    at = offsets[frame] + {"magic": 0, "length": 5, "crc": 7, "payload": HEADER.size + 3}[where]
+    data[at] ^= 0x40
+    path.write_bytes(bytes(data))
+    with pytest.raises(JournalCorruptError) as err:
+        Journal(path)
+    assert err.value.offset == offsets[frame] and str(offsets[frame]) in str(err.value)
+    assert path.read_bytes() == bytes(data)
+
+
+def test_a_length_past_the_end_with_a_valid_frame_after_it_is_corruption(tmp_path: Path) -> None:
+    """Frames after a record whose length points past EOF (e.g. the file was spliced): not torn."""
+    path = tmp_path / "j"
+    offsets = thirteen_readings(path)
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<I", data, offsets[30] + 2, len(data))  # points past the end
+    path.write_bytes(bytes(data))
+    with pytest.raises(JournalCorruptError, match="valid record"):
+        Journal(path)
+
+
+def test_a_torn_last_record_whose_length_points_past_the_end_is_truncated(tmp_path: Path) -> None:
+    path = tmp_path / "j"
+    offsets = thirteen_readings(path)
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<I", data, offsets[-1] + 2, 1 << 30)  # the last length, garbled
+    path.write_bytes(bytes(data))
+    with Journal(path) as j:
+        assert j.torn_bytes == len(data) - offsets[-1]
+        assert j.executions("r12") == 0 and j.executions("r11") == 1
+    assert path.stat().st_size == offsets[-1]
+
+
+def test_garbage_in_place_of_a_journal_is_refused_at_byte_zero(tmp_path: Path) -> None:
+    path = tmp_path / "j"
+    path.write_bytes(os.urandom(3000))
+    with pytest.raises(JournalCorruptError) as err:
+        Journal(path)
+    assert err.value.offset == 0
+
+
+def ii(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "ground", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        timeout=60,
+    )
+
+
+def test_ii_journal_check_dump_and_salvage(tmp_path: Path) -> None:
+    import json
+
+    path = tmp_path / "j"
+    offsets = thirteen_readings(path)
+    intact = ii("journal", "check", str(path))
+    assert intact.returncode == 0, intact.stderr
+    assert "40 records" in intact.stdout and "13 readings" in intact.stdout
+
+    dumped = [json.loads(line) for line in ii("journal", "dump", str(path)).stdout.splitlines()]
+    assert [d["offset"] for d in dumped] == offsets
+    assert dumped[3]["record"]["t"] == "answer" and dumped[3]["record"]["msg"]["kind"] == "reading"
+    assert dumped[3]["record"]["msg"]["request_id"] == "r0"
+
+    data = bytearray(path.read_bytes())
+    data[offsets[6] + HEADER.size + 4] ^= 0x01  # the answer of r1: a CRC mismatch mid-file
+    path.write_bytes(bytes(data))
+    bad = ii("journal", "check", str(path))
+    assert bad.returncode == 1 and f"byte {offsets[6]}" in bad.stdout + bad.stderr
+    dumped = ii("journal", "dump", str(path))
+    assert dumped.returncode == 1 and f"byte {offsets[6]}" in dumped.stderr
+    assert [json.loads(x)["offset"] for x in dumped.stdout.splitlines()] == (
+        offsets[:6] + offsets[7:]
+    )
+
+    out = tmp_path / "salvaged"
+    done = ii("journal", "salvage", str(path), "--output", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "39 records" in done.stdout and str(offsets[6]) in done.stdout
+    assert path.read_bytes() == bytes(data)  # never in place
+    with Journal(out) as j:
+        assert j.executions("r0") == 1 and j.executions("r1") == 0 and j.n_readings == 12
+        assert [p.request_id for p in j.pending()] == ["r1"]
+    again = ii("journal", "salvage", str(path), "--output", str(out))
+    assert again.returncode == 2 and "exists" in again.stderr  # a new file, never overwritten
+    assert ii("journal", "check", str(out)).returncode == 0

@@ -5,8 +5,9 @@ Only these command-line modules see ``argparse``: each turns its ``Namespace`` i
 configs once and calls the libraries with them.
 A module listed in ``SUBCOMMANDS`` provides ``add_parser(subparsers)``, which registers its
 parser and sets ``func`` (a callable taking the parsed ``argparse.Namespace`` and returning an
-exit code).  Subcommands that belong to the edge side (``ii edge``) run the ``edge`` package
-as its own process, so that ``ground`` never imports ``edge``.
+exit code).  Subcommands that belong to the edge side (``ii edge``, ``ii journal``) run the
+``edge`` package as its own process (``python -m edge [journal] ...``), so that ``ground``
+never imports ``edge``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,16 @@ def _add_edge(subparsers: argparse._SubParsersAction) -> None:
         add_help=False,
     )
     p.set_defaults(func=None, exec_module="edge")
+    p = subparsers.add_parser(
+        "journal",
+        help="check, dump or salvage an edge journal (same as `python -m edge journal`)",
+        add_help=False,
+    )
+    p.set_defaults(func=None, exec_module="edge")
+
+
+EDGE_COMMANDS: dict[str, tuple[str, ...]] = {"edge": (), "journal": ("journal",)}
+"""``ii`` subcommand -> leading arguments of ``python -m edge`` that it runs."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,8 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``ii`` console script; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "edge":
-        os.execv(sys.executable, [sys.executable, "-m", "edge", *argv[1:]])
+    if argv and argv[0] in EDGE_COMMANDS:
+        lead = EDGE_COMMANDS[argv[0]]
+        os.execv(sys.executable, [sys.executable, "-m", "edge", *lead, *argv[1:]])
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
