@@ -9,6 +9,11 @@ Prints one line ``edge ready instrument=<name> journal=<path> log=<path>`` on st
 serving; logs go to stderr.  SIGTERM or SIGINT shut it down cleanly (exit code 0), finishing the
 MCAP protocol log (``--log``, default ``<journal>.mcap``; an existing file is never overwritten,
 the next free ``<journal>.<n>.mcap`` is used instead; ``--no-log`` for none).
+
+Before serving, the journal is checked against the protocol logs at that path
+(:mod:`edge.recovery`): answers it lost are journaled again from them, and a missing, empty or
+replaced journal beside logs of answers is refused unless ``--new-journal`` is given.
+``python -m edge journal check|dump|salvage PATH`` inspects a journal (:mod:`edge.journal_cli`).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from pathlib import Path
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
 from protocol.kinematics import ArmGeometry, Kinematics
+from protocol.messages import VALUE_RANGE
 from protocol.session import config_from_options, stop_on_signals
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
@@ -63,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="MCAP protocol log (default <journal>.mcap; if it exists, <journal>.<n>.mcap)",
     )
     log_group.add_argument("--no-log", action="store_true", help="write no protocol log")
+    p.add_argument(
+        "--new-journal",
+        action="store_true",
+        help="start a new journal (missing, empty or header-only) even though protocol logs "
+        "beside it hold answers published under an earlier journal",
+    )
     p.add_argument(
         "--driver",
         choices=("sim", "nxt"),
@@ -118,7 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the edge until SIGTERM/SIGINT; returns the exit code."""
+    """Run the edge until SIGTERM/SIGINT (or ``journal ...``: see :mod:`edge.journal_cli`);
+    returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "journal":
+        from edge.journal_cli import main as journal_main
+
+        return journal_main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(),
@@ -132,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         if not args.time_scale >= 0:
             raise ValueError(f"--time-scale must be >= 0, got {args.time_scale}")
         dw, db = _floats(args.levels, 2, "--levels")
+        lo, hi = VALUE_RANGE
+        if not (lo <= dw <= hi and lo <= db <= hi):
+            raise ValueError(f"--levels: readings must lie within [{lo:g}, {hi:g}] sensor units")
         fx0, fx1, fy0, fy1 = _floats(args.field, 4, "--field")
         shape = parse_shape(args.scene) if args.scene else DEFAULT_SHAPE
         scene = Scene(
@@ -156,18 +177,35 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from edge.driver import Driver, DriverError
-    from edge.journal import Journal, JournalError
-    from edge.protolog import ProtocolLog, free_path
+    from edge.journal import JournalCorruptError, JournalError
+    from edge.protolog import ProtocolLog, free_path, protocol_log_paths
+    from edge.recovery import open_journal
     from edge.server import EdgeServer
 
+    log_base = Path(args.log or journal_path.with_name(journal_path.name + ".mcap"))
     try:
-        journal = Journal(journal_path)
+        journal, recovery = open_journal(
+            journal_path,
+            instrument=instrument,
+            logs=protocol_log_paths(log_base),
+            new_journal=args.new_journal,
+        )
+    except JournalCorruptError as exc:
+        print(f"ii edge: cannot open journal {journal_path}: {exc}; inspect it with `ii journal "
+              f"check`, copy its valid records out with `ii journal salvage`, or move it away "
+              f"and start with --new-journal", file=sys.stderr)
+        return 1
     except (JournalError, OSError) as exc:
         print(f"ii edge: cannot open journal {journal_path}: {exc}", file=sys.stderr)
         return 1
+    for note in recovery.notes:
+        log.info("%s", note)
+    if recovery.recovered:
+        log.warning("recovered %d answer(s) the journal had lost from the protocol log",
+                    len(recovery.recovered))
     protocol_log = None
     if not args.no_log:
-        log_path = free_path(args.log or journal_path.with_name(journal_path.name + ".mcap"))
+        log_path = free_path(log_base)
         try:
             protocol_log = ProtocolLog(log_path, instrument)
         except OSError as exc:

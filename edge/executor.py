@@ -15,7 +15,17 @@ Rules:
   rejection if aborted / the driver fails);
 * a request id seen before is never executed again: a finished one is answered from the journal
   (``replay=True``); one still queued is ignored (its answer will come); the same id with a
-  different target is rejected with ``duplicate_conflict``;
+  different target, mission or motion is rejected with ``duplicate_conflict`` (the first such
+  reuse of an id is journaled as a ``conflict`` record; later ones only logged);
+* rejections of requests that never moved the arm (off the field, out of reach) are not
+  journaled: the last :attr:`Executor.max_recent_rejections` of them are kept in memory (least
+  recently used dropped first) to answer duplicates and journal queries; an older one asked
+  again is simply judged again (the same target gets the same answer);
+* a journal write that fails (a full disk) is answered with a ``storage_error`` rejection and
+  makes the status ``unhealthy``; the request is kept (in memory, in order) and its write
+  retried every ``storage_retry_s`` seconds, so it is carried out and answered once the disk
+  has room again -- a reading already taken is kept and published, never taken twice; a
+  duplicate meanwhile is answered ``storage_error`` again;
 * :class:`~protocol.messages.Abort` drops the queued requests of a mission (answered
   ``aborted``) and homes the arm; with ``emergency=True`` it halts the motors at once, latches
   the STOPPED state (journaled, so it survives restarts) and refuses everything until
@@ -35,7 +45,7 @@ import time
 from collections.abc import Callable
 
 from edge.driver import Driver, DriverError, EmergencyStopped
-from edge.journal import Accepted, Journal
+from edge.journal import Accepted, Journal, JournalWriteError
 from protocol import errors
 from protocol.kinematics import Kinematics, UnreachableError
 from protocol.messages import (
@@ -66,6 +76,18 @@ CHANNEL_KINDS: dict[str, tuple[type[Message], ...]] = {
 }
 """Command channel -> message classes accepted on it (as :meth:`protocol.keys.Keys.kinds_for`)."""
 
+ANSWER_REASONS = frozenset(
+    {Reason.ABORTED, Reason.STOPPED, Reason.DRIVER_ERROR, Reason.OUT_OF_REACH, Reason.JOINT_LIMIT}
+)
+"""Rejection reasons that can be the journaled final answer of an accepted request (the server
+fsyncs these to the protocol log before publishing; :mod:`edge.recovery` recovers them)."""
+
+MAX_RECENT_REJECTIONS = 1024
+"""Default number of recent rejections of never-accepted requests kept for duplicates."""
+
+STORAGE_RETRY_S = 1.0
+"""Default seconds between retries of a journal write that failed."""
+
 _HOME = object()  # queue marker: return the arm home
 
 Field = tuple[tuple[float, float], tuple[float, float]]
@@ -81,6 +103,30 @@ def _error_reason(exc: errors.ProtocolError) -> Reason:
     return Reason.MALFORMED
 
 
+@dataclasses.dataclass(frozen=True)
+class _Recent:
+    """A recent rejection of a request that never moved the arm, for its duplicates."""
+
+    rejection: Rejection
+    target: tuple[float, float]
+    mission: str
+    motion: str
+
+
+@dataclasses.dataclass
+class _Unwritten:
+    """A journal write that failed and is retried: ``kind`` is "accept" (``acc`` not yet
+    journaled), "start" (``acc`` to run again), "answer" (``msg`` to journal, then publish) or
+    "state" (``write`` re-applies an estop / abort record)."""
+
+    kind: str
+    rid: str = ""
+    acc: Accepted | None = None
+    msg: Reading | Rejection | None = None
+    write: Callable[[], None] | None = None
+    notified: bool = False
+
+
 class Executor:
     """Runs measure requests on ``driver``, journaling to ``journal``.
 
@@ -88,7 +134,9 @@ class Executor:
     :class:`Reading`, :class:`Rejection` and :class:`Status`.  ``kinematics`` defaults to the
     driver's own (``driver.kinematics``) so validation and motion use one geometry.
     ``field`` bounds the targets (cm).  ``max_queue`` caps waiting requests (further ones get
-    ``queue_full``).
+    ``queue_full``).  ``max_recent_rejections``: rejections of never-accepted requests kept in
+    memory for duplicates.  ``storage_retry_s``: seconds between retries of a failed journal
+    write.
     """
 
     def __init__(
@@ -101,6 +149,8 @@ class Executor:
         field: Field = ((0.0, 20.0), (0.0, 30.0)),
         sequencer: Sequencer | None = None,
         max_queue: int = 4096,
+        max_recent_rejections: int = MAX_RECENT_REJECTIONS,
+        storage_retry_s: float = STORAGE_RETRY_S,
     ) -> None:
         self.driver = driver
         self.journal = journal
@@ -108,6 +158,8 @@ class Executor:
         self.field = field
         self.sequencer = sequencer or Sequencer("edge")
         self.max_queue = int(max_queue)
+        self.max_recent_rejections = int(max_recent_rejections)
+        self.storage_retry_s = float(storage_retry_s)
         self._publish_raw = publish
         self._cv = threading.Condition(threading.RLock())
         self._queue: collections.deque[Accepted | object] = collections.deque()
@@ -117,8 +169,25 @@ class Executor:
         self._mission = ""
         self._running = False
         self._thread: threading.Thread | None = None
+        self.recent_rejections: collections.OrderedDict[str, _Recent] = (
+            collections.OrderedDict()
+        )
+        """Recent rejections of never-accepted requests by request id (bounded LRU)."""
+        self._unwritten: collections.deque[_Unwritten] = collections.deque()
+        self._unwritten_ids: dict[str, _Unwritten] = {}
+        self._next_retry = 0.0
+        self._storage_problem: str | None = None
+        self._estop_mem: bool | None = None  # latch not yet journaled (write failed)
+        self._aborted_mem: dict[str, bool] = {}  # mission aborts not yet journaled
         self.rejected = 0
         """Commands rejected so far (any reason)."""
+        self.storage_errors = 0
+        """Journal writes that failed so far."""
+
+    @property
+    def mission(self) -> str:
+        """The current mission id (from the last MissionStart; "" before any)."""
+        return self._mission
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -129,7 +198,7 @@ class Executor:
                 return
             self.driver.sync_readings(self.journal.n_readings)
             pending = self.journal.pending()
-            if self.journal.estop:
+            if self._stopped():
                 self.driver.emergency_stop()
                 for acc in pending:
                     self._answer_rejection(acc, Reason.ABORTED, "emergency stop latched")
@@ -154,17 +223,37 @@ class Executor:
             self._cv.notify_all()
         if self._thread is not None:
             self._thread.join(timeout)
+        if self._unwritten:
+            log.error("stopping with %d journal write(s) still failing; accepted requests are "
+                      "redone from the journal on restart", len(self._unwritten))
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
-        """Block until nothing is queued or running; False on timeout."""
+        """Block until nothing is queued, running or waiting for the journal; False on
+        timeout."""
         deadline = time.monotonic() + timeout
         with self._cv:
-            while self._queue or self._current is not None:
+            while self._queue or self._current is not None or self._unwritten:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                self._cv.wait(left)
+                self._cv.wait(min(left, 0.05))
         return True
+
+    # ------------------------------------------------------------------ state
+
+    def _stopped(self) -> bool:
+        """The emergency-stop latch (journaled, or set while the journal could not be written)."""
+        return self.journal.estop if self._estop_mem is None else self._estop_mem
+
+    def _aborted(self, mission: str) -> bool:
+        if mission in self._aborted_mem:
+            return self._aborted_mem[mission]
+        return mission in self.journal.aborted_missions
+
+    @property
+    def healthy(self) -> bool:
+        """False while a journal write is failing (see the module docstring)."""
+        return self._storage_problem is None
 
     # ------------------------------------------------------------------ publishing
 
@@ -175,18 +264,26 @@ class Executor:
         except Exception:  # a transport failure must not kill the executor
             log.exception("publishing %s failed", msg.KIND)
 
+    def _send(self, stamped: Message) -> None:
+        try:
+            self._publish_raw(stamped)
+        except Exception:
+            log.exception("publishing %s failed", stamped.KIND)
+
     def status(self) -> Status:
         """Current :class:`Status` (unstamped)."""
         with self._cv:
-            if self.journal.estop:
+            if self._stopped():
                 state = EdgeState.STOPPED
             elif not self._running:
                 state = EdgeState.STOPPING if self._thread is not None else EdgeState.STARTING
+            elif self._storage_problem is not None:
+                state = EdgeState.UNHEALTHY
             elif self._queue or self._current is not None:
                 state = EdgeState.BUSY
             else:
                 state = EdgeState.IDLE
-            depth = sum(1 for q in self._queue if q is not _HOME)
+            depth = sum(1 for q in self._queue if q is not _HOME) + len(self._unwritten_ids)
             return Status(
                 mission=self._mission,
                 state=state,
@@ -200,6 +297,11 @@ class Executor:
         """Publish the current status (heartbeat)."""
         self._publish(self.status())
 
+    def reject(self, request_id: str, reason: Reason, message: str, mission: str = "") -> None:
+        """Publish a (not journaled) rejection of a command the transport refused itself
+        (e.g. an oversized payload)."""
+        self._reject(request_id, reason, message, mission)
+
     def _reject(
         self, request_id: str, reason: Reason, message: str, mission: str = ""
     ) -> Rejection:
@@ -209,19 +311,113 @@ class Executor:
         self._publish(rej)
         return rej
 
+    # ------------------------------------------------------------------ storage failures
+
+    def _storage_failed(self, exc: JournalWriteError, item: _Unwritten | None) -> None:
+        """Called with the lock held: a journal write failed; keep ``item`` for a retry and
+        tell the requester (once per item; duplicates are told again in _on_target)."""
+        self.storage_errors += 1
+        first = self._storage_problem is None
+        self._storage_problem = str(exc)
+        self._next_retry = time.monotonic() + self.storage_retry_s
+        if item is not None:
+            if item.rid and item.rid in self._unwritten_ids:
+                pass  # already waiting (e.g. a retried start failed again)
+            else:
+                self._unwritten.append(item)
+                if item.rid:
+                    self._unwritten_ids[item.rid] = item
+            if item.rid and not item.notified:
+                item.notified = True
+                mission = item.acc.mission if item.acc else (item.msg.mission if item.msg else "")
+                self._storage_rejection(item.rid, mission)
+        if first:
+            log.error("journal write failed (%s): the edge is unhealthy; retrying every %g s",
+                      exc, self.storage_retry_s)
+            self.publish_status()
+        self._cv.notify_all()
+
+    def _storage_rejection(self, rid: str, mission: str) -> None:
+        self._reject(
+            rid,
+            Reason.STORAGE_ERROR,
+            f"the edge cannot write its journal ({self._storage_problem}); it keeps request "
+            f"{rid} and answers it once the journal can be written again",
+            mission,
+        )
+
+    def _storage_ok(self) -> None:
+        """Called with the lock held after a successful journal write."""
+        if self._storage_problem is not None and not self._unwritten:
+            self._storage_problem = None
+            log.warning("journal writes succeed again: the edge is healthy")
+            self.publish_status()
+
+    def _retry_unwritten(self) -> None:
+        """Retry the failed journal writes, in order, until one fails again."""
+        sends: list[Message] = []
+        restart: list[Accepted] = []
+        wrote = False
+        with self._cv:
+            while self._unwritten:
+                item = self._unwritten[0]
+                try:
+                    if item.kind == "accept":
+                        self.journal.accept(item.acc)  # type: ignore[arg-type]
+                        self._queue.append(item.acc)
+                        self._queued_ids.add(item.rid)
+                        wrote = True
+                    elif item.kind == "start":
+                        restart.append(item.acc)  # type: ignore[arg-type]
+                    elif item.kind == "answer":
+                        self.journal.answer(item.msg)  # type: ignore[arg-type]
+                        sends.append(item.msg)  # type: ignore[arg-type]
+                        self._queued_ids.discard(item.rid)
+                        wrote = True
+                    else:
+                        item.write()  # type: ignore[misc]
+                        wrote = True
+                except JournalWriteError as exc:
+                    self._storage_failed(exc, None)
+                    break
+                except Exception:  # e.g. answered meanwhile: nothing left to write
+                    log.exception("retrying the journal write of %s failed", item.rid or item.kind)
+                self._unwritten.popleft()
+                self._unwritten_ids.pop(item.rid, None)
+            self._queue.extendleft(reversed(restart))
+            if wrote:
+                self._storage_ok()
+            self._next_retry = time.monotonic() + self.storage_retry_s
+            self._cv.notify_all()
+        for msg in sends:
+            log.info("request %s answered after its journal write succeeded", msg.request_id)
+            self._send(msg)
+
+    # ------------------------------------------------------------------ answers
+
     def _answer_rejection(self, acc: Accepted, reason: Reason, message: str) -> None:
         """Final (journaled) rejection of an accepted request."""
         rej = Rejection(
             mission=acc.mission, request_id=acc.request_id, reason=reason, message=message
         )
         stamped = self.sequencer.stamp(rej)
-        self.journal.answer(stamped)
         self.rejected += 1
         log.warning("request %s ended: %s (%s)", acc.request_id, reason.value, message)
-        try:
-            self._publish_raw(stamped)
-        except Exception:
-            log.exception("publishing rejection failed")
+        self._answer(stamped, acc)
+
+    def _answer(self, stamped: Reading | Rejection, acc: Accepted) -> None:
+        """Journal a final answer, then publish it; if the journal cannot be written, keep it
+        (retried) and answer ``storage_error`` for now."""
+        with self._cv:
+            try:
+                self.journal.answer(stamped)
+            except JournalWriteError as exc:
+                self._storage_failed(
+                    exc, _Unwritten("answer", acc.request_id, acc=acc, msg=stamped)
+                )
+                return
+            self._storage_ok()
+        self._send(stamped)
 
     # ------------------------------------------------------------------ commands
 
@@ -255,7 +451,7 @@ class Executor:
         elif isinstance(msg, MissionStart):
             with self._cv:
                 self._mission = msg.mission
-                self.journal.set_aborted(msg.mission, False)
+                self._set_aborted(msg.mission, False)
             log.info("mission %r started", msg.mission)
             self.publish_status()
         elif isinstance(msg, MissionStop):
@@ -269,18 +465,46 @@ class Executor:
                 getattr(msg, "request_id", ""), Reason.UNEXPECTED_KIND, f"{msg.KIND} is no command"
             )
 
+    def _mismatch(self, known: tuple[tuple[float, float] | None, str | None, str | None],
+                  x: float, y: float, mission: str, motion: str) -> str:
+        """What differs between a request id's first use and this one ("" if nothing)."""
+        target, kmission, kmotion = known
+        if target is not None and (target[0] != x or target[1] != y):
+            return (f"target ({target[0]:g}, {target[1]:g}) cm, not ({x:g}, {y:g}) cm")
+        if kmission is not None and kmission != mission:
+            return f"mission {kmission!r}, not {mission!r}"
+        if kmotion is not None and kmotion != motion:
+            return f"motion {kmotion!r}, not {motion!r}"
+        return ""
+
+    def _conflict(self, rid: str, mission: str, what: str) -> None:
+        self._reject(rid, Reason.DUPLICATE_CONFLICT,
+                     f"request id {rid!r} was already used for {what}", mission)
+
     def _on_target(self, rid: str, x: float, y: float, mission: str, motion: Motion) -> None:
+        motion_s = str(motion)
         with self._cv:
+            waiting = self._unwritten_ids.get(rid)
+            if waiting is not None:
+                acc = waiting.acc
+                known = (None, None, None) if acc is None else (
+                    (acc.x, acc.y), acc.mission, acc.motion)
+                what = self._mismatch(known, x, y, mission, motion_s)
+                if what:
+                    self._conflict(rid, mission, what)
+                else:
+                    self._storage_rejection(rid, mission)
+                return
             if self.journal.known(rid):
-                known = self.journal.target_of(rid)
-                if known is not None and (known[0] != x or known[1] != y):
-                    self._reject(
-                        rid,
-                        Reason.DUPLICATE_CONFLICT,
-                        f"request id {rid!r} was already used for target "
-                        f"({known[0]:g}, {known[1]:g}) cm, not ({x:g}, {y:g}) cm",
-                        mission,
-                    )
+                kmission, kmotion = self.journal.identity_of(rid)
+                what = self._mismatch((self.journal.target_of(rid), kmission, kmotion),
+                                      x, y, mission, motion_s)
+                if what:
+                    self._conflict(rid, mission, what)
+                    try:
+                        self.journal.conflict(rid, mission, (x, y), motion_s)
+                    except JournalWriteError as exc:
+                        log.warning("conflict on %s not journaled: %s", rid, exc)
                     return
                 answer = self.journal.answer_of(rid)
                 if answer is None:
@@ -289,19 +513,26 @@ class Executor:
                 log.info("duplicate request %s answered from the journal", rid)
                 self._publish(dataclasses.replace(answer, replay=True))
                 return
-            if self.journal.estop:
+            recent = self.recent_rejections.get(rid)
+            if recent is not None:
+                self.recent_rejections.move_to_end(rid)
+                what = self._mismatch((recent.target, recent.mission, recent.motion),
+                                      x, y, mission, motion_s)
+                if what:
+                    self._conflict(rid, mission, what)
+                else:
+                    self._publish(dataclasses.replace(recent.rejection, replay=True))
+                return
+            if self._stopped():
                 self._reject(rid, Reason.STOPPED, "emergency stop latched; send reset", mission)
                 return
-            if mission in self.journal.aborted_missions:
+            if self._aborted(mission):
                 self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
                 return
             (x0, x1), (y0, y1) = self.field
             if not (x0 <= x <= x1 and y0 <= y <= y1):
-                self._final_rejection(
-                    rid,
-                    mission,
-                    (x, y),
-                    Reason.OFF_FIELD,
+                self._refuse_target(
+                    rid, mission, (x, y), motion_s, Reason.OFF_FIELD,
                     f"target ({x:g}, {y:g}) cm is outside the field "
                     f"[{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] cm",
                 )
@@ -309,31 +540,72 @@ class Executor:
             try:
                 self.kinematics.inverse(x, y)
             except UnreachableError as exc:
-                self._final_rejection(rid, mission, (x, y), exc.reason, str(exc))
+                self._refuse_target(rid, mission, (x, y), motion_s, exc.reason, str(exc))
                 return
-            if len(self._queued_ids) >= self.max_queue:
+            if len(self._queued_ids) + len(self._unwritten_ids) >= self.max_queue:
                 self._reject(rid, Reason.QUEUE_FULL, f"{self.max_queue} requests waiting", mission)
                 return
-            acc = Accepted(rid, mission, float(x), float(y), str(motion), time.time())
-            self.journal.accept(acc)
+            acc = Accepted(rid, mission, float(x), float(y), motion_s, time.time())
+            try:
+                self.journal.accept(acc)
+            except JournalWriteError as exc:
+                self._storage_failed(exc, _Unwritten("accept", rid, acc=acc))
+                return
+            self._storage_ok()
             self._queue.append(acc)
             self._queued_ids.add(rid)
             self._cv.notify_all()
 
-    def _final_rejection(
-        self, rid: str, mission: str, target: tuple[float, float], reason: Reason, text: str
-    ) -> None:
-        """A permanent rejection (off field, unreachable): journaled so duplicates match."""
+    def _refuse_target(self, rid: str, mission: str, target: tuple[float, float], motion: str,
+                       reason: Reason, text: str) -> None:
+        """A permanent rejection of a target (off field, unreachable), kept among the recent
+        rejections (bounded; not journaled: the arm never moved) so that duplicates match."""
         rej = self.sequencer.stamp(
             Rejection(mission=mission, request_id=rid, reason=reason, message=text)
         )
-        self.journal.answer(rej, target=target)
+        self.recent_rejections[rid] = _Recent(rej, target, mission, motion)
+        while len(self.recent_rejections) > self.max_recent_rejections:
+            self.recent_rejections.popitem(last=False)
         self.rejected += 1
         log.warning("rejecting %s: %s (%s)", rid, reason.value, text)
+        self._send(rej)
+
+    def _set_aborted(self, mission: str, aborted: bool) -> None:
+        """Journal a mission's abort latch; if the journal cannot be written, hold it in memory
+        and retry the write."""
+        if self._aborted(mission) == aborted:
+            return
         try:
-            self._publish_raw(rej)
-        except Exception:
-            log.exception("publishing rejection failed")
+            self.journal.set_aborted(mission, aborted)
+        except JournalWriteError as exc:
+            self._aborted_mem[mission] = aborted
+
+            def write() -> None:
+                self.journal.set_aborted(mission, self._aborted_mem[mission])
+                del self._aborted_mem[mission]
+
+            self._storage_failed(exc, _Unwritten("state", write=write))
+            return
+        self._aborted_mem.pop(mission, None)
+        self._storage_ok()
+
+    def _set_estop(self, on: bool) -> None:
+        """Journal the emergency-stop latch (held in memory while the journal fails)."""
+        if self._stopped() == on:
+            return
+        try:
+            self.journal.set_estop(on)
+        except JournalWriteError as exc:
+            self._estop_mem = on
+
+            def write() -> None:
+                self.journal.set_estop(bool(self._estop_mem))
+                self._estop_mem = None
+
+            self._storage_failed(exc, _Unwritten("state", write=write))
+            return
+        self._estop_mem = None
+        self._storage_ok()
 
     def _drop_queued(self, mission: str, why: str) -> int:
         """Answer ``aborted`` to every queued request of ``mission`` ('' = all); returns count."""
@@ -347,18 +619,29 @@ class Executor:
             elif item is not _HOME:
                 keep.append(item)
         self._queue = keep
+        for item in list(self._unwritten):  # accepted (or not yet journaled) and waiting
+            if item.kind in ("accept", "start") and item.acc is not None and (
+                not mission or item.acc.mission == mission
+            ):
+                self._unwritten.remove(item)
+                self._unwritten_ids.pop(item.rid, None)
+                if item.kind == "start":
+                    self._answer_rejection(item.acc, Reason.ABORTED, why)
+                else:  # never journaled: nothing to answer for good
+                    self._reject(item.rid, Reason.ABORTED, why, item.acc.mission)
+                dropped += 1
         return dropped
 
     def _on_abort(self, msg: Abort) -> None:
         with self._cv:
             if msg.emergency:
                 self.driver.emergency_stop()
-                self.journal.set_estop(True)
+                self._set_estop(True)
                 n = self._drop_queued("", "emergency stop")
                 log.error("EMERGENCY STOP (%s); %d queued request(s) dropped", msg.message, n)
             else:
                 if msg.mission:
-                    self.journal.set_aborted(msg.mission, True)
+                    self._set_aborted(msg.mission, True)
                 n = self._drop_queued(msg.mission, f"mission aborted: {msg.message}".strip(": "))
                 self._queue.append(_HOME)
                 log.warning("abort of mission %r: %d queued request(s) dropped", msg.mission, n)
@@ -367,7 +650,7 @@ class Executor:
 
     def _on_reset(self, msg: Reset) -> None:
         with self._cv:
-            self.journal.set_estop(False)
+            self._set_estop(False)
             self.driver.clear_stop()
             self._queue.append(_HOME)
             self._cv.notify_all()
@@ -376,16 +659,28 @@ class Executor:
 
     # ------------------------------------------------------------------ worker
 
+    def _retry_due(self) -> bool:
+        return bool(self._unwritten) and time.monotonic() >= self._next_retry
+
     def _worker(self) -> None:
         while True:
             with self._cv:
-                while self._running and not self._queue:
-                    self._cv.wait(0.5)
+                while self._running and not self._queue and not self._retry_due():
+                    wait = 0.5
+                    if self._unwritten:
+                        wait = min(wait, max(0.0, self._next_retry - time.monotonic()))
+                    self._cv.wait(wait)
                 if not self._running:
                     return
-                item = self._queue.popleft()
-                if isinstance(item, Accepted):
-                    self._current = item.request_id
+                if self._retry_due():
+                    item: Accepted | object | None = None
+                else:
+                    item = self._queue.popleft()
+                    if isinstance(item, Accepted):
+                        self._current = item.request_id
+            if item is None:
+                self._retry_unwritten()
+                continue
             try:
                 if item is _HOME:
                     self._home()
@@ -396,15 +691,16 @@ class Executor:
             finally:
                 with self._cv:
                     if isinstance(item, Accepted):
-                        self._queued_ids.discard(item.request_id)
-                        self._last_done = item.request_id
+                        if item.request_id not in self._unwritten_ids:
+                            self._queued_ids.discard(item.request_id)
+                            self._last_done = item.request_id
                     self._current = None
                     self._cv.notify_all()
             if isinstance(item, Accepted):
                 self.publish_status()
 
     def _home(self) -> None:
-        if self.journal.estop:
+        if self._stopped():
             return
         try:
             self.driver.home()
@@ -414,7 +710,7 @@ class Executor:
     def _execute(self, acc: Accepted) -> None:
         if self.journal.answer_of(acc.request_id) is not None:  # answered meanwhile (abort)
             return
-        if self.journal.estop:
+        if self._stopped():
             self._answer_rejection(acc, Reason.STOPPED, "emergency stop latched")
             return
         kin = self.kinematics
@@ -425,7 +721,13 @@ class Executor:
             return
         motors = kin.motor_rotations(joints)
         direct = acc.motion == Motion.DIRECT.value
-        self.journal.start(acc.request_id)
+        with self._cv:
+            try:
+                self.journal.start(acc.request_id)
+            except JournalWriteError as exc:  # the arm has not moved: run it again later
+                self._storage_failed(exc, _Unwritten("start", acc.request_id, acc=acc))
+                return
+            self._storage_ok()
         move_time = 0.0
         try:
             if not direct:
@@ -446,35 +748,39 @@ class Executor:
             self._answer_rejection(acc, Reason.DRIVER_ERROR, f"sensor returned {value}")
             return
         rx, ry, _ = kin.forward(reached)
-        reading = Reading(
-            mission=acc.mission,
-            request_id=acc.request_id,
-            target_x=acc.x,
-            target_y=acc.y,
-            x=rx,
-            y=ry,
-            value=value,
-            joints=tuple(reached),  # type: ignore[arg-type]
-            motors=kin.motor_rotations(reached),
-            move_time=move_time,
-            t_received=acc.t_received,
-            t_read=t_read,
-            motion=Motion(acc.motion),
-        )
-        stamped = self.sequencer.stamp(reading)
-        self.journal.answer(stamped)
         try:
-            self._publish_raw(stamped)
-        except Exception:
-            log.exception("publishing reading failed")
+            reading = Reading(
+                mission=acc.mission,
+                request_id=acc.request_id,
+                target_x=acc.x,
+                target_y=acc.y,
+                x=rx,
+                y=ry,
+                value=value,
+                joints=tuple(reached),  # type: ignore[arg-type]
+                motors=kin.motor_rotations(reached),
+                move_time=move_time,
+                t_received=acc.t_received,
+                t_read=t_read,
+                motion=Motion(acc.motion),
+            )
+        except errors.ProtocolError as exc:  # e.g. a sensor value outside the reading range
+            self._answer_rejection(acc, Reason.DRIVER_ERROR, f"reading out of range: {exc}")
+            return
+        self._answer(self.sequencer.stamp(reading), acc)
 
     # ------------------------------------------------------------------ journal queries
 
     def journal_answers(
         self, ids: tuple[str, ...] = (), mission: str | None = None
     ) -> list[Reading | Rejection]:
-        """Journaled answers (stamped, ``replay=True``) for a journal query."""
+        """Journaled answers (stamped, ``replay=True``) for a journal query, followed by the
+        recent rejections of never-accepted requests that match (see the module docstring)."""
+        found = self.journal.answers(ids, mission)
+        with self._cv:
+            wanted = set(ids)
+            recent = [r.rejection for rid, r in self.recent_rejections.items()
+                      if (not ids or rid in wanted) and (mission is None or r.mission == mission)]
         return [
-            self.sequencer.stamp(dataclasses.replace(m, replay=True))
-            for m in self.journal.answers(ids, mission)
+            self.sequencer.stamp(dataclasses.replace(m, replay=True)) for m in [*found, *recent]
         ]

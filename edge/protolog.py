@@ -8,10 +8,20 @@ the wire (malformed payloads too: received bytes are logged before decoding); it
 when it was logged, its publish time and sequence the message's own ``time`` and ``seq`` when
 it decodes as a msgpack map (else the log time and 0).
 
-Crash safety: :meth:`ProtocolLog.log` with ``sync=True`` (the server does it for every Reading
-and Rejection it sends) ends the open chunk and fsyncs, so a process killed with SIGKILL leaves
-every such message readable in the file's completed chunks.  :meth:`ProtocolLog.close` finishes
-the file (summary, indexes, footer).  Thread-safe.
+A received payload larger than :data:`~protocol.messages.MAX_MESSAGE_BYTES` is not logged byte
+for byte: :meth:`ProtocolLog.log_oversize` logs its size and SHA-256 on
+``/protocol/edge/oversize/<key>`` (a msgpack map ``{"size", "sha256"}``), so a flood of huge
+payloads cannot fill the disk.
+
+Crash safety: :meth:`ProtocolLog.log` with ``sync=True`` (the server does it for every answer
+it sends: each Reading, and each Rejection that ends an accepted request) ends the open chunk
+and fsyncs, so a process killed with SIGKILL leaves every such message readable in the file's
+completed chunks.  :meth:`ProtocolLog.close` finishes the file (summary, indexes, footer).
+Thread-safe.
+
+Reading back (:func:`protocol_log_paths`, :func:`read_sent`): the edge reads its earlier logs
+at start-up, finished or cut short by a kill, to recover answers its journal lost
+(:mod:`edge.recovery`).
 """
 
 from __future__ import annotations
@@ -19,17 +29,23 @@ from __future__ import annotations
 import importlib.metadata
 import logging
 import os
+import re
 import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 _log = logging.getLogger(__name__)
 
 PREFIX = "/protocol/edge"
-DIRECTIONS = ("sent", "received")
+DIRECTIONS = ("sent", "received", "oversize")
+"""Channel groups: messages sent, payloads received, and oversized payloads (size + hash)."""
 
 
 def software_version() -> str:
@@ -105,6 +121,11 @@ class ProtocolLog:
                 self.failures += 1
                 _log.error("protocol log %s: write failed (%s); message not logged", self.path, exc)
 
+    def log_oversize(self, key: str, size: int, sha256: str) -> None:
+        """Log a received payload too large to keep as its ``size`` (bytes) and ``sha256`` (hex
+        digest) on ``/protocol/edge/oversize/<key>`` instead of its bytes."""
+        self.log("oversize", key, msgpack.packb({"size": int(size), "sha256": str(sha256)}))
+
     def _write(self, topic: str, direction: str, key: str, payload: bytes, now: int,
                publish_time: int, seq: int, sync: bool) -> None:
         cid = self._channels.get(topic)
@@ -145,3 +166,63 @@ class ProtocolLog:
                     os.fsync(self._file.fileno())
             finally:
                 self._file.close()
+
+
+# --------------------------------------------------------------------------- reading back
+
+
+def protocol_log_paths(base: str | os.PathLike) -> list[Path]:
+    """The existing protocol logs of one edge configuration, oldest first: ``base`` and the
+    numbered ``<stem>.<n><suffix>`` that :func:`free_path` created beside it (ascending n)."""
+    base = Path(base)
+    rx = re.compile(re.escape(base.stem) + r"\.(\d+)" + re.escape(base.suffix) + "$")
+    numbered = []
+    if base.parent.is_dir():
+        for p in base.parent.iterdir():
+            m = rx.fullmatch(p.name)
+            if m and p.is_file():
+                numbered.append((int(m.group(1)), p))
+    return ([base] if base.is_file() else []) + [p for _, p in sorted(numbered)]
+
+
+@dataclass
+class SentLog:
+    """What :func:`read_sent` found in one protocol log."""
+
+    path: Path
+    instrument: str | None = None
+    messages: list[tuple[str, bytes]] = field(default_factory=list)
+    """(Zenoh key, payload) of every message sent on the keys asked for, in file order."""
+    complete: bool = True
+    """False if the file ended early or damaged (e.g. the edge was killed); ``problem`` says."""
+    problem: str = ""
+
+
+def read_sent(path: str | os.PathLike, keys: set[str] | frozenset[str]) -> SentLog:
+    """Every message a protocol log holds as *sent* on one of the Zenoh ``keys``, reading the
+    file record by record (a log cut short by SIGKILL yields its completed chunks)."""
+    out = SentLog(Path(path))
+    topics = {f"{PREFIX}/sent/{k.strip('/')}": k for k in keys}
+    wanted: dict[int, str] = {}
+    try:
+        with open(path, "rb") as f:
+            reader = StreamReader(f, validate_crcs=True, record_size_limit=256 << 20)
+            for rec in reader.records:
+                if isinstance(rec, Message):
+                    key = wanted.get(rec.channel_id)
+                    if key is not None:
+                        out.messages.append((key, rec.data))
+                elif isinstance(rec, Channel) and rec.topic in topics:
+                    wanted[rec.id] = topics[rec.topic]
+                elif isinstance(rec, Metadata) and rec.name == "edge":
+                    out.instrument = rec.metadata.get("instrument")
+    except Exception as exc:  # noqa: BLE001 - an unfinished or damaged file: keep what was read
+        out.complete = False
+        out.problem = f"{type(exc).__name__}: {exc}"[:200]
+    return out
+
+
+def iter_sent(paths: list[Path], keys: set[str] | frozenset[str]) -> Iterator[SentLog]:
+    """:func:`read_sent` of each of ``paths``."""
+    for p in paths:
+        yield read_sent(p, keys)

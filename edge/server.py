@@ -3,7 +3,11 @@
 Declared entities (keys from :mod:`protocol.keys`):
 
 * subscriber on ``ii/<i>/cmd/*``: measure and mission commands go through one dispatcher thread
-  (in arrival order, never blocking Zenoh's callback threads); ``cmd/abort`` is handled at once
+  (never blocking Zenoh's callback threads) from two bounded inboxes: the *mission* inbox, for
+  mission commands and for commands of the current mission (the id of the last MissionStart),
+  is always served first; every other command waits in the *other* inbox, so a flood from
+  elsewhere cannot delay the mission (each inbox in arrival order, ``max_inbox`` commands each;
+  a command arriving at a full inbox is dropped and counted); ``cmd/abort`` is handled at once
   in the callback, so an emergency stop does not wait behind a long batch;
 * advanced publishers (congestion control BLOCK) on ``ii/<i>/data/reading`` and
   ``ii/<i>/data/rejection`` with a cache of
@@ -16,9 +20,13 @@ Declared entities (keys from :mod:`protocol.keys`):
 * queryable ``ii/<i>/query/journal``: replies with journaled answers (see :mod:`protocol.keys`;
   every reply has the same key, so query with ``consolidation=zenoh.ConsolidationMode.NONE``).
 
+A command payload larger than :data:`~protocol.messages.MAX_MESSAGE_BYTES` is refused at once
+(``oversize``), before it is logged, queued or decoded.
+
 With a ``protocol_log`` (:class:`edge.protolog.ProtocolLog`) every command payload is logged as
-received (before decoding) and every message published or replied as sent; a Reading or
-Rejection is fsynced to the log before it is published.
+received (before decoding; an oversized one as its size and SHA-256 only) and every message
+published or replied as sent; an answer (a Reading, or a Rejection ending an accepted request:
+:data:`edge.executor.ANSWER_REASONS`) is fsynced to the log before it is published.
 
 :meth:`EdgeServer.close` undeclares everything and closes the session (a session left open
 hangs interpreter exit).
@@ -26,21 +34,32 @@ hangs interpreter exit).
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import logging
-import queue
 import threading
 
+import msgpack
 import zenoh
 import zenoh.ext as zext
 
 from edge.driver import Driver
-from edge.executor import Executor, Field
+from edge.executor import ANSWER_REASONS, Executor, Field
 from edge.journal import Journal
 from edge.protolog import ProtocolLog
 from protocol.errors import KeyExprError
 from protocol.keys import Keys, parse_journal_parameters
 from protocol.kinematics import Kinematics
-from protocol.messages import Message, Reading, Rejection, Sequencer, Status, encode
+from protocol.messages import (
+    MAX_MESSAGE_BYTES,
+    Message,
+    Reading,
+    Reason,
+    Rejection,
+    Sequencer,
+    Status,
+    encode,
+)
 from protocol.session import zenoh_config  # noqa: F401 - re-exported for callers
 
 log = logging.getLogger("edge.server")
@@ -85,7 +104,14 @@ class EdgeServer:
             field=field,
             sequencer=self.sequencer,
         )
-        self._inbox: queue.Queue[tuple[str, bytes] | None] = queue.Queue(max_inbox)
+        self.max_inbox = int(max_inbox)
+        self._inbox_cv = threading.Condition()
+        self._mission_inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._other_inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.dropped = 0
+        """Commands dropped because their inbox was full."""
+        self.oversize = 0
+        """Oversized command payloads refused."""
         self._stop = threading.Event()
         self._closed = False
         self._lock = threading.Lock()
@@ -152,10 +178,8 @@ class EdgeServer:
         if self._subscriber is not None:
             self._undeclare(self._subscriber)
         self._stop.set()
-        try:
-            self._inbox.put_nowait(None)
-        except queue.Full:
-            pass
+        with self._inbox_cv:
+            self._inbox_cv.notify_all()
         for t in self._threads:
             t.join(5.0)
         self.executor.stop()
@@ -202,29 +226,56 @@ class EdgeServer:
                 return
             data = encode(msg)
             if self.protocol_log is not None:  # logged (and synced) before the ground can see it
-                sync = not isinstance(msg, Status)
-                self.protocol_log.log("sent", str(pub.key_expr), data, sync=sync)
+                self.protocol_log.log("sent", str(pub.key_expr), data, sync=_is_answer(msg))
             pub.put(data)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         channel = key.rsplit("/", 1)[-1] if key.startswith(self.keys.base + "/cmd/") else key
+        size = len(sample.payload)
+        if size > MAX_MESSAGE_BYTES:  # before logging, queueing or decoding anything
+            self._refuse_oversize(key, sample.payload.to_bytes())
+            return
         payload = sample.payload.to_bytes()
         if self.protocol_log is not None:
             self.protocol_log.log("received", key, payload)
         if channel == "abort":
             self.executor.handle("abort", payload)
             return
-        try:
-            self._inbox.put_nowait((channel, payload))
-        except queue.Full:
-            log.error("command inbox full: dropping a %d-byte command on %s", len(payload), key)
+        current = self.executor.mission
+        urgent = channel == "mission" or (bool(current) and _mission_of(payload) == current)
+        inbox = self._mission_inbox if urgent else self._other_inbox
+        with self._inbox_cv:
+            if len(inbox) >= self.max_inbox:
+                self.dropped += 1
+                full = True
+            else:
+                inbox.append((channel, payload))
+                full = False
+                self._inbox_cv.notify()
+        if full:
+            log.error("command inbox (%s) full: dropping a %d-byte command on %s",
+                      "mission" if urgent else "other", size, key)
+
+    def _refuse_oversize(self, key: str, payload: bytes) -> None:
+        self.oversize += 1
+        digest = hashlib.sha256(payload).hexdigest()
+        if self.protocol_log is not None:
+            self.protocol_log.log_oversize(key, len(payload), digest)
+        self.executor.reject(
+            "", Reason.OVERSIZE,
+            f"payload: {len(payload)} bytes exceed {MAX_MESSAGE_BYTES} (sha256 {digest[:16]}...)",
+        )
 
     def _dispatch(self) -> None:
         while True:
-            item = self._inbox.get()
-            if item is None or self._stop.is_set():
-                return
+            with self._inbox_cv:
+                while not (self._mission_inbox or self._other_inbox or self._stop.is_set()):
+                    self._inbox_cv.wait(0.5)
+                if self._stop.is_set():
+                    return
+                inbox = self._mission_inbox or self._other_inbox
+                item = inbox.popleft()
             self.executor.handle(*item)
 
     def _beat(self) -> None:
@@ -243,3 +294,20 @@ class EdgeServer:
                 query.reply(self.keys.query_journal, data)
                 if self.protocol_log is not None:
                     self.protocol_log.log("sent", self.keys.query_journal, data)
+
+
+def _is_answer(msg: Message) -> bool:
+    """True for a message that answers a request for good (fsynced to the protocol log)."""
+    if isinstance(msg, Reading):
+        return not msg.replay
+    return isinstance(msg, Rejection) and not msg.replay and msg.reason in ANSWER_REASONS
+
+
+def _mission_of(payload: bytes) -> str | None:
+    """Best-effort ``mission`` of a command payload (None if unreadable), to pick its inbox."""
+    try:
+        wire = msgpack.unpackb(payload, raw=False)
+    except Exception:  # noqa: BLE001 - malformed: decoded (and rejected) later
+        return None
+    mission = wire.get("mission") if isinstance(wire, dict) else None
+    return mission if isinstance(mission, str) else None

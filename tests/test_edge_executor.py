@@ -313,3 +313,50 @@ def test_nxt_driver_explains_missing_package() -> None:
     else:  # pragma: no cover - only where nxt-python is installed (and no brick)
         with pytest.raises(DriverError):
             nxt_driver.NxtDriver()
+
+
+# --------------------------------------------------------------------------- issue 16
+
+
+def test_a_repeated_request_id_is_checked_against_its_mission_and_motion(tmp_path: Path) -> None:
+    ex, drv, j, out = make(tmp_path)
+    ex.handle("measure", measure("m.r1", 12.0, 17.0, mission="m"))
+    ex.wait_idle()
+    moves = drv.arm.moves
+    ex.handle("measure", measure("m.r1", 12.0, 17.0, mission="intruder"))
+    rej = out.of(Rejection)[-1]
+    assert (rej.request_id, rej.reason) == ("m.r1", Reason.DUPLICATE_CONFLICT)
+    assert "mission" in rej.message and rej.mission == "intruder"
+    ex.handle("measure", measure("m.r1", 12.0, 17.0, mission="m", motion=Motion.DIRECT))
+    assert out.of(Rejection)[-1].reason == Reason.DUPLICATE_CONFLICT
+    assert "motion" in out.of(Rejection)[-1].message
+    # the same request again is still answered from the journal, and nothing moved
+    ex.handle("measure", measure("m.r1", 12.0, 17.0, mission="m"))
+    assert out.of(Reading)[-1].replay and drv.arm.moves == moves and j.executions("m.r1") == 1
+    # the conflict is journaled once per request id (bounded), and survives a reopen
+    for i in range(50):
+        ex.handle("measure", measure("m.r1", 12.0, 17.0, mission=f"x{i}"))
+    assert j.conflicts("m.r1") == 1
+    ex.stop()
+    j.close()
+    assert Journal(tmp_path / "j").conflicts("m.r1") == 1
+
+
+def test_rejections_that_never_moved_the_arm_are_bounded(tmp_path: Path) -> None:
+    """10,000 off-field requests with new ids: the journal does not grow, the recent rejections
+    kept for duplicates stay within their bound, and a recent one is still answered again."""
+    ex, drv, j, out = make(tmp_path)
+    size0 = j.path.stat().st_size
+    for i in range(10_000):
+        ex.handle("measure", measure(f"off.{i}", 500.0 + i, -3.0, mission="flood"))
+    assert j.path.stat().st_size == size0
+    assert len(ex.recent_rejections) <= ex.max_recent_rejections
+    ex.handle("measure", measure("off.9999", 10499.0, -3.0, mission="flood"))
+    again = out.of(Rejection)[-1]
+    assert again.replay and again.reason == Reason.OFF_FIELD
+    ex.handle("measure", measure("off.9999", 1.0, 1.0, mission="flood"))
+    assert out.of(Rejection)[-1].reason == Reason.DUPLICATE_CONFLICT
+    assert drv.arm.moves == 0
+    # the journal query still confirms a recent final rejection (the ground relies on it)
+    assert [m.reason for m in ex.journal_answers(("off.9998",))] == [Reason.OFF_FIELD]
+    ex.stop()
