@@ -191,11 +191,14 @@ def main(argv: list[str] | None = None) -> int:
             new_journal=args.new_journal,
         )
     except JournalCorruptError as exc:
-        print(f"ii edge: cannot open journal {journal_path}: {exc}; inspect it with `ii journal "
-              f"check`, copy its valid records out with `ii journal salvage`, or move it away "
-              f"and start with --new-journal", file=sys.stderr)
+        print(f"ii edge: {exc}; inspect it with `ii journal check`, copy its valid records out "
+              f"with `ii journal salvage`, or move it away and start with --new-journal",
+              file=sys.stderr)
         return 1
-    except (JournalError, OSError) as exc:
+    except JournalError as exc:  # refused, or not writable: the message names the journal
+        print(f"ii edge: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
         print(f"ii edge: cannot open journal {journal_path}: {exc}", file=sys.stderr)
         return 1
     for note in recovery.notes:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -135,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.action == "dump":
             return _dump(args.path)
         return _salvage(args.path, args.output)
+    except BrokenPipeError:  # e.g. `ii journal dump PATH | head`
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except OSError as exc:
         print(f"ii journal: cannot read {args.path}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -4,7 +4,9 @@ A hostile client session publishes, over and over during the mission: garbage by
 protocol versions, unknown kinds, huge payloads, NaN and off-field targets, messages of the wrong
 kind for a key, over-long batches, replays of the ground's own (old) requests and of the edge's
 old readings, forged readings for future request ids with wrong targets, forged rejections of
-the pending request, and malformed journal queries.  Each must be rejected and logged, both
+the pending request, and malformed journal queries; and (issue 16) maps with a key written
+twice, times and reading values out of their range (both ways), and the mission's own request
+ids reused by another mission.  Each must be rejected and logged, both
 processes keep serving, and the mission completes exactly as it does alone.
 """
 
@@ -128,6 +130,15 @@ class Fuzzer:
                                      sender="ground/fz", time=time.time(), motion="home",
                                      points=[{"request_id": f"b{i}", "x": 1.0, "y": 1.0}
                                              for i in range(2000)]))
+        # strict decoding (issue 16): a key written twice, out-of-range numbers
+        p = msgpack.Packer(use_bin_type=True)
+        dup = [("v", 1), ("kind", "measure"), *((k, v) for k, v in good.items() if k != "x"),
+               ("x", 5.0), ("x", 500.0)]
+        dup = [(k, f"fz.dup.{n}" if k == "request_id" else v) for k, v in dup]
+        self.put(K.cmd_measure, p.pack_map_header(len(dup))
+                 + b"".join(p.pack(k) + p.pack(v) for k, v in dup))
+        self.put(K.cmd_measure, _raw(v=1, kind="measure", **{**good, "request_id": f"fz.t.{n}",
+                                                             "time": 1e308}))
         with self.lock:
             old_requests = list(self.requests[-3:])
             old_readings = list(self.readings[-3:])
@@ -139,6 +150,9 @@ class Fuzzer:
                 continue
             self.put(K.cmd_measure, encode(MeasureRequest(
                 mission=msg.mission, request_id=msg.request_id, x=msg.x + 1.0, y=msg.y,
+                sender="ground/fz")))
+            self.put(K.cmd_measure, encode(MeasureRequest(  # same id and point, other mission
+                mission="intruder", request_id=msg.request_id, x=msg.x, y=msg.y,
                 sender="ground/fz")))
         for data in old_readings:  # replayed readings reach the ground again
             self.put(K.data_reading, data)
@@ -158,6 +172,14 @@ class Fuzzer:
             self.put(K.data_rejection, encode(Rejection(
                 mission=MISSION, request_id=request_id(MISSION, i), reason=Reason.MALFORMED,
                 message="forged", sender="edge/sim/forged")))
+        for bad in ({"value": 1e308}, {"joints": [0.0, 1e9, 0.0]}, {"t_read": -1e308},
+                    {"time": 1e300}):  # out-of-range forged readings toward the ground
+            forged = Reading(
+                mission=MISSION, request_id=request_id(MISSION, n % 20), target_x=1.0,
+                target_y=1.0, x=1.0, y=1.0, value=0.5, joints=(0.0, 0.0, 0.0),
+                motors=(0.0, 0.0, 0.0), move_time=0.0, t_received=time.time(),
+                t_read=time.time(), sender="edge/sim/forged")
+            self.put(K.data_reading, msgpack.packb({**msgpack.unpackb(encode(forged)), **bad}))
         # malformed journal queries
         for sel in (K.query_journal + "?nonsense=1", K.query_journal + "?id=" + "x" * 70000,
                     K.query_journal + "?id=a b"):
@@ -224,6 +246,11 @@ def test_fuzzed_edge_and_ground_keep_serving_and_the_mission_is_unharmed(tmp_pat
             reasons = {x.reason for x in fz.rejections}
             assert {Reason.MALFORMED, Reason.BAD_VERSION, Reason.OVERSIZE, Reason.OFF_FIELD,
                     Reason.UNEXPECTED_KIND, Reason.DUPLICATE_CONFLICT} <= reasons, reasons
+            malformed = {x.request_id for x in fz.rejections if x.reason == Reason.MALFORMED}
+            assert any(r.startswith("fz.dup.") for r in malformed), "duplicate key accepted"
+            assert any(r.startswith("fz.t.") for r in malformed), "time 1e308 accepted"
+            assert any(x.reason == Reason.DUPLICATE_CONFLICT and x.mission == "intruder"
+                       and x.request_id.startswith(MISSION) for x in fz.rejections)
             assert fz.replies_err >= 1
         finally:
             stop.set()

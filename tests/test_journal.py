@@ -267,6 +267,7 @@ def test_garbage_in_place_of_a_journal_is_refused_at_byte_zero(tmp_path: Path) -
 
 
 def ii(*args: str) -> subprocess.CompletedProcess:
+    """``ii ARGS`` as its own process (``ii journal`` execs ``python -m edge journal``)."""
     return subprocess.run(
         [sys.executable, "-m", "ground", *args],
         cwd=REPO,
@@ -277,39 +278,56 @@ def ii(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_ii_journal_check_dump_and_salvage(tmp_path: Path) -> None:
+def journal_cli(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
+    """``ii journal ARGS`` in this process: (exit code, stdout, stderr)."""
+    from edge.journal_cli import main
+
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_ii_journal_check_dump_and_salvage(tmp_path: Path, capsys) -> None:
     import json
 
     path = tmp_path / "j"
     offsets = thirteen_readings(path)
-    intact = ii("journal", "check", str(path))
+    intact = ii("journal", "check", str(path))  # through `ii`, which execs the edge's CLI
     assert intact.returncode == 0, intact.stderr
-    assert "40 records" in intact.stdout and "13 readings" in intact.stdout
+    assert "intact" in intact.stdout and "40 records" in intact.stdout
+    assert "13 readings" in intact.stdout
 
-    dumped = [json.loads(line) for line in ii("journal", "dump", str(path)).stdout.splitlines()]
-    assert [d["offset"] for d in dumped] == offsets
+    code, out, _ = journal_cli(capsys, "dump", str(path))
+    dumped = [json.loads(line) for line in out.splitlines()]
+    assert code == 0 and [d["offset"] for d in dumped] == offsets
     assert dumped[3]["record"]["t"] == "answer" and dumped[3]["record"]["msg"]["kind"] == "reading"
     assert dumped[3]["record"]["msg"]["request_id"] == "r0"
 
     data = bytearray(path.read_bytes())
     data[offsets[6] + HEADER.size + 4] ^= 0x01  # the answer of r1: a CRC mismatch mid-file
     path.write_bytes(bytes(data))
-    bad = ii("journal", "check", str(path))
-    assert bad.returncode == 1 and f"byte {offsets[6]}" in bad.stdout + bad.stderr
-    dumped = ii("journal", "dump", str(path))
-    assert dumped.returncode == 1 and f"byte {offsets[6]}" in dumped.stderr
-    assert [json.loads(x)["offset"] for x in dumped.stdout.splitlines()] == (
-        offsets[:6] + offsets[7:]
-    )
+    code, out, err = journal_cli(capsys, "check", str(path))
+    assert code == 1 and f"byte {offsets[6]}" in out and "DAMAGED" in out
+    code, out, err = journal_cli(capsys, "dump", str(path))
+    assert code == 1 and f"byte {offsets[6]}" in err
+    assert [json.loads(x)["offset"] for x in out.splitlines()] == offsets[:6] + offsets[7:]
 
-    out = tmp_path / "salvaged"
-    done = ii("journal", "salvage", str(path), "--output", str(out))
-    assert done.returncode == 0, done.stderr
-    assert "39 records" in done.stdout and str(offsets[6]) in done.stdout
+    out_path = tmp_path / "salvaged"
+    code, out, err = journal_cli(capsys, "salvage", str(path), "--output", str(out_path))
+    assert code == 0, err
+    assert "39 records" in out and str(offsets[6]) in out
     assert path.read_bytes() == bytes(data)  # never in place
-    with Journal(out) as j:
+    with Journal(out_path) as j:
         assert j.executions("r0") == 1 and j.executions("r1") == 0 and j.n_readings == 12
         assert [p.request_id for p in j.pending()] == ["r1"]
-    again = ii("journal", "salvage", str(path), "--output", str(out))
-    assert again.returncode == 2 and "exists" in again.stderr  # a new file, never overwritten
-    assert ii("journal", "check", str(out)).returncode == 0
+    code, _, err = journal_cli(capsys, "salvage", str(path), "--output", str(out_path))
+    assert code == 2 and "exists" in err  # a new file, never over an existing one
+    code, _, err = journal_cli(capsys, "salvage", str(path), "--output", str(path))
+    assert code == 2 and path.read_bytes() == bytes(data)  # never in place
+    assert journal_cli(capsys, "check", str(out_path))[0] == 0
+    # a torn last record only: the edge opens it (after truncating), so check says 0
+    torn = tmp_path / "torn"
+    torn.write_bytes(bytes(data[: offsets[6]]) + bytes(data[offsets[7] :])[:-3])
+    code, out, _ = journal_cli(capsys, "check", str(torn))
+    assert code == 0 and "torn last record" in out
+    assert journal_cli(capsys, "check", str(tmp_path / "missing"))[0] == 2
