@@ -17,6 +17,11 @@ Prints one line ``edge ready instrument=<name> journal=<path> log=<path>`` on st
 serving; logs go to stderr.  SIGTERM or SIGINT shut it down cleanly (exit code 0), finishing the
 MCAP protocol log (``--log``, default ``<journal>.mcap``; an existing file is never overwritten,
 the next free ``<journal>.<n>.mcap`` is used instead; ``--no-log`` for none).
+
+Before serving, the journal is checked against the protocol logs at that path
+(:mod:`edge.recovery`): answers it lost are journaled again from them, and a missing, empty or
+replaced journal beside logs of answers is refused unless ``--new-journal`` is given.
+``python -m edge journal check|dump|salvage PATH`` inspects a journal (:mod:`edge.journal_cli`).
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from typing import Any
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
 from protocol.kinematics import ArmConfig, Kinematics, load_arm_config
+from protocol.messages import VALUE_RANGE
 from protocol.session import config_from_options, stop_on_signals
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
@@ -161,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
         "black and write the levels to --driver-config (--driver nxt)",
     )
     p.add_argument(
+        "--new-journal",
+        action="store_true",
+        help="start a new journal (missing, empty or header-only) even though protocol logs "
+        "beside it hold answers published under an earlier journal",
+    )
+    p.add_argument(
         "--driver",
         choices=("sim", "nxt"),
         default="sim",
@@ -239,7 +251,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the edge until SIGTERM/SIGINT; returns the exit code."""
+    """Run the edge until SIGTERM/SIGINT (or ``journal ...``: see :mod:`edge.journal_cli`);
+    returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "journal":
+        from edge.journal_cli import main as journal_main
+
+        return journal_main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level.upper(),
@@ -257,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
         if not args.time_scale >= 0:
             raise ValueError(f"--time-scale must be >= 0, got {args.time_scale}")
         dw, db = _floats(args.levels, 2, "--levels")
+        lo, hi = VALUE_RANGE
+        if not (lo <= dw <= hi and lo <= db <= hi):
+            raise ValueError(f"--levels: readings must lie within [{lo:g}, {hi:g}] sensor units")
         fx0, fx1, fy0, fy1 = _floats(args.field, 4, "--field")
         shape = parse_shape(args.scene) if args.scene else DEFAULT_SHAPE
         scene = Scene(
@@ -295,18 +316,38 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from edge.driver import Driver, DriverError
-    from edge.journal import Journal, JournalError
-    from edge.protolog import ProtocolLog, free_path
+    from edge.journal import JournalCorruptError, JournalError
+    from edge.protolog import ProtocolLog, free_path, protocol_log_paths
+    from edge.recovery import open_journal
     from edge.server import EdgeServer
 
+    log_base = Path(args.log or journal_path.with_name(journal_path.name + ".mcap"))
     try:
-        journal = Journal(journal_path)
-    except (JournalError, OSError) as exc:
+        journal, recovery = open_journal(
+            journal_path,
+            instrument=instrument,
+            logs=protocol_log_paths(log_base),
+            new_journal=args.new_journal,
+        )
+    except JournalCorruptError as exc:
+        print(f"ii edge: {exc}; inspect it with `ii journal check`, copy its valid records out "
+              f"with `ii journal salvage`, or move it away and start with --new-journal",
+              file=sys.stderr)
+        return 1
+    except JournalError as exc:  # refused, or not writable: the message names the journal
+        print(f"ii edge: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
         print(f"ii edge: cannot open journal {journal_path}: {exc}", file=sys.stderr)
         return 1
+    for note in recovery.notes:
+        log.info("%s", note)
+    if recovery.recovered:
+        log.warning("recovered %d answer(s) the journal had lost from the protocol log",
+                    len(recovery.recovered))
     protocol_log = None
     if not args.no_log:
-        log_path = free_path(args.log or journal_path.with_name(journal_path.name + ".mcap"))
+        log_path = free_path(log_base)
         try:
             protocol_log = ProtocolLog(log_path, instrument)
         except OSError as exc:
