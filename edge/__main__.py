@@ -21,10 +21,10 @@ import secrets
 import sys
 from pathlib import Path
 
-from protocol.cli import add_zenoh_arguments, zenoh_options
+from protocol.cli import Parser, add_version_argument, add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
 from protocol.kinematics import ArmGeometry, Kinematics
-from protocol.session import config_from_options, stop_on_signals
+from protocol.session import config_from_options, stop_on_signals, zenoh_error_text
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
 log = logging.getLogger("edge")
@@ -42,11 +42,12 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``python -m edge`` argument parser."""
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="ii edge",
         description="Edge process: executes measure requests on one arm, served over Zenoh. "
         "Lengths in cm, angles in degrees, times in seconds.",
     )
+    add_version_argument(p)
     add_zenoh_arguments(p, default_mode="peer")
     p.add_argument(
         "--instrument",
@@ -73,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scene",
         default=None,
-        help="circle:X0,Y0,R | square:X0,Y0,HALF,ANGLE_DEG (sim; default circle:12,17,4)",
+        help="circle:X0,Y0,R | square:X0,Y0,HALF,ANGLE_DEG (sim; default circle:12,17,4, "
+        "a fixed scene: the edge knows no prior; `ii mission` draws its scene from the prior "
+        "with --seed and hands it over with --scene)",
     )
     p.add_argument("--noise", type=float, default=0.1, help="sensor noise sd (sim; default 0.1)")
     p.add_argument(
@@ -199,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_options(zenoh_options(args))
         session = zenoh.open(cfg)
     except Exception as exc:  # zenoh.ZError, config errors
-        print(f"ii edge: cannot open the zenoh session: {exc}", file=sys.stderr)
+        print(f"ii edge: cannot open the zenoh session: {zenoh_error_text(exc)}",
+              file=sys.stderr)
         close_logs()
         driver.close()
         return 1

@@ -71,6 +71,10 @@ SEARCH_SPACING_CM = 0.5
 K_HYPOTHESES = 150
 """K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
 
+EDGE_WAIT_S = 30.0
+"""Seconds a ground waits for its instrument's edge to appear before the mission ends with an
+error naming the instrument."""
+
 LOG_DIR = "missions"
 """Directory of a mission log whose path is not given."""
 

@@ -1,5 +1,7 @@
 """The common Zenoh command-line flags of every process (``ii router``, ``ii ground``,
-``python -m edge``) and their conversion to a typed :class:`protocol.session.ZenohOptions`.
+``python -m edge``) and their conversion to a typed :class:`protocol.session.ZenohOptions`;
+the argument parser whose errors are one line (:class:`Parser`) and ``--version``
+(:func:`add_version_argument`), shared by the ground's and the edge's command lines.
 
 Only command-line modules import this one; libraries take a ``ZenohOptions``.  Times in
 seconds.
@@ -8,8 +10,33 @@ seconds.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+from typing import NoReturn
 
 from protocol.session import MODES, ZenohOptions
+
+DIST = "intelligent-instrument"
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line, ``<prog>: <what was wrong>
+    (see <prog> --help)``, exit code 2: no usage block to scroll past."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see `{self.prog} --help`)\n")
+
+
+def version() -> str:
+    """This package's installed version (``unknown`` when not installed)."""
+    try:
+        return importlib.metadata.version(DIST)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def add_version_argument(p: argparse.ArgumentParser) -> None:
+    """``--version``: print ``<prog> (intelligent-instrument) <version>`` and exit 0."""
+    p.add_argument("--version", action="version", version=f"%(prog)s ({DIST}) {version()}")
 
 
 def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None = None) -> None:
@@ -65,4 +92,4 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
     )
 
 
-__all__ = ["add_zenoh_arguments", "zenoh_options"]
+__all__ = ["Parser", "add_version_argument", "add_zenoh_arguments", "version", "zenoh_options"]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import signal
 import threading
 from collections.abc import Sequence
@@ -144,6 +145,18 @@ def stop_on_signals(log: logging.Logger) -> threading.Event:
     return stop
 
 
+_RUST_SOURCE = re.compile(r"\s*\bat \S+\.rs:\d+\.?")
+
+
+def zenoh_error_text(exc: BaseException | str) -> str:
+    """A Zenoh error as one line for a person: without the Rust source locations
+    (``at /root/.cargo/git/checkouts/.../tcp.rs:61.``) and the brackets around nested causes
+    that zenoh-python puts in its messages."""
+    text = _RUST_SOURCE.sub("", str(exc))
+    text = text.replace("[", "").replace("]", "")
+    return " ".join(text.split()).rstrip(".")
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free on ``host`` a moment ago (bind to port 0, read, close)."""
     import socket
@@ -154,4 +167,4 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 __all__ = ["MODES", "ZenohOptions", "config_from_options", "free_port", "stop_on_signals",
-           "zenoh_config"]
+           "zenoh_config", "zenoh_error_text"]

@@ -14,7 +14,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+
+from protocol.cli import Parser, add_version_argument
 
 SUBCOMMANDS: list[str] = [
     "ground.cli.mission",
@@ -36,8 +39,9 @@ def _add_edge(subparsers: argparse._SubParsersAction) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Return the top-level ``ii`` parser with every subcommand registered."""
-    parser = argparse.ArgumentParser(
+    """Return the top-level ``ii`` parser with every subcommand registered (usage errors are
+    one line: :class:`protocol.cli.Parser`)."""
+    parser = Parser(
         prog="ii",
         description=(
             "Intelligent Instrument: locate and characterize a white shape on a black field "
@@ -45,11 +49,25 @@ def build_parser() -> argparse.ArgumentParser:
             "times in seconds."
         ),
     )
+    add_version_argument(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         importlib.import_module(name).add_parser(sub)
     _add_edge(sub)
     return parser
+
+
+def _innermost(parser: argparse.ArgumentParser,
+               args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The (sub)parser of the subcommand ``args`` selected (``ii log info``'s for ``log info``)."""
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            return parser
+        name = getattr(args, subs[0].dest, None)
+        if name not in subs[0].choices:
+            return parser
+        parser = subs[0].choices[name]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,11 +76,20 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "edge":
         os.execv(sys.executable, [sys.executable, "-m", "edge", *argv[1:]])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # said by the subcommand that was given them, not by `ii`
+        _innermost(parser, args).error(f"unrecognized arguments: {' '.join(extra)}")
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the reader went away (`ii log info --json | head`): end quietly, as `cat` does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+    return code
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ground import records as R
 from ground.logs.info import info_dict
 from ground.logs.missionlog import reading_point, recover
 from ground.logs.replay import replay
@@ -53,6 +54,10 @@ def _info(args: argparse.Namespace) -> int:
         d = info_dict(args.file)
     except (OSError, ValueError) as exc:
         print(f"ii log info: {exc}", file=sys.stderr)
+        return 2
+    if d["mission_id"] is None and d["config"]["model"] is None:
+        print(f"ii log info: {args.file}: not a mission log ({d['bytes']} bytes, "
+              f"{d['messages']} messages, no {R.TOPIC_CONFIG} record)", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(d, indent=2, default=_json_default))

@@ -19,6 +19,13 @@ from pathlib import Path
 from typing import Any
 
 from ground import records as R
+from ground.cli.checks import (
+    MISSION_RULES,
+    check_outputs,
+    check_rules,
+    check_scene,
+    parse_plot_steps,
+)
 from ground.mission.config import MissionConfig
 from ground.mission.loop import StepRecorder, run_mission
 from ground.mission.sources import SceneSource, prior_scene, simulated_scene
@@ -34,9 +41,10 @@ def levels_arg(text: str) -> tuple[float, float]:
     try:
         dw, db = (float(v) for v in text.split(","))
     except ValueError:
+        dw = db = math.nan
+    if not (math.isfinite(dw) and math.isfinite(db)):
         raise argparse.ArgumentTypeError(
-            f"--levels: expected DW,DB (reading on white, on black), got {text!r}"
-        ) from None
+            f"expected DW,DB (reading on white, on black), got {text!r}")
     return dw, db
 
 
@@ -45,15 +53,22 @@ def _scene_arg(text: str) -> tuple[str, list[float]]:
     try:
         return parse_scene(text)
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--scene: {exc}") from None
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def add_mission_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of a mission (shared with other runtimes of ``ii mission``)."""
+SCENE_HELP_GROUND = ("the simulated edge's true shape, for the log and the figures only: "
+                     "circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, deg; default: unknown, "
+                     "as for a real arm)")
+
+
+def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -> None:
+    """The options of a mission (shared with other runtimes of ``ii mission``); ``ground``:
+    for ``ii ground`` (no ``--inproc``; the scene only describes the edge's)."""
     g = p.add_argument_group("scene (simulated)")
     g.add_argument("--scene", type=_scene_arg, default=None, metavar="SHAPE",
-                   help="true shape: circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, deg); "
-                        "default: drawn from the --model prior with --seed")
+                   help=SCENE_HELP_GROUND if ground else
+                   "true shape: circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG (cm, deg); "
+                   "default: drawn from the --model prior with --seed")
     g.add_argument("--noise", type=float, default=R.SIGMA, metavar="SIGMA",
                    help=f"sensor noise sd, reading units (default {R.SIGMA:g})")
     g.add_argument("--levels", type=levels_arg, default=(R.D_WHITE, R.D_BLACK), metavar="DW,DB",
@@ -107,9 +122,10 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plot-steps", default=None, metavar="N,N,...",
                    help="readings counts of the steps to draw (default: a few telling ones)")
     g.add_argument("--quiet", action="store_true", help="no progress lines")
-    g.add_argument("--inproc", action="store_true",
-                   help="run the mission in this process against the simulator (default: "
-                        "router, edge and ground processes over Zenoh on loopback)")
+    if not ground:
+        g.add_argument("--inproc", action="store_true",
+                       help="run the mission in this process against the simulator (default: "
+                            "router, edge and ground processes over Zenoh on loopback)")
     add_log_arguments(p)  # --log, --no-log, --foxglove...
 
 
@@ -167,6 +183,9 @@ def make_scene(args: argparse.Namespace) -> Any:
     if args.scene is None:
         return prior_scene(args.model, args.seed, levels, Field())
     kind, values = args.scene
+    values, warnings = check_scene(kind, values, Field())
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
     return simulated_scene(kind, values, levels, Field())
 
 
@@ -195,13 +214,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
 
 def output_config(args: argparse.Namespace) -> OutputConfig:
     """The outputs of the ``output`` and log options (ValueError naming a bad option)."""
-    plot_steps = None
-    if args.plot_steps:
-        try:
-            plot_steps = tuple(int(v) for v in args.plot_steps.split(",") if v.strip())
-        except ValueError:
-            raise ValueError(f"--plot-steps: expected readings counts N,N,..., got "
-                             f"{args.plot_steps!r}") from None
+    plot_steps = parse_plot_steps(args.plot_steps)
     return OutputConfig(
         summary=None if args.summary is None else Path(args.summary),
         plot_dir=None if args.plot is None else Path(args.plot),
@@ -237,10 +250,12 @@ def run(args: argparse.Namespace) -> int:
     """``ii mission`` entry point: the options become a scene, a mission config and an output
     config, then router, edge and ground processes over Zenoh
     (:mod:`ground.remote.launcher`), or this process with ``--inproc``, run the mission."""
-    try:
+    try:  # every option and output path, before any work
+        check_rules(args, MISSION_RULES)
         scene = make_scene(args)
         config = make_config(args, scene)
         outputs = output_config(args)
+        check_outputs(outputs, config)
     except ValueError as exc:
         print(f"ii mission: {exc}", file=sys.stderr)
         return 2

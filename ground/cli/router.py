@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 
 from ground.remote.router import RouterConfig, run_router
-from protocol.cli import add_zenoh_arguments, zenoh_options
+from protocol.cli import Parser, add_zenoh_arguments, zenoh_options
 
 
 def add_router_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m ground.cli.router``: same as ``ii router``."""
-    p = argparse.ArgumentParser(prog="ii router", description="Run a Zenoh router.")
+    p = Parser(prog="ii router", description="Run a Zenoh router.")
     add_router_arguments(p)
     return run(p.parse_args(argv))
 

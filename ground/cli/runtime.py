@@ -17,9 +17,18 @@ import logging
 import sys
 from pathlib import Path
 
+from ground.cli.checks import (
+    GROUND_RULES,
+    MISSION_RULES,
+    check_mission_id,
+    check_output_file,
+    check_outputs,
+    check_rules,
+)
 from ground.cli.mission import add_mission_arguments, make_config, make_scene, output_config
 from ground.mission.config import MissionConfig
-from ground.remote.ground import MOTIONS, GroundRuntimeConfig, run_ground
+from ground.records import EDGE_WAIT_S
+from ground.remote.ground import MOTIONS, GroundRuntimeConfig, per_instrument, run_ground
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
 
@@ -37,9 +46,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def add_ground_arguments(p: argparse.ArgumentParser) -> None:
     """Flags of ``ii ground``: the mission's, the log's, Zenoh's and the runtime's."""
-    add_mission_arguments(p)
+    add_mission_arguments(p, ground=True)
     p.add_argument("--mission-config", type=Path, default=None, help=argparse.SUPPRESS)
     # internal (``ii mission``): the MissionConfig as JSON; replaces the mission and scene options
+    p.add_argument("--prog-name", default="ii ground", help=argparse.SUPPRESS)
+    # internal (``ii mission``): the command named at the start of error lines
     add_zenoh_arguments(p, default_mode="client")
     r = p.add_argument_group("runtime")
     r.add_argument("--instrument", action="append", metavar="NAME",
@@ -54,8 +65,10 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds before a request is sent again (backs off to 8 s; default 2)")
     r.add_argument("--reading-timeout", type=float, default=600.0, metavar="S",
                    help="give up a reading after this many seconds (default 600)")
-    r.add_argument("--edge-wait", type=float, default=30.0, metavar="S",
-                   help="seconds to wait for the edge to appear before the first request")
+    r.add_argument("--edge-wait", type=float, default=EDGE_WAIT_S, metavar="S",
+                   help="seconds to wait for the instrument's edge to appear; then the mission "
+                        f"ends with an error naming the instrument (default {EDGE_WAIT_S:g}; 0: "
+                        "no wait, requests are retried until --reading-timeout)")
     r.add_argument("--motion", choices=MOTIONS, default="home",
                    help="arm motion per reading (default home, as in the paper)")
     r.add_argument("--stats", metavar="PATH.json", default=None,
@@ -95,7 +108,7 @@ def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
         instruments=instruments(args), mission_id=args.mission_id, resume=args.resume,
         retry_s=args.retry, reading_timeout_s=args.reading_timeout, edge_wait_s=args.edge_wait,
         motion=args.motion, stats_path=None if args.stats is None else Path(args.stats),
-        zenoh=z,
+        zenoh=z, prog=args.prog_name,
     )
 
 
@@ -103,15 +116,21 @@ def run(args: argparse.Namespace) -> int:
     """``ii ground``: run the missions, close everything; exit code (0 ok, 1 failed, 2 usage)."""
     logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if getattr(args, "inproc", False):
-        print("ii ground: --inproc makes no sense here (use `ii mission --inproc`)",
-              file=sys.stderr)
-        return 2
-    try:
+    try:  # every option and output path, before any work
+        check_rules(args, MISSION_RULES)
+        check_rules(args, GROUND_RULES)
+        check_mission_id(args.mission_id)
         runtime = runtime_config(args)
         config = mission_config(args)
         outputs = output_config(args)
+        if args.stats is not None:
+            check_output_file(args.stats, "--stats")
+        check_outputs(outputs, config, resume=args.resume, paths=[
+            dataclasses.replace(outputs, **{k: per_instrument(getattr(outputs, k), name,
+                                                              runtime.fleet)
+                                            for k in ("log_path", "summary", "plot_dir")})
+            for name in runtime.instruments])
     except Exception as exc:  # ValueError, KeyExprError, OSError (a --mission-config file)
-        print(f"ii ground: {exc}", file=sys.stderr)
+        print(f"{args.prog_name}: {exc}", file=sys.stderr)
         return 2
     return run_ground(config, outputs, runtime)

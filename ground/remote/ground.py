@@ -33,11 +33,12 @@ import zenoh
 from ground.logs.missionlog import new_mission_id
 from ground.mission.config import MissionConfig
 from ground.mission.loop import StepRecorder, run_mission
+from ground.records import EDGE_WAIT_S
 from ground.remote.runtime import LinkError, ZenohReadingSource
 from ground.views.console import ProgressPrinter, print_report, scene_line
 from ground.views.outputs import MissionOutputs, OutputConfig, resume_log, write_outputs
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
-from protocol.session import ZenohOptions, config_from_options
+from protocol.session import ZenohOptions, config_from_options, zenoh_error_text
 
 log = logging.getLogger("ground.remote.ground")
 
@@ -53,10 +54,12 @@ class GroundRuntimeConfig:
     resume: if ``OutputConfig.log_path`` exists, resume the mission it holds.
     retry_s: seconds before a request is sent again (backs off to 8 s).
     reading_timeout_s: give up a reading after this many seconds.
-    edge_wait_s: seconds to wait for the edge to appear before the first request.
+    edge_wait_s: seconds to wait for the edge to appear; then the mission fails
+        (:class:`ground.remote.runtime.LinkError` naming the instrument).
     motion: arm motion per reading, ``home`` (as in the paper) or ``direct``.
     stats_path: write link statistics (requests, retries, latencies) here as JSON.
     zenoh: the Zenoh session's options.
+    prog: the command named at the start of error lines (``ii mission`` for its ground).
     """
 
     instruments: tuple[str, ...] = (DEFAULT_INSTRUMENT,)
@@ -64,10 +67,11 @@ class GroundRuntimeConfig:
     resume: bool = False
     retry_s: float = 2.0
     reading_timeout_s: float = 600.0
-    edge_wait_s: float = 30.0
+    edge_wait_s: float = EDGE_WAIT_S
     motion: str = "home"
     stats_path: Path | None = None
     zenoh: ZenohOptions = ZenohOptions(mode="client")
+    prog: str = "ii ground"
 
     def __post_init__(self) -> None:
         if not self.instruments:
@@ -213,7 +217,7 @@ def _run_one(m: _Mission) -> None:
     except LinkError as exc:
         m.error = exc
         m.exit_code = 1
-        print(f"ii ground: {m.instrument}: {exc}", file=m.err, flush=True)
+        print(f"{m.runtime.prog}: {m.instrument}: {exc}", file=m.err, flush=True)
     except BaseException as exc:  # noqa: BLE001 - reported by the caller
         m.error = exc
         m.exit_code = 1
@@ -252,7 +256,7 @@ def run_ground(config: MissionConfig, outputs: OutputConfig,
     try:
         cfg = config_from_options(runtime.zenoh)
     except Exception as exc:  # ValueError, KeyExprError, zenoh errors from a config file
-        print(f"ii ground: {exc}", file=sys.stderr)
+        print(f"{runtime.prog}: {zenoh_error_text(exc)}", file=sys.stderr)
         return 2
     fleet = runtime.fleet
     missions: list[_Mission] = []
@@ -278,13 +282,14 @@ def run_ground(config: MissionConfig, outputs: OutputConfig,
         try:
             session = zenoh.open(cfg)
         except Exception as exc:  # zenoh.ZError
-            print(f"ii ground: cannot open the zenoh session: {exc}", file=sys.stderr)
+            print(f"{runtime.prog}: cannot open the zenoh session: {zenoh_error_text(exc)}",
+                  file=sys.stderr)
             return 1
         for m in missions:
             try:
                 _prepare(m, session)
             except (OSError, ValueError) as exc:
-                print(f"ii ground: {m.instrument}: {exc}", file=sys.stderr)
+                print(f"{runtime.prog}: {m.instrument}: {exc}", file=sys.stderr)
                 for done in missions:
                     done.close_outputs()
                 return 2
@@ -306,10 +311,10 @@ def run_ground(config: MissionConfig, outputs: OutputConfig,
             stats = {m.instrument: _stats(m) for m in missions if m.source is not None}
             Path(runtime.stats_path).write_text(json.dumps(stats, indent=2) + "\n")
     except _Terminated as exc:
-        print("ii ground: terminated", file=sys.stderr)
+        print(f"{runtime.prog}: terminated", file=sys.stderr)
         code = int(exc.code or 143)
     except KeyboardInterrupt:
-        print("ii ground: interrupted", file=sys.stderr)
+        print(f"{runtime.prog}: interrupted", file=sys.stderr)
         code = 130
     finally:
         for m in missions:

@@ -13,7 +13,9 @@
 
 then waits for the ground; its stdout and stderr are this process's, so what is printed (scene
 line, progress, report, ``summary:``, ``mission log:``) is what ``ii mission --inproc`` prints.
-Edge and router output goes to files in the run directory and is shown only on failure.
+Edge and router output goes to files in the run directory and is shown only on failure (not
+for a usage error of the ground, exit code 2: its one line says it all).  The ground's error
+lines start with ``ii mission:`` (its hidden ``--prog-name``).
 Finally edge and router get SIGTERM (SIGKILL after a grace period), every process is waited for,
 and the temporary directory is removed: nothing is left running and exit does not hang.
 Children also get SIGTERM if this process dies (``PR_SET_PDEATHSIG``).
@@ -225,7 +227,8 @@ def ground_argv(config_path: Path, outputs: OutputConfig, *, instrument: str,
     :func:`write_mission_config` file ``config_path`` with ``outputs``."""
     return [
         PYTHON, "-m", "ground", "ground", *zenoh_opts, "--instrument", instrument,
-        "--mission-config", str(config_path), *output_argv(outputs), *extra,
+        "--mission-config", str(config_path), "--prog-name", "ii mission",
+        *output_argv(outputs), *extra,
     ]
 
 
@@ -300,7 +303,7 @@ def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument
             code = ground.proc.returncode if not failed else 1
             if code is None:
                 code = 1
-            failed = failed or code != 0
+            failed = failed or code not in (0, 2)  # 2: a usage error, said in one line
             return int(code)
         except RuntimeError as exc:
             failed = True

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from protocol.session import ZenohOptions, config_from_options, stop_on_signals
+from protocol.session import ZenohOptions, config_from_options, stop_on_signals, zenoh_error_text
 
 log = logging.getLogger("ground.remote.router")
 
@@ -52,7 +52,8 @@ def serve(cfg: object, stop: threading.Event, *, quiet: bool = False) -> int:
     try:
         session = zenoh.open(cfg)  # type: ignore[arg-type]
     except Exception as exc:  # zenoh.ZError: port in use, bad config ...
-        print(f"ii router: cannot open the zenoh router: {exc}", file=sys.stderr)
+        print(f"ii router: cannot open the zenoh router: {zenoh_error_text(exc)}",
+              file=sys.stderr)
         return 1
     try:
         zid = str(session.info.zid())
@@ -76,7 +77,7 @@ def run_router(config: RouterConfig) -> int:
     try:
         cfg = config_from_options(config.zenoh_options())
     except Exception as exc:  # ValueError, zenoh.ZError on a bad file
-        print(f"ii router: {exc}", file=sys.stderr)
+        print(f"ii router: {zenoh_error_text(exc)}", file=sys.stderr)
         return 2
     stop = stop_on_signals(log)
     return serve(cfg, stop, quiet=config.quiet)

@@ -158,7 +158,8 @@ class ZenohReadingSource:
     ``retry_s``: first re-send interval (s); later ones back off by ``backoff`` up to
     ``max_retry_s``, but never below ``rtt_factor`` x the smoothed answer latency.
     ``timeout_s``: give up on one reading after this long (None: wait forever).
-    ``edge_wait_s``: :meth:`start` waits this long for the edge's liveliness token.
+    ``edge_wait_s``: :meth:`start` waits this long for the edge's liveliness token, then raises
+    :class:`LinkError` naming the instrument (0: no wait, requests are retried until answered).
     ``motion``: how the arm moves (``home`` as in the paper, or ``direct``).
     ``protocol_log``/``event_log``: optional hooks (the mission log's ``log_protocol`` and
     ``log_event``); their exceptions are swallowed (the log may already be closed).
@@ -229,7 +230,7 @@ class ZenohReadingSource:
 
     def start(self) -> ZenohReadingSource:
         """Declare publishers, subscribers, token and listeners; wait for the edge (up to
-        ``edge_wait_s``).  Returns self."""
+        ``edge_wait_s``; :class:`LinkError` if it does not appear).  Returns self."""
         if self._started:
             return self
         k = self.keys
@@ -259,10 +260,12 @@ class ZenohReadingSource:
         transport = s.info.declare_transport_events_listener(self._on_transport)
         self._entities = [*self._pubs.values(), *subs, status, token, alive, transport]
         self._started = True
-        if not self.wait_edge(self.edge_wait_s):
-            log.warning("%s: edge not seen after %.0f s; requests will be retried",
-                        self.instrument, self.edge_wait_s)
-        else:
+        seen = self.wait_edge(self.edge_wait_s)
+        if not seen and self.edge_wait_s > 0:
+            raise LinkError(f"no edge of instrument {self.instrument!r} appeared within "
+                            f"{self.edge_wait_s:g} s (--edge-wait); is `ii edge --instrument "
+                            f"{self.instrument}` running, on the same router?")
+        if seen:  # (--edge-wait 0 does not wait: requests are retried until answered)
             self.catch_up()
         return self
 

@@ -85,10 +85,15 @@ class LiveDisplay:
         self._channels: dict[str, foxglove.Channel] = {}
         for topic, cls in _CHANNEL_TYPES.items():
             self._channel(topic, cls.get_schema() if cls is not None else None)
-        self.server = foxglove.start_server(
-            name=name, host=host, port=port, context=self.context,
-            server_listener=self._listener,
-        )
+        try:
+            self.server = foxglove.start_server(
+                name=name, host=host, port=port, context=self.context,
+                server_listener=self._listener,
+            )
+        except RuntimeError as exc:  # FoxgloveError: Failed to bind port: ...
+            why = str(exc).removeprefix("FoxgloveError: ")
+            raise OSError(f"--foxglove-port: cannot serve the live view on {host}:{port}: "
+                          f"{why}") from None
         self.host = host
         self.scene = upgrade_scene(plain(scene)) if scene is not None else None
         self._state: DisplayState | None = None

@@ -133,6 +133,10 @@ def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionR
 
         readings = [(*m.point, m.value) for m in result.measurements]
         which = None if outputs.plot_steps is None else list(outputs.plot_steps)
+        missing = sorted(set(which or ()) - {int(st.n) for st in steps})
+        if missing:
+            print(f"warning: --plot-steps {','.join(map(str, missing))}: no such step (the "
+                  f"mission stopped after {result.n_measurements} readings)", file=sys.stderr)
         paths = mission_figures(
             list(steps), readings, outputs.plot_dir, field=(config.field.x, config.field.y),
             truth=_described(scene),

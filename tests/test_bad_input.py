@@ -1,0 +1,177 @@
+"""Bad input is refused before any work: one line naming what was wrong, a non-zero exit code,
+no traceback, and nothing left behind (no file, no directory, no process).
+
+Every case is a row of :data:`CASES`, run as a user would run it: the real ``ii`` command in a
+fresh working directory holding only a regular file ``afile`` and a file ``magic.mcap`` with
+nothing but the MCAP magic; ``{busy}`` in a row is a TCP port a listener of this test holds.
+The ``ii mission`` rows run the default runtime (router, edge and ground processes), so they
+also show that a usage error starts none of them.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+# (argv after `ii`, the one line expected on stderr (a regular expression matched from its
+# start), exit code)
+CASES: list[tuple[list[str], str, int]] = [
+    # output paths, checked before the first reading
+    (["mission", "--summary", "."], r"ii mission: --summary: \. is a directory", 2),
+    (["mission", "--summary", "/sys/s.json"], r"ii mission: --summary: cannot write in /sys",
+     2),
+    (["mission", "--summary", "afile/s.json"], r"ii mission: --summary: .*afile is a file", 2),
+    (["mission", "--plot", "afile"], r"ii mission: --plot: afile is a file, not a directory",
+     2),
+    (["mission", "--plot", "/sys/figs"], r"ii mission: --plot: cannot write in /sys", 2),
+    (["mission", "--log", "afile"], r"ii mission: --log: afile exists; choose another path", 2),
+    (["mission", "--log-dir", "afile"], r"ii mission: --log-dir: afile is a file", 2),
+    (["mission", "--foxglove", "--foxglove-port", "{busy}"],
+     r"ii mission: --foxglove-port: cannot listen on 127\.0\.0\.1:\d+: Address already in use",
+     2),
+    (["mission", "--foxglove", "--foxglove-host", "no.such.host.invalid"],
+     r"ii mission: --foxglove-host: cannot resolve 'no\.such\.host\.invalid'", 2),
+    # option values
+    (["mission", "--plot-steps", "a,b"],
+     r"ii mission: --plot-steps: expected readings counts N,N,\.\.\., got 'a,b'", 2),
+    (["mission", "--plot-steps", "99", "--max-measurements", "20"],
+     r"ii mission: --plot-steps: 99 is beyond --max-measurements 20", 2),
+    (["mission", "--plot-steps", "-3"], r"ii mission: --plot-steps: -3 is not a readings count",
+     2),
+    (["mission", "--seed", "-1"], r"ii mission: --seed must be >= 0, got -1$", 2),
+    (["mission", "--seed", "x"], r"ii mission: argument --seed: invalid int value: 'x'", 2),
+    (["mission", "--noise", "0"], r"ii mission: --noise must be > 0 \(reading units\), got 0$",
+     2),
+    (["mission", "--tolerance", "nan"], r"ii mission: --tolerance must be > 0 cm, got nan$", 2),
+    (["mission", "--max-measurements", "-1"], r"ii mission: --max-measurements must be >= 0",
+     2),
+    (["mission", "--n-live", "5"], r"ii mission: --n-live must be >= 10, got 5$", 2),
+    (["mission", "--confirm-margin", "0.5"], r"ii mission: --confirm-margin must be >= 1", 2),
+    (["mission", "--decide-models", "-1"], r"ii mission: --decide-models must be >= 0 nats", 2),
+    (["mission", "--foxglove-port", "70000"],
+     r"ii mission: --foxglove-port must be a TCP port, 0 \.\. 65535, got 70000$", 2),
+    (["mission", "--foxglove-wait", "-2"], r"ii mission: --foxglove-wait must be >= 0 s", 2),
+    (["mission", "--levels", "1,1"], r"ii mission: --levels: reading on white and on black "
+     r"must differ", 2),
+    (["mission", "--levels", "1,nan"],
+     r"ii mission: argument --levels: expected DW,DB \(reading on white, on black\), got "
+     r"'1,nan' \(see `ii mission --help`\)$", 2),
+    (["mission", "--model", "triangle"], r"ii mission: argument --model: invalid choice", 2),
+    # scenes the prior cannot hold
+    (["mission", "--scene", "circle:100,100,4"],
+     r"ii mission: --scene: x0 = 100 cm is outside the circle prior \(x0 in 0 \.\. 20 cm, "
+     r"the field\)", 2),
+    (["mission", "--scene", "circle:10,15,40"],
+     r"ii mission: --scene: r = 40 cm is outside the circle prior \(r in 1 \.\. 15 cm\)", 2),
+    (["mission", "--scene", "square:9,14,14,20", "--model", "square"],
+     r"ii mission: --scene: half = 14 cm is outside the square prior", 2),
+    (["mission", "--scene", "foo:1"],
+     r"ii mission: argument --scene: expected circle:X0,Y0,R or square:X0,Y0,HALF,ANGLE_DEG "
+     r"\(cm, degrees\), got 'foo:1' \(see `ii mission --help`\)$", 2),
+    # ii ground
+    (["ground", "--inproc"], r"ii ground: unrecognized arguments: --inproc", 2),
+    (["ground", "--edge-wait", "-1"], r"ii ground: --edge-wait must be >= 0 s, got -1$", 2),
+    (["ground", "--retry", "0"], r"ii ground: --retry must be > 0 s, got 0$", 2),
+    (["ground", "--mission-id", "a b"], r"ii ground: --mission-id: 'a b' is not an id", 2),
+    (["ground", "--stats", "."], r"ii ground: --stats: \. is a directory", 2),
+    (["ground", "--log", "afile"],
+     r"ii ground: --log: afile exists; choose another path \(--resume continues", 2),
+    (["ground", "--mode", "peer", "--instrument", "nosuch", "--edge-wait", "1", "--no-log"],
+     r"ii ground: nosuch: no edge of instrument 'nosuch' appeared within 1 s \(--edge-wait\)",
+     1),
+    # the router, the edge and the logs
+    (["router", "--listen", "tcp/127.0.0.1:{busy}"],
+     r"ii router: cannot open the zenoh router: .*Address already in use \(os error 98\)$", 1),
+    (["edge", "--heartbeat", "0"], r"ii edge: --heartbeat must be > 0 s, got 0.0$", 2),
+    (["log", "info", "magic.mcap"],
+     r"ii log info: magic\.mcap: not a mission log \(8 bytes, 0 messages", 2),
+    (["log", "info", "missing.mcap"], r"ii log info: .*missing\.mcap", 2),
+    (["bogus"], r"ii: argument COMMAND: invalid choice: 'bogus'", 2),
+]
+
+
+@pytest.fixture(scope="module")
+def busy_port() -> Iterator[int]:
+    """A TCP port held by a listener of this test."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield int(s.getsockname()[1])
+
+
+def _tree(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): (p.stat().st_size if p.is_file() else -1)
+            for p in sorted(root.rglob("*"))}
+
+
+def _procs_with(marker: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if marker.encode() in (d / "environ").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                continue
+    return pids
+
+
+def _env(marker: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"]
+                                     if env.get("PYTHONPATH") else "")
+    env["II_TEST_MARK"] = marker
+    env.pop("RUST_LOG", None)
+    return env
+
+
+@pytest.mark.parametrize(("argv", "expected", "code"), CASES,
+                         ids=[" ".join(c[0]) for c in CASES])
+def test_bad_input_is_one_line_naming_it_with_nothing_left_behind(
+        argv: list[str], expected: str, code: int, busy_port: int, tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("a regular file\n")
+    (tmp_path / "magic.mcap").write_bytes(MCAP_MAGIC)
+    before = _tree(tmp_path)
+    marker = uuid.uuid4().hex
+    argv = [a.replace("{busy}", str(busy_port)) for a in argv]
+    p = subprocess.run([sys.executable, "-m", "ground", *argv], cwd=tmp_path, env=_env(marker),
+                       capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, p.stderr
+    assert re.match(expected, lines[0]), lines[0]
+    assert "Traceback" not in p.stderr and ".rs:" not in p.stderr
+    assert p.returncode == code, p.stderr
+    assert p.stdout == ""
+    assert _tree(tmp_path) == before
+    assert not _procs_with(f"II_TEST_MARK={marker}"), "processes left behind"
+
+
+def test_a_reader_that_goes_away_ends_the_output_quietly(tmp_path: Path) -> None:
+    """``ii log info --json | head`` and ``ii link status --json | head``: the pipe closes
+    before (or while) ``ii`` writes; no BrokenPipeError traceback."""
+    from ground.logs.missionlog import MissionLogWriter
+    from ground.mission.config import MissionConfig
+
+    log = tmp_path / "m.mcap"
+    with MissionLogWriter(log, fsync=False) as w:
+        w.on_start(MissionConfig(mission_id="abc123").to_dict())
+    for argv in (["log", "info", "--json", str(log)], ["link", "status", "--json"]):
+        r, wfd = os.pipe()
+        os.close(r)  # the reader is gone before the first byte
+        p = subprocess.run([sys.executable, "-m", "ground", *argv], stdout=wfd,
+                           stderr=subprocess.PIPE, text=True, env=_env("pipe"), timeout=60)
+        os.close(wfd)
+        assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+        assert p.returncode == 128 + signal.SIGPIPE, p.stderr

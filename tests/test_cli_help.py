@@ -1,0 +1,62 @@
+"""What the command lines offer is what they do: ``--version``, ``ii ground --help`` without
+``--inproc`` or a prior-drawn scene, ``ii edge``'s documented default scene, and the errors of
+``ii mission``'s ground process said as ``ii mission``'s.  No process is started here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from edge.__main__ import build_parser as edge_parser
+from ground.cli import build_parser
+from ground.cli import mission as cli_mission
+from ground.cli import runtime as cli_runtime
+from ground.remote import launcher
+from protocol.cli import version
+
+
+def _help(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args([*argv, "--help"])
+    assert e.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_ii_and_ii_edge_say_their_version(capsys: pytest.CaptureFixture[str]) -> None:
+    for parser in (build_parser(), edge_parser()):
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args(["--version"])
+        assert e.value.code == 0
+        out = capsys.readouterr().out.strip()
+        assert out.endswith(f"(intelligent-instrument) {version()}") and out.startswith("ii")
+    assert version() != "unknown"
+
+
+def test_ii_ground_help_offers_neither_inproc_nor_a_prior_drawn_scene(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    ground = _help(["ground"], capsys)
+    assert "--inproc" not in ground
+    assert "drawn from the" not in ground and "default: unknown, as for a real arm" in ground
+    assert "ends with an error naming the instrument (default 30;" in ground
+    mission = _help(["mission"], capsys)
+    assert "--inproc" in mission and "drawn from the --model prior" in mission
+
+
+def test_ii_edge_documents_why_its_default_scene_is_fixed(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        edge_parser().parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "default circle:12,17,4, a fixed scene: the edge knows no prior" in text
+
+
+def test_the_ground_of_ii_mission_names_ii_mission_in_its_errors(tmp_path: Path) -> None:
+    args = build_parser().parse_args(["mission", "--seed", "3"])
+    config = cli_mission.make_config(args, cli_mission.make_scene(args))
+    path = launcher.write_mission_config(config, tmp_path / "m.json")
+    argv = launcher.ground_argv(path, cli_mission.output_config(args), instrument="sim")
+    child = build_parser().parse_args(argv[3:])
+    assert cli_runtime.runtime_config(child).prog == "ii mission"
+    alone = build_parser().parse_args(["ground"])
+    assert cli_runtime.runtime_config(alone).prog == "ii ground"
