@@ -126,3 +126,102 @@ def test_live_display_advertises_before_first_reading_and_stops() -> None:
     assert live.closed
     assert [json.loads(p)["value"] for p in got[records.TOPIC_PLOT_READING]] == [0.0, 0.25, 0.5]
     assert len(got[records.TOPIC_HYPOTHESES]) == 3
+
+
+async def _late_viewer(url: str, topics: list[str], settle_s: float = 1.5) -> tuple[dict, dict]:
+    """Connect, subscribe to ``topics`` as advertised, and collect for ``settle_s``."""
+    got: dict[str, list] = {t: [] for t in topics}
+    channels: dict[str, dict] = {}
+    async with websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+        sub_topic: dict[int, str] = {}
+        deadline = time.monotonic() + settle_s
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                frame = await asyncio.wait_for(ws.recv(), timeout=left)
+            except TimeoutError:
+                break
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "advertise":
+                    subs = []
+                    for ch in msg["channels"]:
+                        channels[ch["topic"]] = ch
+                        if ch["topic"] in topics:
+                            sid = len(sub_topic) + 1
+                            sub_topic[sid] = ch["topic"]
+                            subs.append({"id": sid, "channelId": ch["id"]})
+                    if subs:
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                continue
+            sid, _t = struct.unpack_from("<IQ", frame, 1)
+            got[sub_topic[sid]].append(frame[13:])
+    return channels, got
+
+
+SCENE = {"shape": "circle", "params": {"x0": 12.0, "y0": 17.0, "r": 4.0}}
+CONFIG = {"model": "circle", "field": {"x": [0, 20], "y": [0, 30]}}
+
+
+def test_a_viewer_that_connects_late_gets_the_field_the_truth_and_the_state_at_once() -> None:
+    live = LiveDisplay(port=0, scene=SCENE)
+    try:
+        live.on_start(CONFIG)  # the field and the truth are sent before anyone listens
+        live.on_step({"n": 0, "model": "circle", "chosen": [3.0, 4.0],
+                      "hypotheses": [[10.0, 15.0, 3.0]], "mean": [10.0, 15.0, 3.0]})
+        live.on_reading(1, {"value": 0.9, "x": 3.0, "y": 4.0})
+        topics = [records.TOPIC_FIELD, records.TOPIC_TRUTH, records.TOPIC_READINGS,
+                  records.TOPIC_PLOT_READING]
+        for _viewer in range(2):  # each new viewer gets them
+            _, got = asyncio.run(_late_viewer(live.url, topics))
+            assert len(got[records.TOPIC_FIELD]) >= 1 and len(got[records.TOPIC_TRUTH]) >= 1
+            assert len(got[records.TOPIC_READINGS]) >= 1
+            assert got[records.TOPIC_PLOT_READING] == []  # a series is not repeated
+    finally:
+        live.close()
+
+
+def test_only_channels_that_are_sent_are_advertised_and_the_plots_carry_a_json_schema() -> None:
+    from ground.logs.schemas import PLOT_SCHEMAS, topic_schema
+
+    live = LiveDisplay(port=0)  # no scene, readings without joint angles
+    try:
+        channels, _ = asyncio.run(_late_viewer(live.url, [], settle_s=0.8))
+        assert records.TOPIC_TRUTH not in channels
+        assert records.TOPIC_ENTROPY_POINTS not in channels
+        assert records.TOPIC_JOINTS not in channels
+        assert records.TOPIC_FIELD in channels and records.TOPIC_ENTROPY in channels
+        for topic, name in PLOT_SCHEMAS.items():
+            ch = channels[topic]
+            assert (ch["encoding"], ch["schemaName"], ch["schemaEncoding"]) == (
+                "json", name, "jsonschema")
+            assert json.loads(ch["schema"]) == topic_schema(topic)
+        live.on_start(CONFIG)
+        live.on_reading(1, {"value": 0.5, "x": 1.0, "y": 2.0, "extras": {"joints": [1, 2, 3]}})
+        channels, _ = asyncio.run(_late_viewer(live.url, [], settle_s=0.8))
+        assert records.TOPIC_JOINTS in channels  # advertised once sent
+    finally:
+        live.close()
+
+
+def test_the_live_view_lingers_after_the_mission_and_needs_the_sdk_subprotocol() -> None:
+    live = LiveDisplay(port=0, linger=1.0)
+    live.on_start(CONFIG)
+    live.on_finish({})
+    assert not live.closed  # still serving a late viewer
+    channels, got = asyncio.run(_late_viewer(live.url, [records.TOPIC_FIELD], settle_s=0.5))
+    assert got[records.TOPIC_FIELD]
+    t0 = time.monotonic()
+    live.close()
+    assert live.closed and time.monotonic() - t0 >= 1.0
+
+    old = LiveDisplay(port=0)
+    try:
+        with pytest.raises(websockets.exceptions.InvalidStatus, match="400"):
+            asyncio.run(_connect_only(old.url, ["foxglove.websocket.v1"]))
+    finally:
+        old.close()
+
+
+async def _connect_only(url: str, subprotocols: list[str]) -> None:
+    async with websockets.connect(url, subprotocols=subprotocols):
+        pass

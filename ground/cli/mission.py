@@ -147,6 +147,8 @@ def add_log_arguments(p: argparse.ArgumentParser) -> None:
                    help="port of the live view server (default 8765; 0 picks a free one)")
     g.add_argument("--foxglove-wait", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to this long for a viewer to subscribe before starting")
+    g.add_argument("--foxglove-linger", type=float, default=0.0, metavar="SECONDS",
+                   help="keep serving this long after the mission (default 0)")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -221,7 +223,7 @@ def output_config(args: argparse.Namespace) -> OutputConfig:
         plot_steps=plot_steps, progress=not args.quiet, write_log=not args.no_log,
         log_path=args.log, log_dir=args.log_dir or Path(R.LOG_DIR), foxglove=args.foxglove,
         foxglove_host=args.foxglove_host, foxglove_port=args.foxglove_port,
-        foxglove_wait_s=args.foxglove_wait,
+        foxglove_wait_s=args.foxglove_wait, foxglove_linger_s=args.foxglove_linger,
     )
 
 

@@ -29,6 +29,7 @@ import json
 import math
 import os
 from collections.abc import Mapping
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,8 @@ from ground.records import (
     Summary,
     SummaryScene,
 )
+from protocol.schema import load as load_schema
+from protocol.schema import validate as validate_schema
 
 REQUIRED = {
     "version": int,
@@ -114,8 +117,20 @@ def build_summary(result: Any, scene: Any = None) -> Summary:
     }
 
 
+SCHEMA_FILE = Path(__file__).resolve().parents[1] / "schemas" / "summary.json"
+"""The summary's JSON Schema (versions 1 and 2), shipped for other programs and used here."""
+
+
+@cache
+def summary_schema() -> dict[str, Any]:
+    """The summary's JSON Schema (:data:`SCHEMA_FILE`)."""
+    return load_schema(SCHEMA_FILE)
+
+
 def validate_summary(summary: Mapping[str, Any]) -> None:
-    """Raise ValueError naming the first field that breaks the contract."""
+    """Raise ValueError naming the first field that breaks the contract: its JSON Schema
+    (:func:`summary_schema`), then what a schema cannot say."""
+    validate_schema(summary, summary_schema(), "summary")
     for key, typ in REQUIRED.items():
         if key not in summary:
             raise ValueError(f"summary: missing field {key!r}")

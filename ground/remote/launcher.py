@@ -202,6 +202,8 @@ def output_argv(outputs: OutputConfig) -> list[str]:
         out += ["--foxglove-port", str(int(outputs.foxglove_port))]
     if outputs.foxglove_wait_s != d.foxglove_wait_s:
         out += ["--foxglove-wait", _fmt(outputs.foxglove_wait_s)]
+    if outputs.foxglove_linger_s != d.foxglove_linger_s:
+        out += ["--foxglove-linger", _fmt(outputs.foxglove_linger_s)]
     return out
 
 

@@ -3,8 +3,8 @@
 Both the MCAP log and the live WebSocket server (:mod:`ground.views.live`) write the same
 :class:`DisplayMessage` objects: a foxglove-sdk message type encoded with its own protobuf schema
 (``foxglove.SceneUpdate``, ``foxglove.Grid``, ``foxglove.FrameTransforms``,
-``foxglove.JointStates``) or a schemaless JSON map for Foxglove's Plot panel.  The log gets them
-from :class:`FoxgloveChannels`, a plug-in of the log writer
+``foxglove.JointStates``) or a JSON map, with its JSON Schema, for Foxglove's Plot panel.  The
+log gets them from :class:`FoxgloveChannels`, a plug-in of the log writer
 (``MissionLogWriter(path, channels=[FoxgloveChannels()])``, see
 :class:`ground.logs.writer.LogChannels`): the logs do not import the views.
 
@@ -23,7 +23,8 @@ Topics (frame ``field``: origin at the field's (0, 0) corner, x along the 20 cm 
 * ``/display/arm`` FrameTransforms -- ``field`` -> ``sensor`` at the point of the last reading;
 * ``/display/joints`` JointStates -- the arm's joint angles (radians) when the reading has them;
 * ``/plot/posterior`` and ``/plot/reading`` JSON -- numbers for the Plot panel
-  (:class:`ground.records.PlotPosterior`, :class:`ground.records.PlotReading`).
+  (:class:`ground.records.PlotPosterior`, :class:`ground.records.PlotReading`), each channel
+  with its JSON Schema (encoding ``jsonschema``, :data:`ground.logs.schemas.PLOT_SCHEMAS`).
 
 The topic names are :mod:`ground.records`'.
 """
@@ -39,6 +40,7 @@ from typing import Any
 import numpy as np
 from foxglove import messages as fm
 
+from ground.logs.schemas import plot_schema
 from ground.records import (
     D_BLACK,
     D_WHITE,
@@ -77,7 +79,7 @@ class DisplayMessage:
 
     topic: str
     schema_name: str  # "" for schemaless JSON
-    schema_encoding: str  # "protobuf" for foxglove types, "" for schemaless JSON
+    schema_encoding: str  # "protobuf" for foxglove types, "jsonschema" for the plot channels
     schema_data: bytes
     message_encoding: str  # "protobuf" or "json"
     data: bytes
@@ -89,7 +91,8 @@ _SCHEMAS: dict[type, tuple[str, str, bytes]] = {}
 def encode(topic: str, msg: Any) -> DisplayMessage:
     """Wrap a foxglove-sdk message (or a JSON-able map) as a :class:`DisplayMessage`."""
     if isinstance(msg, dict):
-        return DisplayMessage(topic, "", "", b"", "json",
+        name, data = plot_schema(topic) or ("", b"")
+        return DisplayMessage(topic, name, "jsonschema" if name else "", data, "json",
                               json.dumps(msg, allow_nan=False, default=float).encode())
     cls = type(msg)
     if cls not in _SCHEMAS:

@@ -2,15 +2,26 @@
 
 :class:`LiveDisplay` is a mission observer.  It serves the display channels of
 :mod:`ground.views.display` (the same messages the MCAP log holds) over the Foxglove WebSocket
-protocol (subprotocol ``foxglove.websocket.v1``), so an operator can open Foxglove, connect to
-``ws://127.0.0.1:<port>`` and watch the field, the posterior hypotheses, the entropy map and the
-readings as they arrive.  All channels are advertised when the server starts, so a client can
-subscribe before the first reading.  The server binds to 127.0.0.1 by default; pass another
-``host`` only on a trusted network (there is no authentication).
+protocol, so an operator can open Foxglove, connect to ``ws://127.0.0.1:<port>`` and watch the
+field, the posterior hypotheses, the entropy map and the readings as they arrive.
+foxglove-sdk's server speaks the subprotocol ``foxglove.sdk.v1`` only (the successor of
+``foxglove.websocket.v1``, the same messages under a new name; a client offering only the old
+name is refused with HTTP 400).
+
+Channels: those every mission sends are advertised when the server starts, so a client can
+subscribe before the first reading; the true shape only when the scene is known, and the
+channels sent only sometimes (``/display/entropy_points``, ``/display/joints``) when their
+first message is sent -- nothing is advertised that is never sent.  The scene channels are
+latched: a client that subscribes late gets the last message of each (the field, the true
+shape, the hypotheses, the readings so far, ...) at once instead of waiting for the next one,
+or forever for the static ones; the ``/plot/*`` series are not repeated.  ``linger`` keeps the
+server up that many seconds after the mission.  The server binds to 127.0.0.1 by default; pass
+another ``host`` only on a trusted network (there is no authentication).
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from typing import Any
@@ -21,6 +32,7 @@ from foxglove import messages as fm
 from ground import records
 from ground.logs.codec import plain
 from ground.logs.reader import upgrade_config, upgrade_scene, upgrade_step
+from ground.logs.schemas import plot_schema
 from ground.views.display import DisplayMessage, DisplayState
 
 DEFAULT_PORT = 8765
@@ -34,25 +46,30 @@ _CHANNEL_TYPES: dict[str, type | None] = {
     records.TOPIC_READINGS: fm.SceneUpdate,
     records.TOPIC_NEXT: fm.SceneUpdate,
     records.TOPIC_ENTROPY: fm.Grid,
-    records.TOPIC_ENTROPY_POINTS: fm.SceneUpdate,
     records.TOPIC_ARM: fm.FrameTransforms,
-    records.TOPIC_JOINTS: fm.JointStates,
-    records.TOPIC_PLOT_POSTERIOR: None,  # JSON
-    records.TOPIC_PLOT_READING: None,  # JSON
+    records.TOPIC_PLOT_POSTERIOR: None,  # JSON, with its JSON Schema
+    records.TOPIC_PLOT_READING: None,  # JSON, with its JSON Schema
 }
+"""The channels advertised at start (``/display/truth`` only with a known scene)."""
+
+LATCHED = frozenset(t for t in records.DISPLAY_TOPICS if not t.startswith("/plot/"))
+"""Topics whose last message a new subscriber gets at once."""
 
 
 class _Listener:
-    """foxglove ServerListener: remembers which topics have at least one subscriber."""
+    """foxglove ServerListener: remembers which topics have at least one subscriber, and queues
+    each new subscription's topic (for the latched re-send)."""
 
     def __init__(self) -> None:
         self.cond = threading.Condition()
         self.subscribed: dict[str, int] = {}
+        self.new: queue.SimpleQueue[str | None] = queue.SimpleQueue()
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         with self.cond:
             self.subscribed[channel.topic] = self.subscribed.get(channel.topic, 0) + 1
             self.cond.notify_all()
+        self.new.put(channel.topic)
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
         with self.cond:
@@ -70,8 +87,9 @@ class LiveDisplay:
     ``host``/``port``: where to listen (port 0 picks a free port; see :attr:`port`).
     ``wait_for_subscriber``: seconds :meth:`on_start` waits for a client to subscribe to
     anything (plus :data:`SUBSCRIBE_GRACE_S` for its other subscriptions) before the mission
-    goes on (0: do not wait).  ``linger``: seconds
-    :meth:`on_finish` keeps serving before stopping (so a viewer sees the end).
+    goes on (0: do not wait).  ``linger``: seconds the server keeps serving after the mission
+    (so a viewer sees the end, and a late one still gets the latched channels): with it,
+    :meth:`on_finish` leaves the server up and :meth:`close` waits that long first.
     ``scene``: plain description of the simulated scene (true shape), default the config's.
     """
 
@@ -83,8 +101,16 @@ class LiveDisplay:
         self.wait_s = float(wait_for_subscriber)
         self.linger_s = float(linger)
         self._channels: dict[str, foxglove.Channel] = {}
+        self._latest: dict[str, tuple[bytes, int]] = {}  # latched topic -> (data, log time)
         for topic, cls in _CHANNEL_TYPES.items():
-            self._channel(topic, cls.get_schema() if cls is not None else None)
+            if topic == records.TOPIC_TRUTH and scene is None:
+                continue
+            if cls is not None:
+                self._channel(topic, cls.get_schema(), "protobuf")
+            else:
+                js = plot_schema(topic)
+                self._channel(topic, None if js is None else foxglove.Schema(
+                    name=js[0], encoding="jsonschema", data=js[1]), "json")
         try:
             self.server = foxglove.start_server(
                 name=name, host=host, port=port, context=self.context,
@@ -99,6 +125,9 @@ class LiveDisplay:
         self._state: DisplayState | None = None
         self._closed = False
         self._lock = threading.Lock()
+        self._resender = threading.Thread(target=self._resend_latched, name="live-latch",
+                                          daemon=True)
+        self._resender.start()
 
     @property
     def port(self) -> int:
@@ -115,14 +144,12 @@ class LiveDisplay:
         """``ws://host:port`` to give Foxglove's "Open connection"."""
         return f"ws://{self.host}:{self.port}"
 
-    def _channel(self, topic: str, schema: Any) -> foxglove.Channel:
+    def _channel(self, topic: str, schema: Any, message_encoding: str) -> foxglove.Channel:
+        """The channel of ``topic``, advertised on first use."""
         ch = self._channels.get(topic)
         if ch is None:
-            if schema is None:
-                ch = foxglove.Channel(topic, message_encoding="json", context=self.context)
-            else:
-                ch = foxglove.Channel(topic, schema=schema, message_encoding="protobuf",
-                                      context=self.context)
+            ch = foxglove.Channel(topic, schema=schema, message_encoding=message_encoding,
+                                  context=self.context)
             self._channels[topic] = ch
         return ch
 
@@ -134,8 +161,23 @@ class LiveDisplay:
         if msg.schema_name:
             schema = foxglove.Schema(name=msg.schema_name, encoding=msg.schema_encoding,
                                      data=msg.schema_data)
-        ch = self._channel(msg.topic, schema)
-        ch.log(msg.data, log_time=log_time_ns if log_time_ns is not None else time.time_ns())
+        ch = self._channel(msg.topic, schema, msg.message_encoding)
+        t = log_time_ns if log_time_ns is not None else time.time_ns()
+        if msg.topic in LATCHED:
+            self._latest[msg.topic] = (msg.data, t)
+        ch.log(msg.data, log_time=t)
+
+    def _resend_latched(self) -> None:
+        """Give each new subscriber the last message of a latched topic (every subscriber of
+        that channel gets it again: a SceneUpdate of the same entities changes nothing)."""
+        while True:
+            topic = self._listener.new.get()
+            if topic is None or self._closed:
+                return
+            last = self._latest.get(topic)
+            ch = self._channels.get(topic)
+            if last is not None and ch is not None:
+                ch.log(last[0], log_time=last[1])
 
     def wait_subscribed(self, timeout: float, topic: str | None = None) -> bool:
         """Wait up to ``timeout`` s for a subscriber (to ``topic``, or to any channel)."""
@@ -188,15 +230,21 @@ class LiveDisplay:
             self.send(m, now)
 
     def on_finish(self, result: Any) -> None:
-        """Keep serving ``linger`` seconds, then stop the server."""
-        if self.linger_s > 0:
-            time.sleep(self.linger_s)
-        self.close()
+        """Stop the server, unless it lingers (then :meth:`close` does, after ``linger``)."""
+        if self.linger_s <= 0:
+            self.close()
 
     def close(self) -> None:
-        """Stop the server (idempotent)."""
-        if not self._closed:
+        """Keep serving ``linger`` seconds (if the server still runs), then stop it
+        (idempotent)."""
+        if self._closed:
+            return
+        try:
+            if self.linger_s > 0:
+                time.sleep(self.linger_s)
+        finally:
             self._closed = True
+            self._listener.new.put(None)
             self.server.stop()
 
     def __enter__(self) -> LiveDisplay:

@@ -41,6 +41,8 @@ class OutputConfig:
     foxglove: serve the display channels live to Foxglove over WebSocket (``--foxglove``).
     foxglove_host, foxglove_port: address of that server (port 0 picks a free one).
     foxglove_wait_s: wait up to this long for a viewer to subscribe before starting.
+    foxglove_linger_s: keep serving this long after the mission (the report and files are
+        written first).
     """
 
     summary: Path | None = None
@@ -54,6 +56,7 @@ class OutputConfig:
     foxglove_host: str = "127.0.0.1"
     foxglove_port: int = 8765
     foxglove_wait_s: float = 0.0
+    foxglove_linger_s: float = 0.0
 
 
 def _described(scene: Any) -> dict[str, Any] | None:
@@ -106,13 +109,17 @@ class MissionOutputs:
             from ground.views.live import LiveDisplay  # websockets: only when serving
 
             self.live = LiveDisplay(outputs.foxglove_host, outputs.foxglove_port,
-                                    wait_for_subscriber=outputs.foxglove_wait_s, scene=scene_d)
+                                    wait_for_subscriber=outputs.foxglove_wait_s,
+                                    linger=outputs.foxglove_linger_s, scene=scene_d)
             print(f"live view: open Foxglove, connect to {self.live.url}", file=sys.stderr)
             self.observers.append(self.live)
 
     def close(self) -> None:
         """Finish the log (if the mission did not) and stop the live view; print the path."""
         if self.live is not None:
+            if not self.live.closed and self.live.linger_s > 0:
+                print(f"live view: serving {self.live.linger_s:g} s more at {self.live.url}",
+                      file=sys.stderr, flush=True)
             self.live.close()
         if self.writer is not None:
             self.writer.close()
