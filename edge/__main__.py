@@ -149,6 +149,10 @@ def main(argv: list[str] | None = None) -> int:
         geometry = ArmGeometry()
         if args.arm_config:
             geometry = ArmGeometry.from_dict(json.loads(Path(args.arm_config).read_text()))
+        try:  # before the journal is made
+            cfg = config_from_options(zenoh_options(args))
+        except Exception as exc:  # zenoh.ZError from a bad config file
+            raise ValueError(zenoh_error_text(exc)) from None
     except (ValueError, argparse.ArgumentTypeError, OSError) as exc:
         print(f"ii edge: {exc}", file=sys.stderr)
         return 2
@@ -199,7 +203,6 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     try:
-        cfg = config_from_options(zenoh_options(args))
         session = zenoh.open(cfg)
     except Exception as exc:  # zenoh.ZError, config errors
         print(f"ii edge: cannot open the zenoh session: {zenoh_error_text(exc)}",

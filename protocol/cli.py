@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import os
+from collections.abc import Mapping
 from typing import NoReturn
 
 from protocol.session import MODES, ZenohOptions
 
 DIST = "intelligent-instrument"
+CONFIG_ENV = "ZENOH_CONFIG"
+"""The environment variable naming a Zenoh config file (zenohd's and the Zenoh examples')."""
 
 
 class Parser(argparse.ArgumentParser):
@@ -44,7 +48,9 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None 
     ``--connect-timeout``, ``--multicast-scouting``) to ``p``; ``default_mode`` is the mode
     used when neither ``--mode`` nor ``--config`` is given (see :func:`zenoh_options`)."""
     z = p.add_argument_group("zenoh")
-    z.add_argument("--config", metavar="FILE.json5", help="Zenoh config file (Zenoh's format)")
+    z.add_argument("--config", metavar="FILE.json5",
+                   help=f"Zenoh config file (Zenoh's format; default: the file named by "
+                        f"${CONFIG_ENV}, as zenohd reads it)")
     z.add_argument(
         "--mode",
         choices=MODES,
@@ -78,12 +84,17 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None 
     p.set_defaults(_zenoh_default_mode=default_mode)
 
 
-def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
-    """The :class:`ZenohOptions` of the flags added by :func:`add_zenoh_arguments`: the mode is
-    ``--mode``, else the config file's, else the parser's ``default_mode``."""
-    mode = args.mode or (None if args.config else getattr(args, "_zenoh_default_mode", None))
+def zenoh_options(args: argparse.Namespace,
+                  environ: Mapping[str, str] | None = None) -> ZenohOptions:
+    """The :class:`ZenohOptions` of the flags added by :func:`add_zenoh_arguments`: the config
+    file is ``--config``, else the one ``$ZENOH_CONFIG`` names (Zenoh's own convention; an
+    empty value is none); the mode is ``--mode``, else the config file's, else the parser's
+    ``default_mode``.  ``environ``: the environment (default ``os.environ``)."""
+    env = os.environ if environ is None else environ
+    config = args.config or env.get(CONFIG_ENV) or None
+    mode = args.mode or (None if config else getattr(args, "_zenoh_default_mode", None))
     return ZenohOptions(
-        config_file=args.config,
+        config_file=config,
         mode=mode,
         connect=tuple(args.connect or ()),
         listen=tuple(args.listen or ()),
@@ -92,4 +103,5 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
     )
 
 
-__all__ = ["Parser", "add_version_argument", "add_zenoh_arguments", "version", "zenoh_options"]
+__all__ = ["CONFIG_ENV", "Parser", "add_version_argument", "add_zenoh_arguments", "version",
+           "zenoh_options"]

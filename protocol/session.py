@@ -20,11 +20,13 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import signal
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -75,6 +77,8 @@ def zenoh_config(
         raise ValueError(f"mode: {mode!r} is not one of {', '.join(MODES)}")
     connect = _endpoints(connect, "connect")
     listen = _endpoints(listen, "listen")
+    if config_file:
+        check_not_template(config_file)
     cfg = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     if mode:
         cfg.insert_json5("mode", json.dumps(mode))
@@ -90,6 +94,26 @@ def zenoh_config(
     for path, value in (extra or {}).items():
         cfg.insert_json5(path, json.dumps(value))
     return cfg
+
+
+_PLACEHOLDER = re.compile(r"@[A-Z][A-Z0-9_]*@")
+_COMMENT = re.compile(r"(^|\s)//.*$", re.MULTILINE)
+
+
+def check_not_template(config_file: str | os.PathLike) -> None:
+    """Refuse a Zenoh config template (``deploy/zenoh/*.json5``: placeholders such as
+    ``@LISTEN@`` or ``@PASSWORD@`` outside comments), with a ValueError naming
+    ``deploy/render_config.py``: loaded as it is, it fails with a Zenoh parse error, or worse,
+    runs with the placeholder as a password.  An unreadable file is left to Zenoh to report."""
+    try:
+        text = Path(config_file).read_text(errors="replace")
+    except OSError:
+        return
+    found = sorted(set(_PLACEHOLDER.findall(_COMMENT.sub("", text))))
+    if found:
+        raise ValueError(f"config: {config_file} is a template (placeholders "
+                         f"{', '.join(found)}); render it first with deploy/render_config.py "
+                         f"(see deploy/README.md)")
 
 
 @dataclass(frozen=True)
@@ -166,5 +190,5 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-__all__ = ["MODES", "ZenohOptions", "config_from_options", "free_port", "stop_on_signals",
-           "zenoh_config", "zenoh_error_text"]
+__all__ = ["MODES", "ZenohOptions", "check_not_template", "config_from_options", "free_port",
+           "stop_on_signals", "zenoh_config", "zenoh_error_text"]

@@ -3,7 +3,8 @@ no traceback, and nothing left behind (no file, no directory, no process).
 
 Every case is a row of :data:`CASES`, run as a user would run it: the real ``ii`` command in a
 fresh working directory holding only a regular file ``afile`` and a file ``magic.mcap`` with
-nothing but the MCAP magic; ``{busy}`` in a row is a TCP port a listener of this test holds.
+nothing but the MCAP magic; ``{busy}`` in a row is a TCP port a listener of this test holds,
+``{repo}`` the repository.
 The ``ii mission`` rows run the default runtime (router, edge and ground processes), so they
 also show that a usage error starts none of them.
 """
@@ -95,6 +96,11 @@ CASES: list[tuple[list[str], str, int]] = [
     (["router", "--listen", "tcp/127.0.0.1:{busy}"],
      r"ii router: cannot open the zenoh router: .*Address already in use \(os error 98\)$", 1),
     (["edge", "--heartbeat", "0"], r"ii edge: --heartbeat must be > 0 s, got 0.0$", 2),
+    (["router", "--config", "{repo}/deploy/zenoh/router.json5"],
+     r"ii router: config: .*deploy/zenoh/router\.json5 is a template \(placeholders @CONNECT@, "
+     r"@LISTEN@, @PASSWORD@, @TLS_DIR@\); render it first with deploy/render_config\.py", 2),
+    (["edge", "--config", "{repo}/deploy/zenoh/edge.json5", "--journal", "e.journal"],
+     r"ii edge: config: .*edge\.json5 is a template .* deploy/render_config\.py", 2),
     (["log", "info", "magic.mcap"],
      r"ii log info: magic\.mcap: not a mission log \(8 bytes, 0 messages", 2),
     (["log", "info", "missing.mcap"], r"ii log info: .*missing\.mcap", 2),
@@ -145,7 +151,7 @@ def test_bad_input_is_one_line_naming_it_with_nothing_left_behind(
     (tmp_path / "magic.mcap").write_bytes(MCAP_MAGIC)
     before = _tree(tmp_path)
     marker = uuid.uuid4().hex
-    argv = [a.replace("{busy}", str(busy_port)) for a in argv]
+    argv = [a.replace("{busy}", str(busy_port)).replace("{repo}", str(REPO)) for a in argv]
     p = subprocess.run([sys.executable, "-m", "ground", *argv], cwd=tmp_path, env=_env(marker),
                        capture_output=True, text=True, timeout=120)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]

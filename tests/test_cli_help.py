@@ -13,7 +13,8 @@ from ground.cli import build_parser
 from ground.cli import mission as cli_mission
 from ground.cli import runtime as cli_runtime
 from ground.remote import launcher
-from protocol.cli import version
+from protocol.cli import version, zenoh_options
+from protocol.session import config_from_options
 
 
 def _help(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -60,3 +61,25 @@ def test_the_ground_of_ii_mission_names_ii_mission_in_its_errors(tmp_path: Path)
     assert cli_runtime.runtime_config(child).prog == "ii mission"
     alone = build_parser().parse_args(["ground"])
     assert cli_runtime.runtime_config(alone).prog == "ii ground"
+
+
+def test_zenoh_config_names_the_config_file_unless_config_does(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """As zenohd and the Zenoh examples do; the processes of ``ii mission`` do not inherit it."""
+    env_file = tmp_path / "env.json5"
+    env_file.write_text('{mode: "peer", connect: {endpoints: ["tcp/127.0.0.1:7999"]}}\n')
+    given = tmp_path / "given.json5"
+    given.write_text('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:7998"]}}\n')
+    args = build_parser().parse_args(["router"])
+    env = {"ZENOH_CONFIG": str(env_file)}
+    z = zenoh_options(args, env)
+    assert z.config_file == str(env_file) and z.mode is None  # the file's mode, not "router"
+    assert config_from_options(z).get_json("connect/endpoints") == '["tcp/127.0.0.1:7999"]'
+    z = zenoh_options(build_parser().parse_args(["router", "--config", str(given)]), env)
+    assert z.config_file == str(given)
+    assert zenoh_options(args, {}).config_file is None
+    assert zenoh_options(args, {}).mode == "router"
+    assert zenoh_options(args, {"ZENOH_CONFIG": ""}).config_file is None
+    monkeypatch.setenv("ZENOH_CONFIG", str(env_file))
+    assert zenoh_options(args).config_file == str(env_file)  # os.environ by default
+    assert "ZENOH_CONFIG" not in launcher.child_env()

@@ -62,8 +62,10 @@ def router_argv(listen: str) -> list[str]:
 
 
 def child_env() -> dict[str, str]:
-    """Environment of the child processes: this repository importable, unbuffered output."""
+    """Environment of the child processes: this repository importable, unbuffered output, no
+    ``ZENOH_CONFIG`` (a deployment's config is not for the private loopback mission)."""
     env = dict(os.environ)
+    env.pop("ZENOH_CONFIG", None)  # the processes of `ii mission` talk on their own loopback
     repo = str(Path(__file__).resolve().parents[2])
     old = env.get("PYTHONPATH")
     env["PYTHONPATH"] = repo + (os.pathsep + old if old else "")
