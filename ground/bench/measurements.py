@@ -50,6 +50,7 @@ from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simu
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.science.models import Data, Field, Levels, make_model
+from ground.views.console import Progress
 
 ADAPTIVE: dict[str, InquiryConfig] = {
     "ours": InquiryConfig(),
@@ -309,6 +310,12 @@ def _num(v: float, width: int, digits: int) -> str:
     return f"{v:{width}.{digits}f}" if math.isfinite(v) else f"{'-':>{width}s}"
 
 
+def _extras(extra: dict[str, Any]) -> str:
+    """A scene's extra figures as ``key=value`` words (numbers to 2 decimals)."""
+    return " ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
+                    for k, v in extra.items())
+
+
 def run(config: MeasurementsBenchConfig) -> int:
     """Run the benchmark and print the table; exit code 0."""
     levels = config.levels
@@ -322,9 +329,12 @@ def run(config: MeasurementsBenchConfig) -> int:
           f"n_live {config.n_live}, {os.cpu_count()} cpus")
     results: dict[str, list[SceneResult]] = {}
     t_all = time.perf_counter()
+    sw = max(len("strategy"), *(len(n) for n in config.strategies))
     for name in config.strategies:
         rows = []
         t0 = time.perf_counter()
+        # --quiet: no per-scene lines, only where the bench is (stderr)
+        progress = Progress(f"bench {name}", len(scenes), unit="scene") if config.quiet else None
         for i, sc in enumerate(scenes):
             seed = scene_seed(config.seed, i)
             if name in ADAPTIVE:
@@ -334,23 +344,30 @@ def run(config: MeasurementsBenchConfig) -> int:
             else:
                 r = run_raster(sc, i, seed, config)
             rows.append(r)
-            if not config.quiet:
+            if progress is not None:
+                progress.item(f"{r.n} readings")
+            else:
                 truth = ", ".join(f"{v:.2f}" for v in r.truth)
-                print(f"  {name:9s} scene {i:3d} ({truth}): {r.n:5d} readings "
-                      f"{'converged' if r.converged else 'NOT converged'} "
+                print(f"  {name:{sw}s} scene {i + 1:3d}/{len(scenes)} ({truth}): {r.n:5d} "
+                      f"readings {'converged' if r.converged else 'NOT converged'} "
                       f"covered={''.join('y' if c else 'n' for c in r.covered.values())}"
-                      + (f" {r.extra}" if r.extra else ""), flush=True)
+                      + (f" {_extras(r.extra)}" if r.extra else ""), flush=True)
+        if progress is not None:
+            progress.close()
         results[name] = rows
         print(f"# {name}: {time.perf_counter() - t0:.1f} s", flush=True)
     table = {name: summarize(rows) for name, rows in results.items()}
+    pers = {name: " ".join(f"{k}={v:.2f}" for k, v in t["coverage"].items())
+            for name, t in table.items()}
+    cw = max(len("per-parameter coverage"), *(len(p) for p in pers.values()))
     print()
-    print(f"{'strategy':10s} {'median':>7s} {'mean':>7s} {'p90':>7s} {'max':>7s} "
-          f"{'conv':>6s} {'cover':>6s}  {'per-parameter coverage':24s} {'s/step':>7s} "
+    print(f"{'strategy':{sw}s} {'median':>7s} {'mean':>7s} {'p90':>7s} {'max':>7s} "
+          f"{'conv':>6s} {'cover':>6s}  {'per-parameter coverage':{cw}s} {'s/step':>7s} "
           f"{'bits':>6s} {'b/read':>6s}")
     for name, t in table.items():
-        per = " ".join(f"{k}={v:.2f}" for k, v in t["coverage"].items())
-        print(f"{name:10s} {t['median']:7.1f} {t['mean']:7.1f} {t['p90']:7.1f} {t['max']:7.0f} "
-              f"{t['converged']:6.2f} {t['coverage_all']:6.2f}  {per:24s} "
+        per = pers[name]
+        print(f"{name:{sw}s} {t['median']:7.1f} {t['mean']:7.1f} {t['p90']:7.1f} "
+              f"{t['max']:7.0f} {t['converged']:6.2f} {t['coverage_all']:6.2f}  {per:{cw}s} "
               f"{t['step_s_median']:7.3f} {_num(t['bits_median'], 6, 2)} "
               f"{_num(t['bits_per_reading_median'], 6, 3)}")
     print("bits: median information of a mission's readings, log2(L_max / Z), which is "

@@ -10,8 +10,9 @@ from typing import Any
 
 from ground import records as R
 from ground.logs.info import info_dict
-from ground.logs.missionlog import reading_point, recover
+from ground.logs.missionlog import load_mission, reading_point, recover
 from ground.logs.replay import replay
+from ground.views.console import Progress
 from ground.views.report import write_report
 
 
@@ -39,6 +40,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     rp.add_argument("file", type=Path, help="mission log (.mcap)")
     rp.add_argument("--rtol", type=float, default=0.0,
                     help="relative tolerance for non-decision numbers (default 0: bit-exact)")
+    rp.add_argument("--quiet", action="store_true",
+                    help="no progress (on stderr: one line per step when not a terminal)")
     rp.set_defaults(func=_replay)
 
     rr = subparsers.add_parser(
@@ -46,6 +49,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Draw the mission's figures from the log (no simulator needed).")
     rr.add_argument("file", type=Path, help="mission log (.mcap)")
     rr.add_argument("--out", type=Path, required=True, help="directory for the figures")
+    rr.add_argument("--quiet", action="store_true",
+                    help="no progress (on stderr: one line per figure when not a terminal)")
     rr.set_defaults(func=_report)
 
 
@@ -117,22 +122,55 @@ def _recover(args: argparse.Namespace) -> int:
     return 0
 
 
+class _StepProgress:
+    """Replay progress: one item per replayed step (``--quiet``: none)."""
+
+    def __init__(self, total: int) -> None:
+        self.progress = Progress("replay", total, unit="step")
+
+    def on_step(self, step: Any) -> None:
+        self.progress.item(f"({step.n} readings)")
+
+    def on_progress(self, n: int, text: str) -> None:
+        if not self.progress.tty:
+            print(f"replay: [{n:3d} readings] {text} ...", file=self.progress.stream)
+
+
 def _replay(args: argparse.Namespace) -> int:
     try:
-        rep = replay(args.file, rtol=args.rtol)
+        steps = len(load_mission(args.file).steps)
     except (OSError, ValueError) as exc:
         print(f"ii replay: {exc}", file=sys.stderr)
         return 2
+    shown = [] if args.quiet else [_StepProgress(steps)]
+    try:
+        rep = replay(args.file, rtol=args.rtol, observers=shown)
+    except (OSError, ValueError) as exc:
+        print(f"ii replay: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for p in shown:
+            p.progress.close()
     print(rep.describe())
     return 0 if rep.ok else 1
 
 
 def _report(args: argparse.Namespace) -> int:
+    progress = None if args.quiet else Progress("report", unit="figure")
+
+    def drawn(_i: int, total: int, path: Path) -> None:
+        assert progress is not None
+        progress.total = total
+        progress.item(path.name)
+
     try:
-        files = write_report(args.file, args.out)
+        files = write_report(args.file, args.out, progress=None if progress is None else drawn)
     except (OSError, ValueError) as exc:
         print(f"ii report: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if progress is not None:
+            progress.close()
     for f in files:
         print(f)
     return 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,10 +126,12 @@ class _Comparer:
         self.report.number_divergences.extend(f"{label}: {x}" for x in d)
 
 
-def replay(path: str | Path, *, rtol: float = 0.0) -> ReplayReport:
+def replay(path: str | Path, *, rtol: float = 0.0,
+           observers: Sequence[Any] = ()) -> ReplayReport:
     """Re-run the mission of the log at ``path`` on its readings; see :class:`ReplayReport`.
 
-    ``rtol``: relative tolerance for non-decision numbers (0 = bit-exact).  Raises
+    ``rtol``: relative tolerance for non-decision numbers (0 = bit-exact).  ``observers``:
+    more mission observers of the replayed mission (e.g. progress for a person).  Raises
     ``ValueError`` if the log has no configuration.
     """
     from ground.mission.loop import run_mission
@@ -145,7 +148,7 @@ def replay(path: str | Path, *, rtol: float = 0.0) -> ReplayReport:
     t0 = time.perf_counter()
     result = None
     try:
-        result = run_mission(config, _LogSource(), observers=[comparer],
+        result = run_mission(config, _LogSource(), observers=[comparer, *observers],
                              prior_readings=log.readings)
     except _EndOfLog:
         report.stopped_early = True

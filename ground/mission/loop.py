@@ -301,6 +301,8 @@ class MissionObserver(Protocol):
     when the mission is created.  ``on_step(step)``: every :class:`Step`, ``n = 0, 1, ...``,
     including the final one.  ``on_reading(n, measurement)``: reading ``n = 1, 2, ...``, right
     after the step that asked for it.  ``on_finish(result)``: the :class:`MissionResult`, once.
+    ``on_progress(n, text)``: long work of step ``n`` starts (a confirming run, a compared
+    model's evidence), for a person waiting.
     """
 
     def on_start(self, config: dict[str, Any]) -> None: ...  # pragma: no cover - protocol
@@ -512,6 +514,8 @@ class Mission:
         confirmed = False
         near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
         if config.confirm_n_live and (decision.converged or near):
+            _notify(self._observers, "on_progress", n, "confirming the stop: nested sampling "
+                    f"with {config.confirm_n_live} live points")
             res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
             stats, tol, decision = _assess(model, res, config, n)
             confirmed = True
@@ -542,6 +546,7 @@ class Mission:
             for name in other_models:
                 idx = list(config.compare_models).index(name)
                 other = config.make_model(name)
+                _notify(self._observers, "on_progress", n, f"evidence of {name}")
                 r = _infer(other, data, config, n, PURPOSE_EVIDENCE + idx,
                            config.confirm_n_live if confirmed else None)
                 models[name] = _evidence(r)

@@ -38,6 +38,54 @@ class ProgressPrinter:
         print(f"[{step.n:3d} readings] {step.model} {_fmt_params(step)} | {nxt} | {t:.2f} s",
               file=self.stream, flush=True)
 
+    def on_progress(self, n: int, text: str) -> None:
+        """Long work inside a step (a confirming run, a model's evidence) is starting."""
+        print(f"[{n:3d} readings] {text} ...", file=self.stream, flush=True)
+
+
+class Progress:
+    """Where long work is, for a person waiting on it, written to ``stream`` (default stderr).
+
+    On a terminal, one line rewritten in place (``replay: step 12/40 (12 readings)``) and left
+    standing by :meth:`close`; elsewhere (piped, a log file) one line per item, so a log shows
+    each.  ``what`` starts every line, ``unit`` names an item; ``total`` (None: unknown) gives
+    ``i/total``.  ``tty``: force either form (default: whether ``stream`` is a terminal)."""
+
+    def __init__(self, what: str, total: int | None = None, stream: TextIO | None = None, *,
+                 unit: str = "", tty: bool | None = None) -> None:
+        self.what = what
+        self.unit = unit
+        self.total = total
+        self.stream = stream or sys.stderr
+        self.tty = bool(self.stream.isatty()) if tty is None else tty
+        self.count = 0
+        self._open = False  # an in-place line is showing
+
+    def _line(self, text: str) -> str:
+        of = f"/{self.total}" if self.total is not None else ""
+        unit = f"{self.unit} " if self.unit else ""
+        return f"{self.what}: {unit}{self.count}{of}" + (f" {text}" if text else "")
+
+    def item(self, text: str = "") -> None:
+        """One more item done (``text`` says which)."""
+        self.count += 1
+        if self.tty:
+            self.stream.write("\r\x1b[K" + self._line(text))
+            self._open = True
+        else:
+            self.stream.write(self._line(text) + "\n")
+        self.stream.flush()
+
+    def close(self, text: str = "") -> None:
+        """End the progress: on a terminal the in-place line stays (with ``text``, if given,
+        as a last line); elsewhere ``text`` is one more line."""
+        if self._open:
+            self.stream.write("\n")
+            self._open = False
+        if text:
+            self.stream.write(f"{self.what}: {text}\n")
+        self.stream.flush()
+
 
 def model_verdict(models: dict[str, dict[str, float]], decide_nats: float = 0.0,
                   decisive_nats: float = 3.0) -> str:
@@ -90,4 +138,4 @@ def scene_line(scene: Mapping[str, Any]) -> str:
         f"{k}={v:.3f}" for k, v in scene["params"].items())
 
 
-__all__ = ["ProgressPrinter", "model_verdict", "print_report", "scene_line"]
+__all__ = ["Progress", "ProgressPrinter", "model_verdict", "print_report", "scene_line"]

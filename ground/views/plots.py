@@ -15,7 +15,7 @@ and saves PNG files.  Lengths in cm, information in nats.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -352,9 +352,11 @@ def mission_figures(
     levels: Mapping[str, float] | None = None,
     tolerance: float | None = None,
     which: Sequence[int] | None = None,
+    progress: Callable[[int, int, Path], None] | None = None,
 ) -> list[Path]:
     """Figure 2 for the chosen steps (by readings count ``which``, default :func:`pick_steps`)
-    plus ``convergence.png``; returns the written paths."""
+    plus ``convergence.png``; returns the written paths.  ``progress(i, total, path)`` is
+    called after each file (i = 1, 2, ...)."""
     out = Path(out_dir)
     if which is None:
         idx = pick_steps(steps, readings, levels)
@@ -368,5 +370,9 @@ def mission_figures(
         png = out / f"figure2_step{k:03d}.png"
         figure2(s, png, field=field, truth=truth, readings=list(readings)[:k], levels=levels)
         paths.append(png)
+        if progress is not None:
+            progress(len(paths), len(idx) + 1, png)
     paths.append(convergence_plot(steps, out / "convergence.png", tolerance=tolerance))
+    if progress is not None:
+        progress(len(paths), len(idx) + 1, paths[-1])
     return paths

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from ground.logs.info import info_dict
@@ -19,9 +19,11 @@ from ground.records import FIELD_X, FIELD_Y, reading_point
 
 
 def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
-                 which: Sequence[int] | None = None) -> list[Path]:
+                 which: Sequence[int] | None = None,
+                 progress: Callable[[int, int, Path], None] | None = None) -> list[Path]:
     """Write Figure 2 PNGs (steps ``which`` by readings count, default a representative few),
     ``convergence.png`` and ``log_info.json`` into ``out_dir``; returns the paths written.
+    ``progress(i, total, path)``: called after each figure.
 
     Raises ``ValueError`` if the log holds no step.
     """
@@ -39,7 +41,7 @@ def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
     out.mkdir(parents=True, exist_ok=True)
     paths = plots.mission_figures(
         log.steps, readings, out, field=field, truth=truth, levels=cfg.get("levels"),
-        tolerance=cfg.get("tolerance_cm"), which=which,
+        tolerance=cfg.get("tolerance_cm"), which=which, progress=progress,
     )
     info = out / "log_info.json"
     info.write_text(json.dumps(info_dict(Path(path)), indent=2,
