@@ -20,7 +20,9 @@ reference patches, into the run directory's driver config), then starts the edge
 
 It then waits for the ground; its stdout and stderr are this process's, so what is printed (scene
 line, progress, report, ``summary:``, ``mission log:``) is what ``ii mission --inproc`` prints.
-Edge and router output goes to files in the run directory and is shown only on failure.
+Edge and router output goes to files in the run directory and is shown only on failure (not
+for a usage error of the ground, exit code 2: its one line says it all).  The ground's error
+lines start with ``ii mission:`` (its hidden ``--prog-name``).
 Finally edge and router get SIGTERM (SIGKILL after a grace period), every process is waited for,
 and the temporary directory is removed: nothing is left running and exit does not hang.
 Children also get SIGTERM if this process dies (``PR_SET_PDEATHSIG``).
@@ -67,8 +69,10 @@ def router_argv(listen: str) -> list[str]:
 
 
 def child_env() -> dict[str, str]:
-    """Environment of the child processes: this repository importable, unbuffered output."""
+    """Environment of the child processes: this repository importable, unbuffered output, no
+    ``ZENOH_CONFIG`` (a deployment's config is not for the private loopback mission)."""
     env = dict(os.environ)
+    env.pop("ZENOH_CONFIG", None)  # the processes of `ii mission` talk on their own loopback
     repo = str(Path(__file__).resolve().parents[2])
     old = env.get("PYTHONPATH")
     env["PYTHONPATH"] = repo + (os.pathsep + old if old else "")
@@ -207,6 +211,8 @@ def output_argv(outputs: OutputConfig) -> list[str]:
         out += ["--foxglove-port", str(int(outputs.foxglove_port))]
     if outputs.foxglove_wait_s != d.foxglove_wait_s:
         out += ["--foxglove-wait", _fmt(outputs.foxglove_wait_s)]
+    if outputs.foxglove_linger_s != d.foxglove_linger_s:
+        out += ["--foxglove-linger", _fmt(outputs.foxglove_linger_s)]
     return out
 
 
@@ -302,7 +308,8 @@ def ground_argv(config_path: Path, outputs: OutputConfig, *, instrument: str,
     :func:`write_mission_config` file ``config_path`` with ``outputs``."""
     return [
         PYTHON, "-m", "ground", "ground", *zenoh_opts, "--instrument", instrument,
-        "--mission-config", str(config_path), *output_argv(outputs), *extra,
+        "--mission-config", str(config_path), "--prog-name", "ii mission",
+        *output_argv(outputs), *extra,
     ]
 
 
@@ -394,7 +401,7 @@ def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument
             code = ground.proc.returncode if not failed else 1
             if code is None:
                 code = 1
-            failed = failed or code != 0
+            failed = failed or code not in (0, 2)  # 2: a usage error, said in one line
             return int(code)
         except RuntimeError as exc:
             failed = True
