@@ -129,13 +129,45 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def build_journal_parser() -> argparse.ArgumentParser:
+    """The ``python -m edge journal`` (``ii journal``) argument parser."""
+    p = argparse.ArgumentParser(
+        prog="ii journal",
+        description="Inspect an edge journal: verify it, print it as JSON, or copy its valid "
+        "records into a new file. Never changes the journal.",
+    )
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    check = sub.add_parser("check", help="verify every record; exit 1 if the edge would refuse it")
+    check.add_argument("path", type=Path, help="journal file")
+    dump = sub.add_parser("dump", help="print every valid record as a JSON line")
+    dump.add_argument("path", type=Path, help="journal file")
+    salvage = sub.add_parser("salvage", help="copy every valid record into a NEW file")
+    salvage.add_argument("path", type=Path, help="journal file")
+    salvage.add_argument(
+        "--output", "-o", type=Path, metavar="NEW",
+        help="file to create (default PATH.salvaged; must not exist)",
+    )
+    return p
+
+
+def journal_main(argv: list[str]) -> int:
+    """``python -m edge journal check|dump|salvage PATH``; returns the exit code (see
+    :mod:`edge.journal_cli`)."""
+    from edge import journal_cli
+
+    args = build_journal_parser().parse_args(argv)
+    if args.action == "check":
+        return journal_cli.check(args.path)
+    if args.action == "dump":
+        return journal_cli.dump(args.path)
+    return journal_cli.salvage(args.path, args.output)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the edge until SIGTERM/SIGINT (or ``journal ...``: see :mod:`edge.journal_cli`);
     returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "journal":
-        from edge.journal_cli import main as journal_main
-
         return journal_main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(

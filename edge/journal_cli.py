@@ -1,4 +1,6 @@
-"""``python -m edge journal check|dump|salvage PATH`` (also ``ii journal ...``): inspect a journal.
+"""The actions of ``python -m edge journal check|dump|salvage PATH`` (also ``ii journal ...``;
+the arguments are parsed in :mod:`edge.__main__`): inspect a journal, print to stdout/stderr and
+return the exit code.
 
 * ``check PATH``: verify every frame; prints one summary line.  Exit 0 if the edge can open the
   file (intact, or only a torn last record, which the edge truncates on open; said so), 1 if it
@@ -14,7 +16,6 @@ Read-only on ``PATH`` in every case.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -24,27 +25,6 @@ from typing import Any
 import msgpack
 
 from edge.journal import JournalScan, check_journal, corrupt_message, salvage_journal
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The ``ii journal`` argument parser."""
-    p = argparse.ArgumentParser(
-        prog="ii journal",
-        description="Inspect an edge journal: verify it, print it as JSON, or copy its valid "
-        "records into a new file. Never changes the journal.",
-    )
-    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    check = sub.add_parser("check", help="verify every record; exit 1 if the edge would refuse it")
-    check.add_argument("path", type=Path, help="journal file")
-    dump = sub.add_parser("dump", help="print every valid record as a JSON line")
-    dump.add_argument("path", type=Path, help="journal file")
-    salvage = sub.add_parser("salvage", help="copy every valid record into a NEW file")
-    salvage.add_argument("path", type=Path, help="journal file")
-    salvage.add_argument(
-        "--output", "-o", type=Path, metavar="NEW",
-        help="file to create (default PATH.salvaged; must not exist)",
-    )
-    return p
 
 
 def _jsonable(value: Any, key: str = "") -> Any:
@@ -81,6 +61,39 @@ def _summary(scan: JournalScan) -> str:
     return (f"{len(scan.frames)} records ({scan.size} bytes): {readings} readings, "
             f"{len(answered) - readings} other answers, {pending} pending, "
             f"{conflicts} conflicts")
+
+
+def check(path: Path) -> int:
+    """``ii journal check PATH``: print one summary line (and every damaged range)."""
+    try:
+        return _check(path)
+    except OSError as exc:
+        return _unreadable(path, exc)
+
+
+def dump(path: Path) -> int:
+    """``ii journal dump PATH``: every intact record as a JSON line; damage on stderr."""
+    try:
+        return _dump(path)
+    except BrokenPipeError:  # e.g. `ii journal dump PATH | head`
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    except OSError as exc:
+        return _unreadable(path, exc)
+
+
+def salvage(path: Path, output: Path | None = None) -> int:
+    """``ii journal salvage PATH [--output NEW]``: copy every intact record into a new file."""
+    try:
+        return _salvage(path, output)
+    except OSError as exc:
+        return _unreadable(path, exc)
+
+
+def _unreadable(path: Path, exc: OSError) -> int:
+    print(f"ii journal: cannot read {path}: {exc.strerror or exc}", file=sys.stderr)
+    return 2
 
 
 def _check(path: Path) -> int:
@@ -125,25 +138,3 @@ def _salvage(path: Path, output: Path | None) -> int:
           + (f"; skipped {skipped}" if skipped else "; nothing was damaged")
           + ("; wrote a new header (the original was lost)" if res.header_added else ""))
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run ``ii journal``; returns the exit code."""
-    args = build_parser().parse_args(argv)
-    try:
-        if args.action == "check":
-            return _check(args.path)
-        if args.action == "dump":
-            return _dump(args.path)
-        return _salvage(args.path, args.output)
-    except BrokenPipeError:  # e.g. `ii journal dump PATH | head`
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return 0
-    except OSError as exc:
-        print(f"ii journal: cannot read {args.path}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -6,8 +6,9 @@ Declared entities (keys from :mod:`protocol.keys`):
   (never blocking Zenoh's callback threads) from two bounded inboxes: the *mission* inbox, for
   mission commands and for commands of the current mission (the id of the last MissionStart),
   is always served first; every other command waits in the *other* inbox, so a flood from
-  elsewhere cannot delay the mission (each inbox in arrival order, ``max_inbox`` commands each;
-  a command arriving at a full inbox is dropped and counted); ``cmd/abort`` is handled at once
+  elsewhere cannot delay the mission (each inbox in arrival order, at most ``max_inbox``
+  commands and ``max_inbox_bytes`` bytes each; a command arriving at a full inbox is dropped,
+  logged and counted in :attr:`EdgeServer.dropped`); ``cmd/abort`` is handled at once
   in the callback, so an emergency stop does not wait behind a long batch;
 * advanced publishers (congestion control BLOCK) on ``ii/<i>/data/reading`` and
   ``ii/<i>/data/rejection`` with a cache of
@@ -70,7 +71,8 @@ class EdgeServer:
 
     ``heartbeat``: seconds between status messages; ``cache_samples``: samples kept by each
     advanced publisher for recovery (readings of the last missions); ``miss_heartbeat``: seconds
-    between the publishers' sequence-number heartbeats (last-sample miss detection).
+    between the publishers' sequence-number heartbeats (last-sample miss detection);
+    ``max_inbox``, ``max_inbox_bytes``: bounds of each command inbox (count, bytes).
     """
 
     def __init__(
@@ -87,6 +89,7 @@ class EdgeServer:
         cache_samples: int = 10000,
         miss_heartbeat: float = 0.5,
         max_inbox: int = 10000,
+        max_inbox_bytes: int = 64 << 20,
         protocol_log: ProtocolLog | None = None,
     ) -> None:
         self.session = session
@@ -105,9 +108,11 @@ class EdgeServer:
             sequencer=self.sequencer,
         )
         self.max_inbox = int(max_inbox)
+        self.max_inbox_bytes = int(max_inbox_bytes)
         self._inbox_cv = threading.Condition()
         self._mission_inbox: collections.deque[tuple[str, bytes]] = collections.deque()
         self._other_inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self._inbox_bytes = {id(self._mission_inbox): 0, id(self._other_inbox): 0}
         self.dropped = 0
         """Commands dropped because their inbox was full."""
         self.oversize = 0
@@ -246,12 +251,13 @@ class EdgeServer:
         urgent = channel == "mission" or (bool(current) and _mission_of(payload) == current)
         inbox = self._mission_inbox if urgent else self._other_inbox
         with self._inbox_cv:
-            if len(inbox) >= self.max_inbox:
+            held = self._inbox_bytes[id(inbox)]
+            full = len(inbox) >= self.max_inbox or held + size > self.max_inbox_bytes
+            if full:
                 self.dropped += 1
-                full = True
             else:
                 inbox.append((channel, payload))
-                full = False
+                self._inbox_bytes[id(inbox)] = held + size
                 self._inbox_cv.notify()
         if full:
             log.error("command inbox (%s) full: dropping a %d-byte command on %s",
@@ -276,6 +282,7 @@ class EdgeServer:
                     return
                 inbox = self._mission_inbox or self._other_inbox
                 item = inbox.popleft()
+                self._inbox_bytes[id(inbox)] -= len(item[1])
             self.executor.handle(*item)
 
     def _beat(self) -> None:

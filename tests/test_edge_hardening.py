@@ -2,31 +2,40 @@
 real Zenoh router, real damaged files and real floods.
 
 Figures measured by these tests and by tests/test_journal.py, tests/test_edge_storage.py,
-tests/test_edge_executor.py and tests/test_protocol.py (``held``: how many of the attempts the
-edge withstood; the last column says what was checked):
+tests/test_edge_executor.py, tests/test_protocol.py and tests/test_fuzz_zenoh.py, on a shared
+2-core machine.  ``held``: attempts the edge withstood now; ``before``: on main 756ebc6, the
+same tests (measured once; a test stops at its first failure).
 
-=========================================================  ========  ======  =====================
-case                                                       attempts  held    checked
-=========================================================  ========  ======  =====================
-one flipped bit in the length of frame 1 (13 readings)     32        32      stops, names offset
-one flipped bit in magic/length/CRC/payload, 5 frames      20        20      stops, names offset
-length past EOF with a valid frame after it                1         1       stops (corruption)
-damaged tail: last record / cut at boundary / last 3 gone  3         3       0 second readings
-empty / missing / garbage journal beside a protocol log    3         3       refused, --new-journal
-full journal filesystem (64 KiB tmpfs), request over Zenoh 1         1       storage_error, then 1
-                                                                             reading, same id
-full disk at accept / start / answer (executor, tmpfs)     3         3       unhealthy, then 1
-                                                                             reading each
-10 MB payloads (protocol log growth < 100 KB)              20        20      see FLOOD_FIGURES
-off-field flood with new ids against a live edge           6000      6000    journal +0 B
-duplicate map keys (hypothesis)                            300+1     all     malformed
-out-of-range time/value/joints/motors (hypothesis + list)  300+13    all     field error
-request id reused by another mission / motion              52        52      duplicate_conflict,
-                                                                             journaled once
-=========================================================  ========  ======  =====================
+| case                                                      | attempts | held | before       |
+|-----------------------------------------------------------|----------|------|--------------|
+| one flipped bit in the length of frame 1 (13 readings)    | 32       | 32   | 13 (19 cut   |
+|                                                           |          |      | to 46 B)     |
+| bit flip in magic/length/CRC/payload of 5 frames          | 20       | 20   | 15           |
+| length past EOF with a valid frame after it               | 1        | 1    | 0 (cut)      |
+| garbage (4000 random bytes) in place of the journal       | 1        | 1    | 0 (emptied)  |
+| damaged tail: last record / cut at boundary / last 3 gone | 3        | 3    | 0 (re-read)  |
+| missing / empty / garbage journal beside a protocol log   | 3        | 3    | 0 (started)  |
+| full tmpfs at the accepted / started / answer record      | 3        | 3    | 0 (silent)   |
+| full tmpfs, real edge over Zenoh (storage_error, then 1   | 1        | 1    | 0 (stalled)  |
+| reading under the same id, no resend)                     |          |      |              |
+| 10 MB random payloads: protocol log after, KB             | 20       | 5.0  | 200,020      |
+| off-field requests, new ids, executor: journal growth, B  | 10,000   | 0    | 2,587,398    |
+| off-field flood, live edge: journal growth beyond the     | 6,000    | 7-9  | 1,661,526    |
+| mission's own 5 readings, B                               |          |      |              |
+| same flood: mission latency max, s (calm: 0.013-0.027)    | 5        | 0.03-0.18 | 7.48    |
+| same flood: edge RSS growth, MB                           | 6,000    | 14-17 | 15          |
+| II_FLOOD_N=30000: flood requests answered (the rest       | 30,000   | 14.7k-16.0k | -     |
+| dropped at the full other inbox); RSS +25-34 MB; mission  |          |      |              |
+| latency max 0.15-1.14 s; journal growth 8-9 B             |          |      |              |
+| duplicate map keys (hypothesis, plus one nested)          | 300 + 1  | all  | 0 (last won) |
+| out-of-range time/value/joints/motors (list + hypothesis) | 13 + 300 | all  | 0 (accepted) |
+| a request id reused by another mission / motion           | 52       | 52   | 0 (replayed) |
+| fuzzing a live mission, now also with duplicate keys,     | 2,824 in | all  | failed (dup  |
+| time 1e308 and its ids reused by mission "intruder"       | 68 rounds|      | key taken)   |
 
-:data:`FLOOD_FIGURES` (printed by the flood tests with ``-s``) holds the measured sizes and
-latencies of the last run.
+The flood figures of the last run are in :data:`FLOOD_FIGURES` (printed with ``-s``);
+``II_FLOOD_N`` sets the flood size (default 6000; above 10,000 an inbox fills and the rest is
+dropped, which the test then allows).
 """
 
 from __future__ import annotations
@@ -284,7 +293,7 @@ def test_a_flood_from_elsewhere_neither_grows_the_journal_nor_delays_the_mission
     time, while the mission's ground asks for readings: the journal gets no record of them, the
     edge's memory stays bounded, and the mission's requests are answered about as fast as
     without the flood."""
-    n_flood = 6000
+    n_flood = int(os.environ.get("II_FLOOD_N", "6000"))
     k = keys("zt-flood")
     g = ground_factory(k)
     journal = tmp_path / "edge.journal"
@@ -317,8 +326,13 @@ def test_a_flood_from_elsewhere_neither_grows_the_journal_nor_delays_the_mission
         busy = _latencies(g, "real", 5, 5, 30.0)
         assert done.wait(60), "the flood did not end"
         flood_s = time.monotonic() - t0
-        g.wait(lambda: sum(m.reason == Reason.OFF_FIELD for m in g.rejections) >= n_flood,
-               timeout=60)
+        heard, deadline = -1, time.monotonic() + 60
+        while time.monotonic() < deadline:  # until the edge has answered all it kept
+            time.sleep(0.5)
+            now = sum(m.reason == Reason.OFF_FIELD for m in g.rejections)
+            if now == heard and (now >= n_flood or n_flood > 10_000):
+                break
+            heard = now
         served_s = time.monotonic() - t0
         rss1 = rss_kib(edge.proc.pid)
     finally:
@@ -330,11 +344,12 @@ def test_a_flood_from_elsewhere_neither_grows_the_journal_nor_delays_the_mission
     flood_records = [r for r in read_records(journal) if str(r.get("rid", "")).startswith("f.")]
     FLOOD_FIGURES.update(
         flood_requests=n_flood, flood_send_s=flood_s, flood_served_s=served_s,
-        journal_growth_bytes=growth, rss_growth_kib=rss1 - rss0,
+        flood_answered=heard, journal_growth_bytes=growth, rss_growth_kib=rss1 - rss0,
         calm_latency_max_s=max(calm), flood_latency_max_s=max(busy),
     )
     print("flood figures:", {k: round(v, 3) for k, v in FLOOD_FIGURES.items()})
     assert flood_records == []
+    assert heard == n_flood or n_flood > 10_000  # more than an inbox holds: the rest dropped
     assert growth <= 5 * 4  # a few bytes: the sequence numbers in the answers grew longer
     assert rss1 - rss0 < 40_000  # KiB
     assert max(busy) < max(1.0, 5 * max(calm)), (calm, busy)

@@ -280,9 +280,9 @@ def ii(*args: str) -> subprocess.CompletedProcess:
 
 def journal_cli(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
     """``ii journal ARGS`` in this process: (exit code, stdout, stderr)."""
-    from edge.journal_cli import main
+    from edge.__main__ import main
 
-    code = main(list(args))
+    code = main(["journal", *args])
     out, err = capsys.readouterr()
     return code, out, err
 
