@@ -47,6 +47,13 @@ SIGMA = 0.1
 
 MODEL = "circle"
 """Hypothesis family fitted by default."""
+MODEL_AUTO = "auto"
+"""``--model auto``: compare the models throughout and report the winner's estimate."""
+AUTO_DECIDE_NATS = 3.0
+"""Lead in nats (about 20 to 1) a ``--model auto`` mission waits for when ``decide_models`` is
+0."""
+AUTO_MAX_PHASES = 3
+"""Most models a ``--model auto`` mission fits in turn (the leader changing) before it stops."""
 COMPARE_MODELS = ("circle", "square")
 """Models whose evidences a mission compares by default."""
 SEED = 0
@@ -380,6 +387,37 @@ class ResultTiming(TypedDict):
     inquiry_s: list[float]
 
 
+class ComparedModel(TypedDict):
+    """One model of a ``--model auto`` mission, on the final readings."""
+
+    #: Posterior of each parameter (model units).
+    params: dict[str, ParamEstimate]
+    #: Natural log of the evidence and its standard error, nats.
+    log_evidence: float
+    log_evidence_err: float
+
+
+class ModelComparison(TypedDict):
+    """The models a ``--model auto`` mission compared and what the readings say of them."""
+
+    #: Every compared model by name.
+    models: dict[str, ComparedModel]
+    #: The model with the greatest evidence (whose estimate the result reports) and the next.
+    winner: str
+    runner_up: str
+    #: The winner's lead over the runner-up, nats.
+    lead_nats: float
+    #: The lead the mission waited for, nats.
+    decide_nats: float
+    #: The lead reached it.
+    decided: bool
+    #: ``decided``, or why not: ``no reading left can tell them apart``, ``the readings ran
+    #: out`` (max_measurements), ``the leader kept changing``.
+    verdict: str
+    #: The models fitted in turn, with the readings count each started at.
+    phases: list[dict[str, Any]]
+
+
 class ResultRecord(TypedDict):
     """``/mission/result``: once, at the end (``ground.mission.loop.MissionResult``)."""
 
@@ -399,6 +437,8 @@ class ResultRecord(TypedDict):
     resume_divergences: list[int]
     seed: int
     config: MissionConfigRecord
+    #: ``--model auto``: every compared model's parameters and evidence, and the verdict.
+    comparison: NotRequired[ModelComparison | None]
 
 
 class EventRecord(TypedDict):

@@ -25,7 +25,7 @@ def _link_skip_reason() -> str | None:
 
 SYSTEM_MODULES = frozenset({
     "test_bad_input", "test_edge_log", "test_edge_zenoh", "test_examples", "test_fleet",
-    "test_fuzz_zenoh", "test_link", "test_link_mission", "test_live", "test_progress",
+    "test_auto", "test_fuzz_zenoh", "test_link", "test_link_mission", "test_live", "test_progress",
     "test_runtime", "test_security",
 })
 

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ground import records as R
-from ground.bench import inference, link, measurements
+from ground.bench import inference, link, measurements, models
 from ground.bench.inference import InferenceBenchConfig
 from ground.bench.link import PROFILES, LinkBenchConfig
 from ground.bench.measurements import STRATEGIES, MeasurementsBenchConfig
@@ -165,6 +165,34 @@ def run_link(args: argparse.Namespace) -> int:
         keep_dir=None if args.keep is None else Path(args.keep)))
 
 
+# --------------------------------------------------------------------------- models
+
+
+def add_models_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench models``."""
+    p.add_argument("--scenes", type=int, default=20, help="scenes per shape (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="scene i of a shape uses seed + i")
+    p.add_argument("--decide-models", type=float, default=0.0, metavar="NATS",
+                   help="the lead auto waits for (default 0: auto's own, "
+                        f"{R.AUTO_DECIDE_NATS:g})")
+    p.add_argument("--shapes", default=",".join(R.COMPARE_MODELS),
+                   help=f"true shapes of the scenes (default {','.join(R.COMPARE_MODELS)})")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write the rows as JSON")
+
+
+def run_models(args: argparse.Namespace) -> int:
+    """``ii bench models`` (exit code 2 on bad options)."""
+    try:
+        config = models.ModelsBenchConfig(
+            scenes=args.scenes, seed=args.seed, decide_nats=args.decide_models,
+            json_path=None if args.json is None else Path(args.json),
+            shapes=tuple(s.strip() for s in args.shapes.split(",") if s.strip()))
+    except ValueError as exc:
+        print(f"ii bench models: {exc}", file=sys.stderr)
+        return 2
+    return models.run(config)
+
+
 # --------------------------------------------------------------------------- ii bench
 
 # name -> (add its options, run it, help)
@@ -179,6 +207,11 @@ BENCHES: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
         add_measurements_arguments, run_measurements,
         "readings needed per inquiry strategy (ours, the paper's histogram, random, raster) "
         "over seeded scenes from the prior: median/mean/p90/max, converged, coverage, compute",
+    ),
+    "models": (
+        add_models_arguments, run_models,
+        "--model auto against the true model on circle and square scenes from the priors: "
+        "how often auto names the true shape and its extra readings",
     ),
     "link": (
         add_link_arguments, run_link,

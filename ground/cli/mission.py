@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ground import records as R
 from ground.cli.checks import (
     MISSION_RULES,
@@ -26,14 +28,21 @@ from ground.cli.checks import (
     check_scene,
     parse_plot_steps,
 )
+from ground.mission.auto import run_mission
 from ground.mission.config import MissionConfig
-from ground.mission.loop import StepRecorder, run_mission
-from ground.mission.sources import SceneSource, prior_scene, simulated_scene
+from ground.mission.loop import StepRecorder
+from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
 from ground.remote.launcher import run_orchestrated
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import MODELS, Field, Levels, parse_scene
 from ground.views.console import ProgressPrinter, print_report, scene_line
-from ground.views.outputs import MissionOutputs, OutputConfig, write_outputs
+from ground.views.outputs import (
+    EXIT_NOT_CONVERGED,
+    MissionOutputs,
+    OutputConfig,
+    exit_code,
+    write_outputs,
+)
 
 
 def levels_arg(text: str) -> tuple[float, float]:
@@ -76,8 +85,12 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
                         f"(default {R.D_WHITE:g},{R.D_BLACK:g})")
     g = p.add_argument_group("mission")
     g.add_argument("--seed", type=int, default=R.SEED, help=f"mission seed (default {R.SEED})")
-    g.add_argument("--model", choices=tuple(MODELS), default=R.MODEL,
-                   help=f"hypothesis family fitted (default {R.MODEL})")
+    g.add_argument("--model", choices=(*MODELS, R.MODEL_AUTO), default=R.MODEL,
+                   help=f"hypothesis family fitted, or {R.MODEL_AUTO}: compare "
+                        f"{' and '.join(R.COMPARE_MODELS)} throughout and report the winner's "
+                        f"estimate, stopping when its parameters are settled and the models "
+                        f"decided (--decide-models, default {R.AUTO_DECIDE_NATS:g} nats for "
+                        f"auto) or when the readings cannot decide them (default {R.MODEL})")
     g.add_argument("--tolerance", type=float, default=R.TOLERANCE_CM, metavar="CM",
                    help="stop when every parameter's posterior sd is below this, cm "
                         f"(angles: the rotation moving the edge by this much; default "
@@ -122,6 +135,9 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
     g.add_argument("--plot-steps", default=None, metavar="N,N,...",
                    help="readings counts of the steps to draw (default: a few telling ones)")
     g.add_argument("--quiet", action="store_true", help="no progress lines")
+    g.add_argument("--strict", action="store_true",
+                   help=f"exit code {EXIT_NOT_CONVERGED} when the mission did not converge "
+                        "(default: 0 whenever it ran)")
     if not ground:
         g.add_argument("--inproc", action="store_true",
                        help="run the mission in this process against the simulator (default: "
@@ -182,6 +198,10 @@ def make_levels(args: argparse.Namespace) -> Levels:
 def make_scene(args: argparse.Namespace) -> Any:
     """The simulated scene of the arguments (``--scene`` or drawn from the prior)."""
     levels = make_levels(args)
+    if args.scene is None and args.model == R.MODEL_AUTO:  # the shape drawn too
+        rng = np.random.default_rng([int(args.seed), SCENE_PURPOSE, 1])
+        kind = R.COMPARE_MODELS[int(rng.integers(len(R.COMPARE_MODELS)))]
+        return prior_scene(kind, args.seed, levels, Field())
     if args.scene is None:
         return prior_scene(args.model, args.seed, levels, Field())
     kind, values = args.scene
@@ -224,6 +244,7 @@ def output_config(args: argparse.Namespace) -> OutputConfig:
         log_path=args.log, log_dir=args.log_dir or Path(R.LOG_DIR), foxglove=args.foxglove,
         foxglove_host=args.foxglove_host, foxglove_port=args.foxglove_port,
         foxglove_wait_s=args.foxglove_wait, foxglove_linger_s=args.foxglove_linger,
+        strict=args.strict,
     )
 
 
@@ -245,7 +266,7 @@ def run_inproc(config: MissionConfig, scene: Any, outputs: OutputConfig) -> int:
     print_report(result)
     write_outputs(outputs, config, result, recorder.steps, scene)
     opened.close()
-    return 0
+    return exit_code(result, outputs)
 
 
 def run(args: argparse.Namespace) -> int:

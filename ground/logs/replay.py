@@ -134,7 +134,7 @@ def replay(path: str | Path, *, rtol: float = 0.0,
     more mission observers of the replayed mission (e.g. progress for a person).  Raises
     ``ValueError`` if the log has no configuration.
     """
-    from ground.mission.loop import run_mission
+    from ground.mission.auto import run_mission  # auto or one model
 
     if not (math.isfinite(rtol) and rtol >= 0):
         raise ValueError(f"replay: rtol must be >= 0, got {rtol}")

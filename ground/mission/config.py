@@ -18,6 +18,7 @@ from ground.records import (
     DECIDE_MODELS,
     MAX_MEASUREMENTS,
     MODEL,
+    MODEL_AUTO,
     N_LIVE,
     SEED,
     TOLERANCE_CM,
@@ -33,7 +34,8 @@ class MissionConfig:
     """Everything that decides a mission (plain data except ``reachable``).
 
     model: hypothesis family fitted (a registered model: ``circle``, ``square``, ...; see
-        :func:`ground.science.models.register_model`).
+        :func:`ground.science.models.register_model`), or ``auto``: each of
+        ``compare_models`` in turn until one wins (:mod:`ground.mission.auto`).
     levels, field: sensor levels and noise (reading units), field (cm).
     tolerance_cm: stop when every parameter's posterior sd is below this (angles: see
         :func:`ground.science.inquiry.parameter_tolerances`); ``tolerances`` overrides by parameter
@@ -90,7 +92,11 @@ class MissionConfig:
     scene: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
-        make_model(self.model)  # raises ValueError naming an unknown model
+        if self.model == MODEL_AUTO:  # ground.mission.auto: the compared models, in turn
+            if len(self.compare_models) < 2:
+                raise ValueError("mission: model auto needs two or more compare_models")
+        else:
+            make_model(self.model)  # raises ValueError naming an unknown model
         for m in self.compare_models:
             make_model(m)
         if not (math.isfinite(self.tolerance_cm) and self.tolerance_cm > 0):

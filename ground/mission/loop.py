@@ -167,6 +167,9 @@ class MissionResult:
     timing: ``wall_s`` and per-step lists ``inference_s``, ``inquiry_s`` (s).
     resume_divergences: steps whose recomputed choice differed from a prior reading's request.
     seed, config: the mission's seed and plain configuration.
+    comparison: with ``--model auto`` (:mod:`ground.mission.auto`), every compared model's
+        parameters and evidence, the winner, its lead and the verdict
+        (:class:`ground.records.ModelComparison`); None for one fitted model.
     """
 
     converged: bool
@@ -179,6 +182,7 @@ class MissionResult:
     resume_divergences: list[int]
     seed: int
     config: dict[str, Any]
+    comparison: dict[str, Any] | None = None
 
     def interval_covers(self, truth: Mapping[str, float] | Sequence[float]) -> dict[str, bool]:
         """Is each true parameter inside its 95% credible interval (periodic ones unwrapped)?"""
@@ -372,6 +376,9 @@ class Mission:
     :class:`MissionConfig`), seen by ``observers`` (:class:`MissionObserver`; ``on_start`` is
     called here), resuming from ``prior_readings`` (Measurements or maps, as
     :func:`run_mission` takes them: they are replayed by the first ``next_point()``).
+    ``known_readings``: readings taken before this mission (by another model's mission on the
+    same instrument, :mod:`ground.mission.auto`), kept without replaying the steps that chose
+    them; the first step uses them all (``prior_readings`` follow them).
 
     * ``next_point() -> (x_cm, y_cm) | None``: runs the next step (inference on the readings
       told so far, then the choice of the next reading) and returns the point to measure, in
@@ -396,10 +403,12 @@ class Mission:
     """
 
     def __init__(self, config: MissionConfig, observers: Iterable[MissionObserver] = (),
-                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = ()) -> None:
+                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
+                 known_readings: Iterable[Measurement | Mapping[str, Any]] = ()) -> None:
         self.config = config
         self._observers = list(observers)
-        self._prior = [Measurement.from_any(r) for r in prior_readings]
+        known = [Measurement.from_any(r) for r in known_readings]
+        self._prior = [*known, *(Measurement.from_any(r) for r in prior_readings)]
         self._model = config.make_model()
         self._t_start = time.perf_counter()
         _notify(self._observers, "on_start", config.to_dict())
@@ -413,6 +422,9 @@ class Mission:
         self._posterior: Posterior | None = None
         self._pending: tuple[float, float] | None = None
         self._result: MissionResult | None = None
+        for meas in known:  # taken before this mission (another model's): no step, no notice
+            self._data = self._data.append(*meas.point, meas.value)
+            self._measurements.append(meas)
 
     # ---- state
 

@@ -114,6 +114,7 @@ def build_summary(result: Any, scene: Any = None) -> Summary:
             "inquiry_s_median": _median(timing.get("inquiry_s")),
         },
         "seed": int(result.seed),
+        **_comparison(result),
     }
 
 
@@ -125,6 +126,13 @@ SCHEMA_FILE = Path(__file__).resolve().parents[1] / "schemas" / "summary.json"
 def summary_schema() -> dict[str, Any]:
     """The summary's JSON Schema (:data:`SCHEMA_FILE`)."""
     return load_schema(SCHEMA_FILE)
+
+
+def _comparison(result: Any) -> dict[str, Any]:
+    """``{"comparison": ...}`` of a ``--model auto`` result (every compared model's parameters
+    and evidence, the winner, its lead and the verdict), else nothing."""
+    c = getattr(result, "comparison", None)
+    return {} if not c else {"comparison": json.loads(json.dumps(c, default=float))}
 
 
 def validate_summary(summary: Mapping[str, Any]) -> None:

@@ -31,12 +31,19 @@ from typing import Any, TextIO
 import zenoh
 
 from ground.logs.missionlog import new_mission_id
+from ground.mission.auto import run_mission
 from ground.mission.config import MissionConfig
-from ground.mission.loop import StepRecorder, run_mission
+from ground.mission.loop import StepRecorder
 from ground.records import EDGE_WAIT_S
 from ground.remote.runtime import LinkError, ZenohReadingSource
 from ground.views.console import ProgressPrinter, print_report, scene_line
-from ground.views.outputs import MissionOutputs, OutputConfig, resume_log, write_outputs
+from ground.views.outputs import (
+    MissionOutputs,
+    OutputConfig,
+    resume_log,
+    write_outputs,
+)
+from ground.views.outputs import exit_code as strict_exit_code
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
 from protocol.session import ZenohOptions, config_from_options, zenoh_error_text
 
@@ -214,6 +221,7 @@ def _run_one(m: _Mission) -> None:
         m.source.end_mission()
         print_report(result, m.out)
         write_outputs(m.outputs, config, result, recorder.steps, scene, m.out)
+        m.exit_code = strict_exit_code(result, m.outputs)
     except LinkError as exc:
         m.error = exc
         m.exit_code = 1

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from ground.mission.config import MissionConfig
-from ground.views.outputs import OutputConfig
+from ground.views.outputs import EXIT_NOT_CONVERGED, OutputConfig
 from protocol.session import free_port
 
 PYTHON = sys.executable
@@ -190,6 +190,8 @@ def output_argv(outputs: OutputConfig) -> list[str]:
         out += ["--plot-steps", ",".join(str(int(n)) for n in outputs.plot_steps)]
     if not outputs.progress:
         out.append("--quiet")
+    if outputs.strict:
+        out.append("--strict")
     if outputs.log_path is not None:
         out += ["--log", str(outputs.log_path)]
     if outputs.log_dir != d.log_dir:
@@ -307,7 +309,8 @@ def run_orchestrated(config: MissionConfig, outputs: OutputConfig, *, instrument
             code = ground.proc.returncode if not failed else 1
             if code is None:
                 code = 1
-            failed = failed or code not in (0, 2)  # 2: a usage error, said in one line
+            # 2: a usage error, said in one line; 3: not converged (--strict), the mission ran
+            failed = failed or code not in (0, 2, EXIT_NOT_CONVERGED)
             return int(code)
         except RuntimeError as exc:
             failed = True

@@ -124,11 +124,36 @@ def print_report(result: MissionResult, stream: TextIO | None = None) -> None:
     ev = ", ".join(f"{k} {v['log_evidence']:.2f} ± {v['log_evidence_err']:.2f}"
                    for k, v in result.models.items())
     print(f"  log evidence (nats): {ev}", file=out)
-    verdict = model_verdict(result.models, float(result.config.get("decide_models") or 0.0))
+    comparison = getattr(result, "comparison", None)
+    decide = float(result.config.get("decide_models") or 0.0)
+    if comparison:
+        decide = float(comparison["decide_nats"])
+    verdict = model_verdict(result.models, decide)
     if verdict:
         print(f"  model: {verdict}", file=out)
+    if comparison:
+        _print_comparison(result, comparison, out)
     t = result.timing
     print(f"  wall time {t['wall_s']:.2f} s", file=out)
+
+
+def _print_comparison(result: MissionResult, c: Mapping[str, Any], out: TextIO) -> None:
+    """``--model auto``: what was fitted in turn, the other models' parameters, the verdict."""
+    fitted = ", then ".join(f"{p['model']} (from reading {p['from_reading']})"
+                            for p in c["phases"])
+    print(f"  fitted in turn: {fitted}", file=out)
+    for name, m in c["models"].items():
+        if name == result.estimate["model"]:
+            continue
+        params = "  ".join(f"{k}={p['mean']:.2f}±{p['sd']:.2f}" for k, p in m["params"].items())
+        print(f"  {name} (not reported): {params}", file=out)
+    if c["decided"] and c["winner"] == result.estimate["model"]:
+        settled = "settled" if result.converged else "NOT all settled"
+        print(f"  verdict: {c['winner']}, decided by {c['lead_nats']:.2f} nats (asked "
+              f"{c['decide_nats']:g}); its parameters {settled}", file=out)
+    else:
+        print(f"  verdict: NOT decided ({c['verdict']}): {c['winner']} leads {c['runner_up']} "
+              f"by {c['lead_nats']:.2f} nats of the {c['decide_nats']:g} asked", file=out)
 
 
 def scene_line(scene: Mapping[str, Any]) -> str:

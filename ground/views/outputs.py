@@ -43,6 +43,8 @@ class OutputConfig:
     foxglove_wait_s: wait up to this long for a viewer to subscribe before starting.
     foxglove_linger_s: keep serving this long after the mission (the report and files are
         written first).
+    strict: exit code :data:`EXIT_NOT_CONVERGED` when the mission did not converge
+        (``--strict``; :func:`exit_code`).
     """
 
     summary: Path | None = None
@@ -57,6 +59,21 @@ class OutputConfig:
     foxglove_port: int = 8765
     foxglove_wait_s: float = 0.0
     foxglove_linger_s: float = 0.0
+    strict: bool = False
+
+
+EXIT_NOT_CONVERGED = 3
+"""Exit code of a mission that ran but did not converge, with ``--strict``."""
+
+
+def exit_code(result: MissionResult, outputs: OutputConfig) -> int:
+    """The exit code of a mission that ran: 0, or :data:`EXIT_NOT_CONVERGED` with
+    ``outputs.strict`` when it did not converge (said on stderr)."""
+    if outputs.strict and not result.converged:
+        print(f"not converged ({result.stop_reason}): exit code {EXIT_NOT_CONVERGED} "
+              "(--strict)", file=sys.stderr)
+        return EXIT_NOT_CONVERGED
+    return 0
 
 
 def _described(scene: Any) -> dict[str, Any] | None:
@@ -153,4 +170,5 @@ def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionR
         print(f"figures: {', '.join(str(p) for p in paths)}", file=out)
 
 
-__all__ = ["MissionOutputs", "OutputConfig", "resume_log", "write_outputs"]
+__all__ = ["EXIT_NOT_CONVERGED", "MissionOutputs", "OutputConfig", "exit_code", "resume_log",
+           "write_outputs"]

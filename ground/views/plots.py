@@ -293,20 +293,28 @@ def convergence_plot(
     """Posterior sd of every parameter against the number of readings (log scale); PNG path."""
     if not steps:
         raise ValueError("plot: no steps to draw")
-    names = list(_get(steps[0], "names"))
-    units = list(_get(steps[0], "units", ["cm"] * len(names)))
-    n = np.array([int(_get(s, "n")) for s in steps])
-    sd = np.array([np.asarray(_get(s, "sd"), dtype=float) for s in steps])
-    tols = [_get(s, "tolerances", None) for s in steps]
+    # one series per (model, parameter): a --model auto mission fits its models in turn
+    series: dict[tuple[str, str], tuple[str, list[int], list[float], list[float | None]]] = {}
+    for st in steps:
+        names = list(_get(st, "names"))
+        units = list(_get(st, "units", ["cm"] * len(names)))
+        tols = _get(st, "tolerances", None)
+        for i, name in enumerate(names):
+            key = (str(_get(st, "model")), name)
+            unit, ns, sds, ts = series.setdefault(key, (units[i], [], [], []))
+            ns.append(int(_get(st, "n")))
+            sds.append(float(np.asarray(_get(st, "sd"), dtype=float)[i]))
+            ts.append(None if tols is None else float(np.asarray(tols, dtype=float)[i]))
+    several = len({model for model, _name in series}) > 1
     fig = Figure(figsize=(7.5, 4.6), layout="constrained")
     ax = fig.subplots()
-    for i, name in enumerate(names):
-        (line,) = ax.plot(n, np.maximum(sd[:, i], 1e-4), marker="o", ms=3.5, lw=1.5,
-                          label=f"{name} ({units[i]})")
-        if units[i] != "cm" and all(t is not None for t in tols):
-            t = np.array([np.asarray(v, dtype=float)[i] for v in tols])
-            ax.plot(n, t, ls=":", lw=1.2, color=line.get_color(),
-                    label=f"{name} tolerance ({units[i]})")
+    for (model, name), (unit, ns, sds, ts) in series.items():
+        tag = f" [{model}]" if several else ""
+        (line,) = ax.plot(ns, np.maximum(sds, 1e-4), marker="o", ms=3.5, lw=1.5,
+                          label=f"{name} ({unit}){tag}")
+        if unit != "cm" and all(t is not None for t in ts):
+            ax.plot(ns, ts, ls=":", lw=1.2, color=line.get_color(),
+                    label=f"{name} tolerance ({unit}){tag}")
     if tolerance is not None:
         ax.axhline(tolerance, color="k", ls="--", lw=1, label=f"tolerance {tolerance:g} cm")
     ax.set_yscale("log")
