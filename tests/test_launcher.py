@@ -36,6 +36,7 @@ OUTPUT_ARGS = [
     "--summary", "out/s.json", "--plot", "figs", "--plot-steps", "3,9", "--quiet",
     "--log", "m.mcap", "--log-dir", "logs", "--foxglove", "--foxglove-host", "0.0.0.0",
     "--foxglove-port", "0", "--foxglove-wait", "2.5", "--foxglove-linger", "1.5",
+    "--strict", "--plot-combined",
 ]
 
 
@@ -82,7 +83,8 @@ def test_the_launcher_hands_the_ground_the_mission_config_and_outputs(tmp_path: 
     assert outputs == OutputConfig(
         summary=Path("out/s.json"), plot_dir=Path("figs"), plot_steps=(3, 9), progress=False,
         log_path=Path("m.mcap"), log_dir=Path("logs"), foxglove=True, foxglove_host="0.0.0.0",
-        foxglove_port=0, foxglove_wait_s=2.5, foxglove_linger_s=1.5)
+        foxglove_port=0, foxglove_wait_s=2.5, foxglove_linger_s=1.5, strict=True,
+        plot_combined=True)
 
     path = launcher.write_mission_config(config, tmp_path / "mission.json")
     argv = launcher.ground_argv(path, outputs, instrument="sim",

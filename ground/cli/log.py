@@ -51,6 +51,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     rr.add_argument("--out", type=Path, required=True, help="directory for the figures")
     rr.add_argument("--quiet", action="store_true",
                     help="no progress (on stderr: one line per figure when not a terminal)")
+    rr.add_argument("--combined", action="store_true",
+                    help="also the six-panel figure2_combined.png (the paper's Figure 2)")
     rr.set_defaults(func=_report)
 
 
@@ -164,7 +166,8 @@ def _report(args: argparse.Namespace) -> int:
         progress.item(path.name)
 
     try:
-        files = write_report(args.file, args.out, progress=None if progress is None else drawn)
+        files = write_report(args.file, args.out, progress=None if progress is None else drawn,
+                             combined=args.combined)
     except (OSError, ValueError) as exc:
         print(f"ii report: {exc}", file=sys.stderr)
         return 2

@@ -134,6 +134,8 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
                    help="write Figure 2 panels for chosen steps and convergence.png here")
     g.add_argument("--plot-steps", default=None, metavar="N,N,...",
                    help="readings counts of the steps to draw (default: a few telling ones)")
+    g.add_argument("--plot-combined", action="store_true",
+                   help="with --plot, also the six-panel figure2_combined.png")
     g.add_argument("--quiet", action="store_true", help="no progress lines")
     g.add_argument("--strict", action="store_true",
                    help=f"exit code {EXIT_NOT_CONVERGED} when the mission did not converge "
@@ -244,7 +246,7 @@ def output_config(args: argparse.Namespace) -> OutputConfig:
         log_path=args.log, log_dir=args.log_dir or Path(R.LOG_DIR), foxglove=args.foxglove,
         foxglove_host=args.foxglove_host, foxglove_port=args.foxglove_port,
         foxglove_wait_s=args.foxglove_wait, foxglove_linger_s=args.foxglove_linger,
-        strict=args.strict,
+        strict=args.strict, plot_combined=args.plot_combined,
     )
 
 

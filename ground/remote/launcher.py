@@ -186,6 +186,8 @@ def output_argv(outputs: OutputConfig) -> list[str]:
         out += ["--summary", str(outputs.summary)]
     if outputs.plot_dir is not None:
         out += ["--plot", str(outputs.plot_dir)]
+    if outputs.plot_combined:
+        out.append("--plot-combined")
     if outputs.plot_steps is not None:
         out += ["--plot-steps", ",".join(str(int(n)) for n in outputs.plot_steps)]
     if not outputs.progress:

@@ -43,6 +43,7 @@ class OutputConfig:
     foxglove_wait_s: wait up to this long for a viewer to subscribe before starting.
     foxglove_linger_s: keep serving this long after the mission (the report and files are
         written first).
+    plot_combined: also the six-panel ``figure2_combined.png`` (``--plot-combined``).
     strict: exit code :data:`EXIT_NOT_CONVERGED` when the mission did not converge
         (``--strict``; :func:`exit_code`).
     """
@@ -60,6 +61,7 @@ class OutputConfig:
     foxglove_wait_s: float = 0.0
     foxglove_linger_s: float = 0.0
     strict: bool = False
+    plot_combined: bool = False
 
 
 EXIT_NOT_CONVERGED = 3
@@ -153,7 +155,7 @@ def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionR
         path = write_summary(outputs.summary, build_summary(result, scene))
         print(f"summary: {path}", file=out)
     if outputs.plot_dir:
-        from ground.views.plots import mission_figures  # matplotlib: only when drawing
+        from ground.views.plots import caption_of, mission_figures  # matplotlib: on demand
 
         readings = [(*m.point, m.value) for m in result.measurements]
         which = None if outputs.plot_steps is None else list(outputs.plot_steps)
@@ -165,7 +167,9 @@ def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionR
             list(steps), readings, outputs.plot_dir, field=(config.field.x, config.field.y),
             truth=_described(scene),
             levels={"d_white": config.levels.d_white, "d_black": config.levels.d_black},
-            tolerance=config.tolerance_cm, which=which,
+            tolerance=config.tolerance_cm, which=which, combined=outputs.plot_combined,
+            caption=caption_of(_described(scene) or config.scene, config.seed,
+                               config.mission_id),
         )
         print(f"figures: {', '.join(str(p) for p in paths)}", file=out)
 

@@ -30,12 +30,30 @@ from ground.records import FIELD_X, FIELD_Y
 from ground.science.models import model_class
 
 HYP_COLOR = "#ff9f1c"
+MEAN_COLOR = "#ffd166"
+BAND_COLOR = "#ff9f1c"
 TRUTH_COLOR = "white"
 CHOSEN_COLOR = "#e71d36"
 CROSS_WHITE = "#2ec4b6"
 CROSS_BLACK = "#ff4fa3"
+READING_CMAP = "viridis"
+"""Colour map of the readings' values (the colour bar says which value is which)."""
 OUTLINE_POINTS = 96
 """Points on a curved outline (a circle's) in the figures."""
+BAND_GRID_CM = 0.25
+"""Spacing of the grid the credible band is computed on, cm."""
+BAND = (0.025, 0.975)
+"""The credible band: where between 2.5 % and 97.5 % of the posterior hypotheses hold the
+point inside the shape (the edge's 95 % band)."""
+LEGEND_FACE = "#bdbdbd"
+"""Legend background: grey, so the white true-shape swatch shows."""
+
+CRITERIA = {
+    "entropy": ("entropy map", "by maximum entropy, eq. 14"),
+    "variance": ("information map", "by variance reduction"),
+    "discriminate": ("model-discrimination map", "to tell the models apart"),
+}
+"""Step criterion -> (what the right panel shows, how the point was chosen)."""
 
 FieldRanges = tuple[tuple[float, float], tuple[float, float]]
 Panel = Literal["field", "entropy"]
@@ -114,49 +132,105 @@ def _field_rect(fld: FieldRanges, **kw: Any) -> patches.Rectangle:
     return patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, **kw)
 
 
+def _value_range(r: np.ndarray, levels: Mapping[str, float] | None) -> tuple[float, float]:
+    """The colour scale of the readings: the levels (black .. white), widened to the values."""
+    lo, hi = (0.0, 1.0) if levels is None else sorted(
+        (float(levels["d_black"]), float(levels["d_white"])))
+    if len(r):
+        lo, hi = min(lo, float(np.min(r[:, 2]))), max(hi, float(np.max(r[:, 2])))
+    return lo, hi
+
+
+def _draw_readings(ax: Axes, r: np.ndarray, vrange: tuple[float, float], size: float) -> Any:
+    """The readings so far, each a dot coloured by its value (the colour bar's scale)."""
+    return ax.scatter(r[:, 0], r[:, 1], c=r[:, 2], cmap=READING_CMAP, vmin=vrange[0],
+                      vmax=vrange[1], marker="o", s=size, edgecolors="white", linewidths=0.9,
+                      zorder=4, label="reading (colour: value)")
+
+
+def inside_fraction(model: str, hypotheses: np.ndarray, fld: FieldRanges,
+                    spacing: float = BAND_GRID_CM) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fraction of the posterior ``hypotheses`` (K, d) that put each point of a grid over
+    the field (``spacing`` cm) inside the shape: x (nx,), y (ny,) in cm and the fraction
+    (ny, nx).  Its 0.5 contour is where the posterior puts the edge; between
+    :data:`BAND` lies the 95 % credible band of the edge."""
+    (x0, x1), (y0, y1) = fld
+    gx = np.arange(x0 + spacing / 2, x1, spacing)
+    gy = np.arange(y0 + spacing / 2, y1, spacing)
+    xx, yy = np.meshgrid(gx, gy)
+    inside = _shape_of(model).inside(np.atleast_2d(hypotheses), xx.ravel(), yy.ravel())
+    return gx, gy, inside.mean(axis=0).reshape(xx.shape)
+
+
 def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] | None,
-                r: np.ndarray, white: np.ndarray) -> None:
-    """The left panel: field, true shape, posterior hypotheses, past readings, next point."""
+                r: np.ndarray, vrange: tuple[float, float]) -> None:
+    """The left panel: field, true shape, posterior hypotheses with their mean and credible
+    band, past readings coloured by value, next point."""
     n = int(_get(step, "n", 0))
     model = str(_get(step, "model", "circle"))
     hyp = np.asarray(_get(step, "hypotheses", np.empty((0, 3))), dtype=float)
     chosen = _get(step, "chosen", None)
+    mean = _get(step, "mean", None)
     _setup_field(ax, fld)
     ax.add_patch(_field_rect(fld, color="black", zorder=0))
     clip = _field_rect(fld, transform=ax.transData)
+    handles: list[Any] = []
     if truth is not None:
         tm, tp = _truth_params(truth)
         t = shape_patch(tm, tp, facecolor=TRUTH_COLOR, edgecolor="none", zorder=1)
         ax.add_patch(t)
         t.set_clip_path(clip)
+        handles.append(patches.Patch(facecolor=TRUTH_COLOR, edgecolor="none",
+                                     label="true shape"))
     if len(hyp):
-        alpha = float(np.clip(40.0 / len(hyp), 0.25, 0.8))
+        alpha = float(np.clip(20.0 / len(hyp), 0.12, 0.6))
         polys = _shape_of(model).outlines(hyp, OUTLINE_POINTS)
         pc = PolyCollection(list(polys), closed=True, facecolor="none", edgecolor=HYP_COLOR,
-                            linewidth=0.8, alpha=alpha, zorder=2)
+                            linewidth=0.6, alpha=alpha, zorder=2)
         ax.add_collection(pc)
         pc.set_clip_path(clip)
+        handles.append(plt_line(HYP_COLOR, f"{len(hyp)} posterior hypotheses", lw=0.8))
+        gx, gy, frac = inside_fraction(model, hyp, fld)
+        if np.any((frac > BAND[0]) & (frac < BAND[1])):
+            ax.contourf(gx, gy, frac, levels=[BAND[0], BAND[1]], colors=[BAND_COLOR],
+                        alpha=0.25, zorder=2.5)
+            ax.contour(gx, gy, frac, levels=list(BAND), colors=[BAND_COLOR], linewidths=0.9,
+                       zorder=2.6)
+            handles.append(patches.Patch(facecolor=BAND_COLOR, alpha=0.4, edgecolor=BAND_COLOR,
+                                         label="95% credible band of the edge"))
+    if mean is not None and len(hyp):
+        mvals = list(mean.values()) if isinstance(mean, Mapping) else list(mean)
+        m = shape_patch(model, mvals, facecolor="none", edgecolor=MEAN_COLOR, linewidth=2.2,
+                        linestyle="--", zorder=3)
+        ax.add_patch(m)
+        m.set_clip_path(clip)
+        handles.append(plt_line(MEAN_COLOR, f"posterior mean {model}", lw=2.2, ls="--"))
     if len(r):
-        ax.scatter(r[~white, 0], r[~white, 1], marker="x", s=45, linewidths=1.8,
-                   color=CROSS_BLACK, zorder=4, label="reading: black")
-        ax.scatter(r[white, 0], r[white, 1], marker="x", s=45, linewidths=1.8,
-                   color=CROSS_WHITE, zorder=4, label="reading: white")
+        sc = _draw_readings(ax, r, vrange, 55)
+        handles.append(sc)
+        cb = ax.figure.colorbar(sc, ax=ax, shrink=0.8, pad=0.02)
+        cb.set_label("reading (sensor units)")
     if chosen is not None:
-        ax.scatter([chosen[0]], [chosen[1]], marker="o", s=70, facecolor=CHOSEN_COLOR,
-                   edgecolor="white", linewidth=1.2, zorder=5, label="next reading")
-    ax.plot([], [], color=HYP_COLOR, lw=1.2, label=f"{len(hyp)} posterior hypotheses")
-    if truth is not None:
-        ax.add_patch(patches.Rectangle((0, 0), 0, 0, facecolor="white", edgecolor="k",
-                                       label="true shape"))
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, fontsize=8,
-              frameon=False)
-    ax.set_title(f"{n} reading{'s' if n != 1 else ''}: field and posterior hypotheses")
+        handles.append(ax.scatter([chosen[0]], [chosen[1]], marker="o", s=70,
+                                  facecolor=CHOSEN_COLOR, edgecolor="white", linewidth=1.2,
+                                  zorder=5, label="next reading"))
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2,
+              fontsize=8, frameon=True, facecolor=LEGEND_FACE, edgecolor="none")
+    what = "final state" if chosen is None else "field and posterior hypotheses"
+    ax.set_title(f"{n} reading{'s' if n != 1 else ''}: {what}")
+
+
+def plt_line(color: str, label: str, **kw: Any) -> Any:
+    """A legend handle: a line of ``color``."""
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], color=color, label=label, **kw)
 
 
 def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
-                  white: np.ndarray) -> None:
-    """The right panel: entropy map of the coarse candidate grid, refinements, readings and the
-    chosen point."""
+                  vrange: tuple[float, float]) -> None:
+    """The right panel: the expected information of a reading over the coarse candidate grid,
+    refinements, readings and the chosen point; the title says the criterion that chose it."""
     cx = np.asarray(_get(step, "candidates_x", []), dtype=float)
     cy = np.asarray(_get(step, "candidates_y", []), dtype=float)
     info = _get(step, "information", None)
@@ -190,16 +264,15 @@ def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
         else:  # not a lattice (e.g. a hand-made candidate set): coloured dots
             im = ax.scatter(gx, gy, c=gi, cmap=cmap, vmin=0.0, vmax=vmax, s=12, zorder=1)
         cb = ax.figure.colorbar(im, ax=ax, shrink=0.8, pad=0.02)
-        cb.set_label("expected information of a reading (nats)")
+        cb.set_label("expected information about the model (nats)"
+                     if _get(step, "criterion", "") == "discriminate"
+                     else "expected information of a reading (nats)")
         if len(cx) > n_coarse:
             ax.scatter(cx[n_coarse:], cy[n_coarse:], c=info[n_coarse:], cmap=cmap, vmin=0.0,
                        vmax=vmax, s=7, marker="s", edgecolors="#4da3ff", linewidths=0.4,
                        zorder=2, label="refined candidates")
     if len(r):
-        ax.scatter(r[~white, 0], r[~white, 1], marker="x", s=30, linewidths=1.3,
-                   color=CROSS_BLACK, zorder=3, label="reading: black")
-        ax.scatter(r[white, 0], r[white, 1], marker="x", s=30, linewidths=1.3,
-                   color=CROSS_WHITE, zorder=3, label="reading: white")
+        _draw_readings(ax, r, vrange, 30)
     if chosen is not None:
         x, y = chosen
         ax.scatter([x], [y], marker="o", s=60, facecolor=CHOSEN_COLOR, edgecolor="white",
@@ -213,16 +286,21 @@ def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=3, fontsize=8,
               frameon=False)
     ci = _get(step, "chosen_information", None)
-    crit = _get(step, "criterion", "") or ""
-    how = "; chosen by variance reduction" if crit == "variance" else ""
-    sub = f" (chosen: {ci:.2f} nats{how})" if ci is not None and chosen is not None else ""
-    ax.set_title(f"entropy map{sub}")
+    crit = str(_get(step, "criterion", "") or "entropy")
+    what, how = CRITERIA.get(crit, (f"{crit} map", f"by {crit}"))
+    if chosen is not None and ci is not None:
+        ax.set_title(f"{what} (chosen: {ci:.2f} nats,\n{how})")
+    elif chosen is None:
+        ax.set_title(f"{what}\n(stopped: {_get(step, 'stop_reason', None) or 'no choice'})")
+    else:
+        ax.set_title(what)
 
 
 def _save(fig: Figure, path: str | os.PathLike) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    # "tight": the saved image takes in every title, legend and colour bar (none clipped)
+    fig.savefig(out, dpi=110, bbox_inches="tight", pad_inches=0.15)
     return out
 
 
@@ -237,6 +315,7 @@ def figure2(
     readings: Sequence[Sequence[float]] = (),
     levels: Mapping[str, float] | None = None,
     title: str | None = None,
+    caption: str | None = None,
 ) -> Figure:
     """The paper's Figure 2 for one step: the field with the posterior hypotheses, the readings
     and the next point, and the entropy map of the candidates with the chosen point.
@@ -251,13 +330,21 @@ def figure2(
     Where it draws: ``ax=None`` makes a new Figure with both panels side by side; ``ax`` a pair
     of Axes draws the field panel on the first and the entropy map on the second; ``ax`` one
     Axes draws one panel, ``panel="field"`` (default) or ``"entropy"``.  ``title``: the
-    figure's suptitle.  ``path``: also save the figure there as PNG (110 dpi; folders made).
+    figure's suptitle; ``caption`` (e.g. :func:`caption_of`) a line under it.  ``path``: also
+    save the figure there as PNG (110 dpi; folders made).
+
+    The field panel shows the readings as dots coloured by their value (with a colour bar),
+    the K hypotheses, their posterior-mean shape (dashed) and the 95 % credible band of the
+    edge (:func:`inside_fraction`); a step that stopped is titled "final state".  The right
+    panel's title names the criterion that chose the point (maximum entropy, variance
+    reduction, or telling the models apart).
 
     Returns the Figure drawn on (``ax``'s own figure when ``ax`` is given).
     """
-    r, white = _readings_split(readings, levels)
+    r = np.asarray(readings, dtype=float).reshape(-1, 3)
+    vrange = _value_range(r, levels)
     if ax is None:
-        fig = Figure(figsize=(10.5, 7.2), layout="constrained")
+        fig = Figure(figsize=(11.5, 7.6), layout="constrained")
         axl, axr = fig.subplots(1, 2)
         panels: list[tuple[Axes, Panel]] = [(axl, "field"), (axr, "entropy")]
     elif isinstance(ax, Axes):
@@ -273,11 +360,11 @@ def figure2(
         fig = axes[0].figure
     for a, which in panels:
         if which == "field":
-            _draw_field(a, step, field, truth, r, white)
+            _draw_field(a, step, field, truth, r, vrange)
         else:
-            _draw_entropy(a, step, field, r, white)
-    if title:
-        fig.suptitle(title)
+            _draw_entropy(a, step, field, r, vrange)
+    if title or caption:
+        fig.suptitle("\n".join(t for t in (title, caption) if t), fontsize=10)
     if path is not None:
         _save(fig, path)
     return fig
@@ -289,8 +376,23 @@ def convergence_plot(
     *,
     tolerance: float | None = None,
     title: str | None = None,
+    caption: str | None = None,
 ) -> Path:
-    """Posterior sd of every parameter against the number of readings (log scale); PNG path."""
+    """:func:`convergence_figure` saved as a PNG at ``path``; the path."""
+    return _save(convergence_figure(steps, tolerance=tolerance, title=title, caption=caption),
+                 path)
+
+
+def convergence_figure(
+    steps: Sequence[Any],
+    *,
+    tolerance: float | None = None,
+    title: str | None = None,
+    caption: str | None = None,
+) -> Figure:
+    """Posterior sd of every parameter against the number of readings (log scale): one line
+    per model and parameter.  A log that ends before the mission stopped (a crash) is titled
+    so, not "stop: None"."""
     if not steps:
         raise ValueError("plot: no steps to draw")
     # one series per (model, parameter): a --model auto mission fits its models in turn
@@ -323,17 +425,21 @@ def convergence_plot(
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     last = steps[-1]
-    ax.set_title(title or f"{_get(last, 'model')}: {int(_get(last, 'n'))} readings, "
-                 f"stop: {_get(last, 'stop_reason')}")
-    return _save(fig, path)
+    reason = _get(last, "stop_reason")
+    end = f"stop: {reason}" if reason else "no stop: the log ends here"
+    ax.set_title(title or f"{_get(last, 'model')}: {int(_get(last, 'n'))} readings, {end}")
+    if caption:
+        fig.suptitle(caption, fontsize=9)
+    return fig
 
 
 def pick_steps(steps: Sequence[Any], readings: Sequence[Sequence[float]],
                levels: Mapping[str, float] | None) -> list[int]:
     """Indices of the steps to draw, in the spirit of the paper's A/C/E: after the first reading,
-    right after the first white reading, half way from there to the end, and the last step that
-    chose a point."""
+    right after the first white reading, half way from there to the end, the last step that
+    chose a point, and the final state (the step that stopped, every reading in)."""
     with_choice = [i for i, s in enumerate(steps) if _get(s, "chosen") is not None]
+    final = [len(steps) - 1] if steps and _get(steps[-1], "chosen") is None else []
     if not with_choice:
         return [len(steps) - 1] if steps else []
     r, white = _readings_split(readings, levels)
@@ -347,7 +453,53 @@ def pick_steps(steps: Sequence[Any], readings: Sequence[Sequence[float]],
             picks.append(idx[0])
             picks.append(idx[len(idx) // 2])
     picks.append(with_choice[-1])
-    return sorted(set(picks))
+    return sorted(set(picks + final))
+
+
+def caption_of(scene: Mapping[str, Any] | None, seed: int | None,
+               mission_id: str | None) -> str:
+    """A figure's caption: the scene (true shape and parameters, when known), the seed and the
+    mission id."""
+    parts = []
+    if scene and scene.get("params"):
+        shape = scene.get("shape", scene.get("model"))
+        params = scene["params"]
+        vals = params.values() if isinstance(params, Mapping) else params
+        parts.append(f"scene {shape}:" + ",".join(f"{float(v):g}" for v in vals))
+    else:
+        parts.append("scene unknown")
+    parts.append(f"seed {seed}" if seed is not None else "seed ?")
+    parts.append(f"mission {mission_id}" if mission_id else "mission ?")
+    return " | ".join(parts)
+
+
+def combined_figure(steps: Sequence[Any], readings: Sequence[Sequence[float]],
+                    path: str | os.PathLike | None = None, *,
+                    field: FieldRanges = (FIELD_X, FIELD_Y),
+                    truth: Mapping[str, Any] | None = None,
+                    levels: Mapping[str, float] | None = None,
+                    caption: str | None = None) -> Figure:
+    """The paper's Figure 2 as one six-panel figure: three steps (the first, one half way and
+    the final one, as its panels A-F), each a field panel and its map side by side.  ``steps``:
+    the mission's steps (three are chosen from them).  Returns the Figure (saved at ``path``
+    when given)."""
+    if not steps:
+        raise ValueError("plot: no steps to draw")
+    idx = sorted({0, len(steps) // 2, len(steps) - 1})
+    fig = Figure(figsize=(11.5, 7.2 * len(idx)), layout="constrained")
+    rows = np.atleast_2d(fig.subplots(len(idx), 2))
+    for row, i in zip(rows, idx, strict=True):
+        k = int(_get(steps[i], "n"))
+        figure2(steps[i], ax=row, field=field, truth=truth, readings=list(readings)[:k],
+                levels=levels)
+    letters = "ABCDEF"
+    for j, a in enumerate(rows.ravel()):
+        a.set_title(f"{letters[j]}: {a.get_title()}", loc="center")
+    if caption:
+        fig.suptitle(caption, fontsize=11)
+    if path is not None:
+        _save(fig, path)
+    return fig
 
 
 def mission_figures(
@@ -361,9 +513,13 @@ def mission_figures(
     tolerance: float | None = None,
     which: Sequence[int] | None = None,
     progress: Callable[[int, int, Path], None] | None = None,
+    caption: str | None = None,
+    combined: bool = False,
 ) -> list[Path]:
-    """Figure 2 for the chosen steps (by readings count ``which``, default :func:`pick_steps`)
-    plus ``convergence.png``; returns the written paths.  ``progress(i, total, path)`` is
+    """Figure 2 for the chosen steps (by readings count ``which``, default :func:`pick_steps`:
+    the final state included) plus ``convergence.png`` (and, with ``combined``,
+    ``figure2_combined.png``: :func:`combined_figure`); returns the written paths.
+    ``caption``: a line on every figure (:func:`caption_of`).  ``progress(i, total, path)`` is
     called after each file (i = 1, 2, ...)."""
     out = Path(out_dir)
     if which is None:
@@ -376,11 +532,19 @@ def mission_figures(
         s = steps[i]
         k = int(_get(s, "n"))
         png = out / f"figure2_step{k:03d}.png"
-        figure2(s, png, field=field, truth=truth, readings=list(readings)[:k], levels=levels)
+        figure2(s, png, field=field, truth=truth, readings=list(readings)[:k], levels=levels,
+                caption=caption)
         paths.append(png)
         if progress is not None:
-            progress(len(paths), len(idx) + 1, png)
-    paths.append(convergence_plot(steps, out / "convergence.png", tolerance=tolerance))
+            progress(len(paths), len(idx) + 1 + combined, png)
+    paths.append(convergence_plot(steps, out / "convergence.png", tolerance=tolerance,
+                                  caption=caption))
     if progress is not None:
-        progress(len(paths), len(idx) + 1, paths[-1])
+        progress(len(paths), len(idx) + 1 + combined, paths[-1])
+    if combined:
+        paths.append(out / "figure2_combined.png")
+        combined_figure(steps, readings, paths[-1], field=field, truth=truth, levels=levels,
+                        caption=caption)
+        if progress is not None:
+            progress(len(paths), len(idx) + 2, paths[-1])
     return paths

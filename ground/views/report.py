@@ -20,10 +20,12 @@ from ground.records import FIELD_X, FIELD_Y, reading_point
 
 def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
                  which: Sequence[int] | None = None,
-                 progress: Callable[[int, int, Path], None] | None = None) -> list[Path]:
+                 progress: Callable[[int, int, Path], None] | None = None,
+                 combined: bool = False) -> list[Path]:
     """Write Figure 2 PNGs (steps ``which`` by readings count, default a representative few),
     ``convergence.png`` and ``log_info.json`` into ``out_dir``; returns the paths written.
-    ``progress(i, total, path)``: called after each figure.
+    ``progress(i, total, path)``: called after each figure; ``combined``: also the six-panel
+    ``figure2_combined.png``.  Every figure is captioned with the scene, seed and mission id.
 
     Raises ``ValueError`` if the log holds no step.
     """
@@ -41,7 +43,8 @@ def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
     out.mkdir(parents=True, exist_ok=True)
     paths = plots.mission_figures(
         log.steps, readings, out, field=field, truth=truth, levels=cfg.get("levels"),
-        tolerance=cfg.get("tolerance_cm"), which=which, progress=progress,
+        tolerance=cfg.get("tolerance_cm"), which=which, progress=progress, combined=combined,
+        caption=plots.caption_of(truth, cfg.get("seed"), log.mission_id),
     )
     info = out / "log_info.json"
     info.write_text(json.dumps(info_dict(Path(path)), indent=2,
