@@ -12,6 +12,14 @@ Layout (``<i>`` is the instrument name, validated against :data:`INSTRUMENT_PATT
     ii/<i>/alive/ground    liveliness token of the ground
     ii/<i>/query/journal   edge queryable: journaled answers by request id or mission
 
+Request ids (:func:`request_id`): reading ``index`` of mission ``m`` is
+``<m>.r<index:05d>.<tag>``, where ``tag`` is 16 hex digits of HMAC-SHA256 keyed with a random
+per-mission secret, the *request nonce* (:func:`new_request_nonce`, 128 bits, kept in the
+ground's mission log and never sent).  So ids are deterministic for the mission (a resumed
+ground re-asks the same ids, which the edge's journal answers by id) yet unguessable: seeing
+request ``k`` tells nothing about request ``k + 1``, and nobody can pre-send an id the ground
+will use.  :func:`request_index` checks that an id is one of the mission's.
+
 Journal queries use selector parameters: ``id=<rid>[,<rid>...]`` and/or ``mission=<mission id>``
 (see :func:`journal_selector` / :func:`parse_journal_parameters`); with neither, every journaled
 answer is returned.  Each reply is one encoded :class:`~protocol.messages.Reading` or
@@ -22,12 +30,16 @@ only the last reply per key.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import re
+import secrets
 from dataclasses import dataclass
 
 from protocol.errors import KeyExprError
 from protocol.messages import (
     ID_PATTERN,
+    MAX_ID_LEN,
     Abort,
     MeasureBatch,
     MeasureRequest,
@@ -149,6 +161,76 @@ def instrument_of(key: str) -> str:
     if len(parts) < 3 or parts[0] != ROOT:
         raise KeyExprError(f"key {str(key)[:80]!r} is not of the form {ROOT}/<instrument>/...")
     return validate_instrument(parts[1])
+
+
+REQUEST_NONCE_PATTERN = re.compile(r"[0-9a-f]{32}")
+"""A request nonce: 32 lower-case hex digits (128 random bits)."""
+
+REQUEST_TAG_DIGITS = 16
+"""Hex digits of the HMAC tag in a request id (64 bits)."""
+
+
+def new_request_nonce() -> str:
+    """A fresh request nonce for a new mission: 128 bits from :mod:`secrets`, as 32 hex digits."""
+    return secrets.token_hex(16)
+
+
+def _check_nonce(nonce: str) -> str:
+    if not isinstance(nonce, str) or (nonce and not REQUEST_NONCE_PATTERN.fullmatch(nonce)):
+        raise ValueError("nonce: expected 32 lower-case hex digits (new_request_nonce()) or "
+                         "'' for the legacy predictable ids")
+    return nonce
+
+
+def _tag(mission_id: str, index: int, nonce: str) -> str:
+    mac = hmac.new(bytes.fromhex(nonce), f"{mission_id}/{index}".encode(), hashlib.sha256)
+    return mac.hexdigest()[:REQUEST_TAG_DIGITS]
+
+
+def request_id(mission_id: str, index: int, *, nonce: str) -> str:
+    """The request id of reading ``index`` (0-based) of mission ``mission_id``.
+
+    ``<mission>.r<index:05d>.<tag>`` with ``tag`` = the first :data:`REQUEST_TAG_DIGITS` hex
+    digits of HMAC-SHA256(key = ``nonce``, message = ``"<mission>/<index>"``).  Deterministic
+    for a (mission, index, nonce), so a restarted ground with the mission's nonce re-asks the
+    reading it was waiting for and the edge answers from its journal; unguessable without the
+    nonce.  ``nonce=""`` gives the legacy id ``<mission>.r<index:05d>`` (predictable: only for
+    resuming a mission logged before ids had a nonce).  Raises ValueError naming a bad argument
+    or an id longer than :data:`~protocol.messages.MAX_ID_LEN` characters.
+    """
+    if not isinstance(mission_id, str) or not ID_PATTERN.fullmatch(mission_id):
+        raise ValueError(f"mission_id: {str(mission_id)[:40]!r} is not a valid id "
+                         f"({ID_PATTERN.pattern})")
+    if isinstance(index, bool) or int(index) != index or index < 0:
+        raise ValueError(f"index: must be a non-negative integer, got {index!r}")
+    index = int(index)
+    rid = f"{mission_id}.r{index:05d}"
+    if _check_nonce(nonce):
+        rid += "." + _tag(mission_id, index, nonce)
+    if len(rid) > MAX_ID_LEN:
+        raise ValueError(f"mission_id: {mission_id[:40]!r} is too long: its request ids would "
+                         f"exceed {MAX_ID_LEN} characters")
+    return rid
+
+
+def request_index(rid: str, mission_id: str, *, nonce: str) -> int | None:
+    """``index`` if ``rid`` is :func:`request_id` ``(mission_id, index, nonce=nonce)``, else
+    None (wrong mission, malformed, or a tag that the nonce did not make; compared in constant
+    time)."""
+    prefix = f"{mission_id}.r"
+    if not isinstance(rid, str) or not rid.startswith(prefix) or len(rid) > MAX_ID_LEN:
+        return None
+    digits, dot, tag = rid[len(prefix):].partition(".")
+    if not digits.isdigit() or not digits.isascii() or len(digits) < 5:
+        return None
+    index = int(digits)
+    if f"{index:05d}" != digits:
+        return None
+    if not _check_nonce(nonce):
+        return index if not dot else None
+    if not dot or not hmac.compare_digest(tag, _tag(mission_id, index, nonce)):
+        return None
+    return index
 
 
 def journal_selector(

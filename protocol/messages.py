@@ -84,6 +84,7 @@ class Reason(StrEnum):
     STOPPED = "stopped"  # emergency stop is latched; send Reset first
     QUEUE_FULL = "queue_full"  # too many requests waiting
     DRIVER_ERROR = "driver_error"  # the arm or sensor failed while executing
+    STORAGE_ERROR = "storage_error"  # the edge could not write its journal (e.g. disk full)
 
 
 class EdgeState(StrEnum):

@@ -5,6 +5,8 @@
   ``pytest -m "not system and not slow"`` is the developers' fast subset (under a minute) and the
   default command still runs everything.
 * ``link``: skipped, with its reason, where root is missing.
+* ``root``: needs root for something else (mounting a small tmpfs); skipped, with its reason,
+  where root is missing.  Such tests are ``system`` too.
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ def _link_skip_reason() -> str | None:
 
 SYSTEM_MODULES = frozenset({
     "test_edge_log", "test_edge_zenoh", "test_examples", "test_fleet", "test_fuzz_zenoh",
-    "test_link", "test_link_mission", "test_live", "test_runtime", "test_security",
+    "test_ground_disk_full", "test_ground_storage_error", "test_ground_trust", "test_link",
+    "test_link_mission", "test_live", "test_runtime", "test_security",
 })
 
 
@@ -33,8 +36,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     system = pytest.mark.system
     for item in items:
         module = item.module.__name__.rpartition(".")[2] if item.module else ""
-        if module in SYSTEM_MODULES or "link" in item.keywords:
+        if module in SYSTEM_MODULES or "link" in item.keywords or "root" in item.keywords:
             item.add_marker(system)
+    if os.geteuid() != 0:
+        marker = pytest.mark.skip(reason="needs root (it mounts a small tmpfs; run as root)")
+        for item in items:
+            if "root" in item.keywords:
+                item.add_marker(marker)
     reason = _link_skip_reason()
     if reason is None:
         return

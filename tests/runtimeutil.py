@@ -208,14 +208,16 @@ def exactly_once(journal: Path | str, log: Path | str, mission: str,
                  expected: int | None = None) -> list[str]:
     """Assert no reading was lost or duplicated: every journaled reading of ``mission`` was
     taken once and is in the mission log once, in request-id order, and vice versa.  Returns
-    the request ids."""
-    from ground.remote.runtime import request_id
+    the request ids (made with the request nonce kept in the log's context)."""
+    from ground.logs.reader import load_mission
+    from protocol.keys import request_id
 
     j = journal_readings(journal, mission)
     ids = log_request_ids(log)
+    nonce = load_mission(log).context.get("request_nonce", "")
     assert all(n == 1 for n in j.values()), f"readings taken twice: {j}"
     assert len(ids) == len(set(ids)), f"reading counted twice in the log: {ids}"
-    assert ids == [request_id(mission, i) for i in range(len(ids))], ids
+    assert ids == [request_id(mission, i, nonce=nonce) for i in range(len(ids))], ids
     assert set(ids) == set(j), f"log {sorted(set(ids) ^ set(j))} differ from the journal"
     if expected is not None:
         assert len(ids) == expected, f"{len(ids)} readings, expected {expected}"

@@ -34,7 +34,6 @@ from runtimeutil import (
     router_argv,
 )
 
-from ground.remote.runtime import request_id
 from protocol.keys import keys
 from protocol.messages import (
     MeasureRequest,
@@ -151,12 +150,12 @@ class Fuzzer:
         self.put(K.status, b"not a status")
         for i in range(n % 20, n % 20 + 3):
             self.put(K.data_reading, encode(Reading(
-                mission=MISSION, request_id=request_id(MISSION, i), target_x=19.0, target_y=29.0,
+                mission=MISSION, request_id=f"{MISSION}.r{i:05d}", target_x=19.0, target_y=29.0,
                 x=19.0, y=29.0, value=0.5, joints=(0.0, 0.0, 0.0), motors=(0.0, 0.0, 0.0),
                 move_time=0.0, t_received=time.time(), t_read=time.time(),
                 sender="edge/sim/forged")))
             self.put(K.data_rejection, encode(Rejection(
-                mission=MISSION, request_id=request_id(MISSION, i), reason=Reason.MALFORMED,
+                mission=MISSION, request_id=f"{MISSION}.r{i:05d}", reason=Reason.MALFORMED,
                 message="forged", sender="edge/sim/forged")))
         # malformed journal queries
         for sel in (K.query_journal + "?nonsense=1", K.query_journal + "?id=" + "x" * 70000,
@@ -233,7 +232,8 @@ def test_fuzzed_edge_and_ground_keep_serving_and_the_mission_is_unharmed(tmp_pat
         edge_log = "\n".join(e.err)
         assert "rejecting" in edge_log
         ground_log = "\n".join(g.err)
-        assert "refused" in ground_log and "forged" in ground_log
+        # the fuzzer's data messages come from a session that is not the edge's: dropped
+        assert "not the edge's" in ground_log
     got_summary = json.loads((tmp_path / "s.json").read_text())
     assert got_summary["n_measurements"] == ref["n_measurements"]
     for a, b in zip(got_summary["measurements"], ref["measurements"], strict=True):
@@ -241,6 +241,7 @@ def test_fuzzed_edge_and_ground_keep_serving_and_the_mission_is_unharmed(tmp_pat
         assert a["value"] == pytest.approx(b["value"], abs=1e-9)
     exactly_once(journal, tmp_path / "m.mcap", MISSION, expected=ref["n_measurements"])
     stats = json.loads((tmp_path / "st.json").read_text())["sim"]
-    assert stats["rejected"] > 0 and stats["duplicates"] > 0
-    print(f"fuzz: {rounds[0]} rounds, {fz.sent} hostile messages; ground refused "
-          f"{stats['rejected']}, ignored {stats['duplicates']} duplicates")
+    assert stats["not_from_edge"] > 0 and stats["duplicates"] > 0
+    print(f"fuzz: {rounds[0]} rounds, {fz.sent} hostile messages; ground dropped "
+          f"{stats['not_from_edge']} not from the edge, refused {stats['rejected']}, ignored "
+          f"{stats['duplicates']} duplicates")

@@ -33,8 +33,8 @@ from runtimeutil import (
     router_argv,
 )
 
-from ground.remote.runtime import ReadingRejected, ZenohReadingSource, request_id
-from protocol.keys import keys
+from ground.remote.runtime import ReadingRejected, ZenohReadingSource
+from protocol.keys import keys, new_request_nonce, request_id, request_index
 from protocol.messages import MeasureRequest, Reason, encode
 from protocol.session import zenoh_config
 
@@ -44,14 +44,26 @@ TOL = ["--tolerance", "0.5"]
 # --------------------------------------------------------------------------- unit
 
 
-def test_request_id_is_deterministic_and_validated() -> None:
-    assert request_id("abc123", 7) == request_id("abc123", 7) == "abc123.r00007"
-    assert request_id("abc123", 7) != request_id("abc123", 8)
-    assert request_id("abc123", 7) != request_id("abc124", 7)
+def test_request_id_is_deterministic_per_nonce_unguessable_and_validated() -> None:
+    n = new_request_nonce()
+    rid = request_id("abc123", 7, nonce=n)
+    assert rid == request_id("abc123", 7, nonce=n) and rid.startswith("abc123.r00007.")
+    assert rid != request_id("abc123", 8, nonce=n)
+    assert rid != request_id("abc124", 7, nonce=n)
+    assert rid != request_id("abc123", 7, nonce=new_request_nonce())  # another mission's nonce
+    assert request_index(rid, "abc123", nonce=n) == 7
+    assert request_index(rid, "abc123", nonce=new_request_nonce()) is None
+    assert request_index("abc123.r00007", "abc123", nonce=n) is None  # the old predictable id
+    assert request_index(rid[:-1] + ("0" if rid[-1] != "0" else "1"), "abc123", nonce=n) is None
+    assert request_id("abc123", 7, nonce="") == "abc123.r00007"  # legacy logs only
     with pytest.raises(ValueError, match="mission_id"):
-        request_id("bad id", 0)
+        request_id("bad id", 0, nonce=n)
     with pytest.raises(ValueError, match="index"):
-        request_id("m", -1)
+        request_id("m", -1, nonce=n)
+    with pytest.raises(ValueError, match="nonce"):
+        request_id("m", 0, nonce="guessable")
+    with pytest.raises(ValueError, match="too long"):
+        request_id("m" * 110, 0, nonce=n)
 
 
 def test_zenoh_config_rejects_bad_options() -> None:
@@ -126,19 +138,19 @@ def test_source_exactly_once_presence_and_resume(router: str, tmp_path: Path) ->
         assert _wait(lambda: edge.server.ground_alive)  # and the edge sees the ground
         points = [(5.0, 5.0), (11.0, 16.0), (12.5, 18.0)]
         got = [src.measure(x, y) for x, y in points]
-        assert [m.extras["request_id"] for m in got] == [request_id("m1", i) for i in range(3)]
+        assert [m.extras["request_id"] for m in got] == [src.request_id(i) for i in range(3)]
         assert [m.value for m in got] == [expected.read(x, y) for x, y in points]
         assert src.stats.requests_sent == 3 and src.stats.readings == 3
 
         # a duplicate request (same id, same target) is answered from the journal, not re-run,
         # and the ground does not count the replayed reading
         pub = ground.declare_publisher(keys("sim").cmd_measure)
-        pub.put(encode(MeasureRequest(mission="m1", request_id=request_id("m1", 1),
+        pub.put(encode(MeasureRequest(mission="m1", request_id=src.request_id(1),
                                       x=11.0, y=16.0, sender="ground/sim")))
         assert _wait(lambda: src.stats.duplicates >= 1)
         pub.undeclare()
         assert src.stats.readings == 3
-        assert edge.journal.executions(request_id("m1", 1)) == 1
+        assert edge.journal.executions(src.request_id(1)) == 1
         assert edge.driver.reads == 3
 
         # presence: the ground sees the edge go and come back; the mission goes on
@@ -155,13 +167,13 @@ def test_source_exactly_once_presence_and_resume(router: str, tmp_path: Path) ->
 
         # a restarted ground re-asks reading 3: it arrives from the edge's cache (history)
         # before it is asked for, and is used without sending a request
-        src = ZenohReadingSource(ground, "sim", "m1", start_index=3).start()
+        src = ZenohReadingSource(ground, "sim", "m1", start_index=3, nonce=src.nonce).start()
         assert _wait(lambda: edge.server.ground_alive)  # ... and come back
-        assert _wait(lambda: request_id("m1", 3) in src._early)
+        assert _wait(lambda: src.request_id(3) in src._early)
         again = src.measure(8.0, 20.0)
-        assert again.value == m.value and again.extras["request_id"] == request_id("m1", 3)
+        assert again.value == m.value and again.extras["request_id"] == src.request_id(3)
         assert src.stats.requests_sent == 0 and src.stats.early == 1
-        assert all(edge.journal.executions(request_id("m1", i)) == 1 for i in range(4))
+        assert all(edge.journal.executions(src.request_id(i)) == 1 for i in range(4))
     finally:
         src.close()
         ground.close()
@@ -180,12 +192,13 @@ def test_used_id_asked_for_another_target_gets_its_journaled_reading(router: str
     try:
         first = src.measure(5.0, 5.0)
         src.close()
-        src = ZenohReadingSource(ground, "sim", "m2", start_index=0, timeout_s=20).start()
+        src = ZenohReadingSource(ground, "sim", "m2", start_index=0, timeout_s=20,
+                                 nonce=src.nonce).start()
         again = src.measure(6.0, 6.0)
         assert again.value == first.value and (again.x, again.y) == (first.x, first.y)
         assert again.extras["target_x"] == 5.0
         assert src.stats.target_mismatch == 1 and src.stats.rejected >= 1
-        assert edge.journal.executions(request_id("m2", 0)) == 1 and edge.driver.reads == 1
+        assert edge.journal.executions(src.request_id(0)) == 1 and edge.driver.reads == 1
         with pytest.raises(ReadingRejected) as err:  # a final rejection stays final
             src.measure(500.0, 5.0)
         assert err.value.reason == Reason.OFF_FIELD

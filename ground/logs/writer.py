@@ -17,11 +17,18 @@ after every reading (``Writer.flush()`` ends the chunk; ``os.fsync`` makes it du
 killed with SIGKILL therefore leaves a file whose every complete chunk -- every reading up to the
 kill -- can be read back by :func:`ground.logs.reader.load_mission`.  The ground's resume
 (:meth:`MissionLogWriter.resume`) uses the same reading code.
+
+A failed write (``ENOSPC``: the log's disk is full, or any other ``OSError``) raises
+:class:`LogWriteError` naming the file.  The writer then cuts the file back to its last synced
+record, so it holds every record synced before and nothing half written, and refuses further
+writes (``close`` is then a no-op): the mission can be resumed from it once space is back.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import errno as _errno
 import importlib.metadata
 import os
 import platform
@@ -30,7 +37,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any, Protocol
 
@@ -66,6 +73,27 @@ from ground.records import (
     SceneRecord,
     StepRecord,
 )
+
+
+class LogWriteError(OSError):
+    """Writing the mission log ``path`` failed with ``cause`` (e.g. ENOSPC, its disk is full).
+
+    ``readings``: readings in the file when it failed (every record synced before is kept).
+    ``str()`` is one line naming the file and the problem.
+    """
+
+    def __init__(self, path: str | os.PathLike, cause: OSError, *, readings: int = 0,
+                 doing: str = "cannot write") -> None:
+        super().__init__(cause.errno, cause.strerror or str(cause), str(path))
+        self.path = Path(path)
+        self.readings = int(readings)
+        self.doing = doing
+
+    def __str__(self) -> str:
+        code = _errno.errorcode.get(self.errno or 0, "")
+        return (f"mission log {self.path}: {self.doing}: {self.strerror}"
+                f"{f' ({code})' if code else ''}")
+
 
 # --------------------------------------------------------------------------- plug-ins
 
@@ -240,6 +268,9 @@ class MissionLogWriter:
         self._resumed_readings: list[Any] = []
         self._resumed_steps: list[Any] = []
         self.resume_mismatches: list[str] = []
+        self._failed: LogWriteError | None = None
+        self._synced = 0  # bytes of the file known to be on disk (after the last sync)
+        self._readings_synced = 0  # readings counted at the last sync
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self._file: IO[bytes] = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115
@@ -248,10 +279,69 @@ class MissionLogWriter:
                 f"mission log: {self.path} exists; choose another --log path "
                 f"(or recover/resume it)"
             ) from None
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self._writer.start(profile=PROFILE, library=LIBRARY)
-        self.sync()
-        fsync_dir(self.path)
+        except OSError as exc:
+            raise LogWriteError(self.path, exc, doing="cannot create") from exc
+        try:
+            self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+            self._writer.start(profile=PROFILE, library=LIBRARY)
+            self.sync()
+            fsync_dir(self.path)
+        except OSError as exc:  # nothing of value in it yet: remove what we created
+            self._discard_file()
+            with contextlib.suppress(OSError):
+                self.path.unlink()
+            if isinstance(exc, LogWriteError):
+                raise
+            raise LogWriteError(self.path, exc, doing="cannot create") from exc
+
+    # ------------------------------------------------------------------ failures
+
+    @contextlib.contextmanager
+    def _io(self) -> Iterator[None]:
+        """Run a write; an OSError fails the writer (see :meth:`_fail`) as a LogWriteError."""
+        if self._failed is not None:
+            raise self._failed
+        try:
+            yield
+        except LogWriteError:
+            raise
+        except OSError as exc:
+            raise self._fail(exc) from exc
+
+    def _discard_file(self) -> None:
+        """Close the file without writing what Python still buffers for it (that would append
+        a half-written chunk at a stale offset): point its descriptor at /dev/null first."""
+        try:
+            fd = self._file.fileno()
+            null = os.open(os.devnull, os.O_WRONLY)
+            try:
+                os.dup2(null, fd)
+            finally:
+                os.close(null)
+            self._file.close()
+        except (OSError, ValueError):
+            pass
+
+    def _fail(self, exc: OSError) -> LogWriteError:
+        """Cut the file back to its last synced byte, close it, refuse later writes."""
+        err = LogWriteError(self.path, exc, readings=self._readings_synced)
+        with self._lock:
+            if self._failed is not None:
+                return self._failed
+            self._failed = err
+            self._closed = True
+            try:
+                os.ftruncate(self._file.fileno(), self._synced)
+                os.fsync(self._file.fileno())
+            except (OSError, ValueError):
+                pass
+            self._discard_file()
+        return err
+
+    @property
+    def failed(self) -> LogWriteError | None:
+        """The write error that stopped this writer, or None."""
+        return self._failed
 
     # ------------------------------------------------------------------ low level
 
@@ -292,7 +382,7 @@ class MissionLogWriter:
         to the log time); ``sequence`` defaults to a per-topic counter 1, 2, ... and is reduced
         mod 2**32 (MCAP's field width).  Not synced: see :meth:`sync`.
         """
-        with self._lock:
+        with self._lock, self._io():
             if self._closed:
                 raise ValueError(f"mission log: {self.path} is closed")
             cid = self._channel_id(topic, message_encoding, schema, metadata)
@@ -314,12 +404,14 @@ class MissionLogWriter:
 
     def sync(self) -> None:
         """End the open chunk, flush it to the file and fsync (if ``fsync``)."""
-        with self._lock:
+        with self._lock, self._io():
             if self._closed:
                 return
             self._writer.flush()
             if self.fsync:
                 os.fsync(self._file.fileno())
+            self._synced = self._file.tell()
+            self._readings_synced = self.n_readings
 
     def _write_encoded(self, messages: Iterable[EncodedMessage], log_time_ns: int) -> None:
         """Write a plug-in's messages (their schemas and channels registered on first use)."""
@@ -376,7 +468,7 @@ class MissionLogWriter:
         if not isinstance(cfg, dict):
             raise ValueError(f"mission log: config must be a map, got {type(cfg).__name__}")
         cfg = upgrade_config(cfg)
-        with self._lock:
+        with self._lock, self._io():
             if self._config is not None:
                 # a resumed mission starts again: note it, keep the original config
                 self.log_event("restart", config=cfg, same_config=(cfg == self._config))
@@ -449,6 +541,8 @@ class MissionLogWriter:
     def on_finish(self, result: Any) -> None:
         """Log the mission result, sync, and (``close_on_finish``) close the file."""
         with self._lock:
+            if self._failed is not None:
+                raise self._failed
             if self._closed:
                 return
             self.write_raw(TOPIC_RESULT, pack_plain(upgrade_record(TOPIC_RESULT, plain(result))))
@@ -466,16 +560,18 @@ class MissionLogWriter:
     # ------------------------------------------------------------------ closing
 
     def close(self) -> None:
-        """Finish the MCAP file (summary, indexes, footer), fsync and close.  Idempotent."""
+        """Finish the MCAP file (summary, indexes, footer), fsync and close.  Idempotent; a
+        no-op after a :class:`LogWriteError` (the file was cut back and closed then)."""
         with self._lock:
             if self._closed:
                 return
-            self._writer.finish()
-            self._file.flush()
-            if self.fsync:
-                os.fsync(self._file.fileno())
-            self._file.close()
-            self._closed = True
+            with self._io():
+                self._writer.finish()
+                self._file.flush()
+                if self.fsync:
+                    os.fsync(self._file.fileno())
+                self._file.close()
+                self._closed = True
 
     def __enter__(self) -> MissionLogWriter:
         return self
@@ -505,23 +601,36 @@ class MissionLogWriter:
         tmp = path.with_name(path.name + ".resume-tmp")
         if tmp.exists():
             tmp.unlink()
-        w = cls(tmp, channels=channels, fsync=fsync)
-        ids = copy_records(scan(path), w._writer)
-        w._schemas.update(ids.schemas)
-        w._channels.update(ids.channels)
-        for topic, count in ids.messages.items():
-            w._seq[topic] = w._seq.get(topic, 0) + count
-        if log.config is not None:
-            w._config = log.config
-            w.mission_id = log.mission_id
-            w.scene = log.scene
-            w.context = log.context
-            for ch in w.channels:
-                ch.on_resume(log.config, log.scene, log.steps, log.readings)
-        w._resumed_readings = list(log.readings)
-        w._resumed_steps = list(log.steps)
-        w.log_event("resumed", readings=len(log.readings), steps=len(log.steps),
-                    was_complete=log.complete, stopped_reading=log.error or "")
+        try:
+            w = cls(tmp, channels=channels, fsync=fsync)
+        except LogWriteError as exc:
+            raise LogWriteError(path, exc, readings=len(log.readings),
+                                doing=f"cannot resume (its copy {tmp.name} needs about its size "
+                                      "free; the log is unchanged)") from exc
+        try:
+            with w._io():
+                ids = copy_records(scan(path), w._writer)
+            w._schemas.update(ids.schemas)
+            w._channels.update(ids.channels)
+            for topic, count in ids.messages.items():
+                w._seq[topic] = w._seq.get(topic, 0) + count
+            if log.config is not None:
+                w._config = log.config
+                w.mission_id = log.mission_id
+                w.scene = log.scene
+                w.context = log.context
+                for ch in w.channels:
+                    ch.on_resume(log.config, log.scene, log.steps, log.readings)
+            w._resumed_readings = list(log.readings)
+            w._resumed_steps = list(log.steps)
+            w.log_event("resumed", readings=len(log.readings), steps=len(log.steps),
+                        was_complete=log.complete, stopped_reading=log.error or "")
+        except LogWriteError as exc:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise LogWriteError(path, exc, readings=len(log.readings),
+                                doing=f"cannot resume (its copy {tmp.name} needs about its size "
+                                      "free; the log is unchanged)") from exc
         os.replace(tmp, path)
         w.path = path
         fsync_dir(path)

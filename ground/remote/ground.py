@@ -9,14 +9,21 @@ threads, on one Zenoh session), taking readings from each instrument's edge thro
 (:func:`per_instrument`).
 
 Restart: ``resume`` with ``OutputConfig.log_path``: if that file exists, the mission it holds is
-resumed (its readings become the mission loop's ``prior_readings``; its mission id is reused, so
-pending requests are re-asked with the same ids and answered from the edge's journal); else a
-new mission starts there.  Lengths cm, angles degrees, times seconds.
+resumed (its readings become the mission loop's ``prior_readings``; its mission id and request
+nonce -- kept in the log's context as ``request_nonce`` -- are reused, so pending requests are
+re-asked with the same ids and answered from the edge's journal); else a new mission starts
+there.  Lengths cm, angles degrees, times seconds.
+
+Failures end a mission with one line on stderr, ``ii ground: <instrument>: ...``: a final
+rejection or a timeout (with the edge's last reason), or a mission log that cannot be written
+(e.g. its disk is full: the line names the file; the log keeps every reading synced before, and
+``--resume --log`` the same file goes on once there is space).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import io
 import json
 import logging
@@ -31,12 +38,13 @@ from typing import Any, TextIO
 import zenoh
 
 from ground.logs.missionlog import new_mission_id
+from ground.logs.writer import LogWriteError
 from ground.mission.config import MissionConfig
 from ground.mission.loop import StepRecorder, run_mission
 from ground.remote.runtime import LinkError, ZenohReadingSource
 from ground.views.console import ProgressPrinter, print_report, scene_line
 from ground.views.outputs import MissionOutputs, OutputConfig, resume_log, write_outputs
-from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
+from protocol.keys import DEFAULT_INSTRUMENT, new_request_nonce, validate_instrument
 from protocol.session import ZenohOptions, config_from_options
 
 log = logging.getLogger("ground.remote.ground")
@@ -168,15 +176,23 @@ def _prepare(m: _Mission, session: Any) -> None:
                              f"{old.mission_id}")
         mission_id = old.mission_id or mission_id
         prior = list(old.readings)
+        nonce = old.context.get("request_nonce") if isinstance(old.context, dict) else None
+        if not isinstance(nonce, str):
+            # a log written before request ids had a nonce: go on with its predictable ids
+            nonce = ""
+            print(f"ii ground: {m.instrument}: {log_path} holds no request nonce (an older "
+                  "log): resuming with its predictable request ids", file=m.err, flush=True)
         m.writer = writer
         opened = MissionOutputs(outputs, dataclasses.replace(config, mission_id=mission_id),
                                 scene, writer=writer)
         print(f"resuming mission {mission_id} from {log_path} ({len(prior)} readings)",
               file=m.err, flush=True)
     else:
+        nonce = new_request_nonce()
         opened = MissionOutputs(
             outputs, dataclasses.replace(config, mission_id=mission_id or new_mission_id()),
-            scene, context={"source": "zenoh", "instrument": m.instrument})
+            scene, context={"source": "zenoh", "instrument": m.instrument,
+                            "request_nonce": nonce})
         m.writer = opened.writer
     m.opened = opened
     m.prior = prior
@@ -185,8 +201,10 @@ def _prepare(m: _Mission, session: Any) -> None:
         session, m.instrument, opened.config.mission_id, start_index=len(prior),
         retry_s=runtime.retry_s, timeout_s=runtime.reading_timeout_s,
         edge_wait_s=runtime.edge_wait_s, motion=runtime.motion, sender=f"ground/{m.instrument}",
+        nonce=nonce,
         protocol_log=None if writer is None else writer.log_protocol,
         event_log=None if writer is None else writer.log_event,
+        notice=lambda text: print(f"ii ground: {m.instrument}: {text}", file=m.err, flush=True),
     )
 
 
@@ -214,6 +232,15 @@ def _run_one(m: _Mission) -> None:
         m.error = exc
         m.exit_code = 1
         print(f"ii ground: {m.instrument}: {exc}", file=m.err, flush=True)
+    except LogWriteError as exc:
+        m.error = exc
+        m.exit_code = 1
+        print(f"ii ground: {m.instrument}: {exc}; {exc.readings} reading(s) kept: free space, "
+              f"then go on with --resume --log {exc.path}", file=m.err, flush=True)
+    except OSError as exc:  # the summary or a figure (the log's errors are LogWriteError)
+        m.error = exc
+        m.exit_code = 1
+        print(f"ii ground: {m.instrument}: {_os_error(exc)}", file=m.err, flush=True)
     except BaseException as exc:  # noqa: BLE001 - reported by the caller
         m.error = exc
         m.exit_code = 1
@@ -225,6 +252,13 @@ def _run_one(m: _Mission) -> None:
             m.out.flush()
         except Exception:  # noqa: BLE001
             pass
+
+
+def _os_error(exc: OSError) -> str:
+    """One line for an OSError: the file, the problem and its errno name."""
+    code = errno.errorcode.get(exc.errno or 0, "")
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{exc.strerror or exc}{f' ({code})' if code else ''}"
 
 
 def _stats(m: _Mission) -> dict[str, Any]:
@@ -304,7 +338,11 @@ def run_ground(config: MissionConfig, outputs: OutputConfig,
         code = max((m.exit_code for m in missions), default=0)
         if runtime.stats_path:
             stats = {m.instrument: _stats(m) for m in missions if m.source is not None}
-            Path(runtime.stats_path).write_text(json.dumps(stats, indent=2) + "\n")
+            try:
+                Path(runtime.stats_path).write_text(json.dumps(stats, indent=2) + "\n")
+            except OSError as exc:
+                print(f"ii ground: --stats: {_os_error(exc)}", file=sys.stderr)
+                code = max(code, 1)
     except _Terminated as exc:
         print("ii ground: terminated", file=sys.stderr)
         code = int(exc.code or 143)

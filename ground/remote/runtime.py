@@ -7,7 +7,10 @@ instruments, each on its own keys ``ii/<instrument>/...``).
 Exactly-once, end to end:
 
 * the request id of reading ``index`` (0-based, counting prior readings) of mission ``m`` is
-  :func:`request_id` ``(m, index)`` -- deterministic, so a restarted ground re-asks the same id;
+  :func:`protocol.keys.request_id` ``(m, index, nonce=...)`` -- deterministic for the mission's
+  request nonce (:attr:`ZenohReadingSource.nonce`, kept in the mission log), so a restarted
+  ground re-asks the same id, and unguessable without it, so nobody can pre-send an id the
+  ground will use;
 * the ground publishes a :class:`~protocol.messages.MeasureRequest` and, until it has the
   reading, re-publishes it **with the same id** (every :attr:`retry_s`, backing off, and at once
   when the edge's liveliness token comes back or a transport reopens) and asks the edge's
@@ -19,7 +22,9 @@ Exactly-once, end to end:
   target matches the request; later copies (replays, recovered samples, query replies) are
   counted in :attr:`LinkStats.duplicates` and ignored;
 * readings that arrive before they are asked for (a resumed ground receives the edge's cached
-  readings of its mission) are kept and used without a new request;
+  readings of its mission) are kept and used without a new request -- only for the next
+  :data:`EARLY_WINDOW` ids of the mission (so the "early" set is bounded); a reading for an id
+  this ground never issued is dropped and counted (:attr:`LinkStats.unissued`);
 * if the edge's journal holds the pending id's reading for another target (the edge answers the
   request with ``duplicate_conflict``; e.g. a ground restarted with different code chose
   another point), the journaled reading is used: it was taken once for this id and is counted
@@ -28,8 +33,22 @@ Exactly-once, end to end:
 Presence: the ground declares the liveliness token ``ii/<i>/alive/ground`` and follows
 ``ii/<i>/alive/edge`` (history on), so it sees the edge come and go (events go to the log).
 
+Whose data: the edge is the Zenoh session (its ZenohId) that holds the liveliness token of the
+edge's advanced reading publisher, ``ii/<i>/data/reading/@adv/pub/<zid>/...``.  A sample is
+taken only if Zenoh's source info names that session, a journal reply only if its replier is
+that session, and only on the exact keys ``ii/<i>/data/reading``, ``.../data/rejection`` and
+``.../query/journal``; a message's own ``sender`` field is never trusted.  While several
+sessions claim the edge's keys, nothing is taken (and a warning says so).  Messages from any
+other session are dropped before decoding and counted (:attr:`LinkStats.not_from_edge`).  On an
+unauthenticated Zenoh (the loopback default) this stops other local processes that merely put
+on the edge's keys; one that copies the edge's source info into its own samples is stopped only
+by a router's access control (``deploy/``: only the instrument's edge may put on its keys).
+
 Hostile or malformed messages on the data keys (garbage, wrong version, wrong kind, a reading
-for another target, replayed ids) are rejected, logged and counted; serving goes on.
+for another target, replayed ids) are rejected, logged (warnings rate-limited) and counted;
+serving goes on.  The edge's refusals that are retried (queue full, emergency stop latched,
+``storage_error``: its journal could not be written) are reported through ``notice`` (``ii
+ground`` prints them) with the edge's own message, once per request and reason.
 
 Times in seconds, lengths in cm.  :meth:`ZenohReadingSource.close` undeclares everything it
 declared (the caller closes the session: a session left open hangs interpreter exit).
@@ -41,6 +60,7 @@ import logging
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,9 +70,15 @@ import zenoh.ext as zext
 
 from ground.mission.sources import Measurement
 from protocol import errors
-from protocol.keys import Keys, journal_selector, keys
+from protocol.keys import (
+    Keys,
+    journal_selector,
+    keys,
+    new_request_nonce,
+    request_id,
+    request_index,
+)
 from protocol.messages import (
-    ID_PATTERN,
     MeasureRequest,
     MissionStart,
     MissionStop,
@@ -72,15 +98,24 @@ ProtocolLog = Callable[[str, str, str, bytes], None]
 """``protocol_log(side, direction, key, payload)``: e.g. ``MissionLogWriter.log_protocol``."""
 EventLog = Callable[..., None]
 """``event_log(kind, **data)``: e.g. ``MissionLogWriter.log_event``."""
+Notice = Callable[[str], None]
+"""``notice(text)``: one line for the operator (``ii ground`` prints it on stderr)."""
 
 IGNORED_REASONS = frozenset({Reason.MALFORMED, Reason.BAD_VERSION, Reason.OVERSIZE,
                              Reason.UNEXPECTED_KIND})
 """Rejections of a *payload* the ground never sends: they cannot be about its own requests."""
-TRANSIENT_REASONS = frozenset({Reason.QUEUE_FULL, Reason.STOPPED})
-"""Rejections after which the same request is retried later."""
+TRANSIENT_REASONS = frozenset({Reason.QUEUE_FULL, Reason.STOPPED, Reason.STORAGE_ERROR})
+"""Rejections after which the same request is retried later (the edge's own message is passed
+to ``notice``: e.g. its journal's disk is full)."""
 UNCONFIRMED_LIMIT = 3
 """Attempts of one request answered by final rejections unconfirmed by the edge journal, after
 which the request is given up."""
+EARLY_WINDOW = 8
+"""Readings that arrive before they are asked for are kept only for the next this-many request
+ids of the mission (a resumed ground gets the one it was waiting for); so at most this many."""
+WARN_EVERY = 1000
+"""Repeated warnings of one kind (dropped messages) are logged at the 1st, 2nd, ... 10th, then
+every this-many-th occurrence."""
 
 
 class LinkError(RuntimeError):
@@ -102,20 +137,6 @@ class ReadingTimeout(LinkError, TimeoutError):
     """No reading for a request within ``timeout_s``."""
 
 
-def request_id(mission_id: str, index: int) -> str:
-    """The request id of reading ``index`` (0-based) of mission ``mission_id``.
-
-    Deterministic: the same (mission, index) always gives the same id, so a ground restarted
-    mid-mission re-asks for the reading it was waiting for, and the edge answers from its journal.
-    """
-    if not isinstance(mission_id, str) or not ID_PATTERN.fullmatch(mission_id):
-        raise ValueError(f"mission_id: {str(mission_id)[:40]!r} is not a valid id "
-                         f"({ID_PATTERN.pattern})")
-    if int(index) != index or index < 0:
-        raise ValueError(f"index: must be a non-negative integer, got {index!r}")
-    return f"{mission_id}.r{int(index):05d}"
-
-
 @dataclass
 class LinkStats:
     """Counters of one source (all plain ints/floats; ``latencies_s`` per reading, s)."""
@@ -129,6 +150,10 @@ class LinkStats:
     duplicates: int = 0  # copies of readings already accepted (replays, recovery, replies)
     foreign: int = 0  # readings/rejections of other missions
     rejected: int = 0  # data messages refused as malformed or inconsistent
+    not_from_edge: int = 0  # data messages from a session that is not the edge's: dropped
+    unissued: int = 0  # readings/rejections for ids of this mission never issued: dropped
+    early_peak: int = 0  # most readings held at once before they were asked for
+    deferred: int = 0  # retried refusals by the edge (queue full, stopped, storage error)
     misses: int = 0  # samples the advanced subscriber reported as missed
     target_mismatch: int = 0  # journaled readings used although taken for another target
     edge_online: int = 0  # edge liveliness token appeared
@@ -160,8 +185,12 @@ class ZenohReadingSource:
     ``timeout_s``: give up on one reading after this long (None: wait forever).
     ``edge_wait_s``: :meth:`start` waits this long for the edge's liveliness token.
     ``motion``: how the arm moves (``home`` as in the paper, or ``direct``).
+    ``nonce``: the mission's request nonce (:func:`protocol.keys.new_request_nonce`; None:
+    a new one -- a resumed mission must pass the one it started with, see :attr:`nonce`; ``""``:
+    legacy predictable ids, for missions logged before ids had a nonce).
     ``protocol_log``/``event_log``: optional hooks (the mission log's ``log_protocol`` and
     ``log_event``); their exceptions are swallowed (the log may already be closed).
+    ``notice``: optional hook for operator lines (the edge's retried refusals, with its reason).
     """
 
     def __init__(
@@ -179,10 +208,13 @@ class ZenohReadingSource:
         edge_wait_s: float = 30.0,
         motion: Motion | str = Motion.HOME,
         sender: str | None = None,
+        nonce: str | None = None,
         protocol_log: ProtocolLog | None = None,
         event_log: EventLog | None = None,
+        notice: Notice | None = None,
     ) -> None:
-        request_id(mission_id, 0)  # validates the mission id
+        nonce = new_request_nonce() if nonce is None else nonce
+        request_id(mission_id, start_index, nonce=nonce)  # validates all three
         for name, v in (("retry_s", retry_s), ("max_retry_s", max_retry_s)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be > 0 s, got {v}")
@@ -192,6 +224,8 @@ class ZenohReadingSource:
         self.keys: Keys = keys(instrument)
         self.instrument = self.keys.instrument
         self.mission_id = mission_id
+        self.nonce = nonce
+        """The request nonce of the mission (store it with the mission to resume it)."""
         self.index = int(start_index)
         self.retry_s = float(retry_s)
         self.max_retry_s = float(max_retry_s)
@@ -203,6 +237,7 @@ class ZenohReadingSource:
         self.sequencer = Sequencer(sender or f"ground/{self.instrument}")
         self.protocol_log = protocol_log
         self.event_log = event_log
+        self.notice = notice
         self.stats = LinkStats()
         self.srtt: float | None = None
         """Smoothed latency request -> reading (from the first send, capped at ``max_retry_s``)
@@ -212,8 +247,11 @@ class ZenohReadingSource:
         self._cv = threading.Condition()
         self._pending: tuple[str, float, float] | None = None
         self._answer: Reading | Rejection | None = None
-        self._early: dict[str, Reading] = {}
+        self._early: dict[str, Reading] = {}  # ids index .. index + EARLY_WINDOW - 1
         self._consumed: set[str] = set()
+        self._edge_tokens: dict[str, str] = {}  # edge-publisher token key -> its ZenohId
+        self._warned: Counter[str] = Counter()
+        self._refusals: list[tuple[str, str]] = []  # (reason, message) of the pending request
         self._kick = False  # resend now (edge or transport came back)
         self._confirm = False  # query the journal now (a rejection to confirm)
         self._unconfirmed = 0  # attempts answered by an unconfirmed final rejection
@@ -234,6 +272,17 @@ class ZenohReadingSource:
             return self
         k = self.keys
         s = self.session
+        # who the edge is: the session holding the edge's reading-publisher token (first, so
+        # that it is known before the first reading arrives)
+        edge_pubs = f"{k.data_reading}/@adv/pub/**"
+        try:
+            for reply in s.liveliness().get(edge_pubs, timeout=2.0):
+                if reply.ok is not None:
+                    self._on_edge_publisher(reply.ok)
+        except Exception as exc:  # noqa: BLE001 - the subscriber below catches up
+            log.debug("%s: edge publisher query failed: %s", self.instrument, exc)
+        publishers = s.liveliness().declare_subscriber(edge_pubs, self._on_edge_publisher,
+                                                       history=True)
         self._pubs = {
             k.cmd_measure: s.declare_publisher(k.cmd_measure),
             k.cmd_mission: s.declare_publisher(k.cmd_mission),
@@ -257,7 +306,8 @@ class ZenohReadingSource:
         token = s.liveliness().declare_token(k.alive_ground)
         alive = s.liveliness().declare_subscriber(k.alive_edge, self._on_alive, history=True)
         transport = s.info.declare_transport_events_listener(self._on_transport)
-        self._entities = [*self._pubs.values(), *subs, status, token, alive, transport]
+        self._entities = [publishers, *self._pubs.values(), *subs, status, token, alive,
+                          transport]
         self._started = True
         if not self.wait_edge(self.edge_wait_s):
             log.warning("%s: edge not seen after %.0f s; requests will be retried",
@@ -316,13 +366,14 @@ class ZenohReadingSource:
         self.close()
 
     def wait_edge(self, timeout_s: float) -> bool:
-        """Wait until the edge's liveliness token is seen and a subscriber matches the
+        """Wait until the edge's liveliness token is seen, the edge's session is known (one
+        session holds its reading-publisher token), and a subscriber matches the
         measure-command publisher and a queryable the journal querier (so the first request
         and the catch-up query are not sent into the void); True if all happened within
         ``timeout_s`` seconds."""
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            while not self.edge_alive and not self._closed:
+            while not (self.edge_alive and self._edge_zid() is not None) and not self._closed:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -356,6 +407,10 @@ class ZenohReadingSource:
 
     # ------------------------------------------------------------------ the reading source
 
+    def request_id(self, index: int) -> str:
+        """The request id of reading ``index`` of this mission (with its nonce)."""
+        return request_id(self.mission_id, index, nonce=self.nonce)
+
     def measure(self, x_cm: float, y_cm: float) -> Measurement:
         """Reading ``self.index`` at (x, y) cm from the edge, exactly once; see the module doc.
 
@@ -365,7 +420,7 @@ class ZenohReadingSource:
         if not self._started:
             self.start()
         x, y = float(x_cm), float(y_cm)
-        rid = request_id(self.mission_id, self.index)
+        rid = self.request_id(self.index)
         req = MeasureRequest(mission=self.mission_id, request_id=rid, x=x, y=y,
                              motion=self.motion)
         t0 = time.monotonic()
@@ -378,6 +433,7 @@ class ZenohReadingSource:
             self._unconfirmed_attempt = 0
             self._attempt = 0
             self._confirm = False
+            self._refusals = []
             early = self._early.pop(rid, None)
             if early is not None and self._matches(early, x, y):
                 self._answer = early
@@ -406,8 +462,12 @@ class ZenohReadingSource:
                 if closed:
                     raise LinkError(f"{self.instrument}: source closed while waiting for {rid}")
                 if self.timeout_s is not None and time.monotonic() - t0 > self.timeout_s:
+                    with self._cv:
+                        said = self._refusals[-1] if self._refusals else None
+                    why = "" if said is None else (f"; the edge last refused it: {said[0]}: "
+                                                   f"{said[1][:200]}")
                     raise ReadingTimeout(f"{self.instrument}: no reading for {rid} after "
-                                         f"{self.timeout_s:.0f} s ({attempts} attempts)")
+                                         f"{self.timeout_s:.0f} s ({attempts} attempts{why})")
                 if attempts:
                     self.stats.retries += 1
                     self._query_journal(rid)
@@ -424,8 +484,12 @@ class ZenohReadingSource:
             with self._cv:
                 self._pending = None
                 self._answer = None
+                refusals, self._refusals = self._refusals, []
         if isinstance(answer, Rejection):
             raise ReadingRejected(answer)
+        if refusals:
+            self._notice(f"edge answered {rid} after {len(refusals)} refusal(s) "
+                         f"(last: {refusals[-1][0]})")
         latency = time.monotonic() - t0
         with self._cv:
             self._consumed.add(rid)
@@ -436,7 +500,11 @@ class ZenohReadingSource:
             if attempts:  # not for readings that were there before being asked for
                 sample = min(latency, self.max_retry_s)
                 self.srtt = sample if self.srtt is None else 0.8 * self.srtt + 0.2 * sample
-        self.index += 1
+            self.index += 1
+            for old in [r for r in self._early
+                        if (request_index(r, self.mission_id, nonce=self.nonce) or 0)
+                        < self.index]:
+                del self._early[old]
         return Measurement(
             value=answer.value, x=answer.x, y=answer.y,
             extras={
@@ -504,6 +572,23 @@ class ZenohReadingSource:
         except Exception:  # noqa: BLE001
             pass
 
+    def _notice(self, text: str) -> None:
+        log.info("%s: %s", self.instrument, text)
+        if self.notice is None:
+            return
+        try:
+            self.notice(text)
+        except Exception:  # noqa: BLE001 - a closed stream must not stop the mission
+            pass
+
+    def _warn(self, what: str, fmt: str, *args: Any) -> None:
+        """A warning of kind ``what``, rate-limited (see :data:`WARN_EVERY`)."""
+        self._warned[what] += 1
+        n = self._warned[what]
+        if n <= 10 or n % WARN_EVERY == 0:
+            log.warning("%s: " + fmt + (f" [{n} so far]" if n > 1 else ""), self.instrument,
+                        *args)
+
     @staticmethod
     def _matches(reading: Reading, x: float, y: float) -> bool:
         return reading.target_x == x and reading.target_y == y
@@ -511,44 +596,106 @@ class ZenohReadingSource:
     def _reject_data(self, msg: Any, why: str) -> None:
         self.stats.rejected += 1
         rid = getattr(msg, "request_id", "")
-        log.warning("%s: data message %s refused: %s", self.instrument, rid or "<unreadable>", why)
+        self._warn("rejected", "data message %s refused: %s", rid or "<unreadable>", why)
+
+    def _edge_zid(self) -> str | None:
+        """The ZenohId of the edge's session: the one session holding the edge's reading
+        publisher token (None while there is none, or several)."""
+        zids = set(self._edge_tokens.values())
+        return next(iter(zids)) if len(zids) == 1 else None
+
+    def _on_edge_publisher(self, sample: zenoh.Sample) -> None:
+        try:
+            # <data_reading>/@adv/pub/<zid>/<eid>/<metadata>
+            key = str(sample.key_expr)
+            zid = key[len(self.keys.data_reading) + len("/@adv/pub/"):].split("/", 1)[0]
+            if not zid:
+                return
+            with self._cv:
+                before = set(self._edge_tokens.values())
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._edge_tokens[key] = zid
+                else:
+                    self._edge_tokens.pop(key, None)
+                after = set(self._edge_tokens.values())
+                self._cv.notify_all()
+            if after != before:
+                if len(after) > 1:
+                    log.warning("%s: %d sessions hold the edge's publisher keys (%s): no "
+                                "reading is taken until one remains", self.instrument,
+                                len(after), ", ".join(sorted(after)))
+                    self._event("edge_claimants", zids=sorted(after))
+                else:
+                    log.info("%s: edge session %s", self.instrument,
+                             next(iter(after)) if after else "gone")
+        except Exception:  # noqa: BLE001
+            log.exception("%s: edge publisher token handling failed", self.instrument)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-            self._log_protocol("received", key, payload)
-            self._handle(key, payload, via_query=False)
+            info = sample.source_info
+            source = None if info is None else str(info.source_id.zid)
+            self._handle(str(sample.key_expr), sample.payload.to_bytes(), via_query=False,
+                         source=source)
         except Exception:  # noqa: BLE001 - never let a callback raise into zenoh
             log.exception("%s: handling a data sample failed", self.instrument)
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
         try:
+            replier = reply.replier_id
+            source = None if replier is None else str(replier.zid)
             if reply.ok is None:
-                err = reply.err
-                text = err.payload.to_bytes()[:200] if err is not None else b""
-                log.warning("%s: journal query error: %r", self.instrument, text)
+                with self._cv:
+                    edge = self._edge_zid()
+                if source is not None and source == edge:
+                    err = reply.err
+                    text = err.payload.to_bytes()[:200] if err is not None else b""
+                    log.warning("%s: journal query error: %r", self.instrument, text)
                 return
-            key = str(reply.ok.key_expr)
-            payload = reply.ok.payload.to_bytes()
-            self._log_protocol("received", key, payload)
-            self._handle(key, payload, via_query=True)
+            self._handle(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), via_query=True,
+                         source=source)
         except Exception:  # noqa: BLE001
             log.exception("%s: handling a journal reply failed", self.instrument)
 
-    def _handle(self, key: str, payload: bytes, *, via_query: bool) -> None:
+    def _handle(self, key: str, payload: bytes, *, via_query: bool,
+                source: str | None) -> None:
+        """One data message: ``source`` is the ZenohId of the session that published it
+        (Zenoh's source info of a sample, the replier of a journal reply)."""
+        k = self.keys
+        exact = (k.query_journal,) if via_query else (k.data_reading, k.data_rejection)
+        if key not in exact:
+            self.stats.rejected += 1
+            self._warn("key", "refused a message on %s (not this instrument's data key)", key)
+            return
+        with self._cv:
+            edge = self._edge_zid()
+        if source is None or source != edge:
+            with self._cv:
+                self.stats.not_from_edge += 1
+            self._warn("not_from_edge", "dropped a %d-byte message on %s from session %s: not "
+                       "the edge's (%s)", len(payload), key, source or "<unknown>",
+                       edge or "edge not known yet")
+            return
+        self._log_protocol("received", key, payload)
         expect = (Reading, Rejection)
         if not via_query:
-            expect = (Rejection,) if key == self.keys.data_rejection else (Reading,)
+            expect = (Rejection,) if key == k.data_rejection else (Reading,)
         try:
             msg = decode(payload, expect)
         except errors.ProtocolError as exc:
             self.stats.rejected += 1
-            log.warning("%s: refused a %d-byte message on %s: %s", self.instrument,
-                        len(payload), key, exc)
+            self._warn("malformed", "refused a %d-byte message on %s: %s", len(payload), key,
+                       exc)
             return
         if not msg.sender.startswith(f"edge/{self.instrument}"):
+            # not a trust decision (the session was checked above): a consistency check
             self._reject_data(msg, f"sender {msg.sender!r} is not this instrument's edge")
+            return
+        if isinstance(msg, Rejection):
+            with self._cv:
+                text = self._on_rejection(msg, self._pending, via_query)
+            if text:
+                self._notice(text)
             return
         with self._cv:
             if msg.mission != self.mission_id:
@@ -559,9 +706,6 @@ class ZenohReadingSource:
                 self.stats.duplicates += 1
                 return
             pending = self._pending
-            if isinstance(msg, Rejection):
-                self._on_rejection(msg, pending, via_query)
-                return
             if pending is not None and pending[0] == rid:
                 if self._answer is not None:
                     self.stats.duplicates += 1
@@ -582,16 +726,21 @@ class ZenohReadingSource:
                 if via_query:
                     self.stats.via_query += 1
                 self._cv.notify_all()
-            elif rid in self._early:
-                self.stats.duplicates += 1
-            elif rid.startswith(self.mission_id + ".r"):
-                self._early[rid] = msg  # asked for later (e.g. by a resumed mission)
+                return
+            index = request_index(rid, self.mission_id, nonce=self.nonce)
+            if index is None or index >= self.index + EARLY_WINDOW:
+                self.stats.unissued += 1
+                self._warn("unissued", "dropped a reading for %s: not an id this ground "
+                           "issued", rid[:80])
+            elif index < self.index or rid in self._early:
+                self.stats.duplicates += 1  # e.g. the edge's cache of a resumed mission
             else:
-                self._reject_data(msg, "request id is not one of this mission's")
+                self._early[rid] = msg  # asked for later (e.g. by a resumed mission)
+                self.stats.early_peak = max(self.stats.early_peak, len(self._early))
 
     def _on_rejection(self, rej: Rejection, pending: tuple[str, float, float] | None,
-                      via_query: bool) -> None:
-        """Called with the lock held.
+                      via_query: bool) -> str | None:
+        """Called with the lock held; returns a line for :attr:`notice` (or None).
 
         A final rejection is believed when the edge's journal confirms it (it arrives as a
         journal-query reply), or when :data:`UNCONFIRMED_LIMIT` successive attempts (sends) of
@@ -599,29 +748,44 @@ class ZenohReadingSource:
         an aborted mission's requests): forged rejections, however many, between two attempts
         count once, so they cannot end a mission that the edge is serving.
         """
-        if pending is None or rej.request_id != pending[0] or self._answer is not None:
+        if rej.mission != self.mission_id:
             self.stats.foreign += 1
-            return
+            return None
+        if rej.request_id in self._consumed:
+            self.stats.duplicates += 1
+            return None
+        if pending is None or rej.request_id != pending[0] or self._answer is not None:
+            if request_index(rej.request_id, self.mission_id, nonce=self.nonce) is None:
+                self.stats.unissued += 1
+            else:
+                self.stats.foreign += 1
+            return None
         if rej.reason in IGNORED_REASONS:
-            log.warning("%s: ignoring a %s rejection addressed to %s (the ground sends no such "
-                        "payload)", self.instrument, rej.reason.value, rej.request_id)
+            self._warn("ignored", "ignoring a %s rejection addressed to %s (the ground sends no "
+                       "such payload)", rej.reason.value, rej.request_id)
             self.stats.rejected += 1
-            return
+            return None
         if rej.reason in TRANSIENT_REASONS:
-            log.warning("%s: %s refused for now (%s); will retry", self.instrument,
-                        rej.request_id, rej.reason.value)
-            return
+            self.stats.deferred += 1
+            said = (rej.reason.value, rej.message)
+            first = said not in self._refusals
+            self._refusals.append(said)
+            if not first:  # once per request and reason: retries repeat it every few seconds
+                return None
+            return (f"edge refused {rej.request_id} for now: {rej.reason.value}: "
+                    f"{rej.message[:300] or '(no message)'}; retrying")
         if not via_query and self._attempt > self._unconfirmed_attempt:
             self._unconfirmed_attempt = self._attempt  # count at most one per attempt
             self._unconfirmed += 1
         if via_query or self._unconfirmed >= UNCONFIRMED_LIMIT:
             self._answer = rej
             self._cv.notify_all()
-            return
+            return None
         log.warning("%s: %s rejected (%s: %s); asking the journal to confirm", self.instrument,
                     rej.request_id, rej.reason.value, rej.message[:200])
         self._confirm = True
         self._cv.notify_all()
+        return None
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
@@ -679,6 +843,6 @@ class ZenohReadingSource:
 
 
 __all__ = [
-    "LinkError", "LinkStats", "ReadingRejected", "ReadingTimeout", "ZenohReadingSource",
-    "request_id",
+    "EARLY_WINDOW", "LinkError", "LinkStats", "ReadingRejected", "ReadingTimeout",
+    "ZenohReadingSource", "request_id",
 ]
