@@ -10,25 +10,46 @@ result).  The ground identifies its edge by the Zenoh session that holds the edg
 reading-publisher liveliness token and refuses data from every other session; its request ids
 carry an HMAC tag keyed with a per-mission nonce.
 
-Adversarial figures (attempts per run of this module; "held": the mission's readings, values
-and result equal the attacker-free run and every forged message was counted as dropped):
+Adversarial figures of issue 16's ground side (attempts per run; "held": the mission's readings,
+values and result are the attacker-free run's -- or, where the edge took the attacker's requests,
+every reading answers the ground's own request -- and every forged message was dropped and
+counted).  "Before" is main at 756ebc6, the same tests run against it:
 
-======================================================================  ========  ==========
-case                                                                    attempts  held
-======================================================================  ========  ==========
-forged readings racing the edge (sniffed id and target, plain put)          200    yes
-forged journal replies from a second queryable                         (each q.)  yes
-pre-sent predictable ids ``<mission>.rNNNNN`` at the attacker's point        52    yes
-forged readings for ids never issued, with the edge's own source id      20,000    yes, early
-                                                                                   set <= 8
-same, today's code (before issue 16): early set grew to                  20,000    no: 20,000
-======================================================================  ========  ==========
+======================================  ========  ========================  ======================
+case                                    attempts  held (this branch)        before
+======================================  ========  ========================  ======================
+forged readings racing the edge         200       yes: 0 taken, 200         no: the first reading
+(sniffed id and target, plain put,                counted not_from_edge     taken was forged
+sender ``edge/sim/forged``)
+forged journal replies (catch-up: next  >= 10     yes: 0 taken              (same run)
+ids; by id: that id at another point)
+pre-sent predictable ids                52        yes: 0 of 7 readings      no: 7 of 7 at the
+``<mission>.rNNNNN`` at the attacker's            at that point             attacker's point
+point (the edge took all 52)
+forged readings for unissued ids, with  20,000    yes: 20,000 counted       no: the early set
+a source id of the edge's own session             unissued; early set       grew to 19,496
+                                                  peak 0 (bound 8)          (sampled)
+same, with the edge's *reading          20,000    yes: 18,326 reached       --
+publisher* source id (measured once,              the ground, all
+not in the suite)                                 dropped; readings via
+                                                  journal queries (<= 8 s)
+the edge refuses with                   3         yes: printed once,        no: mission ended
+``storage_error`` (test_ground_storage_           reading taken             (exit 1) at the 3rd
+error.py)
+the ground's log disk fills (320 KiB    1         yes: one line,            no: a traceback
+tmpfs; test_ground_disk_full.py)                  --resume finishes
+edge A reads B's commands / publishes   10 / 40   yes: 0 / 0                no: 10 of 10 /
+B's readings, TLS router                                                    40 of 40
+(test_security.py)
+======================================  ========  ========================  ======================
 
 Not held on the loopback default, by design (README: it trusts every local process): a local
-process that copies the edge's Zenoh source id into its own samples *and* answers the pending
-id before the edge does; or one that declares a second edge publisher (then the ground takes
-nothing: a denial of service).  Both are refused by the router's access control under
-``deploy/`` (only instrument A's edge may put on ``ii/A/data/**``; tests/test_security.py).
+process that copies the edge's reading-publisher source id into its own samples *and* answers
+the pending id before the edge does (a copied source id also confuses the advanced subscriber's
+sequence numbers, so the real readings come only through journal queries: slower); or one that
+declares a second edge publisher (then the ground takes nothing: a denial of service).  Both are
+refused by the router's access control under ``deploy/`` (only instrument A's edge may put on
+``ii/A/data/**``; tests/test_security.py).
 """
 
 from __future__ import annotations
@@ -109,6 +130,7 @@ class Attacker:
         self.session = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
         self.entities: list[object] = []
         self.sent = 0
+        self.replies = 0
         self.lock = threading.Lock()
 
     def forged_reading(self, mission: str, rid: str, x: float, y: float) -> bytes:
@@ -124,12 +146,12 @@ class Attacker:
         self.session.close()
 
 
-def _mission(endpoint: str, mission_id: str, **kw: object) -> tuple[MissionResult,
-                                                                     ZenohReadingSource]:
+def _mission(endpoint: str, mission_id: str, retry_s: float = 1.0) -> tuple[
+        MissionResult, ZenohReadingSource]:
     ground = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
     try:
         with ZenohReadingSource(ground, "sim", mission_id, edge_wait_s=10, timeout_s=60,
-                                retry_s=1.0, **kw) as source:  # type: ignore[arg-type]
+                                retry_s=retry_s) as source:
             source.begin_mission()
             result = run_mission(CONFIG, source)
         return result, source
@@ -152,9 +174,10 @@ def test_forged_readings_racing_the_edge_and_forged_journal_replies_are_dropped(
         router: str, tmp_path: Path, reference: MissionResult) -> None:
     """The attacker sees each request and answers it at once with a forged reading (same id,
     same target, sender ``edge/sim/...``; 200 in all), long before the slowed arm, and answers
-    every journal query with forged readings too.  None is taken: the mission is the
-    attacker-free one."""
-    edge = Edge(router, tmp_path / "edge.journal", time_scale=0.05)
+    every journal query with forged readings too (the catch-up with readings for the next ids,
+    a query by id with that id's reading at another point, which the ground would take from
+    the journal).  None is taken: the mission is the attacker-free one."""
+    edge = Edge(router, tmp_path / "edge.journal", time_scale=0.1)
     bad = Attacker(router)
     budget = 200
     per_request = 40  # the mission makes 7 requests: 200 forged readings in all
@@ -169,24 +192,32 @@ def test_forged_readings_racing_the_edge_and_forged_journal_replies_are_dropped(
                 bad.sent += 1
 
     def on_query(query: zenoh.Query) -> None:
-        with query:
+        with query:  # by id: that id at another point; by mission (catch-up): future ids
             for item in str(query.parameters).split(";"):
                 name, _, value = item.partition("=")
-                for rid in value.split(",") if name == "id" else ():
+                ids = value.split(",") if name == "id" else [
+                    f"race.r{i:05d}" for i in range(10)] if name == "mission" else []
+                for rid in ids:
                     query.reply(K.query_journal, bad.forged_reading("race", rid, 10.0, 10.0))
+                    bad.replies += 1
 
     bad.entities += [bad.session.declare_subscriber(K.cmd_measure, on_request),
                      bad.session.declare_queryable(K.query_journal, on_query)]
     try:
-        result, source = _mission(router, "race")
+        # retries every 0.1 s: the ground asks the journal for each id while the arm moves
+        result, source = _mission(router, "race", retry_s=0.1)
     finally:
         bad.close()
         edge.close()
     assert bad.sent == budget  # the attack ran in full
+    assert bad.replies >= 10  # the catch-up's 10, plus one per journal query by id
     _same_mission(result, reference)
-    assert source.stats.not_from_edge >= budget
+    assert source.stats.not_from_edge >= budget + bad.replies
     assert source.stats.readings == reference.n_measurements
     assert source.stats.target_mismatch == 0
+    print(f"race: {bad.sent} forged readings, {bad.replies} forged journal replies; dropped "
+          f"{source.stats.not_from_edge} not from the edge; {source.stats.readings} readings, "
+          f"all the edge's")
 
 
 def test_pre_sent_predictable_request_ids_do_not_steer_the_mission(
@@ -236,6 +267,8 @@ def test_pre_sent_predictable_request_ids_do_not_steer_the_mission(
         assert m.extras["request_id"] not in taken
     assert source.stats.target_mismatch == 0
     assert len(result.measurements) == source.stats.readings >= 2
+    print(f"pre-send: {bad.sent} requests with predictable ids, {len(taken)} taken by the edge; "
+          f"{len(at_evil)} of {len(result.measurements)} readings at the attacker's point")
 
 
 def test_a_flood_of_forged_readings_for_unissued_ids_is_dropped_and_counted(
