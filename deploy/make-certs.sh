@@ -1,37 +1,44 @@
 #!/usr/bin/env bash
-# Make a private certificate authority, host certificates and passwords for a split-host
-# Intelligent Instrument deployment (router, ground, edge) with openssl.
+# Make a private certificate authority, certificates and passwords for a split-host
+# Intelligent Instrument deployment (router, ground, and one edge identity per instrument) with
+# openssl.
 #
 # Usage:
 #   deploy/make-certs.sh [-d DAYS] OUTDIR [router=SAN,...] [ground=SAN,...] [edge=SAN,...]
+#                        INSTRUMENT...
 #
 #   OUTDIR          directory to write into (created, mode 0700)
-#   HOST=SAN,...    extra subject alternative names for HOST (router, ground or edge): DNS names
-#                   and IP addresses, comma separated, e.g. router=ground.lab.example,10.0.0.1.
-#                   localhost and 127.0.0.1 are always included.  The router's names must cover
-#                   every name or address the clients put in their connect endpoint (tls/NAME:PORT),
-#                   because the clients verify the router's name.
+#   INSTRUMENT...   the instruments (1-56 characters of A-Z a-z 0-9 _ -): each one's edge gets
+#                   its own certificate CN=ii-edge-INSTRUMENT and zenoh user edge-INSTRUMENT,
+#                   which the router's access control binds to ii/INSTRUMENT/** alone.  The
+#                   instruments of earlier runs (instruments.txt) are kept, so one new name
+#                   adds one identity.
+#   HOST=SAN,...    extra subject alternative names for HOST (router, ground, or edge: every
+#                   edge): DNS names and IP addresses, comma separated, e.g.
+#                   router=ground.lab.example,10.0.0.1.  localhost and 127.0.0.1 are always
+#                   included.  The router's names must cover every name or address the clients
+#                   put in their connect endpoint (tls/NAME:PORT), because they verify it.
 #   -d DAYS         validity of new certificates in days (default 825)
 #
 # Writes (PEM, keys PKCS#8, mode 0600):
 #   ca.pem ca-key.pem                  the private CA (keep ca-key.pem off the hosts)
 #   router.pem router-key.pem          CN=ii-router
 #   ground.pem ground-key.pem          CN=ii-ground   (the router's access control keys on it)
-#   edge.pem edge-key.pem              CN=ii-edge     (the router's access control keys on it)
-#   router.password ground.password edge.password
+#   edge-NAME.pem edge-NAME-key.pem    CN=ii-edge-NAME, per instrument (likewise)
+#   router.password ground.password edge-NAME.password
 #                                      random passwords of zenoh's user/password authentication
-#                                      (users router, ground, edge; router's is used to mesh)
+#                                      (users router, ground, edge-NAME; router's is used to mesh)
 #   users.txt                          the router's user:password dictionary of those users
+#   instruments.txt                    the instruments, one per line
 #
-# Idempotent: an existing CA and existing passwords are kept; a host certificate is kept when it
+# Idempotent: an existing CA and existing passwords are kept; a certificate is kept when it
 # still verifies against the CA, has the requested names and is valid for at least 30 more days
 # (a third of -d DAYS if that is shorter);
-# otherwise it is issued again.  Run it again with new names to re-issue only what changed.
+# otherwise it is issued again.  Run it again with new names to issue only what changed.
 set -euo pipefail
 
 OPENSSL=${OPENSSL:-openssl}
 DAYS=825
-HOSTS=(router ground edge)
 
 usage() {
     sed -n '2,/^set -euo/p' "$0" | sed -e '$d' -e 's/^# \{0,1\}//' >&2
@@ -52,9 +59,17 @@ OUT=$1
 shift
 
 declare -A EXTRA=()
+NEW=()
 for arg in "$@"; do
+    if [[ $arg != *=* ]]; then
+        [[ $arg =~ ^[A-Za-z0-9_-]{1,56}$ ]] || {
+            echo "make-certs.sh: '$arg' is not an instrument name (1-56 characters of A-Z a-z 0-9 _ -) nor HOST=SAN,..." >&2
+            exit 2
+        }
+        NEW+=("$arg")
+        continue
+    fi
     host=${arg%%=*}
-    [[ $arg == *=* ]] || { echo "make-certs.sh: expected HOST=SAN,..., got '$arg'" >&2; exit 2; }
     case $host in
         router|ground|edge) ;;
         *) echo "make-certs.sh: unknown host '$host' in '$arg' (expected router, ground or edge)" >&2; exit 2 ;;
@@ -93,6 +108,27 @@ mkdir -p "$OUT"
 chmod 700 "$OUT"
 cd "$OUT"
 
+# the instruments: those of earlier runs, then the new ones (each once, in order)
+INSTRUMENTS=()
+if [[ -s instruments.txt ]]; then
+    while IFS= read -r name; do
+        [[ -n $name ]] && INSTRUMENTS+=("$name")
+    done <instruments.txt
+fi
+for name in "${NEW[@]}"; do
+    [[ " ${INSTRUMENTS[*]} " == *" $name "* ]] || INSTRUMENTS+=("$name")
+done
+if [[ ${#INSTRUMENTS[@]} -eq 0 ]]; then
+    echo "make-certs.sh: name at least one instrument (e.g. lab1): each instrument's edge gets its own certificate and user" >&2
+    exit 2
+fi
+printf '%s\n' "${INSTRUMENTS[@]}" >instruments.txt.new
+mv instruments.txt.new instruments.txt
+HOSTS=(router ground)
+for name in "${INSTRUMENTS[@]}"; do
+    HOSTS+=("edge-$name")
+done
+
 # --- the private CA -------------------------------------------------------------------------
 if [[ -s ca.pem && -s ca-key.pem ]]; then
     echo "CA: keeping $OUT/ca.pem"
@@ -105,7 +141,7 @@ else
         -addext "subjectKeyIdentifier=hash" \
         -out ca.pem
     # A new CA invalidates every host certificate signed by an older one.
-    rm -f router.pem ground.pem edge.pem
+    for host in "${HOSTS[@]}"; do rm -f "$host.pem"; done
     echo "CA: made $OUT/ca.pem"
 fi
 
@@ -122,7 +158,7 @@ cert_ok() { # host sans -> 0 when the existing certificate can be kept
 }
 
 for host in "${HOSTS[@]}"; do
-    sans=$(san_list "${EXTRA[$host]:-}")
+    sans=$(san_list "${EXTRA[${host%%-*}]:-}")
     if cert_ok "$host" "$sans"; then
         echo "$host: keeping $OUT/$host.pem ($sans)"
         continue
@@ -149,7 +185,7 @@ EOF
 done
 
 # --- passwords for zenoh's user/password authentication ------------------------------------------
-for role in router ground edge; do
+for role in "${HOSTS[@]}"; do
     if [[ -s $role.password ]]; then
         echo "$role: keeping $OUT/$role.password"
     else
@@ -158,7 +194,7 @@ for role in router ground edge; do
     fi
 done
 {
-    for role in router ground edge; do
+    for role in "${HOSTS[@]}"; do
         printf '%s:%s\n' "$role" "$(tr -d '\n' <"$role.password")"
     done
 } >users.txt.new

@@ -14,8 +14,9 @@ from protocol.session import MODES, ZenohOptions
 
 def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None = None) -> None:
     """Add the common Zenoh flags (``--config``, ``--mode``, ``--connect``, ``--listen``,
-    ``--connect-timeout``, ``--multicast-scouting``) to ``p``; ``default_mode`` is the mode
-    used when neither ``--mode`` nor ``--config`` is given (see :func:`zenoh_options`)."""
+    ``--connect-timeout``, ``--multicast-scouting``, ``--password-file``) to ``p``;
+    ``default_mode`` is the mode used when neither ``--mode`` nor ``--config`` is given (see
+    :func:`zenoh_options`)."""
     z = p.add_argument_group("zenoh")
     z.add_argument("--config", metavar="FILE.json5", help="Zenoh config file (Zenoh's format)")
     z.add_argument(
@@ -48,6 +49,13 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, *, default_mode: str | None 
         action="store_true",
         help="enable multicast scouting (off by default)",
     )
+    z.add_argument(
+        "--password-file",
+        metavar="FILE",
+        default=None,
+        help="file holding the password of the config's zenoh user (keeps it out of config "
+             "files and logs; under systemd: a LoadCredential= credential, %%d/NAME)",
+    )
     p.set_defaults(_zenoh_default_mode=default_mode)
 
 
@@ -62,6 +70,7 @@ def zenoh_options(args: argparse.Namespace) -> ZenohOptions:
         listen=tuple(args.listen or ()),
         multicast_scouting=bool(args.multicast_scouting),
         connect_timeout_s=args.connect_timeout,
+        password_file=getattr(args, "password_file", None),
     )
 
 

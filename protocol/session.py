@@ -9,7 +9,12 @@ configs under ``deploy/zenoh``) or from Zenoh's defaults, then apply the common 
   pair unrelated sessions with each other;
 * ``connect_timeout`` (seconds, -1 = forever) sets ``connect/timeout_ms``.  zenoh-python 1.10: a
   *client* whose router is down fails at open unless this says to wait; a *peer* opens anyway
-  and keeps retrying its connect endpoints.
+  and keeps retrying its connect endpoints;
+* ``password_file``: the password of the Zenoh user (``transport/auth/usrpwd/password``), read
+  from a file at start, so that no config file holds it (under systemd: a ``LoadCredential=``
+  credential, ``--password-file %d/NAME``).  Zenoh logs its whole config, password included, at
+  DEBUG on ``zenoh::api::session``; with a password that target is kept at INFO whatever
+  ``RUST_LOG`` says, so the password never reaches a log.
 
 The options come as a typed :class:`ZenohOptions` (:func:`config_from_options`); their
 command-line flags are in :mod:`protocol.cli`.  This module imports zenoh but neither ``edge``
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import threading
 from collections.abc import Sequence
@@ -29,6 +35,9 @@ from typing import Any
 import zenoh
 
 MODES = ("peer", "client", "router")
+
+CONFIG_LOG_TARGET = "zenoh::api::session"
+"""Zenoh's log target that prints the whole config (password included) at DEBUG."""
 
 
 def _endpoints(values: Sequence[str] | str | None, what: str) -> list[str]:
@@ -103,6 +112,7 @@ class ZenohOptions:
     multicast_scouting: enable multicast scouting (off by default).
     connect_timeout_s: seconds a client waits at open for its router (-1 = forever; None: the
         file's or Zenoh's default).
+    password_file: file holding the password of the config's Zenoh user (None: the config's).
     """
 
     config_file: str | None = None
@@ -111,6 +121,48 @@ class ZenohOptions:
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
     connect_timeout_s: float | None = None
+    password_file: str | None = None
+
+
+def read_password(path: str | os.PathLike) -> str:
+    """The password in file ``path`` (surrounding whitespace stripped); ValueError naming the
+    file when it cannot be read, is empty, or holds more than one line."""
+    try:
+        text = open(path, encoding="utf-8").read().strip()  # noqa: SIM115 - read at once
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) else "not UTF-8 text"
+        raise ValueError(f"--password-file: cannot read {path}: {why}") from None
+    if not text or "\n" in text:
+        raise ValueError(f"--password-file: {path} must hold one password on one line")
+    return text
+
+
+def _log_filter_without_config(spec: str) -> str:
+    """``RUST_LOG`` filter ``spec`` with :data:`CONFIG_LOG_TARGET` capped at INFO."""
+    keep = [d for d in spec.split(",")
+            if d.strip() and not d.strip().startswith(CONFIG_LOG_TARGET)]
+    return ",".join([*keep, f"{CONFIG_LOG_TARGET}=info"])
+
+
+def _init_zenoh_log(secret: bool) -> None:
+    """Turn on Zenoh's log from ``RUST_LOG`` (if set); with a ``secret`` in the config, never
+    at DEBUG on the target that prints the config."""
+    spec = os.environ.get("RUST_LOG")
+    if not spec or not secret:
+        zenoh.try_init_log_from_env()
+        return
+    os.environ["RUST_LOG"] = _log_filter_without_config(spec)
+    try:
+        zenoh.try_init_log_from_env()
+    finally:
+        os.environ["RUST_LOG"] = spec
+
+
+def _usrpwd(cfg: zenoh.Config, what: str) -> Any:
+    try:
+        return json.loads(cfg.get_json(f"transport/auth/usrpwd/{what}"))
+    except Exception:  # noqa: BLE001 - absent in the config
+        return None
 
 
 def config_from_options(options: ZenohOptions) -> zenoh.Config:
@@ -118,9 +170,12 @@ def config_from_options(options: ZenohOptions) -> zenoh.Config:
     config file).
 
     Also turns on Zenoh's own log (to stdout) when ``RUST_LOG`` is set, e.g. ``RUST_LOG=info``,
-    so a service's journal shows why a link was refused."""
-    zenoh.try_init_log_from_env()
-    return zenoh_config(
+    so a service's journal shows why a link was refused -- never with the password (see the
+    module doc).  ``password_file`` is read and put in the config; a config that names a Zenoh
+    user but holds no password (``""``, as ``deploy/``'s rendered configs do) and gets none
+    raises ValueError saying so."""
+    password = None if options.password_file is None else read_password(options.password_file)
+    cfg = zenoh_config(
         options.config_file,
         mode=options.mode,
         connect=options.connect,
@@ -128,6 +183,18 @@ def config_from_options(options: ZenohOptions) -> zenoh.Config:
         multicast_scouting=options.multicast_scouting,
         connect_timeout=options.connect_timeout_s,
     )
+    if password is not None:
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    user = _usrpwd(cfg, "user")
+    has_password = bool(_usrpwd(cfg, "password"))
+    if password is not None and not user:
+        raise ValueError("--password-file: the config names no zenoh user "
+                         "(transport/auth/usrpwd/user) to log in with")
+    if user and not has_password:  # deploy/'s configs name the user, password ""
+        raise ValueError(f"the config names the zenoh user {user!r} but no password: give "
+                         "--password-file FILE")
+    _init_zenoh_log(secret=has_password)
+    return cfg
 
 
 def stop_on_signals(log: logging.Logger) -> threading.Event:
@@ -153,5 +220,5 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-__all__ = ["MODES", "ZenohOptions", "config_from_options", "free_port", "stop_on_signals",
-           "zenoh_config"]
+__all__ = ["CONFIG_LOG_TARGET", "MODES", "ZenohOptions", "config_from_options", "free_port",
+           "read_password", "stop_on_signals", "zenoh_config"]

@@ -1,7 +1,9 @@
 """Security of the split-host deployment in deploy/, on loopback with real zenoh sessions.
 
-Certificates come from deploy/make-certs.sh, configurations from deploy/render_config.py, and
-the router is a real process running the rendered router.json5 on a free loopback port.
+Certificates come from deploy/make-certs.sh (one edge identity per instrument), configurations
+from deploy/render_config.py (which hold no password: each process is given its own at start,
+as ``--password-file`` does), and the router is a real process running the rendered
+router.json5 on a free loopback port.
 
 Every refusal is checked from both sides: the client sees it (zenoh.open fails, or a sample is
 not delivered while the legitimate one is), and the router's log names the reason (no certificate,
@@ -42,10 +44,15 @@ ROUTER_LOG_FILTER = (
     "zenoh::net::routing::interceptor::access_control=trace"
 )
 ROUTER_SCRIPT = """
+import json
 import sys
 import zenoh
 zenoh.init_log_from_env_or("error")
-session = zenoh.open(zenoh.Config.from_file(sys.argv[1]))
+config = zenoh.Config.from_file(sys.argv[1])
+if len(sys.argv) > 2:  # a router that meshes: its password (plain zenoh: it may log it)
+    password = open(sys.argv[2]).read().strip()
+    config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+session = zenoh.open(config)
 print("ready", file=sys.stderr, flush=True)
 try:
     sys.stdin.read()
@@ -53,6 +60,10 @@ finally:
     session.close()
 """
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+INSTRUMENTS = ("lab", "x", "m", "site", "secure", "A", "B")
+"""The instruments of the test PKI (each edge its own certificate and user)."""
+EDGES = ("lab", "x", "m", "A", "B")
+"""The instruments whose edge configuration the module's deployment renders."""
 WAIT_S = 5.0  # longest wait for a sample or a log line that must come (seconds)
 SETTLE_S = 0.3  # extra wait before asserting that a sample did not come (seconds)
 
@@ -76,20 +87,34 @@ def _render(*args: str | Path) -> subprocess.CompletedProcess[str]:
 
 
 class RouterProcess:
-    """A zenoh router in its own process, run from a rendered config; its log goes to a file."""
+    """A zenoh router in its own process, run from a rendered config; its log goes to a file.
 
-    def __init__(self, config: Path, log: Path) -> None:
+    ``password_file``: the password of a router that meshes.  ``ii``: run ``ii router`` (as
+    ``python -m ground.cli.router``, given ``--password-file``) instead of a plain zenoh session
+    opened from the file; ``log_filter``: its RUST_LOG."""
+
+    def __init__(self, config: Path, log: Path, *, password_file: Path | None = None,
+                 ii: bool = False, log_filter: str = ROUTER_LOG_FILTER) -> None:
         self.log_path = log
+        self.ii = ii
         self._log = open(log, "wb")  # closed in stop()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", ROUTER_SCRIPT, str(config)],
-            stdin=subprocess.PIPE,
-            stdout=self._log,
-            stderr=subprocess.PIPE,
-            env=dict(os.environ, RUST_LOG=ROUTER_LOG_FILTER),
-        )
+        environ = dict(os.environ, RUST_LOG=log_filter)
+        if ii:
+            argv = [sys.executable, "-m", "ground.cli.router", "--config", str(config)]
+            argv += ["--password-file", str(password_file)] if password_file else []
+            self.proc = subprocess.Popen(argv, cwd=REPO, stdin=subprocess.DEVNULL,
+                                         stdout=self._log, stderr=subprocess.STDOUT,
+                                         env=environ)
+        else:
+            argv = [sys.executable, "-c", ROUTER_SCRIPT, str(config)]
+            argv += [str(password_file)] if password_file else []
+            self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=self._log,
+                                         stderr=subprocess.PIPE, env=environ)
         try:
-            self._wait_ready(20.0)
+            if ii:
+                self.wait_log(r"router ready zid=", 0, timeout=20.0)
+            else:
+                self._wait_ready(20.0)
         except BaseException:
             self.stop()
             raise
@@ -132,10 +157,14 @@ class RouterProcess:
             time.sleep(0.05)
 
     def stop(self) -> None:
-        """Close the router's session (end of its standard input), kill it if it hangs."""
+        """Close the router's session (end of its standard input, or SIGTERM for ``ii
+        router``), kill it if it hangs."""
         if self.proc.poll() is None:
             try:
-                self.proc.stdin.close()
+                if self.ii:
+                    self.proc.terminate()
+                else:
+                    self.proc.stdin.close()
                 self.proc.wait(timeout=10)
             except (subprocess.TimeoutExpired, BrokenPipeError):
                 self.proc.kill()
@@ -146,18 +175,27 @@ class RouterProcess:
         self._log.close()
 
 
+def _instruments(*names: str) -> list[str]:
+    return [arg for name in names for arg in ("--instrument", name)]
+
+
+def _password(pki: Path, identity: str) -> str:
+    """The password of ``identity`` (``ground``, ``router`` or ``edge-NAME``)."""
+    return (pki / f"{identity}.password").read_text().strip()
+
+
 @dataclass
 class Deployment:
-    pki: Path  # make-certs.sh output: the CA, host certificates, passwords
+    pki: Path  # make-certs.sh output: the CA, certificates, passwords
     router: RouterProcess
     port: int
-    configs: dict[str, Path]  # rendered ground.json5 and edge.json5
+    configs: dict[str, Path]  # rendered ground.json5 and edge-NAME.json5 (key "edge-NAME")
 
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("pki") / "tls"
-    done = _make_certs(out)
+    done = _make_certs(out, *INSTRUMENTS)
     assert done.returncode == 0, done.stderr
     return out
 
@@ -167,14 +205,16 @@ def deployment(pki: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
     work = tmp_path_factory.mktemp("deploy")
     port = _free_port()
     configs = {}
-    for role, where in (
+    connect = ["--connect", f"tls/localhost:{port}"]
+    for name, role, where in (
         # 127.0.0.2 is not among the router certificate's names (localhost, 127.0.0.1)
-        ("router", ["--listen", f"tls/127.0.0.1:{port}", "--listen", f"tls/127.0.0.2:{port}"]),
-        ("ground", ["--connect", f"tls/localhost:{port}"]),
-        ("edge", ["--connect", f"tls/localhost:{port}"]),
+        ("router", "router", ["--listen", f"tls/127.0.0.1:{port}", "--listen",
+                              f"tls/127.0.0.2:{port}", *_instruments(*INSTRUMENTS)]),
+        ("ground", "ground", connect),
+        *((f"edge-{i}", "edge", [*connect, *_instruments(i)]) for i in EDGES),
     ):
-        configs[role] = work / f"{role}.json5"
-        done = _render(role, "--tls-dir", pki, *where, "-o", configs[role])
+        configs[name] = work / f"{name}.json5"
+        done = _render(role, "--tls-dir", pki, *where, "-o", configs[name])
         assert done.returncode == 0, done.stderr
     router = RouterProcess(configs["router"], work / "router.log")
     try:
@@ -183,8 +223,13 @@ def deployment(pki: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
         router.stop()
 
 
-def _client_config(path: Path, timeout_ms: int, edits: dict[str, object]) -> zenoh.Config:
+def _client_config(path: Path, timeout_ms: int, edits: dict[str, object],
+                   password: str | None = None) -> zenoh.Config:
+    """The rendered config ``path`` with its ``password`` (what ``--password-file`` gives the
+    processes), ``connect/timeout_ms`` and ``edits``."""
     config = zenoh.Config.from_file(str(path))
+    if password is not None:
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     config.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
     for key, value in edits.items():
         config.insert_json5(key, json.dumps(value))
@@ -193,13 +238,15 @@ def _client_config(path: Path, timeout_ms: int, edits: dict[str, object]) -> zen
 
 @pytest.fixture
 def open_client(deployment: Deployment) -> Iterator[Callable[..., zenoh.Session]]:
-    """Open a client session from the rendered config of a role, with optional config edits
-    (zenoh config path -> JSON value); every session opened is closed at teardown."""
+    """Open a client session from the rendered config of an identity (``ground`` or
+    ``edge-NAME``) with its password, with optional config edits (zenoh config path -> JSON
+    value); every session opened is closed at teardown."""
     opened: list[zenoh.Session] = []
 
     def _open(role: str, *, timeout_ms: int = 5000, **edits: object) -> zenoh.Session:
         keyed = {k.replace("__", "/"): v for k, v in edits.items()}
-        session = zenoh.open(_client_config(deployment.configs[role], timeout_ms, keyed))
+        session = zenoh.open(_client_config(deployment.configs[role], timeout_ms, keyed,
+                                            _password(deployment.pki, role)))
         opened.append(session)
         return session
 
@@ -262,11 +309,12 @@ def _x509(path: Path, *args: str) -> str:
     ).stdout
 
 
-def test_make_certs_is_idempotent_and_names_hosts(tmp_path: Path) -> None:
+def test_make_certs_is_idempotent_and_gives_each_instrument_its_own_identity(
+        tmp_path: Path) -> None:
     out = tmp_path / "tls"
-    assert _make_certs(out).returncode == 0
+    assert _make_certs(out, "A", "B").returncode == 0
     files = sorted(p.name for p in out.iterdir())
-    for host in ("router", "ground", "edge"):
+    for host in ("router", "ground", "edge-A", "edge-B"):
         assert f"{host}.pem" in files and f"{host}-key.pem" in files and f"{host}.password" in files
         assert f"CN = ii-{host}" in _x509(out / f"{host}.pem", "-subject")
         sans = _x509(out / f"{host}.pem", "-ext", "subjectAltName")
@@ -275,53 +323,94 @@ def test_make_certs_is_idempotent_and_names_hosts(tmp_path: Path) -> None:
             ["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / f"{host}.pem")],
             check=True, capture_output=True,
         )
-    assert oct((out / "edge-key.pem").stat().st_mode & 0o777) == "0o600"
+    assert "edge.pem" not in files  # no identity shared by every edge
+    assert oct((out / "edge-A-key.pem").stat().st_mode & 0o777) == "0o600"
     users = (out / "users.txt").read_text().splitlines()
-    assert users == [f"{r}:{(out / f'{r}.password').read_text().strip()}"
-                     for r in ("router", "ground", "edge")]
+    assert users == [f"{r}:{_password(out, r)}" for r in ("router", "ground", "edge-A", "edge-B")]
+    assert len({_password(out, r) for r in ("router", "ground", "edge-A", "edge-B")}) == 4
+    assert (out / "instruments.txt").read_text().split() == ["A", "B"]
 
     before = {p.name: _sha(p) for p in out.iterdir()}
-    assert _make_certs(out).returncode == 0
+    assert _make_certs(out).returncode == 0  # the instruments of the first run are kept
     assert {p.name: _sha(p) for p in out.iterdir()} == before  # nothing re-issued
 
-    done = _make_certs(out, "router=ground.lab.example,10.0.0.7")
+    done = _make_certs(out, "router=ground.lab.example,10.0.0.7", "C")
     assert done.returncode == 0, done.stderr
     after = {p.name: _sha(p) for p in out.iterdir()}
     changed = {name for name in after if after[name] != before.get(name)}
-    assert changed == {"router.pem", "router.san", "ca.srl"}  # only the router re-issued
+    assert changed == {"router.pem", "router.san", "ca.srl", "instruments.txt", "users.txt",
+                       "edge-C.pem", "edge-C-key.pem", "edge-C.san", "edge-C.password"}
     sans = _x509(out / "router.pem", "-ext", "subjectAltName")
     assert "DNS:ground.lab.example" in sans and "IP Address:10.0.0.7" in sans
+    assert (out / "instruments.txt").read_text().split() == ["A", "B", "C"]
 
     bad = _make_certs(out, "toaster=x")
     assert bad.returncode == 2 and "unknown host 'toaster'" in bad.stderr
     bad = _make_certs(out, "edge=not_a_name!")
     assert bad.returncode == 2 and "neither a DNS name nor an IP address" in bad.stderr
+    bad = _make_certs(out, "lab/1")
+    assert bad.returncode == 2 and "'lab/1' is not an instrument name" in bad.stderr
+    bad = _make_certs(tmp_path / "none")
+    assert bad.returncode == 2 and "name at least one instrument" in bad.stderr
 
 
-def test_render_config_fills_placeholders_and_rejects_bad_input(pki: Path, tmp_path: Path) -> None:
+def test_rendered_configs_hold_no_password_and_bind_each_edge_to_its_instrument(
+        pki: Path, tmp_path: Path) -> None:
     out = tmp_path / "edge.json5"
-    done = _render("edge", "--tls-dir", pki, "--connect", "tls/ground.lab.example:7447", "-o", out)
+    done = _render("edge", "--tls-dir", pki, "--instrument", "A", "--connect",
+                   "tls/ground.lab.example:7447", "-o", out)
     assert done.returncode == 0, done.stderr
     text = out.read_text()
-    assert oct(out.stat().st_mode & 0o777) == "0o600"  # it holds the password
     code = [line for line in text.splitlines() if not line.lstrip().startswith("//")]
     assert not re.search(r"@[A-Z_]+@", "\n".join(code))
     config = zenoh.Config.from_json5(text)
     assert json.loads(config.get_json("connect/endpoints")) == ["tls/ground.lab.example:7447"]
-    assert json.loads(config.get_json("transport/auth/usrpwd/password")) == (
-        (pki / "edge.password").read_text().strip()
-    )
+    assert json.loads(config.get_json("transport/auth/usrpwd/user")) == "edge-A"
     assert json.loads(config.get_json("transport/link/tls/connect_certificate")) == str(
-        pki / "edge.pem"
+        pki / "edge-A.pem"
     )
+    router = tmp_path / "router.json5"
+    meshing = tmp_path / "meshing.json5"
+    assert _render("router", "--tls-dir", pki, "--instrument", "A", "--instrument", "B",
+                   "-o", router).returncode == 0
+    assert _render("router", "--tls-dir", pki, "--instrument", "A", "--connect",
+                   "tls/other.example:7447", "-o", meshing).returncode == 0
+    ground = tmp_path / "ground.json5"
+    assert _render("ground", "--tls-dir", pki, "--connect", "tls/localhost:7447",
+                   "-o", ground).returncode == 0
+    passwords = [_password(pki, r) for r in ("router", "ground", *(f"edge-{i}" for i in
+                                                                   INSTRUMENTS))]
+    for path in (out, router, meshing, ground):
+        rendered = path.read_text()
+        assert not any(pw in rendered for pw in passwords), path
+        usrpwd = json.loads(zenoh.Config.from_json5(rendered).get_json("transport/auth/usrpwd"))
+        assert usrpwd.get("password") in (None, ""), path
+    # a router that does not mesh names no user; one that meshes names its user, no password
+    plain = json.loads(zenoh.Config.from_file(str(router)).get_json("transport/auth/usrpwd"))
+    assert plain["user"] is None and plain["dictionary_file"] == str(pki / "users.txt")
+    mesh = json.loads(zenoh.Config.from_file(str(meshing)).get_json("transport/auth/usrpwd"))
+    assert mesh["user"] == "router" and mesh["password"] == ""
+    acl = json.loads(zenoh.Config.from_file(str(router)).get_json("access_control"))
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["edge-A"]["cert_common_names"] == ["ii-edge-A"]  # both: CN and user
+    assert subjects["edge-A"]["usernames"] == ["edge-A"]
+    rules = {r["id"]: r for r in acl["rules"]}
+    for rid in ("edge-A-produce-in", "edge-A-produce-out", "edge-A-consume-in",
+                "edge-A-consume-out"):
+        assert all(k.startswith("ii/A/") for k in rules[rid]["key_exprs"]), rules[rid]
+    assert not any(k.startswith("ii/*") for r in rules.values() if r["id"].startswith("edge")
+                   for k in r["key_exprs"])
 
     for args, message in (
-        (["edge", "--connect", "tcp/ground:7447"], "--connect: 'tcp/ground:7447' is not a TLS"),
-        (["edge"], "--connect: the edge needs the router's endpoint"),
+        (["edge", "--instrument", "A", "--connect", "tcp/ground:7447"],
+         "--connect: 'tcp/ground:7447' is not a TLS"),
+        (["edge", "--instrument", "A"], "--connect: the edge needs the router's endpoint"),
+        (["edge", "--connect", "tls/a:1"], "--instrument: the edge needs exactly one"),
+        (["router"], "--instrument: the router needs the instruments"),
+        (["router", "--instrument", "a/b"], "--instrument: 'a/b' is not a valid name"),
         (["ground", "--connect", "tls/a:1", "--listen", "tls/b:2"], "--listen: only the router"),
-        (["router", "--listen", "tls/0.0.0.0:99999"], "--listen: 'tls/0.0.0.0:99999'"),
-        (["edge", "--connect", "tls/a:1", "--password-file", tmp_path / "none"],
-         "--password-file: cannot read"),
+        (["router", "--instrument", "A", "--listen", "tls/0.0.0.0:99999"],
+         "--listen: 'tls/0.0.0.0:99999'"),
     ):
         done = _render(*args, "--tls-dir", pki)
         assert done.returncode == 2 and message in done.stderr, (args, done.stderr)
@@ -335,9 +424,9 @@ def test_right_roles_exchange_commands_data_presence_and_queries(
 ) -> None:
     mark = deployment.router.offset()
     ground = open_client("ground")
-    edge = open_client("edge")
+    edge = open_client("edge-lab")
     deployment.router.wait_log(r"Accepted TLS connection .* Common Name: ii-ground\.", mark)
-    deployment.router.wait_log(r"Accepted TLS connection .* Common Name: ii-edge\.", mark)
+    deployment.router.wait_log(r"Accepted TLS connection .* Common Name: ii-edge-lab\.", mark)
 
     commands, data, status, edge_alive, ground_alive, history = (Inbox() for _ in range(6))
     entities = [
@@ -423,7 +512,7 @@ def test_client_with_certificate_of_another_ca_is_refused(
     deployment: Deployment, open_client: Callable[..., zenoh.Session], tmp_path: Path
 ) -> None:
     rogue = tmp_path / "rogue"  # same CN ii-ground, same password, but its own CA
-    assert _make_certs(rogue).returncode == 0
+    assert _make_certs(rogue, "lab").returncode == 0
     mark = deployment.router.offset()
     _refused(open_client, "ground",
              transport__link__tls__connect_certificate=str(rogue / "ground.pem"),
@@ -481,8 +570,8 @@ def test_wrong_role_cannot_publish_commands_or_data(
     deployment: Deployment, open_client: Callable[..., zenoh.Session]
 ) -> None:
     router = deployment.router
-    ground, edge = open_client("ground"), open_client("edge")
-    other_edge, other_ground = open_client("edge"), open_client("ground")
+    ground, edge = open_client("ground"), open_client("edge-x")
+    other_edge, other_ground = open_client("edge-x"), open_client("ground")
     commands, data = Inbox(), Inbox()
     subs = [edge.declare_subscriber("ii/x/cmd/**", commands),
             ground.declare_subscriber("ii/x/data/**", data)]
@@ -494,7 +583,7 @@ def test_wrong_role_cannot_publish_commands_or_data(
         mark = router.offset()
         other_edge.put("ii/x/cmd/measure", "from edge: forged command")
         other_ground.put("ii/x/data/reading", "from ground: forged reading")
-        edge_identity = r"CertCommonName\(ii-edge\)\+Username\(edge\)"
+        edge_identity = r"CertCommonName\(ii-edge-x\)\+Username\(edge-x\)"
         ground_identity = r"CertCommonName\(ii-ground\)\+Username\(ground\)"
         _denied(router, mark, other_edge, edge_identity, "ii/x/cmd/measure")
         _denied(router, mark, other_ground, ground_identity, "ii/x/data/reading")
@@ -515,15 +604,14 @@ def test_certificate_and_user_of_different_roles_get_no_role(
     """A ground certificate with the edge's user and password passes TLS and the password
     check, but the ACL needs both to name the same role: this session may do nothing."""
     router = deployment.router
-    edge_password = (deployment.pki / "edge.password").read_text().strip()
     mark = router.offset()
-    mixed = open_client("ground", transport__auth__usrpwd__user="edge",
-                        transport__auth__usrpwd__password=edge_password)
+    mixed = open_client("ground", transport__auth__usrpwd__user="edge-m",
+                        transport__auth__usrpwd__password=_password(deployment.pki, "edge-m"))
     zid = re.escape(str(mixed.info.zid()))
     router.wait_log(r"Accepted TLS connection .* Common Name: ii-ground\.", mark)
     router.wait_log(rf"{zid} did not match any configured ACL subject\. "
                     r"Default permission `Deny` will be applied on all messages", mark)
-    ground, edge = open_client("ground"), open_client("edge")
+    ground, edge = open_client("ground"), open_client("edge-m")
     commands, data, stolen = Inbox(), Inbox(), Inbox()
     subs = [edge.declare_subscriber("ii/m/cmd/**", commands),
             ground.declare_subscriber("ii/m/data/**", data),
@@ -545,13 +633,56 @@ def test_certificate_and_user_of_different_roles_get_no_role(
             sub.undeclare()
 
 
+def test_an_instruments_edge_can_neither_read_another_instruments_commands_nor_publish_its_data(
+    deployment: Deployment, open_client: Callable[..., zenoh.Session]
+) -> None:
+    """Instrument A's edge (CN=ii-edge-A, user edge-A) subscribes to B's commands and publishes
+    B's readings and status: the ground's commands to B reach B's edge only, and the router
+    refuses A's puts on B's keys (its log names A's identity); A's own traffic still flows."""
+    router = deployment.router
+    ground = open_client("ground")
+    edge_a, edge_b = open_client("edge-A"), open_client("edge-B")
+    commands_b, stolen, data_b, data_a = Inbox(), Inbox(), Inbox(), Inbox()
+    mark = router.offset()
+    subs = [edge_b.declare_subscriber("ii/B/cmd/**", commands_b),
+            edge_a.declare_subscriber("ii/B/cmd/**", stolen),
+            ground.declare_subscriber("ii/B/data/**", data_b),
+            ground.declare_subscriber("ii/A/data/**", data_a)]
+    try:
+        zid_a = re.escape(str(edge_a.info.zid()))
+        # A's subscription to B's commands is refused at the router (ingress)
+        router.wait_log(rf"{zid_a}( on \S+)? is unauthorized to Declare Subscriber \(ingress\) "
+                        r"on ii/B/cmd/\*\*", mark)
+        for i in range(10):
+            _until_delivered(lambda i=i: ground.put("ii/B/cmd/measure", f"B command {i}"),
+                             commands_b, f"B command {i}")
+        mark = router.offset()
+        for i in range(40):
+            edge_a.put("ii/B/data/reading", f"forged B reading {i}")
+        edge_a.put("ii/B/status", "forged B status")
+        _denied(router, mark, edge_a, r"CertCommonName\(ii-edge-A\)\+Username\(edge-A\)",
+                "ii/B/data/reading")
+        _until_delivered(lambda: edge_b.put("ii/B/data/reading", "real B reading"), data_b,
+                         "real B reading")
+        _until_delivered(lambda: edge_a.put("ii/A/data/reading", "real A reading"), data_a,
+                         "real A reading")
+        time.sleep(SETTLE_S)
+        assert stolen.payloads() == []  # 0 of 10 of B's commands reached A's edge
+        assert not [p for p in data_b.payloads() if p.startswith("forged")]  # 0 of 40
+    finally:
+        for sub in subs:
+            sub.undeclare()
+
+
 CLIENT_SCRIPT = """
+import json
 import sys
 import zenoh
 zenoh.init_log_from_env_or("warn")
 config = zenoh.Config.from_file(sys.argv[1])
 config.insert_json5("connect/timeout_ms", "0")
 config.insert_json5("connect/endpoints", sys.argv[2])
+config.insert_json5("transport/auth/usrpwd/password", json.dumps(sys.argv[3]))
 try:
     zenoh.open(config).close()
 except zenoh.ZError:
@@ -567,7 +698,8 @@ def test_client_refuses_a_router_under_a_name_not_in_its_certificate(
     def connect(host: str) -> subprocess.CompletedProcess[str]:
         endpoints = json.dumps([f"tls/{host}:{deployment.port}"])
         return subprocess.run(
-            [sys.executable, "-c", CLIENT_SCRIPT, str(deployment.configs["ground"]), endpoints],
+            [sys.executable, "-c", CLIENT_SCRIPT, str(deployment.configs["ground"]), endpoints,
+             _password(deployment.pki, "ground")],
             capture_output=True, text=True, timeout=60, env=dict(os.environ, RUST_LOG="warn"),
         )
 
@@ -583,16 +715,17 @@ def test_client_refuses_a_router_of_another_ca(
 ) -> None:
     """A rogue router (its own CA, the same names) cannot pose as ours: the client checks it."""
     rogue = tmp_path / "rogue"
-    assert _make_certs(rogue).returncode == 0
+    assert _make_certs(rogue, "lab").returncode == 0
     port = _free_port()
     config = tmp_path / "rogue-router.json5"
-    done = _render("router", "--tls-dir", rogue, "--listen", f"tls/127.0.0.1:{port}", "-o", config)
+    done = _render("router", "--tls-dir", rogue, "--listen", f"tls/127.0.0.1:{port}",
+                   *_instruments("lab"), "-o", config)
     assert done.returncode == 0, done.stderr
     router = RouterProcess(config, tmp_path / "rogue-router.log")
     try:
         refused = subprocess.run(
             [sys.executable, "-c", CLIENT_SCRIPT, str(deployment.configs["ground"]),
-             json.dumps([f"tls/localhost:{port}"])],
+             json.dumps([f"tls/localhost:{port}"]), _password(deployment.pki, "ground")],
             capture_output=True, text=True, timeout=60, env=dict(os.environ, RUST_LOG="warn"),
         )
         assert refused.returncode == 3, refused.stdout + refused.stderr
@@ -609,30 +742,39 @@ def test_client_refuses_a_router_of_another_ca(
 def test_site_router_meshes_with_the_ground_router_and_enforces_roles(
     pki: Path, tmp_path: Path
 ) -> None:
-    """Ground on router A, edges on router B (which connects to A as the user `router` with the
-    router certificate): commands and data cross the mesh; B refuses an edge's forged command."""
-    port_a, port_b = _free_port(), _free_port()
+    """Ground on router A, edges on router B, an ``ii router`` that connects to A as the user
+    `router` with the router certificate and its password from ``--password-file``: commands and
+    data cross the mesh; B refuses an edge's forged command; and B's log, with zenoh's config
+    target at DEBUG, never holds its password -- whereas a plain zenoh router given the same
+    password in its config (as ``zenohd`` would be) logs it (the control)."""
+    port_a, port_b, port_c = _free_port(), _free_port(), _free_port()
     configs = {}
     for name, role, where in (
-        ("A", "router", ["--listen", f"tls/127.0.0.1:{port_a}"]),
+        ("A", "router", ["--listen", f"tls/127.0.0.1:{port_a}", *_instruments("site")]),
         ("B", "router", ["--listen", f"tls/127.0.0.1:{port_b}", "--connect",
-                         f"tls/localhost:{port_a}"]),
+                         f"tls/localhost:{port_a}", *_instruments("site")]),
+        ("C", "router", ["--listen", f"tls/127.0.0.1:{port_c}", "--connect",
+                         f"tls/localhost:{port_a}", *_instruments("site")]),
         ("ground", "ground", ["--connect", f"tls/localhost:{port_a}"]),
-        ("edge", "edge", ["--connect", f"tls/localhost:{port_b}"]),
+        ("edge-site", "edge", ["--connect", f"tls/localhost:{port_b}", *_instruments("site")]),
     ):
         configs[name] = tmp_path / f"{name}.json5"
         done = _render(role, "--tls-dir", pki, *where, "-o", configs[name])
         assert done.returncode == 0, done.stderr
+    password = _password(pki, "router")
+    verbose = ROUTER_LOG_FILTER + ",zenoh::api::session=trace"
     routers: list[RouterProcess] = []
     sessions: list[zenoh.Session] = []
     subs: list[object] = []
     try:
         routers.append(RouterProcess(configs["A"], tmp_path / "A.log"))
-        routers.append(RouterProcess(configs["B"], tmp_path / "B.log"))
+        routers.append(RouterProcess(configs["B"], tmp_path / "B.log", ii=True,
+                                     password_file=pki / "router.password", log_filter=verbose))
         router_a, router_b = routers
         router_a.wait_log(r"Accepted TLS connection .* Common Name: ii-router\.", 0)
-        for role in ("ground", "edge", "edge"):
-            sessions.append(zenoh.open(_client_config(configs[role], 5000, {})))
+        for role in ("ground", "edge-site", "edge-site"):
+            sessions.append(zenoh.open(_client_config(configs[role], 5000, {},
+                                                      _password(pki, role))))
         ground, edge, forger = sessions
         commands, data = Inbox(), Inbox()
         subs += [edge.declare_subscriber("ii/site/cmd/**", commands),
@@ -641,12 +783,18 @@ def test_site_router_meshes_with_the_ground_router_and_enforces_roles(
         _until_delivered(lambda: edge.put("ii/site/data/reading", "back"), data, "back")
         mark = router_b.offset()
         forger.put("ii/site/cmd/measure", "forged at the site")
-        _denied(router_b, mark, forger, r"CertCommonName\(ii-edge\)\+Username\(edge\)",
-                "ii/site/cmd/measure")
+        _denied(router_b, mark, forger,
+                r"CertCommonName\(ii-edge-site\)\+Username\(edge-site\)", "ii/site/cmd/measure")
         _until_delivered(lambda: ground.put("ii/site/cmd/measure", "after"), commands, "after")
         time.sleep(SETTLE_S)
         assert "forged at the site" not in commands.payloads()
         assert "did not match any configured ACL subject" not in router_a.text() + router_b.text()
+        assert password not in router_b.text()
+        assert "UsrPwd" in router_b.text() or "usrpwd" in router_b.text().lower()  # it logged
+        # the control: the plain zenoh router, the password in its config, logs it
+        routers.append(RouterProcess(configs["C"], tmp_path / "C.log",
+                                     password_file=pki / "router.password", log_filter=verbose))
+        routers[-1].wait_log(re.escape(password), 0)
     finally:
         for sub in subs:
             sub.undeclare()  # type: ignore[attr-defined]
@@ -670,9 +818,11 @@ def test_mission_runs_through_the_secured_router(pki: Path, tmp_path: Path) -> N
 
     port = _free_port()
     configs = {}
-    for role, where in (("router", ["--listen", f"tls/127.0.0.1:{port}"]),
+    for role, where in (("router", ["--listen", f"tls/127.0.0.1:{port}",
+                                    *_instruments("secure")]),
                         ("ground", ["--connect", f"tls/localhost:{port}"]),
-                        ("edge", ["--connect", f"tls/localhost:{port}"])):
+                        ("edge", ["--connect", f"tls/localhost:{port}",
+                                  *_instruments("secure")])):
         configs[role] = tmp_path / f"{role}.json5"
         done = _render(role, "--tls-dir", pki, *where, "-o", configs[role])
         assert done.returncode == 0, done.stderr
@@ -693,11 +843,13 @@ def test_mission_runs_through_the_secured_router(pki: Path, tmp_path: Path) -> N
         with open(tmp_path / "edge.log", "wb") as edge_log:
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "edge", "--config", str(configs["edge"]),
+                 "--password-file", str(pki / "edge-secure.password"),
                  "--instrument", "secure", "--journal", str(tmp_path / "edge.journal"),
                  "--scene", "circle:12,17,4", "--seed", "1"],
                 cwd=REPO, stdout=edge_log, stderr=subprocess.STDOUT,
             ))
-        session = zenoh.open(_client_config(configs["ground"], 10000, {}))
+        session = zenoh.open(_client_config(configs["ground"], 10000, {},
+                                            _password(pki, "ground")))
         with ZenohReadingSource(session, "secure", "secure-m1", edge_wait_s=30,
                                 timeout_s=60) as source:
             assert source.edge_alive, (tmp_path / "edge.log").read_text()
