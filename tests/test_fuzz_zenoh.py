@@ -36,7 +36,7 @@ from runtimeutil import (
     router_argv,
 )
 
-from protocol.keys import keys
+from protocol.keys import keys, request_id
 from protocol.messages import (
     MeasureRequest,
     Reading,
@@ -174,7 +174,7 @@ class Fuzzer:
         for bad in ({"value": 1e308}, {"joints": [0.0, 1e9, 0.0]}, {"t_read": -1e308},
                     {"time": 1e300}):  # out-of-range forged readings toward the ground
             forged = Reading(
-                mission=MISSION, request_id=request_id(MISSION, n % 20), target_x=1.0,
+                mission=MISSION, request_id=request_id(MISSION, n % 20, nonce=""), target_x=1.0,
                 target_y=1.0, x=1.0, y=1.0, value=0.5, joints=(0.0, 0.0, 0.0),
                 motors=(0.0, 0.0, 0.0), move_time=0.0, t_received=time.time(),
                 t_read=time.time(), sender="edge/sim/forged")
