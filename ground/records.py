@@ -70,6 +70,15 @@ SEARCH_SPACING_CM = 0.5
 """Spacing of the candidate grid while the shape is still searched for, cm."""
 K_HYPOTHESES = 150
 """K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
+MISFIT_ALPHA = 0.05
+"""False-alarm budget of the model check over a whole mission (``ground.science.check``)."""
+BOUNDARY_Z = 3.0
+"""The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
+posterior sds from it (``ground.science.check``)."""
+BOUNDARY_SD_FACTOR = 2.0
+"""... and the parameter's sd is below this many tolerances (early posteriors are not judged)."""
+BOUNDARY_MASS = 0.5
+"""A bound is pressed when, the box widened there, more than this posterior mass lies beyond."""
 
 LOG_DIR = "missions"
 """Directory of a mission log whose path is not given."""
@@ -147,9 +156,12 @@ SUMMARY_SCENE_SHAPE = "model"
 # =============================================================================================
 # Records shared by several others
 
-StopReason = Literal["converged", "max_measurements", "uninformative"]
-"""Why a mission stopped."""
-STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative")
+StopReason = Literal["converged", "max_measurements", "uninformative", "model_misfit",
+                     "prior_boundary"]
+"""Why a mission stopped (``model_misfit``, ``prior_boundary``: the model check failed,
+:mod:`ground.science.check`)."""
+STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative",
+                                        "model_misfit", "prior_boundary")
 
 
 class FieldRecord(TypedDict):

@@ -17,15 +17,37 @@ from ground.records import (
     CONFIRM_N_LIVE,
     DECIDE_MODELS,
     MAX_MEASUREMENTS,
+    MISFIT_ALPHA,
     MODEL,
     N_LIVE,
     SEED,
     TOLERANCE_CM,
 )
 from ground.science.inquiry import CostTerm, InquiryConfig, Reachable, travel_distance
-from ground.science.models import Field, Levels, Model, make_model
+from ground.science.models import Field, Levels, Model, make_model, model_class
 
 DEFAULT_N_LIVE = N_LIVE
+
+
+def check_prior(prior: Any, model: str) -> dict[str, tuple[float, float]]:
+    """The prior box ``{name: (lo, hi)}`` checked against the fitted ``model``'s parameters
+    (ValueError naming the first bad entry: an unknown name, an empty or non-finite range, a
+    size that is not positive); returns it with float pairs."""
+    names = model_class(model)().names
+    out: dict[str, tuple[float, float]] = {}
+    for name, rng in dict(prior or {}).items():
+        if name not in names:
+            raise ValueError(f"prior: {model} has no parameter {name!r} ({', '.join(names)})")
+        try:
+            lo, hi = (float(v) for v in rng)
+        except (TypeError, ValueError):
+            raise ValueError(f"prior: {name} needs a range (lo, hi), got {rng!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"prior: {name}={lo:g}:{hi:g} is not a range (need LO < HI, "
+                             f"finite)")
+        out[name] = (lo, hi)
+    make_model(model, prior=out)  # the model's own checks (e.g. a size must stay > 0)
+    return out
 
 
 @dataclass(frozen=True)
@@ -68,6 +90,11 @@ class MissionConfig:
     mission_id: optional id carried into logs.
     scene: plain description of the simulated scene (``sim.scene.Scene.describe()``), carried
         into logs and figures only; the loop never looks at it.
+    misfit_alpha: false-alarm budget of the model check over the whole mission
+        (:mod:`ground.science.check`; 0 turns the check off).
+    prior: the prior box by parameter name, ``{"x0": (lo, hi), ...}`` (model units), for the
+        fitted model and every compared model that has the parameter; a parameter not named
+        keeps its default range (the paper's: the centre on the field, ``r`` in 1-15 cm).
     """
 
     model: str = MODEL
@@ -88,11 +115,16 @@ class MissionConfig:
     reachable_name: str = "field"
     mission_id: str | None = None
     scene: dict[str, Any] | None = None
+    misfit_alpha: float = MISFIT_ALPHA
+    prior: dict[str, tuple[float, float]] = dfield(default_factory=dict)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "prior", check_prior(self.prior, self.model))
         make_model(self.model)  # raises ValueError naming an unknown model
         for m in self.compare_models:
             make_model(m)
+        if not (math.isfinite(self.misfit_alpha) and 0 <= self.misfit_alpha < 1):
+            raise ValueError(f"mission: misfit_alpha must be in [0, 1), got {self.misfit_alpha}")
         if not (math.isfinite(self.tolerance_cm) and self.tolerance_cm > 0):
             raise ValueError(f"mission: tolerance_cm must be > 0, got {self.tolerance_cm}")
         if int(self.max_measurements) != self.max_measurements or self.max_measurements < 0:
@@ -114,7 +146,9 @@ class MissionConfig:
             raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
 
     def make_model(self, name: str | None = None) -> Model:
-        return make_model(name or self.model, self.levels, self.field)
+        """The model ``name`` (default: the fitted one) with this mission's levels, field and
+        prior box (the parameters of :attr:`prior` it has)."""
+        return make_model(name or self.model, self.levels, self.field, prior=self.prior)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data description (what ``on_start`` observers receive)."""
@@ -136,6 +170,8 @@ class MissionConfig:
             "reachable": self.reachable_name,
             "mission_id": self.mission_id,
             "scene": self.scene,
+            "misfit_alpha": float(self.misfit_alpha),
+            "prior": {k: [float(lo), float(hi)] for k, (lo, hi) in self.prior.items()},
         }
 
     @classmethod
@@ -170,6 +206,8 @@ class MissionConfig:
         kw: dict[str, Any] = dict(d)
         if "compare_models" in kw:
             kw["compare_models"] = tuple(kw["compare_models"])
+        if "prior" in kw:
+            kw["prior"] = {k: (float(v[0]), float(v[1])) for k, v in dict(kw["prior"]).items()}
         return cls(
             levels=Levels(**levels),
             field=Field(tuple(fld.get("x", (0.0, 20.0))), tuple(fld.get("y", (0.0, 30.0)))),
@@ -180,4 +218,4 @@ class MissionConfig:
         )
 
 
-__all__ = ["DEFAULT_N_LIVE", "MissionConfig"]
+__all__ = ["DEFAULT_N_LIVE", "MissionConfig", "check_prior"]

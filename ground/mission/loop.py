@@ -68,6 +68,7 @@ import numpy as np
 from ground.mission.config import MissionConfig
 from ground.mission.sources import Measurement, ReadingSource
 from ground.science import nested
+from ground.science.check import ModelCheck, check_model
 from ground.science.inquiry import (
     CostContext,
     Decision,
@@ -92,7 +93,10 @@ PURPOSE_HYPOTHESES = 2
 PURPOSE_SCORING = 3
 PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
+PURPOSE_BOUNDARY = 6
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
+CHECK_POINTS = 2000
+"""Heaviest weighted posterior points the model check averages over."""
 
 
 def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
@@ -122,6 +126,8 @@ class Step:
     scoring_source, scoring_size: which hypotheses scored the candidates and how many.
     criterion: the inquiry criterion used at this step (``entropy`` or ``variance``).
     inference_s, inquiry_s: compute time of this step (s).
+    model_check: :meth:`ground.science.check.ModelCheck.to_dict` of this step's posterior
+        (statistic, p-value, alarm level, prior-boundary flags, ok, advice).
     """
 
     n: int
@@ -150,6 +156,7 @@ class Step:
     criterion: str
     inference_s: float
     inquiry_s: float
+    model_check: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -167,6 +174,8 @@ class MissionResult:
     timing: ``wall_s`` and per-step lists ``inference_s``, ``inquiry_s`` (s).
     resume_divergences: steps whose recomputed choice differed from a prior reading's request.
     seed, config: the mission's seed and plain configuration.
+    model_check: the final step's model check (:meth:`ground.science.check.ModelCheck.to_dict`;
+        ``stop_reason`` is ``model_misfit`` or ``prior_boundary`` when it failed).
     """
 
     converged: bool
@@ -179,6 +188,7 @@ class MissionResult:
     resume_divergences: list[int]
     seed: int
     config: dict[str, Any]
+    model_check: dict[str, Any] | None = None
 
     def interval_covers(self, truth: Mapping[str, float] | Sequence[float]) -> dict[str, bool]:
         """Is each true parameter inside its 95% credible interval (periodic ones unwrapped)?"""
@@ -518,6 +528,9 @@ class Mission:
         hyp = np.asarray(res.posterior_samples(config.inquiry.k_hypotheses,
                                                step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         models = {config.model: _evidence(res)}
+        check = self._check(res, stats, tol, final=decision.stop)
+        if check.stop_reason is not None:  # the model check failed: stop, saying why
+            decision = StopDecision(True, False, check.stop_reason)
         final = decision.stop
         t1 = time.perf_counter()
 
@@ -553,6 +566,10 @@ class Mission:
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False
+        if final != check.final:  # uninformative, or going on to decide the models:
+            check = self._check(res, stats, tol, final=final)  # judged as what it now is
+            if check.stop_reason is not None:
+                decision, final = StopDecision(True, False, check.stop_reason), True
         t4 = time.perf_counter()
         self._inference_s.append((t1 - t0) + (t3 - t2))
         self._inquiry_s.append((t2 - t1) + (t4 - t3))
@@ -575,6 +592,7 @@ class Mission:
             scoring_size=scoring.weights.size if scoring else 0,
             criterion=choice.criterion if choice else "",
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
+            model_check=check.to_dict(),
         )
         self._step = step
         self._posterior = Posterior(
@@ -586,13 +604,23 @@ class Mission:
         )
         _notify(self._observers, "on_step", step)
         if final:
-            self._finish(stats, tol, decision, models)
+            self._finish(stats, tol, decision, models, check)
         else:
             assert choice is not None
             self._pending = choice.chosen
 
+    def _check(self, res: Any, stats: PosteriorStats, tol: np.ndarray, *, final: bool
+               ) -> ModelCheck:
+        """The model check (:func:`ground.science.check.check_model`) of a step's posterior,
+        judged as the mission's last step when ``final``."""
+        theta, w = top_weight_points(res.theta, res.log_w, CHECK_POINTS)
+        config = self.config
+        return check_model(self._model, self._data, theta, w, stats=stats, tolerances=tol,
+                           final=final, alpha=config.misfit_alpha, n_live=config.n_live,
+                           rng=step_rng(config.seed, self.n, PURPOSE_BOUNDARY))
+
     def _finish(self, stats: PosteriorStats, tol: np.ndarray, decision: StopDecision,
-                models: Mapping[str, Mapping[str, float]]) -> None:
+                models: Mapping[str, Mapping[str, float]], check: ModelCheck) -> None:
         model, config = self._model, self.config
         periods = stats.periods
         params = {}
@@ -616,6 +644,7 @@ class Mission:
             resume_divergences=self._divergences,
             seed=int(config.seed),
             config=config.to_dict(),
+            model_check=check.to_dict(),
         )
         _notify(self._observers, "on_finish", self._result)
 

@@ -20,8 +20,9 @@ Lengths are in cm, angles in degrees.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -144,10 +145,32 @@ class Model:
     levels: Levels = field(default_factory=Levels)
     field: Field = field(default_factory=Field)
     name: str = "model"
+    prior: tuple[tuple[str, float, float], ...] = ()
+    """The prior box: ``(name, low, high)`` replacing a parameter's default range (model
+    units; ``--prior x0=LO:HI``); the default box is the paper's."""
 
     @property
     def params(self) -> tuple[Parameter, ...]:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def _boxed(self, params: tuple[Parameter, ...]) -> tuple[Parameter, ...]:
+        """``params`` with the ranges of :attr:`prior` (ValueError for a name the model does
+        not have, or a size parameter allowed to reach 0)."""
+        if not self.prior:
+            return params
+        box = {name: (lo, hi) for name, lo, hi in self.prior}
+        unknown = sorted(set(box) - {p.name for p in params})
+        if unknown:
+            raise ValueError(f"prior: {self.name} has no parameter {unknown[0]!r} "
+                             f"({', '.join(p.name for p in params)})")
+        out = tuple(Parameter(p.name, p.unit, *box[p.name]) if p.name in box else p
+                    for p in params)
+        size = self.size_parameter
+        for p in out:
+            if p.name == size and not p.low > 0:
+                raise ValueError(f"prior: {p.name} is a size and must stay > 0 {p.unit}, got "
+                                 f"{p.name}={p.low:g}:{p.high:g}")
+        return out
 
     @property
     def ndim(self) -> int:
@@ -355,11 +378,11 @@ class Circle(Model):
 
     @property
     def params(self) -> tuple[Parameter, ...]:
-        return (
+        return self._boxed((
             Parameter("x0", "cm", *self.field.x),
             Parameter("y0", "cm", *self.field.y),
             Parameter("r", "cm", *self.radius),
-        )
+        ))
 
     def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         theta = np.atleast_2d(theta)
@@ -395,12 +418,12 @@ class Square(Model):
 
     @property
     def params(self) -> tuple[Parameter, ...]:
-        return (
+        return self._boxed((
             Parameter("x0", "cm", *self.field.x),
             Parameter("y0", "cm", *self.field.y),
             Parameter("half", "cm", *self.half),
             Parameter("angle", "deg", *self.angle),
-        )
+        ))
 
     def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         theta = np.atleast_2d(theta)
@@ -438,7 +461,16 @@ class Square(Model):
         return "half"
 
 
-def make_model(name: str, levels: Levels | None = None, field: Field | None = None) -> Model:
+def make_model(name: str, levels: Levels | None = None, field: Field | None = None, *,
+               prior: Mapping[str, tuple[float, float]] | None = None) -> Model:
     """Build a registered model by name (``circle``, ``square``, ...: :data:`MODELS`) with the
-    given levels and field."""
-    return model_class(name)(levels=levels or Levels(), field=field or Field())
+    given levels and field; ``prior``: ranges ``{name: (low, high)}`` (model units) replacing
+    the default ones of the parameters this model has (others are ignored, so one box serves
+    several models)."""
+    model = model_class(name)(levels=levels or Levels(), field=field or Field())
+    if prior:
+        names = set(model.names)
+        box = tuple((k, float(lo), float(hi)) for k, (lo, hi) in prior.items() if k in names)
+        model = dataclasses.replace(model, prior=box)
+        model.params  # noqa: B018 - the box's own checks (ValueError naming what is wrong)
+    return model

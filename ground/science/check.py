@@ -1,0 +1,334 @@
+"""The model checks itself: a posterior predictive check of the readings, and a prior-boundary
+check.
+
+An instrument that is confidently wrong is worse than one that says it does not know.  After
+every inference the mission asks two questions of its posterior:
+
+Do the readings look like the model's readings?  (posterior predictive check)
+    The discrepancy of the readings ``d_1..d_m`` under a hypothesis ``theta`` is the sum of
+    squared standardized residuals
+
+        ``D(d, theta) = sum_j ((d_j - mu_j(theta)) / sigma_j(theta))^2``,
+
+    with ``mu_j`` the reading hypothesis ``theta`` predicts at reading j (its level, or the
+    footprint's blend of the levels) and ``sigma_j`` its noise sd.  If the model is right,
+    readings replicated under ``theta`` have ``D(d_rep, theta) ~ chi^2_m`` exactly (Gaussian
+    noise, eq. 8 of Knuth, Erner & Frasso 2007), so the posterior predictive p-value (Gelman,
+    Meng & Stern 1996, eq. 2.8 with a discrepancy that depends on the parameters)
+
+        ``p = P(D(d_rep, theta) >= D(d, theta) | d) = E_theta|d [ Q_chi2(D(d, theta); m) ]``
+
+    is a posterior average of chi-square tail probabilities ``Q``: no replicated data need be
+    simulated.  It is computed over the weighted posterior points of the step's nested-sampling
+    run.  A posterior predictive p-value is conservative (under the model it is more
+    concentrated around 1/2 than a uniform one, Meng 1994), so a small one is a real signal.
+
+    Multiple testing.  The check runs after every inference, so a mission makes many
+    correlated tests.  The alarm level is spent over the mission (Bonferroni, valid whatever
+    the dependence): the step that would end the mission tests at ``alpha / 2``; step ``n``
+    (readings so far) before it tests at ``alpha / 2 / (n (n + 1))``, which sums to
+    ``alpha / 2`` over all ``n >= 1``.  A mission whose model is right therefore ends as
+    ``model_misfit`` with probability at most about ``alpha`` (default 0.05, the pessimistic
+    bound; measured, well below it), while a grossly wrong model (levels off by several
+    sigma) is caught within a few readings, and a subtle one by the end.
+
+Does the posterior press against a bound of the prior?  (prior-boundary check)
+    When the truth lies outside the prior box (a circle whose centre is off the field, under
+    the paper's prior that keeps the centre on it), the posterior squeezes against the bound:
+    the readings the mission chose are those that tell the hypotheses *inside* the box apart,
+    and they fit the best of them well enough (measured: such missions converge, with p-values
+    like any other), so the predictive check alone cannot see it.  The test is a sensitivity
+    analysis.  A bound is a candidate when a settled parameter (``sd < BOUNDARY_SD_FACTOR *
+    tolerance``, so early multimodal posteriors are not judged) has its posterior mean within
+    ``BOUNDARY_Z`` sds of it; the readings are then inferred again with every candidate bound
+    widened (by half the range), and a bound is *pressed* when more than ``BOUNDARY_MASS`` (1/2)
+    of that posterior lies beyond it: the readings prefer the outside, which the box forbade.
+    A truth inside the box, even near its bound, leaves most of the mass inside: a false alarm
+    needs a truth within about a posterior sd of a bound, probability about
+    ``0.4 sd / range`` per bound for a uniform prior.  It costs one nested-sampling run, made
+    only at the step that ends the mission (or raises a misfit) and only near a bound.
+    Periodic parameters (a square's angle) have no bound.
+
+Both are computed by :func:`check_model`; :class:`ModelCheck` holds the result and says what
+to change (``--assume-psf`` / ``--calibrate`` for a misfit, ``--prior NAME=LO:HI`` for a
+bound).  Readings in the model's units; lengths cm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.special import chdtrc
+
+from ground.records import BOUNDARY_MASS, BOUNDARY_SD_FACTOR, BOUNDARY_Z, MISFIT_ALPHA
+from ground.science import nested
+
+# ----------------------------------------------------------------------------------------------
+# The posterior predictive check
+
+
+def discrepancy(mu: np.ndarray, sigma: np.ndarray | float, value: np.ndarray) -> np.ndarray:
+    """``D(d, theta_k) = sum_j ((d_j - mu_kj) / sigma_kj)^2`` for each hypothesis k: ``mu``
+    (K, m) predicted readings, ``sigma`` their noise sd (scalar, (K,) or (K, m)), ``value`` (m,)
+    the readings.  Returns (K,) (dimensionless)."""
+    mu = np.atleast_2d(np.asarray(mu, dtype=float))
+    sig = np.asarray(sigma, dtype=float)
+    if sig.ndim == 1:
+        sig = sig[:, None]
+    z = (np.asarray(value, dtype=float)[None, :] - mu) / sig
+    return np.einsum("kj,kj->k", z, z)
+
+
+def predictive_p_value(d: np.ndarray, weights: np.ndarray, m: int) -> float:
+    """Posterior predictive p-value ``sum_k w_k Q_chi2(D_k; m)`` of discrepancies ``d`` (K,)
+    of ``m`` readings under hypotheses of posterior weights ``weights`` (K,) (normalized here).
+    1 for no readings."""
+    if m <= 0:
+        return 1.0
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    return float(np.clip(w @ chdtrc(float(m), np.asarray(d, dtype=float)), 0.0, 1.0))
+
+
+def misfit_level(n: int, final: bool, alpha: float = MISFIT_ALPHA) -> float:
+    """Alarm level of the check at step ``n`` (readings so far): ``alpha / 2`` at the step that
+    ends the mission (``final``), ``alpha / 2 / (n (n + 1))`` before it (0 for ``n = 0``): the
+    levels of one mission sum to at most ``alpha`` (see the module docstring)."""
+    if n <= 0:
+        return 0.0
+    half = 0.5 * float(alpha)
+    return half if final else half / (n * (n + 1.0))
+
+
+# ----------------------------------------------------------------------------------------------
+# The prior-boundary check
+
+
+@dataclass(frozen=True)
+class BoundaryFlag:
+    """One prior bound the posterior presses against.
+
+    name: parameter; side: ``low`` or ``high``; bound: the prior bound (model units); z: the
+    posterior mean's distance from it in posterior sds; mean, sd: the posterior's; beyond: the
+    posterior mass beyond the bound once the box is widened there (:func:`boundary_test`; nan
+    before that run).
+    """
+
+    name: str
+    side: str
+    bound: float
+    z: float
+    mean: float
+    sd: float
+    beyond: float = math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "side": self.side, "bound": self.bound, "z": self.z,
+                "mean": self.mean, "sd": self.sd, "beyond": self.beyond}
+
+
+def near_bounds(names: Sequence[str], mean: np.ndarray, sd: np.ndarray, low: np.ndarray,
+                high: np.ndarray, periods: np.ndarray, tolerances: np.ndarray, *,
+                z_max: float = BOUNDARY_Z, sd_factor: float = BOUNDARY_SD_FACTOR
+                ) -> list[BoundaryFlag]:
+    """The bounds a settled posterior lies near: parameter i's ``low`` (``high``) when
+    ``(mean - low) / sd`` (``(high - mean) / sd``) is below ``z_max`` while ``sd <
+    sd_factor * tolerance`` (model units; periodic parameters, ``periods`` finite, have no
+    bound)."""
+    out = []
+    for i, name in enumerate(names):
+        s = float(sd[i])
+        if np.isfinite(periods[i]) or not (0 < s < sd_factor * float(tolerances[i])):
+            continue
+        for side, bound, dist in (("low", float(low[i]), float(mean[i]) - float(low[i])),
+                                  ("high", float(high[i]), float(high[i]) - float(mean[i]))):
+            z = dist / s
+            if z < z_max:
+                out.append(BoundaryFlag(name, side, bound, z, float(mean[i]), s))
+    return out
+
+
+def widened(name: str, side: str, low: float, high: float, size: bool = False
+            ) -> tuple[float, float]:
+    """A prior range for parameter ``name`` (``[low, high]``) whose ``side`` bound moves out by
+    half the range, at least 5 units (a ``size`` stays positive: its low bound halves)."""
+    step = max(0.5 * (high - low), 5.0)
+    if side == "low":
+        return (0.5 * low if size else low - step), high
+    return low, high + step
+
+
+def boundary_test(model: Any, data: Any, near: Sequence[BoundaryFlag], *,
+                  rng: np.random.Generator, n_live: int,
+                  mass: float = BOUNDARY_MASS) -> list[BoundaryFlag]:
+    """Which of the ``near`` bounds does the posterior really press against?
+
+    The readings are inferred again (nested sampling, ``n_live`` live points, ``rng``) with
+    every near bound widened (:func:`widened`); a bound is pressed when more than ``mass`` of
+    that posterior lies beyond it: the readings prefer the outside, which the box forbade.  A
+    truth just inside the bound leaves most of the mass inside (the check's false alarms then
+    come from the truths within about a posterior sd of a bound); a truth outside, whose
+    posterior the box had squeezed against the bound, moves out.  Returns the pressed flags,
+    ``beyond`` filled in."""
+    if not near:
+        return []
+    params = {p.name: p for p in model.params}
+    box = {p.name: (p.low, p.high) for p in model.params}
+    for f in near:
+        lo, hi = box[f.name]
+        box[f.name] = widened(f.name, f.side, lo, hi, size=f.name == model.size_parameter)
+    prior = tuple((k, *box[k]) for k in box if (params[k].low, params[k].high) != box[k])
+    merged = {k: (lo, hi) for k, lo, hi in getattr(model, "prior", ())}
+    merged.update({k: (lo, hi) for k, lo, hi in prior})
+    wide = dataclasses.replace(model, prior=tuple((k, lo, hi) for k, (lo, hi) in merged.items()))
+    res = nested.run_nested(wide, data, n_live=n_live, rng=rng)
+    w = np.exp(np.asarray(res.log_w) - np.max(res.log_w))
+    w /= w.sum()
+    theta = np.asarray(res.theta)
+    names = wide.names
+    out = []
+    for f in near:
+        col = theta[:, names.index(f.name)]
+        out_mass = float(w @ (col < f.bound) if f.side == "low" else w @ (col > f.bound))
+        if out_mass > mass:
+            out.append(dataclasses.replace(f, beyond=out_mass))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Both checks together
+
+
+@dataclass(frozen=True)
+class ModelCheck:
+    """The model check of one step.
+
+    n: readings checked; statistic: posterior mean of the discrepancy ``D`` (chi-square like,
+    about ``n`` when the model is right); p_value: the posterior predictive p-value; level:
+    the alarm level it was held against (:func:`misfit_level`); misfit: ``p_value < level``;
+    boundary: the prior bounds pressed against (:class:`BoundaryFlag`); ok: neither;
+    advice: what to change, one line (empty when ok); final: judged as the mission's last step.
+    """
+
+    n: int
+    statistic: float
+    p_value: float
+    level: float
+    misfit: bool
+    boundary: tuple[BoundaryFlag, ...] = field(default_factory=tuple)
+    advice: str = ""
+    final: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return not self.misfit and not self.boundary
+
+    @property
+    def stop_reason(self) -> str | None:
+        """``prior_boundary`` (a bound is pressed: the model cannot reach the truth there, so
+        that is what to fix first), ``model_misfit``, or None when ok."""
+        if self.boundary:
+            return "prior_boundary"
+        if self.misfit:
+            return "model_misfit"
+        return None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The step's, the result's and the summary's ``model_check`` (plain data)."""
+        return {"n": self.n, "statistic": self.statistic, "p_value": self.p_value,
+                "level": self.level, "misfit": self.misfit,
+                "prior_boundary": [b.to_dict() for b in self.boundary], "ok": self.ok,
+                "advice": self.advice, "final": self.final}
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def advice_for(model: Any, misfit: bool, boundary: Sequence[BoundaryFlag],
+               residual_median: float) -> str:
+    """One line naming what to change: for pressed bounds a ``--prior`` box that widens them
+    (:func:`widened`), for a misfit the sensor-model options (the levels and noise when the
+    best hypothesis's median standardized residual ``residual_median`` is 1 or more, i.e. the
+    readings sit off the levels, else the footprint)."""
+    if boundary:
+        box = {p.name: (p.low, p.high) for p in model.params}
+        for b in boundary:
+            box[b.name] = widened(b.name, b.side, *box[b.name],
+                                  size=b.name == model.size_parameter)
+        names = list(dict.fromkeys(b.name for b in boundary))
+        wide = ",".join(f"{k}={_fmt(box[k][0])}:{_fmt(box[k][1])}" for k in names)
+        pressed = ", ".join(f"{b.name} against its {b.side} bound {_fmt(b.bound)}"
+                            for b in boundary)
+        return (f"the posterior presses against the prior box ({pressed}): the truth may lie "
+                f"outside it; widen the box, e.g. --prior {wide}")
+    if misfit:
+        if abs(residual_median) >= 1.0:
+            return ("the readings do not fit the sensor model (they sit off its levels): give "
+                    "the true levels and noise (--assume-levels DW,DB, --assume-noise SIGMA) "
+                    "or let the ground infer them (--calibrate)")
+        return ("the readings do not fit the sensor model (readings between its levels: a "
+                "footprint?): give the sensor's footprint (--assume-psf FWHM) or let the ground "
+                "infer it (--calibrate)")
+    return ""
+
+
+def predict_readings(model: Any, theta: np.ndarray, data: Any
+                     ) -> tuple[np.ndarray, np.ndarray | float]:
+    """Predicted readings (K, m) and their noise sd (scalar, (K,) or (K, m)) of hypotheses
+    ``theta`` at ``data``'s readings (the model's ``predict_readings`` when it has one)."""
+    own = getattr(model, "predict_readings", None)
+    if callable(own):
+        return own(theta, data)
+    return model.predict(theta, data.x, data.y), float(model.levels.sigma)
+
+
+def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *,
+                stats: Any, tolerances: np.ndarray, final: bool, rng: np.random.Generator,
+                n_live: int, alpha: float = MISFIT_ALPHA) -> ModelCheck:
+    """Both checks on the posterior of one step.
+
+    ``model``: the fitted model; ``data``: its readings; ``theta`` (K, d), ``weights`` (K,):
+    weighted posterior points; ``stats``: their :class:`ground.science.inquiry.PosteriorStats`;
+    ``tolerances``: the stopping rule's (d,); ``final``: this step would end the mission
+    (the misfit is tested at ``alpha / 2``, else at the step's share, :func:`misfit_level`).
+    The prior-boundary test (:func:`boundary_test`, one more nested-sampling run with
+    ``n_live`` live points and ``rng``) is made at a final step, or with a misfit (a truth
+    outside the box can make the readings misfit as well; the bound is then what to fix), and
+    only when a settled parameter lies near a bound.  ``alpha = 0`` turns both checks off.
+    """
+    m = len(data)
+    if alpha <= 0 or m == 0:
+        return ModelCheck(n=m, statistic=0.0, p_value=1.0, level=0.0, misfit=False,
+                          final=final)
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    mu, sig = predict_readings(model, theta, data)
+    d = discrepancy(mu, sig, data.value)
+    stat = float(w @ d)
+    p = predictive_p_value(d, w, m)
+    level = misfit_level(m, final, alpha)
+    misfit = bool(p < level)
+    flags: list[BoundaryFlag] = []
+    if final or misfit:
+        near = near_bounds(model.names, stats.mean, stats.sd, model.low, model.high,
+                           stats.periods, tolerances)
+        flags = boundary_test(model, data, near, rng=rng, n_live=n_live)
+    best = int(np.argmin(d))
+    sb = np.asarray(sig, dtype=float)
+    sb = sb[best] if sb.ndim >= 1 and sb.shape[0] == len(theta) else sb
+    resid_med = float(np.median((np.asarray(data.value) - mu[best]) / sb))
+    return ModelCheck(n=m, statistic=stat, p_value=p, level=level, misfit=misfit,
+                      boundary=tuple(flags), advice=advice_for(model, misfit, flags, resid_med),
+                      final=final)
+
+
+__all__ = ["BoundaryFlag", "ModelCheck", "advice_for", "boundary_test", "check_model",
+           "discrepancy", "misfit_level", "near_bounds", "predict_readings",
+           "predictive_p_value", "widened"]
