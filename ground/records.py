@@ -45,6 +45,25 @@ D_BLACK = 0.0
 SIGMA = 0.1
 """Sensor noise standard deviation (sensor units)."""
 
+# the sensor model's broad default priors (``SensorModel.calibrating()``, ``--calibrate``): wide
+# enough for a LEGO light sensor scaled so that white reads about 1 and black about 0, and for the
+# simulated scenes of the issue-12 goals (d_white 0.5-0.9, d_black 0.05-0.4, sigma 0.03-0.12,
+# FWHM 0.3-2.5 cm), which sit well inside them
+D_WHITE_PRIOR = (0.3, 1.2)
+"""Uniform prior range of an inferred level on white (sensor units)."""
+D_BLACK_PRIOR = (-0.1, 0.6)
+"""Uniform prior range of an inferred level on black (sensor units)."""
+SIGMA_PRIOR = (0.01, 0.3)
+"""Uniform prior range of an inferred noise sd (sensor units)."""
+PSF_FWHM_PRIOR = (0.0, 3.5)
+"""Uniform prior range of an inferred footprint FWHM, cm (0: a point)."""
+PATCHES = ((5.0, -4.0, "white"), (15.0, -4.0, "black"))
+"""Calibration reference patches of the simulated workspace: (x cm, y cm, colour), 4 cm below the
+field's lower edge, within the default arm's reach (``protocol.kinematics``)."""
+CALIBRATION_COST = 1.0
+"""Cost of a reading on a reference patch, in field readings: a candidate's score is its expected
+information divided by its cost in readings (a field reading costs 1)."""
+
 MODEL = "circle"
 """Hypothesis family fitted by default."""
 COMPARE_MODELS = ("circle", "square")
@@ -207,8 +226,15 @@ class MissionConfigRecord(TypedDict):
 
     #: Hypothesis family fitted (``circle`` or ``square``).
     model: str
-    #: Sensor levels and noise.
+    #: Sensor levels and noise (the truth's, or what the ground is told when ``sensor`` is
+    #: None).
     levels: LevelsRecord
+    #: The sensor model (``ground.science.sensor.SensorModel.to_dict()``: each of ``d_white``,
+    #: ``d_black``, ``sigma``, ``psf_fwhm`` as ``{"value"}`` or ``{"low", "high"}``); None: the
+    #: point sensor with ``levels`` known (configs before issue 12 have no such field).
+    sensor: NotRequired[dict[str, dict[str, float]] | None]
+    #: Calibration reference patches the ground may read: ``{"x_cm", "y_cm", "colour"}``.
+    patches: NotRequired[list[dict[str, Any]]]
     #: The field, cm.
     field: FieldRecord
     #: Stopping tolerance on every posterior sd, cm.
@@ -318,8 +344,11 @@ class StepRecord(TypedDict):
     #: Which hypotheses scored the candidates, and how many.
     scoring_source: str
     scoring_size: int
-    #: Inquiry criterion used (``entropy``, ``variance`` or ``discriminate``).
+    #: Inquiry criterion used (``entropy``, ``variance``, ``discriminate`` or ``information``:
+    #: mutual information under a sensor model with a footprint or inferred parameters).
     criterion: str
+    #: The chosen point is a calibration patch (logs before issue 12 have no such field).
+    calibration: NotRequired[bool]
     #: Compute time of this step's inference and inquiry, s.
     inference_s: float
     inquiry_s: float
@@ -338,7 +367,8 @@ class ReadingRecord(TypedDict):
     #: Where the ground asked for it, cm.
     requested_x: float | None
     requested_y: float | None
-    #: What else the source knows (request id, joint angles in degrees, ...).
+    #: What else the source knows (request id, joint angles in degrees, ...); a reading of a
+    #: calibration patch has ``calibration: true`` and ``patch: "white"|"black"``.
     extras: dict[str, Any]
 
 

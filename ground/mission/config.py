@@ -24,6 +24,7 @@ from ground.records import (
 )
 from ground.science.inquiry import CostTerm, InquiryConfig, Reachable, travel_distance
 from ground.science.models import Field, Levels, Model, make_model
+from ground.science.sensor import Patch, SensorModel
 
 DEFAULT_N_LIVE = N_LIVE
 
@@ -65,6 +66,15 @@ class MissionConfig:
     evidence_every_step: compute every compared model's evidence at every step (slower).
     reachable: ``reachable(x, y) -> bool mask`` of the arm's workspace (default: the field);
         ``reachable_name`` describes it in logs.
+    sensor: what the ground believes about its sensor (:class:`ground.science.sensor.
+        SensorModel`: levels, noise and footprint, each known or inferred); None means
+        ``SensorModel.from_levels(levels)``, the point sensor with known levels (the plateau
+        path, as before issue 12).  Inferred sensor parameters are fitted with the shape and
+        reported beside its parameters.
+    patches: calibration reference patches of known colour the ground may read (off the field,
+        reachable); a reading of one is a candidate when some level or the noise is inferred,
+        and competes with field readings on expected information per unit cost
+        (``InquiryConfig.calibration_cost``).
     mission_id: optional id carried into logs.
     scene: plain description of the simulated scene (``sim.scene.Scene.describe()``), carried
         into logs and figures only; the loop never looks at it.
@@ -88,8 +98,20 @@ class MissionConfig:
     reachable_name: str = "field"
     mission_id: str | None = None
     scene: dict[str, Any] | None = None
+    sensor: SensorModel | None = None
+    patches: tuple[Patch, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.sensor is not None and not isinstance(self.sensor, SensorModel):
+            raise ValueError(f"mission: sensor must be a SensorModel or None, got "
+                             f"{type(self.sensor).__name__}")
+        object.__setattr__(self, "patches", tuple(self.patches))
+        for p in self.patches:
+            if not isinstance(p, Patch):
+                raise ValueError(f"mission: patches must be Patch values, got {p!r}")
+            if bool(self.field.contains(p.x_cm, p.y_cm)):
+                raise ValueError(f"mission: patch at ({p.x_cm}, {p.y_cm}) cm lies on the field; "
+                                 f"a reference patch must be off it")
         make_model(self.model)  # raises ValueError naming an unknown model
         for m in self.compare_models:
             make_model(m)
@@ -113,8 +135,14 @@ class MissionConfig:
         if not (math.isfinite(self.confirm_margin) and self.confirm_margin >= 1):
             raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
 
+    @property
+    def sensor_model(self) -> SensorModel:
+        """The sensor model in force: ``sensor``, or the point sensor with ``levels`` known."""
+        return self.sensor if self.sensor is not None else SensorModel.from_levels(self.levels)
+
     def make_model(self, name: str | None = None) -> Model:
-        return make_model(name or self.model, self.levels, self.field)
+        """The model ``name`` (default: the fitted one) with this mission's sensor and field."""
+        return make_model(name or self.model, self.levels, self.field, sensor=self.sensor)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data description (what ``on_start`` observers receive)."""
@@ -136,6 +164,8 @@ class MissionConfig:
             "reachable": self.reachable_name,
             "mission_id": self.mission_id,
             "scene": self.scene,
+            "sensor": None if self.sensor is None else self.sensor.to_dict(),
+            "patches": [p.to_dict() for p in self.patches],
         }
 
     @classmethod
@@ -162,6 +192,8 @@ class MissionConfig:
                              f"{reachable_name!r}")
         fld = d.pop("field", None) or {}
         levels = d.pop("levels", None) or {}
+        sensor = d.pop("sensor", None)
+        patches = tuple(Patch.from_dict(p) for p in d.pop("patches", None) or ())
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(k for k in d if k not in names)
         if unknown:
@@ -176,6 +208,8 @@ class MissionConfig:
             inquiry=InquiryConfig(costs=tuple(costs), **inq),
             reachable=None,
             reachable_name=reachable_name or "field",
+            sensor=None if sensor is None else SensorModel.from_dict(sensor),
+            patches=patches,
             **kw,
         )
 

@@ -84,6 +84,7 @@ from ground.science.inquiry import (
     top_weight_points,
 )
 from ground.science.models import Data, Model
+from ground.science.sensor import Patch
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
 PURPOSE_INFER = 0
@@ -120,8 +121,11 @@ class Step:
     chosen_information: its expected information (nats).
     stop, converged, stop_reason: the stopping decision (reason None while going on).
     scoring_source, scoring_size: which hypotheses scored the candidates and how many.
-    criterion: the inquiry criterion used at this step (``entropy`` or ``variance``).
+    criterion: the inquiry criterion used at this step (``entropy``, ``variance``,
+        ``discriminate`` or ``information``).
     inference_s, inquiry_s: compute time of this step (s).
+    calibration: the chosen point is a calibration reference patch (its reading is marked
+        ``extras["calibration"] = True``).
     """
 
     n: int
@@ -150,6 +154,7 @@ class Step:
     criterion: str
     inference_s: float
     inquiry_s: float
+    calibration: bool = False
 
 
 @dataclass(frozen=True)
@@ -410,6 +415,7 @@ class Mission:
         self._step: Step | None = None
         self._posterior: Posterior | None = None
         self._pending: tuple[float, float] | None = None
+        self._pending_patch: Patch | None = None
         self._result: MissionResult | None = None
 
     # ---- state
@@ -493,16 +499,44 @@ class Mission:
                     self._divergences.append(n)
                 self._record(meas)
 
+    def _patch_of(self, meas: Measurement) -> Patch | None:
+        """The calibration patch a reading was taken on: the pending choice's, or (a prior
+        reading) the one its extras name, matched by colour and requested point."""
+        if self._pending_patch is not None:
+            return self._pending_patch
+        ex = meas.extras or {}
+        if not ex.get("calibration"):
+            return None
+        colour = ex.get("patch")
+        req = (meas.requested_x, meas.requested_y)
+        for p in self.config.patches:
+            if (colour in (None, p.colour)) and req == (p.x_cm, p.y_cm):
+                return p
+        if colour in ("white", "black"):
+            x, y = meas.point
+            return Patch(x, y, colour)
+        raise ValueError(f"mission: reading {self.n + 1} is marked as a calibration reading but "
+                         f"names no patch colour and matches none of the configured patches")
+
     def _record(self, meas: Measurement) -> None:
+        patch = self._patch_of(meas)
+        if patch is not None:
+            meas = dataclasses.replace(meas, extras={**(meas.extras or {}), "calibration": True,
+                                                     "patch": patch.colour})
         px, py = meas.point
-        self._data = self._data.append(px, py, meas.value)
+        self._data = self._data.append(px, py, meas.value,
+                                       None if patch is None else patch.white_fraction)
         self._measurements.append(meas)
         self._pending = None
+        self._pending_patch = None
         _notify(self._observers, "on_reading", self.n, meas)
 
     def _run_step(self) -> None:
         """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
-        config, model, data = self.config, self._model, self._data
+        config, model = self.config, self._model
+        # readings of a calibration patch inform only inferred sensor parameters; with none,
+        # their likelihood is a constant and the plateau path is given the field's readings
+        data = self._data if model.sensor is not None else self._data.field_only()
         n = self.n
         other_models = self._other_models
         # ---- inference on the readings so far
@@ -575,6 +609,7 @@ class Mission:
             scoring_size=scoring.weights.size if scoring else 0,
             criterion=choice.criterion if choice else "",
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
+            calibration=bool(not final and choice is not None and choice.chosen_patch is not None),
         )
         self._step = step
         self._posterior = Posterior(
@@ -590,6 +625,7 @@ class Mission:
         else:
             assert choice is not None
             self._pending = choice.chosen
+            self._pending_patch = choice.chosen_patch
 
     def _finish(self, stats: PosteriorStats, tol: np.ndarray, decision: StopDecision,
                 models: Mapping[str, Mapping[str, float]]) -> None:

@@ -120,26 +120,29 @@ SCENE_PURPOSE = 2**31 - 1
 
 
 def simulated_scene(model: str, theta: Sequence[float], levels: Levels | None = None,
-                    fld: Field | None = None) -> Any:
+                    fld: Field | None = None, psf_fwhm: float = 0.0) -> Any:
     """A :class:`sim.scene.Scene` with the simulated shape registered under ``model``'s name
     (:func:`sim.scene.make_shape`; ``circle``: x0, y0, r; ``square``: x0, y0, half, angle_deg;
-    the parameters in the order of the ground's model) and the given levels and field."""
+    the parameters in the order of the ground's model; extra trailing values, e.g. a sensor
+    model's parameters, are ignored), the given levels and field, and a Gaussian footprint of
+    FWHM ``psf_fwhm`` cm (0: a point sensor)."""
     from sim.scene import Scene, make_shape
 
     lv = levels or Levels()
     fld = fld or Field()
     shape = make_shape(model, [float(v) for v in theta])
     return Scene(shape, d_white=lv.d_white, d_black=lv.d_black, sigma=lv.sigma,
-                 field_x=tuple(fld.x), field_y=tuple(fld.y))
+                 psf_width=float(psf_fwhm), field_x=tuple(fld.x), field_y=tuple(fld.y))
 
 
 def prior_scene(model: str, seed: int, levels: Levels | None = None,
-                fld: Field | None = None) -> Any:
+                fld: Field | None = None, psf_fwhm: float = 0.0) -> Any:
     """A scene whose shape is drawn from ``model``'s prior with ``default_rng([seed,
-    SCENE_PURPOSE])`` (independent of the mission's own random choices)."""
+    SCENE_PURPOSE])`` (independent of the mission's own random choices), with a footprint of
+    FWHM ``psf_fwhm`` cm."""
     m = make_model(model, levels, fld)
     theta = m.sample_prior(1, np.random.default_rng([int(seed), SCENE_PURPOSE]))[0]
-    return simulated_scene(model, theta, levels, fld)
+    return simulated_scene(model, theta, levels, fld, psf_fwhm)
 
 
 __all__ = [

@@ -55,6 +55,7 @@ from ground.records import K_HYPOTHESES, SEARCH_SPACING_CM, SPACING_CM
 from ground.science.entropy import MixtureEntropy, histogram_entropy
 from ground.science.models import Data, Field, Model
 from ground.science.nested import weighted_quantile
+from ground.science.sensor import Patch
 
 Reachable = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``reachable(x_cm, y_cm) -> bool mask``: points the arm can put its sensor on."""
@@ -583,6 +584,8 @@ class Decision:
     w, information, score: per candidate (see :class:`Scored`).
     index: the chosen candidate; chosen: its (x, y) in cm; scoring_source and scoring_size:
     which hypotheses scored it and how many; criterion: the criterion used at this step.
+    patches: calibration reference patches scored as candidates; they are the last
+    ``len(patches)`` candidates (after the field's), in order.
     """
 
     x: np.ndarray
@@ -596,10 +599,17 @@ class Decision:
     scoring_source: str
     scoring_size: int
     criterion: str = "entropy"
+    patches: tuple[Patch, ...] = ()
 
     @property
     def chosen(self) -> tuple[float, float]:
         return float(self.x[self.index]), float(self.y[self.index])
+
+    @property
+    def chosen_patch(self) -> Patch | None:
+        """The calibration patch chosen, or None when the chosen point is on the field."""
+        k = self.index - (len(self.x) - len(self.patches))
+        return self.patches[k] if k >= 0 else None
 
     @property
     def best_information(self) -> float:

@@ -27,7 +27,8 @@ from typing import TypeVar
 
 import numpy as np
 
-from ground.records import D_BLACK, D_WHITE, FIELD_X, FIELD_Y, RADIUS, SIGMA
+from ground.records import FIELD_X, FIELD_Y, RADIUS
+from ground.science.sensor import Levels, SensorModel
 
 
 @dataclass(frozen=True)
@@ -55,26 +56,6 @@ class Parameter:
 
 
 @dataclass(frozen=True)
-class Levels:
-    """Sensor levels: expected reading on white and on black, and the noise sd (reading units)."""
-
-    d_white: float = D_WHITE
-    d_black: float = D_BLACK
-    sigma: float = SIGMA
-
-    def __post_init__(self) -> None:
-        for name in ("d_white", "d_black", "sigma"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"levels: {name} must be finite, got {getattr(self, name)}")
-        if not self.sigma > 0:
-            raise ValueError(f"levels: sigma must be > 0, got {self.sigma}")
-        if self.d_white == self.d_black:
-            raise ValueError(
-                "levels: d_white and d_black must differ, or no reading is informative"
-            )
-
-
-@dataclass(frozen=True)
 class Field:
     """The rectangular field in cm."""
 
@@ -96,11 +77,17 @@ class Field:
 
 @dataclass(frozen=True)
 class Data:
-    """Readings ``value`` taken at points (``x``, ``y``) in cm; all three arrays have shape (m,)."""
+    """Readings ``value`` taken at points (``x``, ``y``) in cm; all arrays have shape (m,).
+
+    ``known_f``: for a reading of a calibration patch, the known white fraction of its footprint
+    (1 on a white patch, 0 on a black one), NaN for a reading of the field; None when every
+    reading is of the field.
+    """
 
     x: np.ndarray
     y: np.ndarray
     value: np.ndarray
+    known_f: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         arrays = {}
@@ -121,6 +108,15 @@ class Data:
                 f"data: x, y and value lengths differ "
                 f"({len(arrays['x'])}, {len(arrays['y'])}, {len(arrays['value'])})"
             )
+        if self.known_f is not None:
+            k = np.atleast_1d(np.asarray(self.known_f, dtype=float))
+            if k.shape != arrays["value"].shape:
+                raise ValueError(f"data: known_f has shape {k.shape}, the readings "
+                                 f"{arrays['value'].shape}")
+            ok = np.isnan(k) | (k == 0.0) | (k == 1.0)
+            if not ok.all():
+                raise ValueError("data: known_f must be 1 (white patch), 0 (black patch) or NaN")
+            object.__setattr__(self, "known_f", k if (~np.isnan(k)).any() else None)
 
     def __len__(self) -> int:
         return len(self.value)
@@ -129,9 +125,34 @@ class Data:
     def empty(cls) -> Data:
         return cls(np.empty(0), np.empty(0), np.empty(0))
 
-    def append(self, x: float, y: float, value: float) -> Data:
-        """Return a new ``Data`` with one more reading."""
-        return Data(np.append(self.x, x), np.append(self.y, y), np.append(self.value, value))
+    @property
+    def n_patch(self) -> int:
+        """Number of calibration-patch readings."""
+        return 0 if self.known_f is None else int((~np.isnan(self.known_f)).sum())
+
+    @property
+    def on_patch(self) -> np.ndarray:
+        """Boolean (m,): is reading j a calibration-patch reading."""
+        if self.known_f is None:
+            return np.zeros(len(self), bool)
+        return ~np.isnan(self.known_f)
+
+    def field_only(self) -> Data:
+        """The readings of the field (calibration-patch readings left out)."""
+        if self.known_f is None:
+            return self
+        keep = ~self.on_patch
+        return Data(self.x[keep], self.y[keep], self.value[keep])
+
+    def append(self, x: float, y: float, value: float, known_f: float | None = None) -> Data:
+        """Return a new ``Data`` with one more reading (``known_f``: 1 or 0 for a reading of a
+        white or black calibration patch, None for one of the field)."""
+        kf = None
+        if known_f is not None or self.known_f is not None:
+            old = self.known_f if self.known_f is not None else np.full(len(self), np.nan)
+            kf = np.append(old, np.nan if known_f is None else float(known_f))
+        return Data(np.append(self.x, x), np.append(self.y, y), np.append(self.value, value),
+                    kf)
 
 
 @dataclass(frozen=True)
@@ -144,6 +165,18 @@ class Model:
     levels: Levels = field(default_factory=Levels)
     field: Field = field(default_factory=Field)
     name: str = "model"
+    sensor: SensorModel | None = None
+
+    def __post_init__(self) -> None:
+        s = self.sensor
+        if s is None:
+            return
+        if not isinstance(s, SensorModel):
+            raise ValueError(f"model: sensor must be a SensorModel or None, got {s!r}")
+        if s.levels is not None:
+            object.__setattr__(self, "levels", s.levels)
+        if s.is_point_known:  # the paper's sensor: the two-level plateau path, as without one
+            object.__setattr__(self, "sensor", None)
 
     @property
     def params(self) -> tuple[Parameter, ...]:  # pragma: no cover - abstract
@@ -438,7 +471,9 @@ class Square(Model):
         return "half"
 
 
-def make_model(name: str, levels: Levels | None = None, field: Field | None = None) -> Model:
+def make_model(name: str, levels: Levels | None = None, field: Field | None = None,
+               sensor: SensorModel | None = None) -> Model:
     """Build a registered model by name (``circle``, ``square``, ...: :data:`MODELS`) with the
-    given levels and field."""
-    return model_class(name)(levels=levels or Levels(), field=field or Field())
+    given levels, field and sensor model (None: the point sensor with ``levels`` known; a
+    sensor model's known levels replace ``levels``)."""
+    return model_class(name)(levels=levels or Levels(), field=field or Field(), sensor=sensor)
