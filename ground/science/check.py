@@ -285,7 +285,13 @@ def predict_readings(model: Any, theta: np.ndarray, data: Any
     own = getattr(model, "predict_readings", None)
     if callable(own):
         return own(theta, data)
-    return model.predict(theta, data.x, data.y), float(model.levels.sigma)
+    mu = model.predict(theta, data.x, data.y)
+    kf = getattr(data, "known_f", None)
+    if kf is not None:  # a calibration patch reads its own colour's level
+        lv = model.levels
+        on = ~np.isnan(kf)
+        mu[:, on] = lv.d_black + (lv.d_white - lv.d_black) * kf[on]
+    return mu, float(model.levels.sigma)
 
 
 def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *,
