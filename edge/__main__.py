@@ -213,6 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         journal,
         kinematics=kin,
         field=((fx0, fx1), (fy0, fy1)),
+        patches=[(p.x, p.y, p.radius) for p in scene.patches],
         sender=f"edge/{instrument}/{secrets.token_hex(4)}",
         heartbeat=args.heartbeat,
         cache_samples=args.cache,

@@ -32,7 +32,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from edge.driver import Driver, DriverError, EmergencyStopped
 from edge.journal import Accepted, Journal
@@ -87,8 +87,9 @@ class Executor:
     ``publish(msg)`` is called (from any executor thread) with every outgoing, already stamped
     :class:`Reading`, :class:`Rejection` and :class:`Status`.  ``kinematics`` defaults to the
     driver's own (``driver.kinematics``) so validation and motion use one geometry.
-    ``field`` bounds the targets (cm).  ``max_queue`` caps waiting requests (further ones get
-    ``queue_full``).
+    ``field`` bounds the targets (cm); ``patches``: discs ``(x, y, radius)`` (cm) off the field
+    whose points are accepted too (calibration reference patches).  ``max_queue`` caps waiting
+    requests (further ones get ``queue_full``).
     """
 
     def __init__(
@@ -99,6 +100,7 @@ class Executor:
         publish: Callable[[Message], None],
         kinematics: Kinematics | None = None,
         field: Field = ((0.0, 20.0), (0.0, 30.0)),
+        patches: Sequence[tuple[float, float, float]] = (),
         sequencer: Sequencer | None = None,
         max_queue: int = 4096,
     ) -> None:
@@ -106,6 +108,7 @@ class Executor:
         self.journal = journal
         self.kinematics = kinematics or getattr(driver, "kinematics", None) or Kinematics()
         self.field = field
+        self.patches = tuple((float(px), float(py), float(pr)) for px, py, pr in patches)
         self.sequencer = sequencer or Sequencer("edge")
         self.max_queue = int(max_queue)
         self._publish_raw = publish
@@ -296,7 +299,8 @@ class Executor:
                 self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
                 return
             (x0, x1), (y0, y1) = self.field
-            if not (x0 <= x <= x1 and y0 <= y <= y1):
+            on_patch = any(math.hypot(x - px, y - py) <= pr for px, py, pr in self.patches)
+            if not (x0 <= x <= x1 and y0 <= y <= y1) and not on_patch:
                 self._final_rejection(
                     rid,
                     mission,

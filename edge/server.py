@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+from collections.abc import Sequence
 
 import zenoh
 import zenoh.ext as zext
@@ -63,6 +64,7 @@ class EdgeServer:
         *,
         kinematics: Kinematics | None = None,
         field: Field = ((0.0, 20.0), (0.0, 30.0)),
+        patches: Sequence[tuple[float, float, float]] = (),
         sender: str | None = None,
         heartbeat: float = 1.0,
         cache_samples: int = 10000,
@@ -83,6 +85,7 @@ class EdgeServer:
             publish=self._publish,
             kinematics=kinematics,
             field=field,
+            patches=patches,
             sequencer=self.sequencer,
         )
         self._inbox: queue.Queue[tuple[str, bytes] | None] = queue.Queue(max_inbox)

@@ -16,7 +16,8 @@ Spelling, one per quantity:
 * the name of the true shape of a simulated scene is ``shape`` in the logs (as
   ``sim.scene.Scene.describe()`` gives it; a scene map spelling it ``model`` is upgraded when
   read, :data:`OLD_SCENE_KEYS`), and ``model`` in the summary JSON's ``scene`` field only
-  (:data:`SUMMARY_SCENE_SHAPE`): that file is a published contract (version 1) and keeps it.
+  (:data:`SUMMARY_SCENE_SHAPE`): that file is a published contract (versions 1 and 2) and
+  keeps it.
 
 Units: lengths in cm, angles in degrees, log evidences and information in nats, times in
 seconds (``*_s``), wall-clock stamps in seconds (``time``) or nanoseconds (``*_ns``) since the
@@ -57,9 +58,11 @@ SIGMA_PRIOR = (0.01, 0.3)
 """Uniform prior range of an inferred noise sd (sensor units)."""
 PSF_FWHM_PRIOR = (0.0, 3.5)
 """Uniform prior range of an inferred footprint FWHM, cm (0: a point)."""
-PATCHES = ((5.0, -4.0, "white"), (15.0, -4.0, "black"))
-"""Calibration reference patches of the simulated workspace: (x cm, y cm, colour), 4 cm below the
-field's lower edge, within the default arm's reach (``protocol.kinematics``)."""
+PATCHES = ((5.0, -10.0, "white"), (15.0, -10.0, "black"))
+"""Calibration reference patches of the simulated workspace: (x cm, y cm, colour), the centres of
+cards of radius 5 cm whose edge is 5 cm below the field's lower edge (so a footprint read at a
+centre sees only the card, and one read on the field does not see it), within the default arm's
+reach (``protocol.kinematics``); ``sim.scene.DEFAULT_PATCHES`` places the same cards."""
 CALIBRATION_COST = 1.0
 """Cost of a reading on a reference patch, in field readings: a candidate's score is its expected
 information divided by its cost in readings (a field reading costs 1)."""
@@ -169,8 +172,8 @@ OLD_EVIDENCE_KEYS = {"log_z": "log_evidence", "log_z_err": "log_evidence_err"}
 OLD_SCENE_KEYS = {"model": "shape"}
 """Old -> current keys of a :class:`SceneRecord` (a scene described as the summary does)."""
 SUMMARY_SCENE_SHAPE = "model"
-"""Key of the true shape's name in the summary's ``scene`` (version 1 contract; the logs say
-``shape``)."""
+"""Key of the true shape's name in the summary's ``scene`` (the summary's contract since
+version 1; the logs say ``shape``)."""
 
 # =============================================================================================
 # Records shared by several others
@@ -449,9 +452,11 @@ class EventRecord(TypedDict):
 
 
 # =============================================================================================
-# The summary JSON (``ii mission --summary``), version 1
+# The summary JSON (``ii mission --summary``), version 2 (version 1 files are still read)
 
-SUMMARY_VERSION = 1
+SUMMARY_VERSION = 2
+SUMMARY_VERSIONS = (1, 2)
+"""Summary versions :func:`ground.mission.summary.validate_summary` accepts."""
 
 
 class SummaryScene(TypedDict):
@@ -469,7 +474,8 @@ class SummaryScene(TypedDict):
 
 
 class SummaryParam(TypedDict):
-    """One parameter of the summary's estimate (model units)."""
+    """One parameter of the summary's estimate (model units; a sensor parameter's are reading
+    units, ``psf_fwhm`` cm)."""
 
     mean: float
     sd: float
@@ -484,6 +490,8 @@ class SummaryParam(TypedDict):
 
 class SummaryEstimate(TypedDict):
     model: str
+    #: The shape's parameters, then (version 2) every inferred sensor parameter by name:
+    #: ``d_white``, ``d_black``, ``sigma`` (reading units), ``psf_fwhm`` (cm).
     params: dict[str, SummaryParam]
 
 
@@ -493,6 +501,8 @@ class SummaryMeasurement(TypedDict):
     x: float
     y: float
     value: float
+    #: A reading of a calibration reference patch (version 2; absent on field readings).
+    calibration: NotRequired[bool]
 
 
 class SummaryTiming(TypedDict):
@@ -501,6 +511,41 @@ class SummaryTiming(TypedDict):
     wall_s: float
     inference_s_median: float
     inquiry_s_median: float
+
+
+class SummaryBoundary(TypedDict):
+    """A prior bound the final posterior presses against (``ground.science.check``)."""
+
+    #: Parameter, ``low`` or ``high``, and the bound (model units).
+    name: str
+    side: str
+    bound: float
+    #: The posterior mean's distance from the bound in posterior sds.
+    z: float
+    #: Posterior mass beyond the bound once the box is widened there.
+    beyond: NotRequired[float]
+
+
+class SummaryModelCheck(TypedDict):
+    """The final model check (version 2): the posterior predictive check of the readings and
+    the prior-boundary check."""
+
+    #: Posterior mean of the sum of squared standardized residuals (about ``n`` if the model
+    #: is right) and its posterior predictive p-value.
+    statistic: float
+    p_value: float
+    #: The alarm level the p-value was held against.
+    level: float
+    #: Readings checked.
+    n: int
+    #: p_value below level.
+    misfit: bool
+    #: The bounds pressed against (empty: none).
+    prior_boundary: list[SummaryBoundary]
+    #: Neither a misfit nor a pressed bound.
+    ok: bool
+    #: What to change (empty when ok).
+    advice: str
 
 
 class Summary(TypedDict):
@@ -518,6 +563,8 @@ class Summary(TypedDict):
     measurements: list[SummaryMeasurement]
     timing: SummaryTiming
     seed: int
+    #: The final model check (version 2).
+    model_check: NotRequired[SummaryModelCheck]
 
 
 # =============================================================================================

@@ -21,6 +21,20 @@ Shapes are registered by name (:func:`register_shape`, :data:`SHAPES`): :func:`p
 dataclass whose fields are its parameters, in the order of the ground's model of the same name,
 with ``name``, ``params``, ``inside`` and, for a point-spread function, ``coverage``).
 
+Calibration reference patches (:class:`ReferencePatch`, :data:`DEFAULT_PATCHES`): cards of known
+colour, discs of radius :data:`PATCH_RADIUS` cm lying *on top* of everything, off the field and
+within the arm's reach: a white one centred at (5, -10) and a black one at (15, -10) cm, 5 cm
+below the field's lower edge (the ground's default mission lists the same points,
+``ground.records.PATCHES``; the simulator does not import the ground).  A point sensor inside a
+patch reads the patch's level.  With a footprint, the white fraction is ``f = f_shape (1 - m) +
+m_white``, where ``m`` is the footprint's mass on the patches and ``m_white`` its mass on the
+white ones (disc masses, non-central chi-square as above); this treats the shape and the cards
+as independent within the footprint, exact where the footprint meets only one of them, which is
+everywhere a mission reads (the field's points are 5 cm from a card, the cards' centres 5 cm
+from their edge: at FWHM 2.5 cm the footprint's mass on the card read at its centre is
+1 - 1.5e-5, at 3.5 cm 0.9965, and the mass of a field reading's footprint on a card is below
+4e-4).
+
 A reading is the level plus Gaussian noise of standard deviation ``sigma``.  :class:`Sensor` makes
 reading number ``k`` from ``numpy.random.default_rng([seed, k])``, so the same seed gives the same
 readings in the same order whatever process takes them (an edge restarted from its journal resumes
@@ -190,12 +204,61 @@ class SquareShape:
         return np.clip(fu * fv, 0.0, 1.0)
 
 
+PATCH_RADIUS = 5.0
+"""Radius of a calibration reference patch, cm (large enough that a footprint of FWHM up to
+2.5 cm read at its centre sees nothing else)."""
+PATCH_COLOURS = ("white", "black")
+
+
+@dataclass(frozen=True)
+class ReferencePatch:
+    """A calibration reference card of known ``colour`` (``white`` or ``black``): a disc of
+    radius ``radius`` cm centred at (``x``, ``y``) cm, lying on top of the field and the shape."""
+
+    x: float
+    y: float
+    colour: str
+    radius: float = PATCH_RADIUS
+
+    def __post_init__(self) -> None:
+        for n in ("x", "y", "radius"):
+            object.__setattr__(self, n, _finite(f"patch {n}", getattr(self, n)))
+        if self.colour not in PATCH_COLOURS:
+            raise ValueError(f"scene: patch colour must be white or black, got {self.colour!r}")
+        if not self.radius > 0:
+            raise ValueError(f"scene: patch radius must be > 0 cm, got {self.radius}")
+
+    def inside(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask (m,): points on the card, edge included."""
+        return CircleShape(self.x, self.y, self.radius).inside(x, y)
+
+    def coverage(self, x: np.ndarray, y: np.ndarray, s: float) -> np.ndarray:
+        """Mass (m,) of an isotropic Gaussian footprint of sd ``s`` cm on the card (0 beyond
+        ``radius + 8 s`` from its centre, where it is below 1e-14)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        out = np.zeros(x.shape)
+        near = np.hypot(x - self.x, y - self.y) < self.radius + 8.0 * s
+        if near.any():
+            out[near] = CircleShape(self.x, self.y, self.radius).coverage(x[near], y[near], s)
+        return out
+
+    def describe(self) -> dict:
+        return {"x": self.x, "y": self.y, "colour": self.colour, "radius": self.radius}
+
+
+DEFAULT_PATCHES = (ReferencePatch(5.0, -10.0, "white"), ReferencePatch(15.0, -10.0, "black"))
+"""The simulated workspace's calibration patches (cm): white at (5, -10), black at (15, -10)."""
+
+
 @dataclass(frozen=True)
 class Scene:
     """A shape, the sensor levels on white and black, its noise sd, and its footprint width.
 
     ``d_white``, ``d_black``, ``sigma`` are in sensor units; ``psf_width`` is the FWHM of the
-    Gaussian footprint in cm (0 = a point sensor); ``field_x``, ``field_y`` bound the field in cm.
+    Gaussian footprint in cm (0 = a point sensor); ``field_x``, ``field_y`` bound the field in cm;
+    ``patches``: the calibration reference patches off the field (default
+    :data:`DEFAULT_PATCHES`; ``()`` for none).
     """
 
     shape: Shape
@@ -205,8 +268,13 @@ class Scene:
     psf_width: float = 0.0
     field_x: tuple[float, float] = (0.0, 20.0)
     field_y: tuple[float, float] = (0.0, 30.0)
+    patches: tuple[ReferencePatch, ...] = DEFAULT_PATCHES
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "patches", tuple(self.patches))
+        for p in self.patches:
+            if not isinstance(p, ReferencePatch):
+                raise ValueError(f"scene: patches must be ReferencePatch values, got {p!r}")
         for n in ("d_white", "d_black", "sigma", "psf_width"):
             object.__setattr__(self, n, _finite(n, getattr(self, n)))
         if self.sigma < 0:
@@ -236,10 +304,28 @@ class Scene:
         )
 
     def white_fraction(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Fraction (m,) of the footprint on white at each point (0 or 1 without PSF)."""
+        """Fraction (m,) of the footprint on white at each point (0 or 1 without PSF), the
+        calibration patches on top of the shape (see the module docstring)."""
         if self.psf_width == 0:
-            return self.shape.inside(x, y).astype(float)
-        return self.shape.coverage(x, y, self.psf_sd)
+            f = self.shape.inside(x, y).astype(float)
+            for p in self.patches:
+                f = np.where(p.inside(x, y), 1.0 if p.colour == "white" else 0.0, f)
+            return f
+        s = self.psf_sd
+        f = self.shape.coverage(x, y, s)
+        if self.patches:
+            masses = [(p.coverage(x, y, s), p.colour) for p in self.patches]
+            on = sum(m for m, _ in masses)
+            white = sum(m for m, c in masses if c == "white")
+            f = np.clip(f * (1.0 - on) + white, 0.0, 1.0)
+        return f
+
+    def patch_at(self, x: float, y: float) -> ReferencePatch | None:
+        """The calibration patch under the point (x, y) cm, or None."""
+        for p in self.patches:
+            if bool(p.inside(np.asarray([x]), np.asarray([y]))[0]):
+                return p
+        return None
 
     def level(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
         """Noise-free expected reading at the points, shape of ``np.broadcast(x, y)``."""
@@ -266,6 +352,7 @@ class Scene:
             "sigma": self.sigma,
             "psf_width": self.psf_width,
             "field": {"x": list(self.field_x), "y": list(self.field_y)},
+            "patches": [p.describe() for p in self.patches],
         }
 
 

@@ -29,10 +29,34 @@ compute per step (inference + inquiry, s) and, for the adaptive strategies, the 
 readings carried (:func:`final_bits`: median bits, and median bits per reading).  Readings
 needed = bits at the stop / bits per reading: the first is set by the shape of the final
 region, the second by how evenly each reading splits the hypotheses.  Nothing is asserted.
+
+Sensor families (``--family``, :data:`FAMILIES`; issue 12).  Each draws seeded circle scenes
+(centre from the prior, ``r`` uniform in 2-15 cm unless said) with a true sensor drawn from the
+family's ranges, and runs several *grounds*, each a sensor model the ground believes, on the
+same scenes and the same sensor noise sequence; the point-sensor ground (``point``: levels 1/0,
+sigma 0.1, no footprint) runs beside the others:
+
+* ``footprint``: FWHM 1-2.5 cm, levels 1/0, sigma 0.1; grounds ``known`` (told the footprint),
+  ``inferred`` (infers the FWHM over ``PSF_FWHM_PRIOR``, told the levels) and ``point``;
+* ``levels``: d_white 0.5-0.9, d_black 0.05-0.4, sigma 0.03-0.12, FWHM 0.3-2.5 cm; grounds
+  ``calibrate`` (``--calibrate``: everything inferred, the calibration patches on offer) and
+  ``point``;
+* ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
+  sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
+  alarm raised?);
+* ``offfield``: the circle's centre 1-3 cm off the field on a random side, ``r`` 4-8 cm, a point
+  sensor; grounds ``point`` (the paper's prior: should end ``prior_boundary``) and ``wide``
+  (``--prior x0=-10:30,y0=-10:40``, which holds the truth: should converge and cover it).
+
+Printed per ground: readings (median, mean, p90, max), the fraction converged, the stop
+reasons, the fraction of scenes whose every true parameter lies within 2 posterior sd (and per
+parameter, the inferred sensor parameters included), the median compute per step and its ratio
+to the point-sensor ground's in the same run.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -47,9 +71,11 @@ import numpy as np
 from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
 from ground.mission.loop import run_mission, step_rng
 from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
+from ground.records import PATCHES, PSF_FWHM_PRIOR
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.science.models import Data, Field, Levels, make_model
+from ground.science.sensor import Inferred, Patch, SensorModel
 
 ADAPTIVE: dict[str, InquiryConfig] = {
     "ours": InquiryConfig(),
@@ -60,6 +86,19 @@ ADAPTIVE: dict[str, InquiryConfig] = {
                            refine_levels=0, search_spacing_cm=None),
 }
 STRATEGIES = (*ADAPTIVE, "random", "raster")
+WIDE_PRIOR = {"x0": (-10.0, 30.0), "y0": (-10.0, 40.0)}
+"""The ``offfield`` family's ``wide`` ground's prior box (cm): it holds every off-field centre
+the family draws."""
+FAMILIES: dict[str, tuple[str, ...]] = {
+    "prior": STRATEGIES,
+    "footprint": ("known", "inferred", "point"),
+    "levels": ("calibrate", "point"),
+    "misfit-psf": ("point", "known"),
+    "misfit-levels": ("point", "known"),
+    "offfield": ("point", "wide"),
+}
+"""The scene families and the grounds (strategies for ``prior``) each runs, in order."""
+_FAMILY_PURPOSE = 91
 RASTER_SPACINGS = (2.0, 1.75, 1.5, 1.25, 1.0, 0.85, 0.7, 0.6, 0.5, 0.4, 0.3, 0.25)
 _RANDOM_PURPOSE = 77
 
@@ -79,6 +118,8 @@ class MeasurementsBenchConfig:
     n_live: nested-sampling live points.
     json_path: also write per-scene results here.
     quiet: no per-scene lines.
+    family: the scene family (:data:`FAMILIES`; ``prior``: the scenes and strategies above,
+        else a sensor family whose grounds ``strategies`` names, default all of them).
     """
 
     scenes: int = 50
@@ -93,12 +134,18 @@ class MeasurementsBenchConfig:
     n_live: int = DEFAULT_N_LIVE
     json_path: Path | None = None
     quiet: bool = False
+    family: str = "prior"
 
     def __post_init__(self) -> None:
-        bad = [s for s in self.strategies if s not in STRATEGIES]
+        if self.family not in FAMILIES:
+            raise ValueError(f"bench measurements: unknown family {self.family!r}; choose from "
+                             f"{list(FAMILIES)}")
+        known = FAMILIES[self.family]
+        bad = [s for s in self.strategies if s not in known]
         if bad:
-            raise ValueError(f"bench measurements: unknown strategies {bad}; choose from "
-                             f"{list(STRATEGIES)}")
+            what = "strategies" if self.family == "prior" else f"grounds of {self.family}"
+            raise ValueError(f"bench measurements: unknown {what} {bad}; choose from "
+                             f"{list(known)}")
         if self.scenes < 1:
             raise ValueError(f"bench measurements: scenes must be >= 1, got {self.scenes}")
 
@@ -162,7 +209,8 @@ def run_adaptive(name: str, scene: Any, i: int, seed: int, config: MeasurementsB
     truth = list(scene.shape.params)
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
     return SceneResult(name, i, truth, res.n_measurements, res.converged,
-                       res.interval_covers(truth), step_s, {"bits": final_bits(res, cfg)})
+                       res.interval_covers(truth), step_s,
+                       {"bits": final_bits(res, cfg), "stop_reason": res.stop_reason})
 
 
 def final_bits(res: Any, config: MissionConfig) -> float:
@@ -302,6 +350,9 @@ def summarize(rows: Sequence[SceneResult]) -> dict[str, Any]:
         "bits_median": float(np.median(bits)) if bits.size else float("nan"),
         "bits_per_reading_median": (float(np.median(bits / n[has_bits])) if bits.size
                                     else float("nan")),
+        "misfit": float(np.mean([r.extra.get("stop_reason") == "model_misfit" for r in rows])),
+        "prior_boundary": float(np.mean([r.extra.get("stop_reason") == "prior_boundary"
+                                         for r in rows])),
     }
 
 
@@ -309,8 +360,170 @@ def _num(v: float, width: int, digits: int) -> str:
     return f"{v:{width}.{digits}f}" if math.isfinite(v) else f"{'-':>{width}s}"
 
 
+# ----------------------------------------------------------------------------------------------
+# Sensor families (issue 12)
+
+
+@dataclass(frozen=True)
+class FamilyScene:
+    """A scene of a sensor family: the simulated scene (its true sensor included) and the true
+    values of every parameter a ground may infer (shape, then sensor)."""
+
+    scene: Any
+    truth: dict[str, float]
+
+
+def family_scene(family: str, seed: int) -> FamilyScene:
+    """Scene ``seed`` of a sensor ``family`` (see the module docstring), drawn with
+    ``default_rng([seed, 91])``."""
+    rng = np.random.default_rng([int(seed), _FAMILY_PURPOSE])
+    fld = Field()
+    x0, y0 = rng.uniform(*fld.x), rng.uniform(*fld.y)
+    r = rng.uniform(2.0, 15.0)
+    dw, db, sigma, psf = 1.0, 0.0, 0.1, 0.0
+    if family == "footprint":
+        psf = rng.uniform(1.0, 2.5)
+    elif family == "levels":
+        dw, db = rng.uniform(0.5, 0.9), rng.uniform(0.05, 0.4)
+        sigma, psf = rng.uniform(0.03, 0.12), rng.uniform(0.3, 2.5)
+    elif family == "misfit-psf":
+        psf = rng.uniform(2.5, 3.5)
+    elif family == "misfit-levels":
+        dw, db = 0.7, 0.25
+    elif family == "offfield":
+        r, side, off = rng.uniform(4.0, 8.0), int(rng.integers(4)), rng.uniform(1.0, 3.0)
+        x0, y0 = rng.uniform(2.0, 18.0), rng.uniform(2.0, 28.0)
+        x0, y0 = ((fld.x[0] - off, y0), (fld.x[1] + off, y0), (x0, fld.y[0] - off),
+                  (x0, fld.y[1] + off))[side]
+    elif family != "prior":
+        raise ValueError(f"bench measurements: unknown family {family!r}")
+    scene = simulated_scene("circle", (x0, y0, r), Levels(dw, db, sigma), fld, psf)
+    truth = {"x0": x0, "y0": y0, "r": r, "d_white": dw, "d_black": db, "sigma": sigma,
+             "psf_fwhm": psf}
+    return FamilyScene(scene, truth)
+
+
+def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
+                  config: MeasurementsBenchConfig) -> MissionConfig:
+    """The mission a ``ground`` of ``family`` runs on scene ``fs``: what it believes about its
+    sensor (``point``: the paper's point sensor, levels 1/0, sigma 0.1), its prior box and the
+    calibration patches on offer."""
+    t = fs.truth
+    truth_levels = Levels(t["d_white"], t["d_black"], t["sigma"])
+    prior: dict[str, tuple[float, float]] = {}
+    if ground == "point":
+        sensor = SensorModel.from_levels(Levels())
+    elif ground == "known":
+        sensor = SensorModel.from_levels(truth_levels, psf_fwhm=t["psf_fwhm"])
+    elif ground == "inferred":
+        sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
+                                     psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
+    elif ground == "calibrate":
+        sensor = SensorModel.calibrating()
+    elif ground == "wide":
+        sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
+    else:
+        raise ValueError(f"bench measurements: unknown ground {ground!r}")
+    return MissionConfig(model="circle", levels=truth_levels, tolerance_cm=config.tolerance_cm,
+                         max_measurements=config.max_measurements, seed=seed,
+                         n_live=config.n_live, compare_models=("circle",), sensor=sensor,
+                         patches=tuple(Patch(x, y, c) for x, y, c in PATCHES), prior=prior)
+
+
+def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
+               config: MeasurementsBenchConfig) -> SceneResult:
+    """One ground on one scene of a family: a full mission; ``extra`` holds the stop reason,
+    the calibration readings, and per inferred parameter whether the truth is within 2 sd."""
+    cfg = ground_config(family, ground, fs, seed, config)
+    res = run_mission(cfg, SceneSource(fs.scene, seed=seed))
+    params = res.estimate["params"]
+    within = {k: bool(abs(p["mean"] - fs.truth[k]) <= 2.0 * p["sd"])
+              for k, p in params.items() if k in fs.truth}
+    step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
+    n_cal = sum(1 for m in res.measurements if (m.extras or {}).get("calibration"))
+    truth = [fs.truth[k] for k in ("x0", "y0", "r")]
+    return SceneResult(ground, i, truth, res.n_measurements, res.converged, within, step_s,
+                       {"stop_reason": res.stop_reason, "calibration_readings": n_cal,
+                        "p_value": (res.model_check or {}).get("p_value"),
+                        "truth_sensor": {k: fs.truth[k] for k in
+                                         ("d_white", "d_black", "sigma", "psf_fwhm")}})
+
+
+def summarize_ground(rows: Sequence[SceneResult]) -> dict[str, Any]:
+    """Figures of one ground over a family's scenes (``within2``: every true parameter within
+    2 posterior sd; per parameter in ``within2_by``)."""
+    n = np.array([r.n for r in rows], dtype=float)
+    steps = [t for r in rows for t in r.step_s]
+    reasons: dict[str, int] = {}
+    for r in rows:
+        reasons[r.extra["stop_reason"]] = reasons.get(r.extra["stop_reason"], 0) + 1
+    names = list(dict.fromkeys(k for r in rows for k in r.covered))
+    return {
+        "scenes": len(rows),
+        "median": float(np.median(n)), "mean": float(np.mean(n)),
+        "p90": float(np.percentile(n, 90)), "max": float(np.max(n)),
+        "converged": float(np.mean([r.converged for r in rows])),
+        "stop_reasons": {k: v / len(rows) for k, v in sorted(reasons.items())},
+        "within2": float(np.mean([all(r.covered.values()) for r in rows])),
+        "within2_by": {k: float(np.mean([r.covered[k] for r in rows if k in r.covered]))
+                       for k in names},
+        "calibration_readings_median": float(np.median(
+            [r.extra["calibration_readings"] for r in rows])),
+        "step_s_median": float(np.median(steps)) if steps else float("nan"),
+    }
+
+
+def run_family(config: MeasurementsBenchConfig) -> int:
+    """Run a sensor family's grounds on its scenes and print the table; exit code 0."""
+    family = config.family
+    grounds = [g for g in FAMILIES[family] if g in config.strategies]
+    scenes = [family_scene(family, scene_seed(config.seed, i)) for i in range(config.scenes)]
+    print(f"# {config.scenes} {family} scenes (base seed {config.seed}), grounds "
+          f"{', '.join(grounds)}; tolerance {config.tolerance_cm} cm, n_live {config.n_live}, "
+          f"{os.cpu_count()} cpus")
+    results: dict[str, list[SceneResult]] = {}
+    t_all = time.perf_counter()
+    for ground in grounds:
+        rows = []
+        t0 = time.perf_counter()
+        for i, fs in enumerate(scenes):
+            r = run_ground(family, ground, fs, i, scene_seed(config.seed, i), config)
+            rows.append(r)
+            if not config.quiet:
+                truth = ", ".join(f"{k}={v:.2f}" for k, v in fs.truth.items())
+                miss = "".join("y" if c else "n" for c in r.covered.values())
+                print(f"  {ground:9s} scene {i:3d} ({truth}): {r.n:4d} readings "
+                      f"{r.extra['stop_reason']:16s} within2sd={miss} "
+                      f"cal={r.extra['calibration_readings']}", flush=True)
+        results[ground] = rows
+        print(f"# {ground}: {time.perf_counter() - t0:.1f} s", flush=True)
+    table = {g: summarize_ground(rows) for g, rows in results.items()}
+    base = table.get("point", {}).get("step_s_median")
+    print()
+    print(f"{'ground':10s} {'median':>6s} {'mean':>6s} {'p90':>6s} {'max':>5s} {'conv':>5s} "
+          f"{'in2sd':>6s} {'cal':>4s} {'s/step':>7s} {'x point':>7s}  stop reasons; per-parameter "
+          f"within 2 sd")
+    for g, t in table.items():
+        reasons = " ".join(f"{k}={v:.2f}" for k, v in t["stop_reasons"].items())
+        per = " ".join(f"{k}={v:.2f}" for k, v in t["within2_by"].items())
+        ratio = t["step_s_median"] / base if base else float("nan")
+        print(f"{g:10s} {t['median']:6.1f} {t['mean']:6.1f} {t['p90']:6.1f} {t['max']:5.0f} "
+              f"{t['converged']:5.2f} {t['within2']:6.2f} "
+              f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
+              f"{_num(ratio, 7, 2)}  {reasons}; {per}")
+    print(f"total {time.perf_counter() - t_all:.1f} s")
+    if config.json_path:
+        out = {"args": config.to_dict(), "table": table,
+               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
+        with open(config.json_path, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+    return 0
+
+
 def run(config: MeasurementsBenchConfig) -> int:
     """Run the benchmark and print the table; exit code 0."""
+    if config.family != "prior":
+        return run_family(config)
     levels = config.levels
     dw, db = levels.d_white, levels.d_black
     size = config.scene_size
@@ -346,16 +559,19 @@ def run(config: MeasurementsBenchConfig) -> int:
     print()
     print(f"{'strategy':10s} {'median':>7s} {'mean':>7s} {'p90':>7s} {'max':>7s} "
           f"{'conv':>6s} {'cover':>6s}  {'per-parameter coverage':24s} {'s/step':>7s} "
-          f"{'bits':>6s} {'b/read':>6s}")
+          f"{'bits':>6s} {'b/read':>6s} {'misfit':>6s} {'bound':>6s}")
     for name, t in table.items():
         per = " ".join(f"{k}={v:.2f}" for k, v in t["coverage"].items())
         print(f"{name:10s} {t['median']:7.1f} {t['mean']:7.1f} {t['p90']:7.1f} {t['max']:7.0f} "
               f"{t['converged']:6.2f} {t['coverage_all']:6.2f}  {per:24s} "
               f"{t['step_s_median']:7.3f} {_num(t['bits_median'], 6, 2)} "
-              f"{_num(t['bits_per_reading_median'], 6, 3)}")
+              f"{_num(t['bits_per_reading_median'], 6, 3)} {t['misfit']:6.2f} "
+              f"{t['prior_boundary']:6.2f}")
     print("bits: median information of a mission's readings, log2(L_max / Z), which is "
           "log2(prior volume / final region volume) when the levels are many sigma apart;\n"
-          "b/read: median of bits / readings (a binary reading carries at most 1 bit)")
+          "b/read: median of bits / readings (a binary reading carries at most 1 bit);\n"
+          "misfit, bound: fraction of missions the model check stopped as model_misfit, "
+          "prior_boundary (adaptive strategies; the model is right here: false alarms)")
     if "raster" in table and "ours" in table:
         ratio = table["raster"]["median"] / table["ours"]["median"]
         print(f"\nraster at each scene's own coarsest sufficient spacing / ours (medians): "

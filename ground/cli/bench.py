@@ -18,7 +18,7 @@ from ground import records as R
 from ground.bench import inference, link, measurements
 from ground.bench.inference import InferenceBenchConfig
 from ground.bench.link import PROFILES, LinkBenchConfig
-from ground.bench.measurements import STRATEGIES, MeasurementsBenchConfig
+from ground.bench.measurements import FAMILIES, STRATEGIES, MeasurementsBenchConfig
 from ground.cli.mission import levels_arg, make_levels
 
 # --------------------------------------------------------------------------- inference
@@ -73,8 +73,17 @@ def add_measurements_arguments(p: argparse.ArgumentParser) -> None:
     strategies = ",".join(STRATEGIES)
     p.add_argument("--scenes", type=int, default=50, help="number of scenes (default 50)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the scenes (default 0)")
-    p.add_argument("--strategies", default=strategies,
-                   help=f"comma-separated subset of {strategies} (default all)")
+    p.add_argument("--family", choices=tuple(FAMILIES), default="prior",
+                   help="scene family: prior (default: scenes from the prior, the strategies "
+                        "below) or a sensor family run by several grounds on the same scenes "
+                        "and noise: footprint (FWHM 1-2.5 cm; grounds known, inferred, point), "
+                        "levels (unknown levels, noise and footprint; calibrate, point), "
+                        "misfit-psf (FWHM 2.5-3.5 cm; point, known), misfit-levels (levels "
+                        "0.7/0.25; point, known), offfield (the centre off the field; point, "
+                        "wide)")
+    p.add_argument("--strategies", default=None,
+                   help=f"comma-separated subset of {strategies} (default all), or of the "
+                        "family's grounds")
     p.add_argument("--model", choices=("circle", "square"), default="circle",
                    help="scene prior and fitted model (default circle)")
     p.add_argument("--scene-size", default=None, metavar="LO,HI",
@@ -110,10 +119,14 @@ def parse_range(text: str, option: str) -> tuple[float, float]:
 def measurements_config(args: argparse.Namespace) -> MeasurementsBenchConfig:
     """The bench's config of the options (ValueError naming a bad option)."""
     levels = make_levels(args)
-    wanted = tuple(s.strip() for s in args.strategies.split(",") if s.strip())
-    bad = [s for s in wanted if s not in STRATEGIES]
+    family = getattr(args, "family", "prior")
+    known = FAMILIES[family]
+    wanted = known if args.strategies is None else tuple(
+        s.strip() for s in args.strategies.split(",") if s.strip())
+    bad = [s for s in wanted if s not in known]
     if bad:
-        raise ValueError(f"--strategies: unknown {bad}; choose from {list(STRATEGIES)}")
+        raise ValueError(f"--strategies: unknown {bad} for --family {family}; choose from "
+                         f"{list(known)}")
     if args.scenes < 1:
         raise ValueError("--scenes must be >= 1")
     size = parse_range(args.scene_size, "--scene-size") if args.scene_size else None
@@ -121,7 +134,8 @@ def measurements_config(args: argparse.Namespace) -> MeasurementsBenchConfig:
         scenes=args.scenes, seed=args.seed, strategies=wanted, model=args.model,
         scene_size=size, tolerance_cm=args.tolerance, levels=levels,
         max_measurements=args.max_measurements, random_max=args.random_max, n_live=args.n_live,
-        json_path=None if args.json is None else Path(args.json), quiet=args.quiet)
+        json_path=None if args.json is None else Path(args.json), quiet=args.quiet,
+        family=family)
 
 
 def run_measurements(args: argparse.Namespace) -> int:

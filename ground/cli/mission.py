@@ -13,18 +13,20 @@ same progress and write the same summary.  ``ii ground`` shares these options
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
 from ground import records as R
-from ground.mission.config import MissionConfig
+from ground.mission.config import MissionConfig, check_prior
 from ground.mission.loop import StepRecorder, run_mission
 from ground.mission.sources import SceneSource, prior_scene, simulated_scene
 from ground.remote.launcher import run_orchestrated
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import MODELS, Field, Levels, parse_scene
+from ground.science.sensor import Known, Patch, SensorModel
 from ground.views.console import ProgressPrinter, print_report, scene_line
 from ground.views.outputs import MissionOutputs, OutputConfig, write_outputs
 
@@ -38,6 +40,43 @@ def levels_arg(text: str) -> tuple[float, float]:
             f"--levels: expected DW,DB (reading on white, on black), got {text!r}"
         ) from None
     return dw, db
+
+
+def _levels_option(option: str) -> Any:
+    """An argparse type reading ``DW,DB`` for ``option`` (argparse names the option)."""
+    def parse(text: str) -> tuple[float, float]:
+        try:
+            dw, db = (float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected DW,DB (reading on white, on black), got {text!r}"
+            ) from None
+        return dw, db
+    return parse
+
+
+def prior_arg(text: str) -> dict[str, tuple[float, float]]:
+    """``--prior NAME=LO:HI,...`` as ``{name: (lo, hi)}`` (an argparse type; the names are
+    checked against the model in :func:`make_config`)."""
+    out: dict[str, tuple[float, float]] = {}
+    for part in str(text).split(","):
+        name, eq, rng = part.strip().partition("=")
+        lo_s, colon, hi_s = rng.partition(":")
+        try:
+            if not (eq and colon and name.strip()):
+                raise ValueError
+            lo, hi = float(lo_s), float(hi_s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected NAME=LO:HI[,NAME=LO:HI...] (e.g. x0=-10:20), got {part!r}"
+            ) from None
+        name = name.strip()
+        if name in out:
+            raise argparse.ArgumentTypeError(f"{name} given twice")
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise argparse.ArgumentTypeError(f"{part!r} needs finite LO < HI")
+        out[name] = (lo, hi)
+    return out
 
 
 def _scene_arg(text: str) -> tuple[str, list[float]]:
@@ -59,10 +98,36 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--levels", type=levels_arg, default=(R.D_WHITE, R.D_BLACK), metavar="DW,DB",
                    help="expected reading on white and on black "
                         f"(default {R.D_WHITE:g},{R.D_BLACK:g})")
+    g.add_argument("--psf", type=float, default=0.0, metavar="FWHM",
+                   help="the simulated sensor's Gaussian footprint, full width at half maximum, "
+                        "cm (default 0: a point sensor)")
+    g = p.add_argument_group(
+        "sensor model (what the ground believes; default: the simulated truth, a calibrated "
+        "instrument)")
+    g.add_argument("--calibrate", action="store_true",
+                   help="the ground is told nothing about its sensor and infers d_white, d_black, "
+                        "sigma and psf_fwhm with the shape, over broad priors (d_white "
+                        f"{R.D_WHITE_PRIOR[0]:g}-{R.D_WHITE_PRIOR[1]:g}, d_black "
+                        f"{R.D_BLACK_PRIOR[0]:g}-{R.D_BLACK_PRIOR[1]:g}, sigma "
+                        f"{R.SIGMA_PRIOR[0]:g}-{R.SIGMA_PRIOR[1]:g}, psf_fwhm "
+                        f"{R.PSF_FWHM_PRIOR[0]:g}-{R.PSF_FWHM_PRIOR[1]:g} cm), reading the "
+                        "calibration patches when that is worth it; an --assume-* option fixes "
+                        "that parameter instead")
+    g.add_argument("--assume-levels", type=_levels_option("--assume-levels"), default=None,
+                   metavar="DW,DB", help="the levels on white and black the ground believes")
+    g.add_argument("--assume-noise", type=float, default=None, metavar="SIGMA",
+                   help="the noise sd the ground believes (reading units)")
+    g.add_argument("--assume-psf", type=float, default=None, metavar="FWHM",
+                   help="the footprint FWHM the ground believes, cm (0: a point sensor)")
     g = p.add_argument_group("mission")
     g.add_argument("--seed", type=int, default=R.SEED, help=f"mission seed (default {R.SEED})")
     g.add_argument("--model", choices=tuple(MODELS), default=R.MODEL,
                    help=f"hypothesis family fitted (default {R.MODEL})")
+    g.add_argument("--prior", type=prior_arg, default=None, metavar="NAME=LO:HI,...",
+                   help="the prior box of the fitted shape's parameters, e.g. "
+                        "x0=-10:20,y0=0:30,r=1:15 (circle: x0, y0, r; square: x0, y0, half, "
+                        "angle; cm, degrees); a parameter not named keeps the paper's range "
+                        "(the centre on the field, r 1-15 cm, half 1-13 cm, angle 0-90 deg)")
     g.add_argument("--tolerance", type=float, default=R.TOLERANCE_CM, metavar="CM",
                    help="stop when every parameter's posterior sd is below this, cm "
                         f"(angles: the rotation moving the edge by this much; default "
@@ -161,13 +226,47 @@ def make_levels(args: argparse.Namespace) -> Levels:
     return Levels(d_white=dw, d_black=db, sigma=args.noise)
 
 
+def _psf(args: argparse.Namespace) -> float:
+    psf = getattr(args, "psf", 0.0) or 0.0
+    if not (math.isfinite(psf) and psf >= 0):
+        raise ValueError(f"--psf must be >= 0 cm, got {psf}")
+    return float(psf)
+
+
 def make_scene(args: argparse.Namespace) -> Any:
-    """The simulated scene of the arguments (``--scene`` or drawn from the prior)."""
+    """The simulated scene of the arguments (``--scene`` or drawn from the paper's prior with
+    ``--seed``, whatever ``--prior`` says; levels, noise and the footprint ``--psf``)."""
     levels = make_levels(args)
+    psf = _psf(args)
     if args.scene is None:
-        return prior_scene(args.model, args.seed, levels, Field())
+        return prior_scene(args.model, args.seed, levels, Field(), psf)
     kind, values = args.scene
-    return simulated_scene(kind, values, levels, Field())
+    return simulated_scene(kind, values, levels, Field(), psf)
+
+
+def make_sensor(args: argparse.Namespace) -> SensorModel:
+    """What the ground believes about its sensor (ValueError naming a bad option): with
+    ``--calibrate`` every parameter inferred (:meth:`SensorModel.calibrating`), else the truth
+    (``--levels``, ``--noise``, ``--psf``); each ``--assume-*`` fixes its parameter."""
+    levels = make_levels(args)
+    sensor = (SensorModel.calibrating() if args.calibrate
+              else SensorModel.from_levels(levels, psf_fwhm=_psf(args)))
+    fixed: dict[str, Any] = {}
+    if args.assume_levels is not None:
+        dw, db = args.assume_levels
+        if not (math.isfinite(dw) and math.isfinite(db)) or dw == db:
+            raise ValueError(f"--assume-levels: need two different finite levels, got "
+                             f"{dw:g},{db:g}")
+        fixed.update(d_white=Known(dw), d_black=Known(db))
+    if args.assume_noise is not None:
+        if not (math.isfinite(args.assume_noise) and args.assume_noise > 0):
+            raise ValueError(f"--assume-noise must be > 0, got {args.assume_noise}")
+        fixed["sigma"] = Known(args.assume_noise)
+    if args.assume_psf is not None:
+        if not (math.isfinite(args.assume_psf) and args.assume_psf >= 0):
+            raise ValueError(f"--assume-psf must be >= 0 cm, got {args.assume_psf}")
+        fixed["psf_fwhm"] = Known(args.assume_psf)
+    return dataclasses.replace(sensor, **fixed) if fixed else sensor
 
 
 def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
@@ -184,12 +283,20 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     inquiry = InquiryConfig(spacing_cm=args.spacing, search_spacing_cm=args.search_spacing or None,
                             estimator=args.estimator, scoring=args.scoring,
                             criterion=args.criterion)
+    sensor = make_sensor(args)
+    prior = {}
+    if args.prior:
+        try:
+            prior = check_prior(args.prior, args.model)
+        except ValueError as exc:
+            raise ValueError(f"--{exc}") from None
     return MissionConfig(
         model=args.model, levels=levels, tolerance_cm=args.tolerance,
         max_measurements=args.max_measurements, seed=args.seed, n_live=args.n_live,
         confirm_n_live=args.confirm_n_live, confirm_margin=args.confirm_margin,
         decide_models=args.decide_models,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
+        sensor=sensor, patches=tuple(Patch(x, y, c) for x, y, c in R.PATCHES), prior=prior,
     )
 
 

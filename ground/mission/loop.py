@@ -600,7 +600,7 @@ class Mission:
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False
-        if final != check.final:  # uninformative, or going on to decide the models:
+        if check.ok and final != check.final:  # uninformative, or going on to decide models:
             check = self._check(res, stats, tol, final=final)  # judged as what it now is
             if check.stop_reason is not None:
                 decision, final = StopDecision(True, False, check.stop_reason), True

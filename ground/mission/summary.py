@@ -1,26 +1,41 @@
 """The mission summary JSON: a small, versioned, stable contract.
 
 ``ii mission --summary PATH.json`` writes it; scripts, CI and other runtimes read it.  Fields
-(version 1)::
+(version 2)::
 
-    version            1
+    version            2
     scene              {"model": "circle"|"square", "params": {name: value}, "d_white",
-                        "d_black", "sigma"} when simulated, else null
+                        "d_black", "sigma", "psf_width"} when simulated, else null
+                        (psf_width: the true footprint's FWHM, cm)
     converged          bool
-    stop_reason        "converged" | "max_measurements" | "uninformative"
+    stop_reason        "converged" | "max_measurements" | "uninformative" | "model_misfit" |
+                        "prior_boundary"
     n_measurements     int
     estimate           {"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
-                        "tolerance", "settled"}}}  (tolerance: the stopping rule's bound on sd,
-                        settled: sd below it; both added within version 1)
+                        "tolerance", "settled"}}}: the shape's parameters, then every inferred
+                        sensor parameter, "d_white", "d_black", "sigma" (reading units) and
+                        "psf_fwhm" (cm), with the same fields (tolerance: the stopping rule's
+                        bound on sd, settled: sd below it)
+    model_check        {"statistic", "p_value", "level", "n", "misfit", "prior_boundary": [{"name",
+                        "side", "bound", "z", "beyond"}], "ok", "advice"}: the final model check
+                        (ground.science.check): the posterior mean of the sum of squared
+                        standardized residuals of the n readings and its posterior predictive
+                        p-value, the alarm level it was held against (misfit: p_value < level),
+                        the prior bounds the posterior presses against, ok (neither) and what to
+                        change
     models             {name: {"log_evidence", "log_evidence_err"}}   (nats)
-    measurements       [{"x", "y", "value"}, ...] in order (cm, reading units; where taken)
+    measurements       [{"x", "y", "value"[, "calibration": true]}, ...] in order (cm, reading
+                        units; where taken; "calibration" marks a reading of a calibration patch)
     timing             {"wall_s", "inference_s_median", "inquiry_s_median"}   (s)
     seed               int
 
-Fields may be added in a later version; none is removed or changes meaning without a new
-``version``.  The records are :class:`ground.records.Summary` and its parts.  ``scene.model``
-is the true shape's name, which the mission log and ``sim.scene.Scene.describe()`` call
-``shape``: the summary keeps its version 1 spelling (:data:`ground.records.SUMMARY_SCENE_SHAPE`).
+Version 1 (before issue 12) has no ``model_check``, no sensor parameters, no ``calibration``
+marks and only the first three stop reasons; :func:`read_summary` and :func:`validate_summary`
+accept it as it is.  Fields may be added in a later version; none is removed or changes
+meaning without a new ``version``.  The records are :class:`ground.records.Summary` and its
+parts.  ``scene.model`` is the true shape's name, which the mission log and
+``sim.scene.Scene.describe()`` call ``shape``: the summary keeps its version 1 spelling
+(:data:`ground.records.SUMMARY_SCENE_SHAPE`).
 """
 
 from __future__ import annotations
@@ -38,7 +53,9 @@ from ground.records import (
     STOP_REASONS,
     SUMMARY_SCENE_SHAPE,
     SUMMARY_VERSION,
+    SUMMARY_VERSIONS,
     Summary,
+    SummaryModelCheck,
     SummaryScene,
 )
 
@@ -90,9 +107,12 @@ def build_summary(result: Any, scene: Any = None) -> Summary:
     measurements = []
     for m in result.measurements:
         x, y = m.point
-        measurements.append({"x": float(x), "y": float(y), "value": float(m.value)})
+        row: dict[str, Any] = {"x": float(x), "y": float(y), "value": float(m.value)}
+        if (m.extras or {}).get("calibration"):
+            row["calibration"] = True
+        measurements.append(row)
     timing = result.timing
-    return {
+    out: dict[str, Any] = {
         "version": SUMMARY_VERSION,
         "scene": scene_summary(scene),
         "converged": bool(result.converged),
@@ -111,6 +131,33 @@ def build_summary(result: Any, scene: Any = None) -> Summary:
             "inquiry_s_median": _median(timing.get("inquiry_s")),
         },
         "seed": int(result.seed),
+        "model_check": model_check_summary(getattr(result, "model_check", None)),
+    }
+    return out  # type: ignore[return-value]
+
+
+def _flag(b: Mapping[str, Any]) -> dict[str, Any]:
+    out = {"name": str(b["name"]), "side": str(b["side"]), "bound": float(b["bound"]),
+           "z": float(b["z"])}
+    beyond = b.get("beyond")
+    if beyond is not None and math.isfinite(float(beyond)):
+        out["beyond"] = float(beyond)
+    return out
+
+
+def model_check_summary(check: Mapping[str, Any] | None) -> SummaryModelCheck:
+    """The summary's ``model_check`` from a result's (a check never made, e.g. no readings,
+    reads as passed with p = 1)."""
+    c = dict(check or {})
+    return {
+        "statistic": float(c.get("statistic", 0.0)),
+        "p_value": float(c.get("p_value", 1.0)),
+        "level": float(c.get("level", 0.0)),
+        "n": int(c.get("n", 0)),
+        "misfit": bool(c.get("misfit", False)),
+        "prior_boundary": [_flag(b) for b in c.get("prior_boundary", [])],
+        "ok": bool(c.get("ok", True)),
+        "advice": str(c.get("advice", "")),
     }
 
 
@@ -121,9 +168,10 @@ def validate_summary(summary: Mapping[str, Any]) -> None:
             raise ValueError(f"summary: missing field {key!r}")
         if not isinstance(summary[key], typ) or (typ is int and isinstance(summary[key], bool)):
             raise ValueError(f"summary: field {key!r} has type {type(summary[key]).__name__}")
-    if summary["version"] != SUMMARY_VERSION:
-        raise ValueError(f"summary: version {summary['version']} (this code reads "
-                         f"{SUMMARY_VERSION})")
+    version = summary["version"]
+    if version not in SUMMARY_VERSIONS:
+        raise ValueError(f"summary: version {version} (this code reads versions "
+                         f"{', '.join(map(str, SUMMARY_VERSIONS))})")
     if summary["stop_reason"] not in STOP_REASONS:
         raise ValueError(f"summary: stop_reason {summary['stop_reason']!r} not in {STOP_REASONS}")
     est = summary["estimate"]
@@ -141,11 +189,38 @@ def validate_summary(summary: Mapping[str, Any]) -> None:
         for k in ("x", "y", "value"):
             if not isinstance(m.get(k), int | float):
                 raise ValueError(f"summary: measurements[{i}].{k} missing")
+        if "calibration" in m and not isinstance(m["calibration"], bool):
+            raise ValueError(f"summary: measurements[{i}].calibration is not a bool")
+    if version >= 2:
+        _validate_check(summary.get("model_check"))
     if len(summary["measurements"]) != summary["n_measurements"]:
         raise ValueError("summary: n_measurements differs from the number of measurements")
     for k in ("wall_s", "inference_s_median", "inquiry_s_median"):
         if not isinstance(summary["timing"].get(k), int | float):
             raise ValueError(f"summary: timing.{k} missing")
+
+
+def _validate_check(c: Any) -> None:
+    if not isinstance(c, Mapping):
+        raise ValueError("summary: model_check missing (version 2)")
+    for k in ("statistic", "p_value", "level"):
+        if not isinstance(c.get(k), int | float) or isinstance(c.get(k), bool) \
+                or not math.isfinite(c[k]):
+            raise ValueError(f"summary: model_check.{k} missing or not finite")
+    if not 0.0 <= c["p_value"] <= 1.0:
+        raise ValueError(f"summary: model_check.p_value {c['p_value']} is not in [0, 1]")
+    for k in ("ok", "misfit"):
+        if not isinstance(c.get(k), bool):
+            raise ValueError(f"summary: model_check.{k} missing or not a bool")
+    flags = c.get("prior_boundary")
+    if not isinstance(flags, list):
+        raise ValueError("summary: model_check.prior_boundary missing or not a list")
+    for i, b in enumerate(flags):
+        if not isinstance(b, Mapping) or not isinstance(b.get("name"), str) \
+                or b.get("side") not in ("low", "high"):
+            raise ValueError(f"summary: model_check.prior_boundary[{i}] needs a name and a side")
+    if c["ok"] != (not c["misfit"] and not flags):
+        raise ValueError("summary: model_check.ok disagrees with misfit and prior_boundary")
 
 
 def write_summary(path: str | os.PathLike, summary: Mapping[str, Any]) -> Path:
@@ -160,7 +235,7 @@ def write_summary(path: str | os.PathLike, summary: Mapping[str, Any]) -> Path:
 
 
 def read_summary(path: str | os.PathLike) -> dict[str, Any]:
-    """Read and validate a summary file."""
+    """Read and validate a summary file (version 1 or 2; returned as it is)."""
     d = json.loads(Path(path).read_text())
     validate_summary(d)
     return d

@@ -205,16 +205,18 @@ def output_argv(outputs: OutputConfig) -> list[str]:
 
 def edge_argv(config: MissionConfig, *, instrument: str, journal: Path,
               zenoh_opts: Sequence[str] = (), extra: Sequence[str] = ()) -> list[str]:
-    """``python -m edge`` with a simulated arm over the scene, noise, levels and seed of
-    ``config`` (whose ``scene`` must be set)."""
+    """``python -m edge`` with a simulated arm over the scene, noise, levels, footprint
+    (the scene's ``psf_width``, FWHM cm) and seed of ``config`` (whose ``scene`` must be set;
+    ``config.levels`` are the simulated truth, whatever ``config.sensor`` believes)."""
     if config.scene is None:
         raise ValueError("launcher: the mission config names no scene for the simulated edge")
     lv = config.levels
+    psf = float(config.scene.get("psf_width", 0.0) or 0.0)
     return [
         PYTHON, "-m", "edge", *zenoh_opts, "--instrument", instrument,
         "--journal", str(journal), "--scene", scene_arg(config.scene),
         "--seed", str(config.seed), "--noise", _fmt(lv.sigma),
-        "--levels", f"{_fmt(lv.d_white)},{_fmt(lv.d_black)}",
+        "--levels", f"{_fmt(lv.d_white)},{_fmt(lv.d_black)}", "--psf", _fmt(psf),
         "--log-level", "WARNING", *extra,
     ]
 

@@ -294,6 +294,22 @@ def predict_readings(model: Any, theta: np.ndarray, data: Any
     return mu, float(model.levels.sigma)
 
 
+def predictive_moments(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior predictive mean and sd (m,) of each of ``data``'s readings (reading units):
+    ``E[mu_j]`` and ``sqrt(Var[mu_j] + E[sigma_j^2])`` over the weighted posterior points
+    ``theta`` (K, d), ``weights`` (K,) (law of total variance)."""
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    mu, sig = predict_readings(model, theta, data)
+    sig = np.broadcast_to(np.asarray(sig, dtype=float).reshape(
+        (-1, 1) if np.ndim(sig) == 1 else np.shape(sig)), mu.shape)
+    mean = w @ mu
+    var = w @ (mu - mean) ** 2 + w @ sig**2
+    return mean, np.sqrt(var)
+
+
 def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *,
                 stats: Any, tolerances: np.ndarray, final: bool, rng: np.random.Generator,
                 n_live: int, alpha: float = MISFIT_ALPHA) -> ModelCheck:
@@ -337,4 +353,4 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
 
 __all__ = ["BoundaryFlag", "ModelCheck", "advice_for", "boundary_test", "check_model",
            "discrepancy", "misfit_level", "near_bounds", "predict_readings",
-           "predictive_p_value", "widened"]
+           "predictive_moments", "predictive_p_value", "widened"]

@@ -23,20 +23,58 @@ def _fmt_params(step: Step) -> str:
 
 class ProgressPrinter:
     """Observer printing one line per step to ``stream`` (default stderr): readings, estimate
-    ± sd, the next point and its expected information (or the stop reason), compute time."""
+    ± sd, the next point and its expected information (``calibration <colour> patch`` when it
+    is a reference patch) or the stop reason, compute time; a failed model check adds a line
+    saying what failed and what to change."""
 
     def __init__(self, stream: TextIO | None = None) -> None:
         self.stream = stream or sys.stderr
+        self._patches: dict[tuple[float, float], str] = {}
+
+    def on_start(self, config: Mapping[str, Any]) -> None:
+        self._patches = {(float(p["x_cm"]), float(p["y_cm"])): str(p["colour"])
+                         for p in config.get("patches") or ()}
 
     def on_step(self, step: Step) -> None:
         if step.chosen is not None:
-            nxt = (f"next ({step.chosen[0]:5.2f}, {step.chosen[1]:5.2f}) "
+            where = ""
+            if getattr(step, "calibration", False):
+                colour = self._patches.get((float(step.chosen[0]), float(step.chosen[1])), "")
+                where = f"calibration {colour} patch ".replace("  ", " ")
+            nxt = (f"next {where}({step.chosen[0]:5.2f}, {step.chosen[1]:5.2f}) "
                    f"{step.chosen_information:.2f} nats")
         else:
             nxt = f"stop: {step.stop_reason}"
+            check = getattr(step, "model_check", None)
+            if check and check.get("n"):
+                nxt += f" (model check p = {check['p_value']:.2g})"
         t = step.inference_s + step.inquiry_s
         print(f"[{step.n:3d} readings] {step.model} {_fmt_params(step)} | {nxt} | {t:.2f} s",
               file=self.stream, flush=True)
+        failed = check_line(getattr(step, "model_check", None))
+        if failed:
+            print(f"             {failed}", file=self.stream, flush=True)
+
+    def on_reading(self, n: int, measurement: Any) -> None:
+        extras = getattr(measurement, "extras", None) or {}
+        if extras.get("calibration"):
+            print(f"[{n:3d} readings] calibration reading on the {extras.get('patch', '')} "
+                  f"patch: {measurement.value:.3f}".replace("the  patch", "a patch"),
+                  file=self.stream, flush=True)
+
+
+def check_line(check: Mapping[str, Any] | None) -> str:
+    """One line for a failed model check (empty when it passed or was not made): which check
+    failed, its figures, and the advice."""
+    if not check or check.get("ok", True):
+        return ""
+    if check.get("prior_boundary"):
+        what = "PRIOR BOUNDARY"
+    else:
+        what = (f"MODEL MISFIT (readings vs the model: p = {check['p_value']:.2g} < "
+                f"{check['level']:.2g}, sum of squared standardized residuals "
+                f"{check['statistic']:.1f} over {check['n']} readings)")
+    return f"model check: {what}: {check.get('advice', '')}"
 
 
 def model_verdict(models: dict[str, dict[str, float]], decide_nats: float = 0.0,
@@ -79,6 +117,11 @@ def print_report(result: MissionResult, stream: TextIO | None = None) -> None:
     verdict = model_verdict(result.models, float(result.config.get("decide_models") or 0.0))
     if verdict:
         print(f"  model: {verdict}", file=out)
+    check = getattr(result, "model_check", None)
+    if check and check.get("n"):
+        failed = check_line(check)
+        print("  " + (failed or f"model check: ok (readings vs the model: p = "
+                                f"{check['p_value']:.2g}; no prior bound pressed)"), file=out)
     t = result.timing
     print(f"  wall time {t['wall_s']:.2f} s", file=out)
 
@@ -90,4 +133,4 @@ def scene_line(scene: Mapping[str, Any]) -> str:
         f"{k}={v:.3f}" for k, v in scene["params"].items())
 
 
-__all__ = ["ProgressPrinter", "model_verdict", "print_report", "scene_line"]
+__all__ = ["ProgressPrinter", "check_line", "model_verdict", "print_report", "scene_line"]

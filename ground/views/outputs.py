@@ -138,6 +138,7 @@ def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionR
             truth=_described(scene),
             levels={"d_white": config.levels.d_white, "d_black": config.levels.d_black},
             tolerance=config.tolerance_cm, which=which,
+            calibration=[bool((m.extras or {}).get("calibration")) for m in result.measurements],
         )
         print(f"figures: {', '.join(str(p) for p in paths)}", file=out)
 

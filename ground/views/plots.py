@@ -109,14 +109,49 @@ def _readings_split(readings: Sequence[Sequence[float]], levels: Mapping[str, fl
     return r, white
 
 
+def _calibration_mask(r: np.ndarray, calibration: Sequence[bool] | None) -> np.ndarray:
+    if calibration is None:
+        return np.zeros(len(r), bool)
+    c = np.asarray(list(calibration)[:len(r)], dtype=bool)
+    return np.concatenate([c, np.zeros(len(r) - len(c), bool)])
+
+
+def _include_points(ax: Axes, fld: FieldRanges, points: np.ndarray) -> None:
+    """Widen the limits of a field panel so that ``points`` (k, 2) off the field show."""
+    if not len(points):
+        return
+    (x0, x1), (y0, y1) = fld
+    pad = 0.03 * max(x1 - x0, y1 - y0) + 1.5
+    ax.set_xlim(min(x0 - pad, points[:, 0].min() - pad), max(x1 + pad, points[:, 0].max() + pad))
+    ax.set_ylim(min(y0 - pad, points[:, 1].min() - pad), max(y1 + pad, points[:, 1].max() + pad))
+
+
+def _draw_calibration(ax: Axes, r: np.ndarray, cal: np.ndarray, white: np.ndarray,
+                      s: float) -> None:
+    """Calibration readings (reference patches off the field) as squares, white or black by
+    what they read."""
+    if not cal.any():
+        return
+    for mask, colour, what in ((cal & white, CROSS_WHITE, "white"),
+                               (cal & ~white, CROSS_BLACK, "black")):
+        if mask.any():
+            ax.scatter(r[mask, 0], r[mask, 1], marker="s", s=s, facecolor="none",
+                       edgecolor=colour, linewidths=1.6, zorder=4,
+                       label=f"calibration reading: {what}")
+
+
 def _field_rect(fld: FieldRanges, **kw: Any) -> patches.Rectangle:
     (fx0, fx1), (fy0, fy1) = fld
     return patches.Rectangle((fx0, fy0), fx1 - fx0, fy1 - fy0, **kw)
 
 
 def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] | None,
-                r: np.ndarray, white: np.ndarray) -> None:
-    """The left panel: field, true shape, posterior hypotheses, past readings, next point."""
+                r: np.ndarray, white: np.ndarray, cal: np.ndarray | None = None) -> None:
+    """The left panel: field, true shape, posterior hypotheses, past readings (calibration
+    readings off the field as squares), next point."""
+    cal = np.zeros(len(r), bool) if cal is None else cal
+    rc, wc = r, white
+    r, white = r[~cal], white[~cal]
     n = int(_get(step, "n", 0))
     model = str(_get(step, "model", "circle"))
     hyp = np.asarray(_get(step, "hypotheses", np.empty((0, 3))), dtype=float)
@@ -141,9 +176,17 @@ def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] 
                    color=CROSS_BLACK, zorder=4, label="reading: black")
         ax.scatter(r[white, 0], r[white, 1], marker="x", s=45, linewidths=1.8,
                    color=CROSS_WHITE, zorder=4, label="reading: white")
+    _draw_calibration(ax, rc, cal, wc, 55)
     if chosen is not None:
-        ax.scatter([chosen[0]], [chosen[1]], marker="o", s=70, facecolor=CHOSEN_COLOR,
-                   edgecolor="white", linewidth=1.2, zorder=5, label="next reading")
+        calib = bool(_get(step, "calibration", False))
+        ax.scatter([chosen[0]], [chosen[1]], marker="s" if calib else "o", s=70,
+                   facecolor=CHOSEN_COLOR, edgecolor="white", linewidth=1.2, zorder=5,
+                   label="next reading: calibration" if calib else "next reading")
+    off = [rc[cal, :2]]
+    if chosen is not None:
+        off.append(np.asarray([chosen], dtype=float))
+    pts = np.concatenate(off)
+    _include_points(ax, fld, pts[~_field_mask(fld, pts)])
     ax.plot([], [], color=HYP_COLOR, lw=1.2, label=f"{len(hyp)} posterior hypotheses")
     if truth is not None:
         ax.add_patch(patches.Rectangle((0, 0), 0, 0, facecolor="white", edgecolor="k",
@@ -153,10 +196,18 @@ def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] 
     ax.set_title(f"{n} reading{'s' if n != 1 else ''}: field and posterior hypotheses")
 
 
+def _field_mask(fld: FieldRanges, pts: np.ndarray) -> np.ndarray:
+    (x0, x1), (y0, y1) = fld
+    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+    return ((pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1))
+
+
 def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
-                  white: np.ndarray) -> None:
+                  white: np.ndarray, cal: np.ndarray | None = None) -> None:
     """The right panel: entropy map of the coarse candidate grid, refinements, readings and the
-    chosen point."""
+    chosen point (calibration readings are in the field panel only)."""
+    if cal is not None:
+        r, white = r[~cal], white[~cal]
     cx = np.asarray(_get(step, "candidates_x", []), dtype=float)
     cy = np.asarray(_get(step, "candidates_y", []), dtype=float)
     info = _get(step, "information", None)
@@ -200,6 +251,10 @@ def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
                    color=CROSS_BLACK, zorder=3, label="reading: black")
         ax.scatter(r[white, 0], r[white, 1], marker="x", s=30, linewidths=1.3,
                    color=CROSS_WHITE, zorder=3, label="reading: white")
+    if chosen is not None and not bool(_field_mask(fld, np.asarray(chosen))[0]):
+        chosen = None  # a calibration patch: drawn in the field panel
+        ax.text(0.5, 0.98, "chosen: a calibration patch (see the field panel)",
+                transform=ax.transAxes, ha="center", va="top", fontsize=8, color=CHOSEN_COLOR)
     if chosen is not None:
         x, y = chosen
         ax.scatter([x], [y], marker="o", s=60, facecolor=CHOSEN_COLOR, edgecolor="white",
@@ -237,6 +292,7 @@ def figure2(
     readings: Sequence[Sequence[float]] = (),
     levels: Mapping[str, float] | None = None,
     title: str | None = None,
+    calibration: Sequence[bool] | None = None,
 ) -> Figure:
     """The paper's Figure 2 for one step: the field with the posterior hypotheses, the readings
     and the next point, and the entropy map of the candidates with the chosen point.
@@ -246,7 +302,9 @@ def figure2(
     value) of the readings taken before this step (cm).  ``truth``: ``{"model", "params"}`` (or
     ``{"shape", "params"}``, as ``sim.scene.Scene.describe()`` gives) of the true shape, if known.
     ``levels``: ``{"d_white", "d_black"}`` to colour the crosses by what they read.  ``field``:
-    its x and y ranges (cm).
+    its x and y ranges (cm).  ``calibration``: per reading, was it of a calibration reference
+    patch (off the field); those are drawn as squares in the field panel, whose limits then
+    take them in.
 
     Where it draws: ``ax=None`` makes a new Figure with both panels side by side; ``ax`` a pair
     of Axes draws the field panel on the first and the entropy map on the second; ``ax`` one
@@ -256,6 +314,7 @@ def figure2(
     Returns the Figure drawn on (``ax``'s own figure when ``ax`` is given).
     """
     r, white = _readings_split(readings, levels)
+    cal = _calibration_mask(r, calibration)
     if ax is None:
         fig = Figure(figsize=(10.5, 7.2), layout="constrained")
         axl, axr = fig.subplots(1, 2)
@@ -273,9 +332,9 @@ def figure2(
         fig = axes[0].figure
     for a, which in panels:
         if which == "field":
-            _draw_field(a, step, field, truth, r, white)
+            _draw_field(a, step, field, truth, r, white, cal)
         else:
-            _draw_entropy(a, step, field, r, white)
+            _draw_entropy(a, step, field, r, white, cal)
     if title:
         fig.suptitle(title)
     if path is not None:
@@ -352,9 +411,11 @@ def mission_figures(
     levels: Mapping[str, float] | None = None,
     tolerance: float | None = None,
     which: Sequence[int] | None = None,
+    calibration: Sequence[bool] | None = None,
 ) -> list[Path]:
     """Figure 2 for the chosen steps (by readings count ``which``, default :func:`pick_steps`)
-    plus ``convergence.png``; returns the written paths."""
+    plus ``convergence.png``; returns the written paths.  ``calibration``: per reading, was it
+    of a calibration patch (see :func:`figure2`)."""
     out = Path(out_dir)
     if which is None:
         idx = pick_steps(steps, readings, levels)
@@ -366,7 +427,63 @@ def mission_figures(
         s = steps[i]
         k = int(_get(s, "n"))
         png = out / f"figure2_step{k:03d}.png"
-        figure2(s, png, field=field, truth=truth, readings=list(readings)[:k], levels=levels)
+        figure2(s, png, field=field, truth=truth, readings=list(readings)[:k], levels=levels,
+                calibration=None if calibration is None else list(calibration)[:k])
         paths.append(png)
     paths.append(convergence_plot(steps, out / "convergence.png", tolerance=tolerance))
     return paths
+
+
+def predicted_vs_measured(
+    values: Sequence[float],
+    fits: Sequence[tuple[str, Sequence[float], Sequence[float]]],
+    path: str | os.PathLike | None = None,
+    *,
+    calibration: Sequence[bool] | None = None,
+    checks: Sequence[Mapping[str, Any] | None] | None = None,
+    title: str | None = None,
+) -> Figure:
+    """Measured readings against the readings the posterior predicts, one panel per fit.
+
+    ``values``: the m readings (reading units); ``fits``: ``(label, mean, sd)`` per panel, the
+    posterior predictive mean and sd of each reading
+    (:func:`ground.science.check.predictive_moments`); a model that fits puts the points on the
+    diagonal within their error bars.  ``calibration``: per reading, a calibration-patch
+    reading (drawn as squares); ``checks``: per fit, its model check
+    (:meth:`ground.science.check.ModelCheck.to_dict`), whose p-value goes in the panel title.
+    Saves a PNG at ``path`` (110 dpi) when given; returns the Figure.
+    """
+    v = np.asarray(values, dtype=float)
+    cal = _calibration_mask(v.reshape(-1, 1).repeat(3, 1), calibration)
+    fig = Figure(figsize=(4.2 * len(fits) + 0.4, 4.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(fits), sharex=True, sharey=True))
+    lo = min(float(v.min()), *(float(np.min(m)) for _, m, _ in fits)) - 0.1
+    hi = max(float(v.max()), *(float(np.max(m)) for _, m, _ in fits)) + 0.1
+    for k, (ax, (label, mean, sd)) in enumerate(zip(axes, fits, strict=True)):
+        mean, sd = np.asarray(mean, dtype=float), np.asarray(sd, dtype=float)
+        ax.plot([lo, hi], [lo, hi], color="0.5", lw=1, ls="--", zorder=1)
+        for mask, marker, what in ((~cal, "o", "field reading"),
+                                   (cal, "s", "calibration reading")):
+            if mask.any():
+                ax.errorbar(mean[mask], v[mask], xerr=2 * sd[mask], fmt=marker, ms=4.5,
+                            color="#1f5aa6" if marker == "o" else "#e07b00", ecolor="0.7",
+                            elinewidth=1, capsize=0, zorder=2, label=what)
+        check = None if checks is None else checks[k]
+        sub = ""
+        if check and check.get("n"):
+            sub = (f"\nmodel check p = {check['p_value']:.2g}"
+                   + ("" if check.get("ok", True) else ": MISFIT"))
+        ax.set_title(f"{label}{sub}", fontsize=10)
+        ax.set_xlabel("predicted reading (posterior mean ± 2 sd)")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        ax.set_aspect("equal")
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("measured reading")
+    axes[0].legend(fontsize=8, loc="upper left")
+    if title:
+        fig.suptitle(title)
+    if path is not None:
+        _save(fig, path)
+    return fig
+

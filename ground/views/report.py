@@ -40,6 +40,7 @@ def write_report(path: str | os.PathLike, out_dir: str | os.PathLike,
     paths = plots.mission_figures(
         log.steps, readings, out, field=field, truth=truth, levels=cfg.get("levels"),
         tolerance=cfg.get("tolerance_cm"), which=which,
+        calibration=[bool((r.get("extras") or {}).get("calibration")) for r in log.readings],
     )
     info = out / "log_info.json"
     info.write_text(json.dumps(info_dict(Path(path)), indent=2,
