@@ -83,3 +83,45 @@ def test_final_bits_is_the_log_volume_ratio_of_the_final_region() -> None:
     assert 0.6 * res.n_measurements < want < 1.4 * res.n_measurements
     start = dataclasses.replace(cfg, max_measurements=0)
     assert final_bits(run_mission(start, None), start) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -> None:
+    from ground.bench.measurements import (
+        WIDE_PRIOR,
+        MeasurementsBenchConfig,
+        family_scene,
+        ground_config,
+    )
+
+    cfg = MeasurementsBenchConfig(family="levels", strategies=("calibrate",))
+    for s in range(40):
+        t = family_scene("levels", s).truth
+        assert 0.5 <= t["d_white"] <= 0.9 and 0.05 <= t["d_black"] <= 0.4
+        assert 0.03 <= t["sigma"] <= 0.12 and 0.3 <= t["psf_fwhm"] <= 2.5 and t["r"] >= 2
+        fp = family_scene("footprint", s)
+        assert 1.0 <= fp.truth["psf_fwhm"] <= 2.5 and fp.scene.psf_width == fp.truth["psf_fwhm"]
+        off = family_scene("offfield", s).truth
+        inside = (0 <= off["x0"] <= 20) and (0 <= off["y0"] <= 30)
+        assert not inside and all(lo < off[k] < hi for k, (lo, hi) in WIDE_PRIOR.items())
+    fs = family_scene("footprint", 3)
+    known = ground_config("footprint", "known", fs, 3, cfg).sensor
+    assert known.psf_fwhm.value == fs.truth["psf_fwhm"] and not known.inferred
+    assert ground_config("footprint", "inferred", fs, 3, cfg).sensor.inferred == ("psf_fwhm",)
+    point = ground_config("footprint", "point", fs, 3, cfg)
+    assert point.sensor.is_point_known and len(point.patches) == 2
+    assert ground_config("levels", "calibrate", fs, 3, cfg).sensor.inferred == (
+        "d_white", "d_black", "sigma", "psf_fwhm")
+    assert ground_config("offfield", "wide", fs, 3, cfg).prior == WIDE_PRIOR
+    with pytest.raises(ValueError, match="grounds of levels"):
+        MeasurementsBenchConfig(family="levels", strategies=("ours",))
+
+
+def test_bench_cli_runs_a_sensor_family_beside_the_point_ground() -> None:
+    p = subprocess.run([*II, "bench", "measurements", "--family", "misfit-levels", "--scenes",
+                        "2", "--strategies", "point", "--quiet"], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "misfit-levels scenes" in p.stdout and "model_misfit=1.00" in p.stdout
+    p = subprocess.run([*II, "bench", "measurements", "--family", "levels", "--strategies",
+                        "ours"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--strategies" in p.stderr

@@ -313,3 +313,21 @@ def test_nxt_driver_explains_missing_package() -> None:
     else:  # pragma: no cover - only where nxt-python is installed (and no brick)
         with pytest.raises(DriverError):
             nxt_driver.NxtDriver()
+
+
+def test_a_calibration_patch_off_the_field_is_a_valid_target(tmp_path: Path) -> None:
+    """The edge accepts a target on a reference patch (off the field) and reads the patch;
+    another off-field point is still refused."""
+    from sim.scene import DEFAULT_PATCHES
+
+    discs = [(p.x, p.y, p.radius) for p in DEFAULT_PATCHES]
+    ex, drv, j, out = make(tmp_path, patches=discs)
+    white = DEFAULT_PATCHES[0]
+    ex.handle("measure", measure("cal", white.x, white.y, mission="m"))
+    ex.handle("measure", measure("off", 25.0, -10.0, mission="m"))
+    ex.wait_idle()
+    (r,) = out.of(Reading)
+    assert r.request_id == "cal" and abs(r.value - SCENE.d_white) < 0.5
+    assert abs(r.x - white.x) < 1e-9 and abs(r.y - white.y) < 1e-9
+    assert out.of(Rejection)[-1].reason == Reason.OFF_FIELD
+    ex.stop()

@@ -145,3 +145,46 @@ def test_only_command_line_modules_import_argparse() -> None:
                 if "argparse" in names or any(n.startswith("ground.cli") for n in names):
                     offenders.append(f"{rel}:{node.lineno}")
     assert offenders == []
+
+
+def test_the_edge_child_gets_the_true_footprint_and_the_ground_its_beliefs(
+        tmp_path: Path) -> None:
+    """``--psf`` reaches the simulated edge; what the ground is told (``--assume-*``,
+    ``--calibrate``, ``--prior``, the calibration patches) reaches the ground's config file."""
+    args = _mission_args("--psf", "2.5", "--assume-psf", "0", "--assume-levels", "1,0",
+                         "--prior", "x0=-5:25,half=0.5:13")
+    config = cli_mission.make_config(args, cli_mission.make_scene(args))
+    argv = launcher.edge_argv(config, instrument="sim", journal=Path("e.journal"))
+    opts = dict(zip(argv[3::2], argv[4::2], strict=False))
+    assert opts["--psf"] == "2.5" and opts["--levels"] == "0.9,0.05"
+    back = MissionConfig.from_dict(json.loads(
+        launcher.write_mission_config(config, tmp_path / "m.json").read_text()))
+    s = back.sensor
+    assert (s.psf_fwhm.value, s.d_white.value, s.d_black.value, s.sigma.value) == (0, 1, 0, 0.2)
+    assert back.prior == {"x0": (-5.0, 25.0), "half": (0.5, 13.0)} and len(back.patches) == 2
+    cal = cli_mission.make_sensor(_mission_args("--calibrate", "--assume-noise", "0.05"))
+    assert set(cal.inferred) == {"d_white", "d_black", "psf_fwhm"} and cal.sigma.value == 0.05
+    truth = cli_mission.make_sensor(_mission_args("--psf", "1.5"))
+    assert truth.psf_fwhm.value == 1.5 and not truth.inferred
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--prior", "q=1:2"], "--prior: square has no parameter 'q'"),
+    (["--prior", "half=0:3"], "--prior: half is a size"),
+    (["--assume-noise", "0"], "--assume-noise must be > 0"),
+    (["--assume-psf", "-1"], "--assume-psf must be >= 0"),
+    (["--psf", "-0.5"], "--psf must be >= 0"),
+    (["--assume-levels", "0.5,0.5"], "--assume-levels"),
+])
+def test_bad_sensor_and_prior_options_are_named(argv: list[str], message: str) -> None:
+    args = _mission_args(*argv)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        cli_mission.make_config(args, cli_mission.make_scene(args))
+
+
+def test_a_malformed_prior_is_refused_by_the_parser_in_one_line(capsys) -> None:
+    for bad in ("x0=3", "x0=a:b", "x0=3:1", "x0=1:2,x0=1:3"):
+        with pytest.raises(SystemExit) as exc:
+            build_parser().parse_args(["mission", "--prior", bad])
+        assert exc.value.code == 2
+        assert "--prior" in capsys.readouterr().err

@@ -384,3 +384,38 @@ def test_model_verdict_says_whether_the_models_were_decided() -> None:
     assert model_verdict(ev(5.0, 1.0), 3.0).startswith("circle decided")
     asked = model_verdict(ev(5.0, 1.0), 6.0)
     assert asked.startswith("circle NOT decided") and "--decide-models" not in asked
+
+
+def test_summary_version_2_holds_the_model_check_and_marks_calibration_readings(
+        base_run, tmp_path: Path) -> None:
+    res, _ = base_run
+    s = build_summary(res, SCENE)
+    assert s["version"] == SUMMARY_VERSION == 2
+    c = s["model_check"]
+    assert set(c) == {"statistic", "p_value", "level", "n", "misfit", "prior_boundary", "ok",
+                      "advice"}
+    assert c["ok"] and c["p_value"] == res.model_check["p_value"] and c["n"] == res.n_measurements
+    cal = dataclasses.replace(res, measurements=[
+        *res.measurements, Measurement(0.97, 5.0, -10.0, 5.0, -10.0,
+                                       {"calibration": True, "patch": "white"})],
+        n_measurements=res.n_measurements + 1)
+    s2 = build_summary(cal, SCENE)
+    assert s2["measurements"][-1] == {"x": 5.0, "y": -10.0, "value": 0.97, "calibration": True}
+    assert all("calibration" not in m for m in s2["measurements"][:-1])
+    assert read_summary(write_summary(tmp_path / "v2.json", s2)) == json.loads(json.dumps(s2))
+    for bad in ({k: v for k, v in s.items() if k != "model_check"},
+                {**s, "model_check": {**c, "ok": False}},
+                {**s, "model_check": {**c, "p_value": 1.5}}):
+        with pytest.raises(ValueError, match="model_check"):
+            validate_summary(bad)
+
+
+def test_a_version_1_summary_is_still_read_as_it_is(base_run, tmp_path: Path) -> None:
+    res, _ = base_run
+    s = build_summary(res, SCENE)
+    v1 = {k: v for k, v in s.items() if k != "model_check"} | {"version": 1}
+    path = tmp_path / "v1.json"
+    path.write_text(json.dumps(v1))
+    assert read_summary(path) == v1
+    with pytest.raises(ValueError, match="version 3"):
+        validate_summary({**s, "version": 3})

@@ -79,3 +79,30 @@ def test_mission_figures_still_writes_figure2_panels_and_convergence(tmp_path: P
     assert "convergence.png" in names and "figure2_step000.png" in names
     for p in paths:
         assert p.read_bytes()[:8] == PNG
+
+
+def test_calibration_readings_are_drawn_as_such_off_the_field(tmp_path: Path) -> None:
+    readings = [*READINGS, (5.0, -10.0, 0.97), (15.0, -10.0, 0.04)]
+    step = {**_step(5, chosen=(5.0, -10.0)), "calibration": True}
+    fig = figure2(step, tmp_path / "f.png", readings=readings, levels=LEVELS, truth=TRUTH,
+                  calibration=[False, False, False, True, True])
+    field, entropy = fig.axes[0], fig.axes[1]
+    assert field.get_ylim()[0] < -10.0 < 0.0 <= entropy.get_ylim()[0] + 1.0
+    labels = field.get_legend_handles_labels()[1]
+    assert "calibration reading: white" in labels and "calibration reading: black" in labels
+    assert "next reading: calibration" in labels
+    plain = figure2(_step(), readings=READINGS, levels=LEVELS)
+    assert plain.axes[0].get_ylim()[0] > -2.0  # no calibration: the field's own limits
+
+
+def test_predicted_versus_measured_draws_one_panel_per_fit(tmp_path: Path) -> None:
+    from ground.views.plots import predicted_vs_measured
+
+    v = np.array([0.1, 0.5, 0.9, 0.95])
+    fits = [("footprint", v + 0.01, np.full(4, 0.1)), ("point", np.array([0, 0, 1, 1.0]),
+                                                        np.full(4, 0.1))]
+    fig = predicted_vs_measured(v, fits, tmp_path / "pvm.png", calibration=[0, 0, 0, 1],
+                                checks=[{"n": 4, "p_value": 0.4, "ok": True},
+                                        {"n": 4, "p_value": 1e-6, "ok": False}])
+    assert len(fig.axes) == 2 and (tmp_path / "pvm.png").read_bytes().startswith(PNG)
+    assert "MISFIT" in fig.axes[1].get_title() and "MISFIT" not in fig.axes[0].get_title()

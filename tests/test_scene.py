@@ -111,3 +111,43 @@ def test_parse_shape_and_errors() -> None:
         Scene(CircleShape(1, 2, 3), sigma=math.nan)
     d = Scene(SquareShape(1, 2, 3, 4)).describe()
     assert d["shape"] == "square" and d["params"] == {"x0": 1, "y0": 2, "half": 3, "angle": 4}
+
+
+def test_calibration_patches_read_their_own_colour_on_top_of_the_shape() -> None:
+    """The reference cards: a point sensor on one reads its level whatever lies under it; a
+    footprint of FWHM 2.5 cm read at a card's centre sees only the card; a field reading's
+    footprint (FWHM 3.5 cm) at the field's lower edge does not see the cards."""
+    from ground.records import PATCHES
+    from protocol.kinematics import Kinematics
+    from sim.scene import DEFAULT_PATCHES, PATCH_RADIUS
+
+    assert [(p.x, p.y, p.colour) for p in DEFAULT_PATCHES] == list(PATCHES)
+    kin = Kinematics()
+    for p in DEFAULT_PATCHES:
+        assert kin.reachable(p.x, p.y)
+        assert p.y + p.radius < 0.0  # off the field
+    big = Scene(CircleShape(10.0, 2.0, 14.0), d_white=0.8, d_black=0.1)  # covers both cards
+    wx, wy = DEFAULT_PATCHES[0].x, DEFAULT_PATCHES[0].y
+    bx, by = DEFAULT_PATCHES[1].x, DEFAULT_PATCHES[1].y
+    assert big.level(wx, wy) == 0.8 and big.level(bx, by) == 0.1
+    assert big.patch_at(bx, by).colour == "black" and big.patch_at(10.0, 15.0) is None
+    blur = dataclasses_replace(big, psf_width=2.5)
+    assert blur.level(wx, wy) == pytest.approx(0.8, abs=1e-4)
+    assert blur.level(bx, by) == pytest.approx(0.1, abs=1e-4)
+    edge = Scene(CircleShape(10.0, 15.0, 3.0), psf_width=3.5)
+    bare = dataclasses_replace(edge, patches=())
+    x = np.linspace(0.0, 20.0, 41)
+    assert np.max(np.abs(edge.level(x, np.zeros_like(x)) - bare.level(x, 0.0))) < 1e-3
+    assert edge.level(wx, wy) > 0.99 and PATCH_RADIUS == 5.0
+    assert edge.describe()["patches"][0] == {"x": wx, "y": wy, "colour": "white",
+                                             "radius": 5.0}
+    with pytest.raises(ValueError, match="white or black"):
+        from sim.scene import ReferencePatch
+
+        ReferencePatch(0.0, -10.0, "grey")
+
+
+def dataclasses_replace(obj, **kw):
+    import dataclasses
+
+    return dataclasses.replace(obj, **kw)
