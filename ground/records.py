@@ -100,7 +100,12 @@ posterior sds from it (``ground.science.check``)."""
 BOUNDARY_SD_FACTOR = 2.0
 """... and the parameter's sd is below this many tolerances (early posteriors are not judged)."""
 BOUNDARY_MASS = 0.5
-"""A bound is pressed when, the box widened there, more than this posterior mass lies beyond."""
+"""A bound is pressed when, the box widened there, more than this posterior mass lies beyond;
+the truth is outside the box when, the mission done in the widened box, more than this lies
+beyond."""
+BOUNDARY_WIDENINGS = 2
+"""How many times a mission may widen its prior box at pressed bounds before it stops as
+``prior_boundary``."""
 
 LOG_DIR = "missions"
 """Directory of a mission log whose path is not given."""
@@ -524,6 +529,9 @@ class SummaryBoundary(TypedDict):
     z: float
     #: Posterior mass beyond the bound once the box is widened there.
     beyond: NotRequired[float]
+    #: ``outside``: the mission, its box widened, found the truth beyond the given bound;
+    #: ``pressed``: the posterior presses against a bound the ground could not widen further.
+    kind: str
 
 
 class SummaryModelCheck(TypedDict):
@@ -546,6 +554,9 @@ class SummaryModelCheck(TypedDict):
     ok: bool
     #: What to change (empty when ok).
     advice: str
+    #: The prior ranges the ground widened at pressed bounds, ``{name: [lo, hi]}`` (empty: the
+    #: box given was kept).
+    widened: dict[str, list[float]]
 
 
 class Summary(TypedDict):

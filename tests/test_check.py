@@ -166,16 +166,20 @@ def test_a_right_model_passes_its_check_and_reports_it() -> None:
 @pytest.mark.slow
 def test_a_centre_off_the_field_presses_the_paper_prior_and_a_wider_box_finds_it() -> None:
     """The goal: a circle whose centre is off the field ends ``prior_boundary`` (never
-    ``converged``) under the paper's prior, naming a --prior box; under that box it converges
-    with the truth inside its 95 % intervals."""
+    ``converged``) under the paper's prior, naming a --prior box: the ground widened its box
+    where the posterior pressed against it and found the truth beyond the given bound; under
+    that box from the start it converges with the truth inside its 95 % intervals."""
     truth = (-1.6, 13.7, 7.0)
     scene = simulated_scene("circle", truth)
     res, _, printed = _mission(scene, seed=27)
     assert res.stop_reason == "prior_boundary" and not res.converged
     (flag,) = res.model_check["prior_boundary"]
-    assert (flag["name"], flag["side"], flag["bound"]) == ("x0", "low", 0.0)
-    assert flag["beyond"] > 0.5
+    assert (flag["name"], flag["side"], flag["bound"], flag["kind"]) == ("x0", "low", 0.0,
+                                                                         "outside")
+    assert flag["beyond"] > 0.5 and res.model_check["widened"] == {"x0": [-10.0, 20.0]}
     assert "--prior x0=-10:20" in res.model_check["advice"] and "PRIOR BOUNDARY" in printed
+    assert "widened to x0=-10:20" in printed
+    assert all(res.interval_covers(truth).values())  # the estimate is the widened box's
     wide, _, _ = _mission(scene, seed=27, prior={"x0": (-10.0, 20.0)})
     assert wide.stop_reason == "converged" and wide.model_check["ok"]
     assert all(wide.interval_covers(truth).values())

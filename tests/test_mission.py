@@ -393,7 +393,7 @@ def test_summary_version_2_holds_the_model_check_and_marks_calibration_readings(
     assert s["version"] == SUMMARY_VERSION == 2
     c = s["model_check"]
     assert set(c) == {"statistic", "p_value", "level", "n", "misfit", "prior_boundary", "ok",
-                      "advice"}
+                      "advice", "widened"}
     assert c["ok"] and c["p_value"] == res.model_check["p_value"] and c["n"] == res.n_measurements
     cal = dataclasses.replace(res, measurements=[
         *res.measurements, Measurement(0.97, 5.0, -10.0, 5.0, -10.0,

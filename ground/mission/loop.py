@@ -68,7 +68,13 @@ import numpy as np
 from ground.mission.config import MissionConfig
 from ground.mission.sources import Measurement, ReadingSource
 from ground.science import nested
-from ground.science.check import ModelCheck, check_model
+from ground.science.check import (
+    MAX_WIDENINGS,
+    ModelCheck,
+    check_model,
+    outside_box,
+    widened_box,
+)
 from ground.science.inquiry import (
     CostContext,
     Decision,
@@ -427,6 +433,8 @@ class Mission:
         self._pending: tuple[float, float] | None = None
         self._pending_patch: Patch | None = None
         self._result: MissionResult | None = None
+        self._box = dict(config.prior)  # the prior box in force (widened by the model check)
+        self._widened = 0
 
     # ---- state
 
@@ -551,18 +559,22 @@ class Mission:
         other_models = self._other_models
         # ---- inference on the readings so far
         t0 = time.perf_counter()
-        res = _infer(model, data, config, n, PURPOSE_INFER)
-        stats, tol, decision = _assess(model, res, config, n)
-        confirmed = False
-        near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
-        if config.confirm_n_live and (decision.converged or near):
-            res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+        while True:
+            res = _infer(model, data, config, n, PURPOSE_INFER)
             stats, tol, decision = _assess(model, res, config, n)
-            confirmed = True
+            confirmed = False
+            near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
+            if config.confirm_n_live and (decision.converged or near):
+                res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+                stats, tol, decision = _assess(model, res, config, n)
+                confirmed = True
+            check = self._check(res, stats, tol, final=decision.stop)
+            if not self._widen(check):
+                break
+            model = self._model  # the box squeezed the posterior: infer again in a wider one
         hyp = np.asarray(res.posterior_samples(config.inquiry.k_hypotheses,
                                                step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         models = {config.model: _evidence(res)}
-        check = self._check(res, stats, tol, final=decision.stop)
         if check.stop_reason is not None:  # the model check failed: stop, saying why
             decision = StopDecision(True, False, check.stop_reason)
         final = decision.stop
@@ -588,7 +600,7 @@ class Mission:
         if final or config.evidence_every_step or deciding:
             for name in other_models:
                 idx = list(config.compare_models).index(name)
-                other = config.make_model(name)
+                other = dataclasses.replace(config, prior=self._box).make_model(name)
                 r = _infer(other, data, config, n, PURPOSE_EVIDENCE + idx,
                            config.confirm_n_live if confirmed else None)
                 models[name] = _evidence(r)
@@ -651,9 +663,25 @@ class Mission:
         judged as the mission's last step when ``final``."""
         theta, w = top_weight_points(res.theta, res.log_w, CHECK_POINTS)
         config = self.config
-        return check_model(self._model, self._data, theta, w, stats=stats, tolerances=tol,
-                           final=final, alpha=config.misfit_alpha, n_live=config.n_live,
-                           rng=step_rng(config.seed, self.n, PURPOSE_BOUNDARY))
+        check = check_model(self._model, self._data, theta, w, stats=stats, tolerances=tol,
+                            final=final, alpha=config.misfit_alpha, n_live=config.n_live,
+                            rng=step_rng(config.seed, self.n, PURPOSE_BOUNDARY + self._widened))
+        if self._widened:
+            check = outside_box(check, config.make_model(), self._model, res.theta,
+                                np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
+        return check
+
+    def _widen(self, check: ModelCheck) -> bool:
+        """Widen the prior box at the bounds ``check`` found pressed (at most
+        ``MAX_WIDENINGS`` times a mission) so that the readings can say where the truth lies;
+        False when there is nothing to widen, or no widening left."""
+        pressed = [f for f in check.boundary if f.kind == "pressed"]
+        if not pressed or self._widened >= MAX_WIDENINGS:
+            return False
+        self._box = widened_box(self._model, pressed, self._box)
+        self._model = dataclasses.replace(self.config, prior=self._box).make_model()
+        self._widened += 1
+        return True
 
     def _finish(self, stats: PosteriorStats, tol: np.ndarray, decision: StopDecision,
                 models: Mapping[str, Mapping[str, float]], check: ModelCheck) -> None:

@@ -17,12 +17,14 @@
                         "psf_fwhm" (cm), with the same fields (tolerance: the stopping rule's
                         bound on sd, settled: sd below it)
     model_check        {"statistic", "p_value", "level", "n", "misfit", "prior_boundary": [{"name",
-                        "side", "bound", "z", "beyond"}], "ok", "advice"}: the final model check
-                        (ground.science.check): the posterior mean of the sum of squared
-                        standardized residuals of the n readings and its posterior predictive
-                        p-value, the alarm level it was held against (misfit: p_value < level),
-                        the prior bounds the posterior presses against, ok (neither) and what to
-                        change
+                        "side", "bound", "z", "beyond", "kind"}], "ok", "advice", "widened"}:
+                        the final model check (ground.science.check): the posterior mean of the
+                        sum of squared standardized residuals of the n readings and its
+                        posterior predictive p-value, the alarm level it was held against
+                        (misfit: p_value < level), the prior bounds the truth lies beyond
+                        ("outside": the ground widened the box, "widened": {name: [lo, hi]}, and
+                        found the posterior beyond the given bound; "pressed": a bound it could
+                        not widen further), ok (neither) and what to change
     models             {name: {"log_evidence", "log_evidence_err"}}   (nats)
     measurements       [{"x", "y", "value"[, "calibration": true]}, ...] in order (cm, reading
                         units; where taken; "calibration" marks a reading of a calibration patch)
@@ -138,7 +140,7 @@ def build_summary(result: Any, scene: Any = None) -> Summary:
 
 def _flag(b: Mapping[str, Any]) -> dict[str, Any]:
     out = {"name": str(b["name"]), "side": str(b["side"]), "bound": float(b["bound"]),
-           "z": float(b["z"])}
+           "z": float(b["z"]), "kind": str(b.get("kind", "pressed"))}
     beyond = b.get("beyond")
     if beyond is not None and math.isfinite(float(beyond)):
         out["beyond"] = float(beyond)
@@ -158,6 +160,8 @@ def model_check_summary(check: Mapping[str, Any] | None) -> SummaryModelCheck:
         "prior_boundary": [_flag(b) for b in c.get("prior_boundary", [])],
         "ok": bool(c.get("ok", True)),
         "advice": str(c.get("advice", "")),
+        "widened": {str(k): [float(v[0]), float(v[1])]
+                    for k, v in dict(c.get("widened") or {}).items()},
     }
 
 

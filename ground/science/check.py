@@ -65,8 +65,17 @@ from typing import Any
 import numpy as np
 from scipy.special import chdtrc
 
-from ground.records import BOUNDARY_MASS, BOUNDARY_SD_FACTOR, BOUNDARY_Z, MISFIT_ALPHA
+from ground.records import (
+    BOUNDARY_MASS,
+    BOUNDARY_SD_FACTOR,
+    BOUNDARY_WIDENINGS,
+    BOUNDARY_Z,
+    MISFIT_ALPHA,
+)
 from ground.science import nested
+
+MAX_WIDENINGS = BOUNDARY_WIDENINGS
+"""How many times a mission may widen its prior box (:func:`widened_box`)."""
 
 # ----------------------------------------------------------------------------------------------
 # The posterior predictive check
@@ -116,7 +125,10 @@ class BoundaryFlag:
     name: parameter; side: ``low`` or ``high``; bound: the prior bound (model units); z: the
     posterior mean's distance from it in posterior sds; mean, sd: the posterior's; beyond: the
     posterior mass beyond the bound once the box is widened there (:func:`boundary_test`; nan
-    before that run).
+    before that run).  kind: ``pressed`` (the posterior presses against a bound of the box in
+    force) or ``outside`` (the box was widened, and the final posterior lies beyond the bound
+    of the box the mission was given: :func:`outside_box`; ``mean``, ``sd`` and ``z`` are then
+    the widened posterior's).
     """
 
     name: str
@@ -126,10 +138,11 @@ class BoundaryFlag:
     mean: float
     sd: float
     beyond: float = math.nan
+    kind: str = "pressed"
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "side": self.side, "bound": self.bound, "z": self.z,
-                "mean": self.mean, "sd": self.sd, "beyond": self.beyond}
+                "mean": self.mean, "sd": self.sd, "beyond": self.beyond, "kind": self.kind}
 
 
 def near_bounds(names: Sequence[str], mean: np.ndarray, sd: np.ndarray, low: np.ndarray,
@@ -200,6 +213,60 @@ def boundary_test(model: Any, data: Any, near: Sequence[BoundaryFlag], *,
     return out
 
 
+def widened_box(model: Any, pressed: Sequence[BoundaryFlag],
+                 box: dict[str, tuple[float, float]]) -> dict[str, tuple[float, float]]:
+    """The prior box ``box`` (``{name: (lo, hi)}``, the ranges given; others are the model's
+    defaults) with every ``pressed`` bound moved out (:func:`widened`)."""
+    out = dict(box)
+    params = {p.name: p for p in model.params}
+    for f in pressed:
+        lo, hi = out.get(f.name, (params[f.name].low, params[f.name].high))
+        out[f.name] = widened(f.name, f.side, lo, hi, size=f.name == model.size_parameter)
+    return out
+
+
+def outside_box(check: ModelCheck, given: Any, current: Any, theta: np.ndarray,
+                weights: np.ndarray, *, mass: float = BOUNDARY_MASS) -> ModelCheck:
+    """The check of a mission whose box was widened (``given``: the model with the box the
+    mission was given, ``current``: with the wider box in force; ``theta``, ``weights``: the
+    posterior under it): records the wider box in ``widened`` and, at the mission's last step
+    (``check.final``) without a bound pressed again, flags (``kind="outside"``) each bound of
+    the given box beyond which more than ``mass`` of the posterior lies: the truth is outside
+    the box the mission was given, and the estimate is the wider box's."""
+    wide = {p.name: (p.low, p.high) for p, q in zip(current.params, given.params, strict=True)
+            if (p.low, p.high) != (q.low, q.high)}
+    check = dataclasses.replace(check, widened=wide)
+    if not check.final or check.boundary or check.misfit:
+        return check
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    names = current.names
+    flags = []
+    for q in given.params:
+        if q.name not in wide:
+            continue
+        i = names.index(q.name)
+        col = theta[:, i]
+        m_, s_ = float(w @ col), float(np.sqrt(max(w @ (col - w @ col) ** 2, 0.0)))
+        for side, bound, beyond in (("low", q.low, col < q.low), ("high", q.high, col > q.high)):
+            out_mass = float(w @ beyond)
+            if out_mass > mass:
+                z = (m_ - bound) / s_ if side == "low" else (bound - m_) / s_
+                flags.append(BoundaryFlag(q.name, side, float(bound), float(z) if s_ else 0.0,
+                                          m_, s_, out_mass, "outside"))
+    if not flags:
+        return check
+    box = ",".join(f"{k}={_fmt(lo)}:{_fmt(hi)}" for k, (lo, hi) in wide.items())
+    where = ", ".join(f"{f.name} = {_fmt(f.mean)} ± {_fmt(f.sd)} beyond its {f.side} bound "
+                      f"{_fmt(f.bound)}" for f in flags)
+    return dataclasses.replace(
+        check, boundary=tuple(flags),
+        advice=(f"the truth lies outside the prior box ({where}, with probability "
+                f"{min(f.beyond for f in flags):.2f}): the ground widened the box to find it; "
+                f"give it, e.g. --prior {box}"))
+
+
 # ----------------------------------------------------------------------------------------------
 # Both checks together
 
@@ -212,7 +279,8 @@ class ModelCheck:
     about ``n`` when the model is right); p_value: the posterior predictive p-value; level:
     the alarm level it was held against (:func:`misfit_level`); misfit: ``p_value < level``;
     boundary: the prior bounds pressed against (:class:`BoundaryFlag`); ok: neither;
-    advice: what to change, one line (empty when ok); final: judged as the mission's last step.
+    advice: what to change, one line (empty when ok); final: judged as the mission's last step;
+    widened: the prior ranges the ground widened (``{name: (lo, hi)}``; empty: the box given).
     """
 
     n: int
@@ -223,6 +291,7 @@ class ModelCheck:
     boundary: tuple[BoundaryFlag, ...] = field(default_factory=tuple)
     advice: str = ""
     final: bool = False
+    widened: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -243,7 +312,8 @@ class ModelCheck:
         return {"n": self.n, "statistic": self.statistic, "p_value": self.p_value,
                 "level": self.level, "misfit": self.misfit,
                 "prior_boundary": [b.to_dict() for b in self.boundary], "ok": self.ok,
-                "advice": self.advice, "final": self.final}
+                "advice": self.advice, "final": self.final,
+                "widened": {k: [lo, hi] for k, (lo, hi) in self.widened.items()}}
 
 
 def _fmt(v: float) -> str:
@@ -351,6 +421,7 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
                       final=final)
 
 
-__all__ = ["BoundaryFlag", "ModelCheck", "advice_for", "boundary_test", "check_model",
+__all__ = ["MAX_WIDENINGS", "BoundaryFlag", "ModelCheck", "advice_for", "boundary_test",
+           "check_model", "outside_box", "widened_box",
            "discrepancy", "misfit_level", "near_bounds", "predict_readings",
            "predictive_moments", "predictive_p_value", "widened"]

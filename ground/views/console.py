@@ -30,6 +30,7 @@ class ProgressPrinter:
     def __init__(self, stream: TextIO | None = None) -> None:
         self.stream = stream or sys.stderr
         self._patches: dict[tuple[float, float], str] = {}
+        self._widened: dict[str, Any] = {}
 
     def on_start(self, config: Mapping[str, Any]) -> None:
         self._patches = {(float(p["x_cm"]), float(p["y_cm"])): str(p["colour"])
@@ -51,7 +52,14 @@ class ProgressPrinter:
         t = step.inference_s + step.inquiry_s
         print(f"[{step.n:3d} readings] {step.model} {_fmt_params(step)} | {nxt} | {t:.2f} s",
               file=self.stream, flush=True)
-        failed = check_line(getattr(step, "model_check", None))
+        check = getattr(step, "model_check", None) or {}
+        wide = dict(check.get("widened") or {})
+        if wide != self._widened:
+            box = ",".join(f"{k}={v[0]:g}:{v[1]:g}" for k, v in wide.items())
+            print(f"             model check: the posterior pressed against the prior box; "
+                  f"widened to {box} to see where the truth lies", file=self.stream, flush=True)
+            self._widened = wide
+        failed = check_line(check)
         if failed:
             print(f"             {failed}", file=self.stream, flush=True)
 
@@ -69,7 +77,9 @@ def check_line(check: Mapping[str, Any] | None) -> str:
     if not check or check.get("ok", True):
         return ""
     if check.get("prior_boundary"):
-        what = "PRIOR BOUNDARY"
+        kinds = {b.get("kind", "pressed") for b in check["prior_boundary"]}
+        what = "PRIOR BOUNDARY" + (" (the truth lies outside the box)" if kinds == {"outside"}
+                                   else "")
     else:
         what = (f"MODEL MISFIT (readings vs the model: p = {check['p_value']:.2g} < "
                 f"{check['level']:.2g}, sum of squared standardized residuals "
