@@ -78,7 +78,7 @@ def test_mission_config_carries_sensor_and_patches() -> None:
     c = MissionConfig(sensor=SensorModel.calibrating(), patches=patches)
     d = json.loads(json.dumps(c.to_dict()))
     assert d["sensor"]["sigma"] == {"low": SIGMA_PRIOR[0], "high": SIGMA_PRIOR[1]}
-    assert d["patches"][0] == {"x_cm": 5.0, "y_cm": -4.0, "colour": "white"}
+    assert d["patches"][0] == {"x_cm": PATCHES[0][0], "y_cm": PATCHES[0][1], "colour": "white"}
     assert MissionConfig.from_dict(d) == c
     plain = MissionConfig()
     assert plain.sensor_model == SensorModel() and plain.to_dict()["sensor"] is None

@@ -41,13 +41,22 @@ Does the posterior press against a bound of the prior?  (prior-boundary check)
     analysis.  A bound is a candidate when a settled parameter (``sd < BOUNDARY_SD_FACTOR *
     tolerance``, so early multimodal posteriors are not judged) has its posterior mean within
     ``BOUNDARY_Z`` sds of it; the readings are then inferred again with every candidate bound
-    widened (by half the range), and a bound is *pressed* when more than ``BOUNDARY_MASS`` (1/2)
-    of that posterior lies beyond it: the readings prefer the outside, which the box forbade.
-    A truth inside the box, even near its bound, leaves most of the mass inside: a false alarm
-    needs a truth within about a posterior sd of a bound, probability about
-    ``0.4 sd / range`` per bound for a uniform prior.  It costs one nested-sampling run, made
-    only at the step that ends the mission (or raises a misfit) and only near a bound.
-    Periodic parameters (a square's angle) have no bound.
+    widened (by half the range, :func:`widened`), and a bound is *pressed* when more than
+    ``BOUNDARY_MASS`` (1/2) of that posterior lies beyond it (:func:`boundary_test`).  It costs
+    one nested-sampling run, made only at the step that would end the mission (or raises a
+    misfit) and only near a bound.  Periodic parameters (a square's angle) have no bound.
+
+    Pressed is not yet outside.  The readings were chosen under the box, so a truth just inside
+    a bound and one just outside give the same readings (measured: circles whose centres were
+    0.05 cm inside the field's edge and 0.5 cm outside it gave identical missions for 3 of 4
+    seeds).  So the mission does not
+    stop at a pressed bound: it widens the box there (:func:`widened_box`, at most
+    ``BOUNDARY_WIDENINGS`` times) and goes on, its inquiry now asking where the truth lies.  At
+    its end, the posterior in the widened box decides (:func:`outside_box`): more than
+    ``BOUNDARY_MASS`` of it beyond a bound of the box the mission was given ends it as
+    ``prior_boundary`` (the estimate reported is the widened box's, which holds the truth);
+    otherwise it ends as it would have (``converged``), its check recording the box it used.  A
+    bound still pressed when no widening is left ends it as ``prior_boundary`` too.
 
 Both are computed by :func:`check_model`; :class:`ModelCheck` holds the result and says what
 to change (``--assume-psf`` / ``--calibrate`` for a misfit, ``--prior NAME=LO:HI`` for a
