@@ -44,7 +44,9 @@ Does the posterior press against a bound of the prior?  (prior-boundary check)
     widened (by half the range, :func:`widened`), and a bound is *pressed* when more than
     ``BOUNDARY_MASS`` (1/2) of that posterior lies beyond it (:func:`boundary_test`).  It costs
     one nested-sampling run, made only at the step that would end the mission (or raises a
-    misfit) and only near a bound.  Periodic parameters (a square's angle) have no bound.
+    misfit) and only near a bound.  Periodic parameters (a square's angle) have no bound, and
+    only the shape's parameters (those ``--prior`` sets) are judged: the sensor's priors are
+    broad by design and some of their bounds are physical (a footprint of FWHM 0 is a point).
 
     Pressed is not yet outside.  The readings were chosen under the box, so a truth just inside
     a bound and one just outside give the same readings (measured: circles whose centres were
@@ -364,8 +366,12 @@ def predict_readings(model: Any, theta: np.ndarray, data: Any
     own = getattr(model, "predict_readings", None)
     if callable(own):
         return own(theta, data)
-    mu = model.predict(theta, data.x, data.y)
     kf = getattr(data, "known_f", None)
+    values = getattr(model, "sensor_values", None)
+    if callable(values):  # a sensor model: each hypothesis its own levels, noise and footprint
+        sig = np.asarray(values(theta)[2], dtype=float)
+        return model.predict(theta, data.x, data.y, kf), sig[:, 0] if sig.ndim == 2 else sig
+    mu = model.predict(theta, data.x, data.y)
     if kf is not None:  # a calibration patch reads its own colour's level
         lv = model.levels
         on = ~np.isnan(kf)
@@ -418,8 +424,9 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
     misfit = bool(p < level)
     flags: list[BoundaryFlag] = []
     if final or misfit:
-        near = near_bounds(model.names, stats.mean, stats.sd, model.low, model.high,
-                           stats.periods, tolerances)
+        shape = {p_.name for p_ in getattr(model, "shape_params", model.params)}
+        near = [f for f in near_bounds(model.names, stats.mean, stats.sd, model.low, model.high,
+                                       stats.periods, tolerances) if f.name in shape]
         flags = boundary_test(model, data, near, rng=rng, n_live=n_live)
     best = int(np.argmin(d))
     sb = np.asarray(sig, dtype=float)
