@@ -76,6 +76,7 @@ from ground.science.inquiry import (
     StopDecision,
     choose_discriminating_point,
     choose_point,
+    choose_point_information,
     parameter_tolerances,
     posterior_box,
     posterior_stats,
@@ -218,6 +219,9 @@ def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
     ones, or
     rejection samples (box around the nested posterior), else pooled with the dead points."""
     iq = config.inquiry
+    if model.sensor is not None:  # no likelihood bound to reject under: the weighted points
+        theta, w = top_weight_points(res.theta, res.log_w, iq.information_points)
+        return ScoringSet(theta, w, "dead points")
     if iq.scoring == "resampled":
         k = len(hypotheses)
         return ScoringSet(hypotheses, np.full(k, 1.0 / k), "resampled")
@@ -533,10 +537,11 @@ class Mission:
 
     def _run_step(self) -> None:
         """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
-        config, model = self.config, self._model
-        # readings of a calibration patch inform only inferred sensor parameters; with none,
-        # their likelihood is a constant and the plateau path is given the field's readings
-        data = self._data if model.sensor is not None else self._data.field_only()
+        config, model, data = self.config, self._model, self._data
+        sensed = model.sensor is not None
+        # readings of a calibration patch inform only inferred sensor parameters; the two-level
+        # inquiry looks at the field's readings (nested sampling adds the patches' constant)
+        fdata = data if sensed else data.field_only()
         n = self.n
         other_models = self._other_models
         # ---- inference on the readings so far
@@ -559,18 +564,29 @@ class Mission:
         choice: Decision | None = None
         scoring = None
         last = self._measurements[-1].point if self._measurements else None
-        if not final:
+        if not final and sensed:
             scoring = _scoring_set(model, data, res, hyp, config, n)
+            choice = choose_point_information(
+                model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
+                reachable=config.reachable, context=CostContext(position=last, n=n),
+                data=data, patches=config.patches,
+            )
+            if choice.max_information < config.inquiry.min_information:
+                decision = StopDecision(True, False, "uninformative")
+                final = True
+        elif not final:
+            scoring = _scoring_set(model, fdata, res, hyp, config, n)
             choice = choose_point(
                 model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
                 reachable=config.reachable, context=CostContext(position=last, n=n), scale=tol,
-                data=data,
+                data=fdata,
             )
             if choice.max_information < config.inquiry.min_information:
                 decision = StopDecision(True, False, "uninformative")
                 final = True
         t2 = time.perf_counter()
-        deciding = decision.converged and config.decide_models > 0 and bool(other_models)
+        deciding = (decision.converged and config.decide_models > 0 and bool(other_models)
+                    and not sensed)
         runs = {config.model: (model, res)}
         if final or config.evidence_every_step or deciding:
             for name in other_models:
@@ -583,7 +599,7 @@ class Mission:
         t3 = time.perf_counter()
         if deciding and n < config.max_measurements and not models_decided(
                 models, config.decide_models):
-            choice = _discriminate(runs, models, data, config, n, last, {config.model: hyp})
+            choice = _discriminate(runs, models, fdata, config, n, last, {config.model: hyp})
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False

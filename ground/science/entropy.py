@@ -277,3 +277,152 @@ def histogram_entropy(
     with np.errstate(divide="ignore", invalid="ignore"):
         h = -np.where(p > 0, p * np.log(p), 0.0).sum(axis=1)
     return h + math.log(width)
+
+
+# ----------------------------------------------------------------------------------------------
+# Mutual information of a reading whose predictive is a mixture of many Gaussians
+
+_MI_STEP = 0.25  # reading-grid step, in units of the narrowest noise sd
+_MI_RATIO = 1.05  # ratio of successive noise-sd nodes
+_MI_MARGIN = 8.0  # grid margin beyond the extreme predicted means, in widest noise sds
+_MI_MAX_GRID = 8192
+_MI_MAX_NODES = 24  # a wider spread of sds (a broad prior) gets a larger node ratio
+_MI_CHUNK = 1 << 20  # candidates x sd nodes x grid points held at once
+_MI_POINTS = 1 << 17  # hypotheses x candidates binned at once (temporaries stay in cache)
+
+
+def expected_noise_entropy(sigma: np.ndarray | float, weights: np.ndarray) -> float:
+    """``sum_i w_i 0.5 ln(2 pi e sigma_i^2)`` (nats): the expected entropy of a reading given the
+    hypothesis, for noise sds ``sigma`` (n,) (or one scalar) and weights (n,) summing to 1."""
+    w = np.asarray(weights, dtype=float)
+    s = np.broadcast_to(np.asarray(sigma, dtype=float), w.shape)
+    return float(w @ (0.5 * np.log(2.0 * math.pi * math.e * s * s)))
+
+
+def mixture_information(mu: np.ndarray, sigma: np.ndarray | float, weights: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Entropy of the predicted reading and its mutual information with the parameters.
+
+    The predicted reading at candidate j is the mixture ``p_j(d) = sum_i w_i N(d; mu_ij,
+    sigma_i)`` over the hypotheses i (eq. 11 with the sensor model's likelihood); the mutual
+    information between the reading and the parameters is ``I_j = H[p_j] - sum_i w_i
+    0.5 ln(2 pi e sigma_i^2)`` (entropy of the prediction minus the expected noise entropy,
+    Loredo 2003).  With one noise sd for every hypothesis the second term is a constant and
+    maximizing ``I`` is eq. 14; with an inferred sd it is not, and ``I`` stays the right
+    criterion.
+
+    Method (vectorized over candidates):
+
+    1. Noise sds: geometric nodes ``s_k`` from the smallest to the largest ``sigma_i``, ratio
+       1.05 (at most 24 nodes: a wider spread, such as the broad prior before any reading, gets
+       a larger ratio, 1.16 for the default prior's 30-fold range); each hypothesis' weight is
+       split between the two nodes around it so that its variance is kept (``a s_k^2 + (1 - a)
+       s_{k+1}^2 = sigma_i^2``), which changes only the fourth and higher moments (measured
+       entropy error: 2e-5 nats at ratio 1.05, 2e-4 at 1.15).
+    2. Means: the weights are binned onto a reading grid of step ``delta = s / 4`` by
+       quadratic (triangular-shaped-cloud) assignment to the three nearest nodes, which keeps
+       each component's mean and adds exactly ``delta^2 / 4`` to its variance whatever its
+       position; the noise kernel is narrowed by that much, so the first two moments of every
+       component are exact (the third and fourth are off by ``O(delta^3)``, ``O(delta^4)``).
+       Nodes within a factor 2 share a grid whose step is a quarter of the octave's smallest
+       sd: each octave up halves the grid.
+    3. Each node's histogram is convolved with its Gaussian in Fourier space (the grids share
+       one span, 8 of the widest sds beyond the extreme means, so wrap-around is below 1e-28,
+       and a coarse grid's spectrum is the fine grid's at the same frequencies), the nodes
+       summed, transformed back on the finest grid, and ``H = -sum_g delta p_g ln p_g`` (the
+       trapezoid rule, spectrally accurate for a density this smooth at 4 points per sd).
+
+    Checked against adaptive quadrature of the exact mixture in tests/test_entropy.py.
+    mu: (n, m) predicted readings (reading units); sigma: (n,) noise sds or a scalar (> 0);
+    weights: (n,), normalized here.  Returns (entropy, information), each (m,), nats.
+    """
+    from scipy.fft import irfft, next_fast_len, rfft
+
+    mu = np.atleast_2d(np.asarray(mu, dtype=float))
+    n, m = mu.shape
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (n,):
+        raise ValueError(f"weights must have shape ({n},), got {w.shape}")
+    w = w / w.sum()
+    sig = np.asarray(sigma, dtype=float).reshape(-1)
+    sig = np.broadcast_to(sig if sig.size > 1 else sig[0], (n,))
+    if not np.all(sig > 0):
+        raise ValueError("sigma must be > 0")
+    keep = w > 0
+    mu, w, sig = mu[keep], w[keep], sig[keep]
+    noise = expected_noise_entropy(sig, w)
+    s_lo, s_hi = float(sig.min()), float(sig.max())
+    # 1. noise-sd nodes and each hypothesis' variance-keeping split between two of them
+    if s_hi <= s_lo * (1.0 + 1e-12):
+        nodes = np.array([s_lo])
+        k0 = np.zeros(len(w), np.intp)
+        a = np.ones(len(w))
+    else:
+        ratio = max(_MI_RATIO, (s_hi / s_lo) ** (1.0 / (_MI_MAX_NODES - 1)))
+        n_nodes = int(math.ceil(math.log(s_hi / s_lo) / math.log(ratio) - 1e-9)) + 1
+        nodes = s_lo * (s_hi / s_lo) ** (np.arange(n_nodes) / (n_nodes - 1))
+        pos = np.log(sig / s_lo) / math.log(s_hi / s_lo) * (n_nodes - 1)
+        k0 = np.minimum(pos.astype(np.intp), n_nodes - 2)
+        v0, v1 = nodes[k0] ** 2, nodes[k0 + 1] ** 2
+        a = np.clip((v1 - sig * sig) / (v1 - v0), 0.0, 1.0)
+    n_nodes = len(nodes)
+    group = np.floor(np.log2(nodes / s_lo) + 1e-9).astype(np.intp)
+    n_groups = int(group.max()) + 1
+    # 2. the grids: one span; octave g has step delta0 * 2^g
+    lo = float(mu.min()) - _MI_MARGIN * s_hi
+    span = float(mu.max()) + _MI_MARGIN * s_hi - lo
+    coarse = 2 ** (n_groups - 1)
+    delta0 = _MI_STEP * s_lo
+    n_c = next_fast_len(int(math.ceil(span / (delta0 * coarse))) + 4, real=True)
+    if n_c * coarse > _MI_MAX_GRID:
+        n_c = max(_MI_MAX_GRID // coarse, 8)
+        delta0 = span / ((n_c - 4) * coarse)
+    size0 = n_c * coarse
+    length = size0 * delta0
+    groups = []
+    for g in range(n_groups):
+        members = np.flatnonzero(group == g)
+        if not len(members):
+            continue
+        dg = delta0 * 2**g
+        size = size0 >> g
+        freq = np.arange(size // 2 + 1) / length
+        width2 = np.maximum(nodes[members] ** 2 - dg * dg / 4.0, (0.5 * nodes[members]) ** 2)
+        kernel = np.exp(-2.0 * math.pi**2 * width2[:, None] * freq[None, :] ** 2)
+        local = np.full(n_nodes, -1, np.intp)
+        local[members] = np.arange(len(members))
+        slots = []
+        for node, share in ((k0, w * a), (k0 + 1, w * (1.0 - a))):
+            if node is not k0 and n_nodes == 1:
+                continue
+            rows = np.flatnonzero((group[np.minimum(node, n_nodes - 1)] == g) & (share > 0))
+            if len(rows):
+                slots.append((rows, local[node[rows]], share[rows][:, None]))
+        groups.append((dg, size, len(members), kernel, slots))
+    per_cand = sum(k * sz for _, sz, k, _, _ in groups)
+    h = np.empty(m)
+    step = max(1, min(_MI_CHUNK // per_cand, _MI_POINTS // len(w)))
+    for c in range(0, m, step):
+        cols = slice(c, min(m, c + step))
+        mc = cols.stop - cols.start
+        spec = np.zeros((mc, size0 // 2 + 1), complex)
+        for dg, size, k_g, kernel, slots in groups:
+            hist = np.zeros(mc * k_g * size)
+            for rows, loc, share in slots:
+                g = (mu[rows, cols] - lo) * (1.0 / dg) + 0.5
+                j = g.astype(np.intp)  # nearest node (>= 2 by the margin)
+                e = g - j - 0.5  # offset from it, in [-1/2, 1/2)
+                # quadratic (TSC) weights on nodes j-1, j, j+1: mean e, variance e^2 + 1/4
+                e2 = e * e
+                base = (np.arange(mc)[None, :] * k_g + loc[:, None]) * size + j
+                for off, frac in ((-1, 0.5 * (e2 - e + 0.25)), (0, 0.75 - e2),
+                                  (1, 0.5 * (e2 + e + 0.25))):
+                    hist += np.bincount((base + off).ravel(), weights=(share * frac).ravel(),
+                                        minlength=len(hist))
+            # 3. each node convolved with its noise kernel, the octave's nodes summed
+            part = (rfft(hist.reshape(mc, k_g, size), axis=-1) * kernel[None]).sum(axis=1)
+            spec[:, : size // 2 + 1] += part
+        p = irfft(spec, n=size0, axis=-1) * (1.0 / delta0)
+        np.maximum(p, 1e-300, out=p)
+        h[cols] = -delta0 * (p * np.log(p)).sum(axis=1)
+    return h, h - noise

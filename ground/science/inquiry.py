@@ -51,8 +51,8 @@ from typing import Literal
 
 import numpy as np
 
-from ground.records import K_HYPOTHESES, SEARCH_SPACING_CM, SPACING_CM
-from ground.science.entropy import MixtureEntropy, histogram_entropy
+from ground.records import CALIBRATION_COST, K_HYPOTHESES, SEARCH_SPACING_CM, SPACING_CM
+from ground.science.entropy import MixtureEntropy, histogram_entropy, mixture_information
 from ground.science.models import Data, Field, Model
 from ground.science.nested import weighted_quantile
 from ground.science.sensor import Patch
@@ -161,6 +161,14 @@ class InquiryConfig:
         readings per scene, paired, than no floor; 0.75 and 0.95 did no better on seeds 0
         and 7).  0: no floor.
     costs: cost terms of the utility (default none: pure information).
+    calibration_cost: cost of a reading of a calibration reference patch, in field readings
+        (:data:`ground.records.CALIBRATION_COST`, 1: the arm's time per reading is its move and
+        settle either way, and the patches lie beside the field).  Under a sensor model with
+        inferred parameters every candidate's score is its expected information per unit cost,
+        ``information / cost_in_readings - sum_k lambda_k cost_k`` (a field reading costs 1),
+        so a patch is read when it is worth ``calibration_cost`` field readings.
+    information_points: under a sensor model (footprint or inferred parameters), the heaviest
+        weighted posterior points the mutual information is computed from (at most).
     """
 
     spacing_cm: float = SPACING_CM
@@ -187,8 +195,16 @@ class InquiryConfig:
     min_information: float = 1e-4
     entropy_floor: float = 0.85
     costs: tuple[CostTerm, ...] = ()
+    calibration_cost: float = CALIBRATION_COST
+    information_points: int = 1500
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.calibration_cost) and self.calibration_cost > 0):
+            raise ValueError(f"inquiry: calibration_cost must be > 0 readings, got "
+                             f"{self.calibration_cost}")
+        if self.information_points < 10:
+            raise ValueError(f"inquiry: information_points must be >= 10, got "
+                             f"{self.information_points}")
         if not (math.isfinite(self.spacing_cm) and self.spacing_cm > 0):
             raise ValueError(f"inquiry: spacing_cm must be > 0, got {self.spacing_cm}")
         if self.refine_levels < 0 or self.refine_factor < 2 or self.refine_top < 1:
@@ -563,6 +579,112 @@ def score_candidates(
     return Scored(x, y, w, h, info, gain, cost, gain - cost)
 
 
+_MI_CHUNK = 1 << 19  # hypotheses x candidates of predicted readings held at once
+
+
+def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
+                          y: np.ndarray, known_f: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Entropy of the predicted reading and its mutual information with the parameters (nats),
+    per candidate point (m,), under ``model``'s sensor model.
+
+    Each weighted hypothesis ``theta`` (n, d) predicts ``N(d_B + (d_W - d_B) f, sigma)`` at a
+    point (its own inferred sensor values; :meth:`~ground.science.models.Model.predict`), so the
+    predicted reading is a mixture of n Gaussians and the information is
+    :func:`ground.science.entropy.mixture_information` of it.  ``known_f`` (m,): the known white
+    fraction of a calibration-patch candidate (1 or 0; NaN for a field point), where the
+    prediction is ``d_W`` or ``d_B`` of each hypothesis.
+    """
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    sig = model.sensor_values(theta)[2]
+    h = np.empty(len(x))
+    info = np.empty(len(x))
+    step = max(1, _MI_CHUNK // max(len(theta), 1))
+    for i in range(0, len(x), step):
+        sl = slice(i, i + step)
+        kf = None if known_f is None else np.asarray(known_f, dtype=float)[sl]
+        mu = model.predict(theta, x[sl], y[sl], kf)
+        h[sl], info[sl] = mixture_information(mu, sig, weights)
+    return h, info
+
+
+def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.ndarray,
+                      config: InquiryConfig, context: CostContext, *, cost_readings: float = 1.0,
+                      known_f: np.ndarray | None = None) -> Scored:
+    """Score candidates by their mutual information per unit cost (:func:`predicted_information`):
+    ``information / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
+    cost in field readings, ``config.calibration_cost`` for a patch).  ``w`` is the posterior
+    probability that the point is inside the shape (0 for a patch)."""
+    h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f)
+    if known_f is None:
+        w = inside_moments(model, scoring.theta, scoring.weights, x, y)[0]
+    else:
+        w = np.zeros(len(x))
+    cost = total_cost(config, x, y, context)
+    return Scored(x, y, w, h, info, info, cost, info / cost_readings - cost)
+
+
+def calibration_informs(model: Model) -> bool:
+    """Can a calibration-patch reading inform ``model``: does its sensor model infer a level or
+    the noise?"""
+    s = model.sensor
+    return s is not None and bool({"d_white", "d_black", "sigma"} & set(s.inferred))
+
+
+def choose_point_information(
+    model: Model,
+    scoring: ScoringSet,
+    rng: np.random.Generator,
+    config: InquiryConfig,
+    *,
+    reachable: Reachable | None = None,
+    context: CostContext | None = None,
+    data: Data | None = None,
+    patches: Sequence[Patch] = (),
+) -> Decision:
+    """The next reading under a sensor model (footprint or inferred sensor parameters): the
+    candidate of most mutual information per unit cost (:func:`score_information`).
+
+    Field candidates as :func:`choose_point` makes them (jittered coarse grid, the finer search
+    grid while the shape is searched for, refined around the best), then every calibration
+    ``patch`` when it can inform the model (:func:`calibration_informs`), at a cost of
+    ``config.calibration_cost`` readings each; the patches are the last candidates of the
+    :class:`Decision` (criterion ``information``).  Raises ValueError when no field candidate is
+    reachable.
+    """
+    context = context or CostContext()
+    fdata = data.field_only() if data is not None else None
+    found = found_probability(model, scoring, fdata) if fdata is not None else 0.0
+    searching = found <= config.found_probability
+    fld = model.field
+
+    def score(fx: np.ndarray, fy: np.ndarray) -> Scored:
+        return score_information(model, scoring, fx, fy, config, context)
+
+    coarse = score(*_coarse_grid(fld, config.spacing_cm, rng, reachable))
+    if (searching and config.search_spacing_cm is not None
+            and float(np.max(coarse.w)) < config.search_max_w):
+        fx, fy = candidate_grid(fld, config.search_spacing_cm, rng, reachable)
+        if len(fx):
+            config = replace(config, spacing_cm=config.search_spacing_cm,
+                             refine_top=config.search_refine_top)
+            coarse = score(fx, fy)
+    parts = _refined(coarse, score, fld, config, rng, reachable)
+    used = tuple(patches) if calibration_informs(model) else ()
+    if used:
+        px = np.array([p.x_cm for p in used])
+        py = np.array([p.y_cm for p in used])
+        kf = np.array([p.white_fraction for p in used])
+        parts.append(score_information(model, scoring, px, py, config, context,
+                                       cost_readings=config.calibration_cost, known_f=kf))
+    cat = _joined(parts)
+    return Decision(**cat, n_coarse=len(coarse.x), index=int(np.argmax(cat["score"])),
+                    scoring_source=scoring.source, scoring_size=len(scoring.weights),
+                    criterion="information", patches=used)
+
+
 def total_cost(config: InquiryConfig, x: np.ndarray, y: np.ndarray, context: CostContext
                ) -> np.ndarray:
     """``sum_k lambda_k cost_k(x, y)`` of the configured cost terms, per candidate (m,)."""
@@ -857,12 +979,17 @@ def parameter_tolerances(
     """Tolerance on each parameter's posterior sd: ``tolerance_cm`` for lengths; for an angle
     (degrees) the rotation that moves the shape's edge by ``tolerance_cm`` at the distance of its
     :attr:`~ground.science.models.Model.size_parameter` (a square's ``half``) from the centre
-    (1 cm if it has none).  ``overrides`` set values by name."""
+    (1 cm if it has none); for an inferred sensor parameter its prior width, which never binds
+    (the sensor is a nuisance: the stop waits for the shape).  ``overrides`` set values by
+    name."""
     tol = np.full(model.ndim, float(tolerance_cm))
     names = model.names
     size = names.index(model.size_parameter) if model.size_parameter in names else None
+    nuisance = {p.name for p in model.sensor_params}
     for i, p in enumerate(model.params):
-        if p.unit == "deg":
+        if p.name in nuisance:
+            tol[i] = p.width  # never binding: the stop asks for the shape, not the sensor
+        elif p.unit == "deg":
             scale = max(float(mean[size]), tolerance_cm) if size is not None else 1.0
             tol[i] = math.degrees(tolerance_cm / scale)
     for name, value in (overrides or {}).items():
@@ -897,7 +1024,9 @@ def stop_rule(
 __all__ = [
     "CostContext", "CostTerm", "Decision", "InquiryConfig", "PosteriorStats", "Reachable",
     "Scored", "ScoringSet", "StopDecision", "best_candidate", "candidate_grid",
-    "choose_discriminating_point", "choose_point", "field_reachable", "found_probability",
+    "calibration_informs", "choose_discriminating_point", "choose_point",
+    "choose_point_information", "field_reachable", "found_probability",
+    "predicted_information", "score_information",
     "inside_fraction", "model_information", "parameter_periods", "parameter_tolerances",
     "posterior_stats",
     "posterior_box", "rejection_posterior", "score_candidates", "stop_rule", "top_weight_points",

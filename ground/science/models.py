@@ -23,12 +23,22 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 from ground.records import FIELD_X, FIELD_Y, RADIUS
-from ground.science.sensor import Levels, SensorModel
+from ground.science.footprint import disc_mass, square_mass
+from ground.science.sensor import (
+    FWHM_PER_SD,
+    SENSOR_PARAMETERS,
+    SENSOR_UNITS,
+    Levels,
+    SensorModel,
+)
+
+_CHUNK = 1 << 18  # hypotheses x readings evaluated at once by the sensor likelihood
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -159,7 +169,12 @@ class Data:
 class Model:
     """A parameterized set of hypotheses with a uniform prior and a two-level forward model.
 
-    Subclasses define ``name``, ``params`` and ``inside``.
+    Subclasses define ``name``, ``shape_params``, ``inside`` and, for a sensor with a
+    footprint, ``coverage``.  With a :class:`~ground.science.sensor.SensorModel` (``sensor``)
+    that has a footprint or inferred parameters, the inferred sensor parameters follow the
+    shape's in ``params`` and the likelihood is the sensor model's (continuous); without one
+    (or with the paper's point sensor, all known, to which it is normalized) the model is the
+    two-level one of eq. 8.
     """
 
     levels: Levels = field(default_factory=Levels)
@@ -179,8 +194,29 @@ class Model:
             object.__setattr__(self, "sensor", None)
 
     @property
-    def params(self) -> tuple[Parameter, ...]:  # pragma: no cover - abstract
+    def shape_params(self) -> tuple[Parameter, ...]:  # pragma: no cover - abstract
+        """The shape's own parameters (a subclass defines them)."""
         raise NotImplementedError
+
+    @property
+    def sensor_params(self) -> tuple[Parameter, ...]:
+        """The inferred sensor parameters, appended to the shape's (:mod:`ground.science.sensor`:
+        ``d_white``, ``d_black``, ``sigma`` in reading units, ``psf_fwhm`` in cm, in that order),
+        each with its uniform prior; empty without a sensor model."""
+        s = self.sensor
+        if s is None:
+            return ()
+        return tuple(Parameter(n, SENSOR_UNITS[n], getattr(s, n).low, getattr(s, n).high)
+                     for n in s.inferred)
+
+    @property
+    def params(self) -> tuple[Parameter, ...]:
+        """Every parameter: the shape's, then the inferred sensor parameters."""
+        return self.shape_params + self.sensor_params
+
+    @property
+    def shape_ndim(self) -> int:
+        return len(self.shape_params)
 
     @property
     def ndim(self) -> int:
@@ -220,13 +256,70 @@ class Model:
         """Boolean (n, m): is point j inside the shape of hypothesis i."""
         raise NotImplementedError
 
-    def predict(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Expected reading (n, m) of each hypothesis at each point."""
-        lv = self.levels
-        return np.where(self.inside(theta, x, y), lv.d_white, lv.d_black)
+    def coverage(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
+                 s: np.ndarray | float) -> np.ndarray:
+        """Mass (n, m) of a Gaussian footprint of sd ``s`` cm ((n, 1) or scalar, > 0) centred on
+        each point over each hypothesis' shape (:mod:`ground.science.footprint`)."""
+        raise NotImplementedError(f"model {self.name!r} has no footprint coverage")
+
+    # ---- the sensor model: predicted readings and their likelihood
+
+    def sensor_values(self, theta: np.ndarray) -> tuple[Any, Any, Any, Any]:
+        """(d_white, d_black, sigma, footprint sd in cm) of each hypothesis: a float where the
+        sensor model knows the value, else a column (n, 1) of ``theta``'s inferred values (the
+        footprint's sd is ``psf_fwhm / FWHM_PER_SD``).  Without a sensor model: the levels and
+        a point footprint."""
+        s = self.sensor
+        if s is None:
+            lv = self.levels
+            return lv.d_white, lv.d_black, lv.sigma, 0.0
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        out = []
+        col = self.shape_ndim
+        for name in SENSOR_PARAMETERS:
+            v = s.known(name)
+            if v is None:
+                out.append(theta[:, col : col + 1])
+                col += 1
+            else:
+                out.append(v)
+        out[3] = out[3] / FWHM_PER_SD
+        return out[0], out[1], out[2], out[3]
+
+    def white_fraction(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
+                       known_f: np.ndarray | None = None) -> np.ndarray:
+        """``f`` (n, m): the footprint's white fraction at each point under each hypothesis
+        (0 or 1 for a point sensor; :meth:`coverage` for a footprint); ``known_f`` (m,), as
+        :attr:`Data.known_f`, overrides it at calibration-patch readings."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        on_patch = None if known_f is None else ~np.isnan(known_f)
+        if on_patch is not None and on_patch.any():
+            f = np.empty((len(theta), len(x)))
+            f[:, on_patch] = known_f[on_patch]
+            fld = ~on_patch
+            if fld.any():
+                f[:, fld] = self.white_fraction(theta, x[fld], y[fld])
+            return f
+        sd = self.sensor_values(theta)[3]
+        if np.ndim(sd) == 0 and sd == 0.0:
+            return self.inside(theta, x, y).astype(float)
+        return self.coverage(theta, x, y, sd)
+
+    def predict(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
+                known_f: np.ndarray | None = None) -> np.ndarray:
+        """Expected reading (n, m) of each hypothesis at each point:
+        ``d_black + (d_white - d_black) f`` (``known_f``: see :meth:`white_fraction`)."""
+        if self.sensor is None and known_f is None:
+            lv = self.levels
+            return np.where(self.inside(theta, x, y), lv.d_white, lv.d_black)
+        dw, db, _, _ = self.sensor_values(theta)
+        return db + (dw - db) * self.white_fraction(theta, x, y, known_f)
 
     def reading_log_likelihoods(self, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-reading log-likelihood if the point is white, and if it is black; each (m,)."""
+        """Per-reading log-likelihood if the point is white, and if it is black; each (m,)
+        (the two-level path: levels known)."""
         lv = self.levels
         value = np.asarray(value, dtype=float)
         norm = -0.5 * math.log(2.0 * math.pi) - math.log(lv.sigma)
@@ -235,15 +328,77 @@ class Model:
         return lw, lb
 
     def log_likelihood(self, theta: np.ndarray, data: Data) -> np.ndarray:
-        """Gaussian log-likelihood of ``data`` under each hypothesis, shape (n,) (nats; eq. 8:
-        ``sum_j ln N(d_j; d_W or d_B, sigma)``, the level by whether point j is inside)."""
+        """Gaussian log-likelihood of ``data`` under each hypothesis, shape (n,) (nats).
+
+        Without a sensor model, eq. 8: ``sum_j ln N(d_j; d_W or d_B, sigma)``, the level by
+        whether point j is inside (calibration-patch readings by their known colour).  With
+        one: ``sum_j ln N(d_j; d_B + (d_W - d_B) f_ij, sigma)``, each hypothesis with its own
+        inferred sensor values and ``f`` its footprint's white fraction (:meth:`white_fraction`).
+        """
         theta = np.atleast_2d(np.asarray(theta, dtype=float))
         if len(data) == 0:
             return np.zeros(theta.shape[0])
+        if self.sensor is not None:
+            return self._sensor_log_likelihood(theta, data)
         lw, lb = self.reading_log_likelihoods(data.value)
+        if data.known_f is not None:
+            on = data.on_patch
+            const = float(np.where(data.known_f[on] == 1.0, lw[on], lb[on]).sum())
+            return const + self.log_likelihood(theta, data.field_only())
         ins = self.inside(theta, data.x, data.y)
         base = lb.sum()
         return base + (ins * (lw - lb)).sum(axis=1)
+
+    def residuals2(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        """Squared residuals ``(d_j - mu_ij)^2`` (reading units squared), shape (n, m), of the
+        readings about each hypothesis' predicted readings (:meth:`predict`)."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        dw, db, _, _ = self.sensor_values(theta)
+        res = self.white_fraction(theta, data.x, data.y, data.known_f)
+        res *= dw - db
+        res += db
+        np.subtract(data.value, res, out=res)
+        res *= res
+        return res
+
+    def residual_ss(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        """``S_i = sum_j (d_j - mu_ij)^2`` (reading units squared), shape (n,) (they do not
+        depend on the noise sd)."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        n, m = len(theta), len(data)
+        out = np.empty(n)
+        step = max(1, _CHUNK // max(m, 1))
+        for i in range(0, n, step):
+            out[i : i + step] = self.residuals2(theta[i : i + step], data).sum(axis=1)
+        return out
+
+    @property
+    def screens_by_stats(self) -> bool:
+        """Does ``ln L`` come from additive per-reading statistics that bound it from above when
+        summed over part of the readings (:meth:`screen_stats`,
+        :meth:`log_likelihood_from_stats`)?  True under a sensor model; nested sampling then
+        screens proposals on part of the readings, exactly (see :mod:`ground.science.nested`)."""
+        return self.sensor is not None and type(self).log_likelihood is Model.log_likelihood
+
+    def screen_stats(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        """Additive statistics of ``data`` per hypothesis, (n, 1): the residual sum of squares."""
+        return self.residual_ss(theta, data)[:, None]
+
+    def log_likelihood_from_stats(self, theta: np.ndarray, stats: np.ndarray, m: int,
+                                  bound: bool = False) -> np.ndarray:
+        """``ln L`` (n,) of ``m`` Gaussian readings from :meth:`screen_stats`:
+        ``-S / (2 sigma^2) - m ln(sigma sqrt(2 pi))``, each hypothesis with its noise sd; the
+        same formula with ``S`` summed over part of the readings is an upper bound (the other
+        readings' squared residuals are >= 0), so ``bound`` changes nothing here."""
+        s = np.asarray(stats, dtype=float)[:, 0]
+        sig = self.sensor_values(theta)[2]
+        if np.ndim(sig) == 0:
+            return -0.5 * s / sig**2 - m * (math.log(sig) + _LOG_SQRT_2PI)
+        sg = sig[:, 0]
+        return -0.5 * s / (sg * sg) - m * (np.log(sg) + _LOG_SQRT_2PI)
+
+    def _sensor_log_likelihood(self, theta: np.ndarray, data: Data) -> np.ndarray:
+        return self.log_likelihood_from_stats(theta, self.screen_stats(theta, data), len(data))
 
     def max_log_likelihood(self, data: Data) -> float:
         """``ln L_max = sum_i max(ln N(d_i; d_W), ln N(d_i; d_B))`` (nats): the likelihood of a
@@ -267,6 +422,7 @@ class Model:
                 "sigma": self.levels.sigma,
             },
             "field": {"x": list(self.field.x), "y": list(self.field.y)},
+            **({} if self.sensor is None else {"sensor": self.sensor.to_dict()}),
         }
 
     # ---- shape knowledge: draw me, parse me, my period
@@ -387,7 +543,7 @@ class Circle(Model):
     name: str = "circle"
 
     @property
-    def params(self) -> tuple[Parameter, ...]:
+    def shape_params(self) -> tuple[Parameter, ...]:
         return (
             Parameter("x0", "cm", *self.field.x),
             Parameter("y0", "cm", *self.field.y),
@@ -399,6 +555,15 @@ class Circle(Model):
         dx = np.asarray(x, dtype=float)[None, :] - theta[:, 0:1]
         dy = np.asarray(y, dtype=float)[None, :] - theta[:, 1:2]
         return dx * dx + dy * dy <= theta[:, 2:3] ** 2
+
+    def coverage(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
+                 s: np.ndarray | float) -> np.ndarray:
+        """The footprint's mass over each disc: the tabulated non-central chi-square CDF
+        (:func:`ground.science.footprint.disc_mass`, error <= 2e-5)."""
+        theta = np.atleast_2d(theta)
+        d = np.hypot(np.asarray(x, dtype=float)[None, :] - theta[:, 0:1],
+                     np.asarray(y, dtype=float)[None, :] - theta[:, 1:2])
+        return disc_mass(d, theta[:, 2:3], s)
 
     def outlines(self, theta: np.ndarray, n: int = 24) -> np.ndarray:
         """``n`` points on each circle (x0, y0, r), (K, n, 2) cm."""
@@ -427,7 +592,7 @@ class Square(Model):
     name: str = "square"
 
     @property
-    def params(self) -> tuple[Parameter, ...]:
+    def shape_params(self) -> tuple[Parameter, ...]:
         return (
             Parameter("x0", "cm", *self.field.x),
             Parameter("y0", "cm", *self.field.y),
@@ -435,16 +600,28 @@ class Square(Model):
             Parameter("angle", "deg", *self.angle),
         )
 
-    def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        theta = np.atleast_2d(theta)
+    def _frame(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The points in each square's own frame, (u, v) each (n, m) cm."""
         dx = np.asarray(x, dtype=float)[None, :] - theta[:, 0:1]
         dy = np.asarray(y, dtype=float)[None, :] - theta[:, 1:2]
         a = np.deg2rad(theta[:, 3:4])
         c, s = np.cos(a), np.sin(a)
-        u = c * dx + s * dy
-        v = -s * dx + c * dy
+        return c * dx + s * dy, -s * dx + c * dy
+
+    def inside(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        theta = np.atleast_2d(theta)
+        u, v = self._frame(theta, x, y)
         h = theta[:, 2:3]
         return (np.abs(u) <= h) & (np.abs(v) <= h)
+
+    def coverage(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
+                 s: np.ndarray | float) -> np.ndarray:
+        """The footprint's mass over each square: a product of normal CDF differences in its
+        rotated frame (:func:`ground.science.footprint.square_mass`, exact)."""
+        theta = np.atleast_2d(theta)
+        u, v = self._frame(theta, x, y)
+        return square_mass(u, v, theta[:, 2:3], s)
 
     def outlines(self, theta: np.ndarray, n: int = 24) -> np.ndarray:
         """The 4 corners of each square (x0, y0, half, angle_deg), (K, 4, 2) cm (``n`` unused)."""

@@ -117,14 +117,16 @@ Reproducibility: all randomness comes from one :class:`numpy.random.Generator` (
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from ground.science.bounds import Region, cluster_union
+from ground.science.collapse import collapsed
 from ground.science.models import Data, Model
 
 __all__ = [
@@ -180,8 +182,10 @@ class TwoLevelLikelihood(Likelihood, Protocol):
 
 def is_two_level(model: Likelihood) -> bool:
     """Does ``model`` use the two-level likelihood of :class:`ground.science.models.Model`
-    (so that :class:`TwoLevelLikelihood`'s plateau path applies)?"""
-    return getattr(type(model), "log_likelihood", None) is Model.log_likelihood
+    (so that :class:`TwoLevelLikelihood`'s plateau path applies)?  Not with a sensor model
+    (a footprint or inferred levels make the likelihood continuous)."""
+    return (getattr(type(model), "log_likelihood", None) is Model.log_likelihood
+            and getattr(model, "sensor", None) is None)
 
 
 def _logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray | float:
@@ -399,6 +403,12 @@ class _ConstrainedSampler:
             self.loss_in = np.maximum(lw, lb) - lw  # loss against l_top if the point is inside
             self.loss_out = np.maximum(lw, lb) - lb
             self.order = np.arange(len(data))
+        # staged evaluation for a likelihood that decreases with the residual sum of squares
+        # (a sensor model): a partial sum over some readings bounds ln L from above
+        self.ss_staged = (not self.staged and len(data) >= 8
+                          and bool(getattr(model, "screens_by_stats", False)))
+        if self.ss_staged:
+            self._set_stages(np.arange(len(data)))
 
     def _full(self, theta: np.ndarray) -> np.ndarray:
         logl = np.asarray(self.model.log_likelihood(theta, self.data), dtype=float)
@@ -418,6 +428,8 @@ class _ConstrainedSampler:
         and ties are exactly the model's.
         """
         self.n_calls += len(theta)
+        if self.ss_staged and math.isfinite(threshold) and len(theta) >= 64:
+            return self._screen_ss(theta, threshold)
         if not self.staged or not math.isfinite(threshold) or len(theta) < 64:
             return self._full(theta)
         budget = self.l_top - threshold + 1e-9 * (1.0 + abs(threshold))
@@ -437,8 +449,50 @@ class _ConstrainedSampler:
             out[alive] = self._full(theta[alive])
         return out
 
+    def _set_stages(self, order: np.ndarray) -> None:
+        """Readings in stages of 2, 2, 4, 4, 8, 8, ... in ``order`` (the last takes the rest)."""
+        d = self.data
+        cuts, start, k = [], 0, 0
+        while start < len(order):
+            step = 2 ** (1 + k // 2)
+            cuts.append(order[start : start + step] if start + 2 * step < len(order)
+                        else order[start:])
+            start += len(cuts[-1])
+            k += 1
+        kf = d.known_f
+        self.stages = [Data(d.x[c], d.y[c], d.value[c], None if kf is None else kf[c])
+                       for c in cuts]
+
+    def _screen_ss(self, theta: np.ndarray, threshold: float) -> np.ndarray:
+        """``ln L`` by stages of readings, ``-inf`` where the statistics of the readings seen so
+        far already prove ``ln L <= threshold`` (the model's cheap bound from them; exact)."""
+        model: Any = self.model
+        m = len(self.data)
+        margin = 1e-9 * (1.0 + abs(threshold))
+        alive = np.arange(len(theta))
+        stats: np.ndarray | None = None
+        out = np.full(len(theta), -math.inf)
+        for stage in self.stages:
+            part = model.screen_stats(theta[alive], stage)
+            if stats is None:
+                stats = part
+            else:
+                stats[alive] += part
+            bound = model.log_likelihood_from_stats(theta[alive], stats[alive], m, bound=True)
+            alive = alive[bound > threshold - margin]
+            if not len(alive):
+                return out
+        assert stats is not None
+        out[alive] = model.log_likelihood_from_stats(theta[alive], stats[alive], m)
+        return out
+
     def _rank_readings(self, live_theta: np.ndarray, threshold: float) -> None:
         """Order readings so that those on which the live points agree come first."""
+        if self.ss_staged and math.isfinite(threshold):
+            # the readings the live points fit worst first: they reject most proposals
+            r2 = self.model.residuals2(live_theta, self.data)  # type: ignore[attr-defined]
+            self._set_stages(np.argsort(-r2.mean(axis=0), kind="stable"))
+            return
         if not self.staged or not math.isfinite(threshold):
             return
         ins = self.model.inside(live_theta, self.data.x, self.data.y)
@@ -621,6 +675,25 @@ def run_nested(
         raise ValueError(f"run_nested: probe must lie in [0, 1), got {probe}")
     if n_sim < 2:
         raise ValueError(f"run_nested: n_sim must be >= 2, got {n_sim}")
+    kw = dict(n_live=n_live, batch=batch, dlogz=dlogz, enlarge=enlarge, pad=pad, n_boot=n_boot,
+              split=split, probe=probe, cube_until=cube_until, n_sim=n_sim, max_calls=max_calls,
+              max_batch=max_batch)
+    inner = collapsed(model) if isinstance(model, Model) else None
+    if inner is not None:
+        # an inferred level or noise sd integrated analytically (ground.science.collapse), then
+        # drawn for every point from its conditional: same evidence, exact samples
+        gen = _make_rng(seed, rng)
+        res = run_nested(inner, data, rng=gen, **kw)
+        return dataclasses.replace(res, theta=inner.complete(res.theta, data, gen),
+                                   names=tuple(model.names))
+    if is_two_level(model) and getattr(data, "known_f", None) is not None:
+        # calibration-patch readings of a two-level model: their likelihood does not depend
+        # on theta, so sample on the field's readings and add it as a constant
+        th0 = np.zeros((1, model.ndim))
+        const = float(model.log_likelihood(th0, data)[0]
+                      - model.log_likelihood(th0, data.field_only())[0])
+        res = run_nested(model, data.field_only(), seed=seed, rng=rng, **kw)
+        return dataclasses.replace(res, log_z=res.log_z + const, log_l=res.log_l + const)
     gen = _make_rng(seed, rng)
     d = model.ndim
     sampler = _ConstrainedSampler(
