@@ -42,7 +42,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 from edge.driver import Driver, DriverError, EmergencyStopped
 from edge.journal import Accepted, Journal, JournalWriteError
@@ -133,10 +133,11 @@ class Executor:
     ``publish(msg)`` is called (from any executor thread) with every outgoing, already stamped
     :class:`Reading`, :class:`Rejection` and :class:`Status`.  ``kinematics`` defaults to the
     driver's own (``driver.kinematics``) so validation and motion use one geometry.
-    ``field`` bounds the targets (cm).  ``max_queue`` caps waiting requests (further ones get
-    ``queue_full``).  ``max_recent_rejections``: rejections of never-accepted requests kept in
-    memory for duplicates.  ``storage_retry_s``: seconds between retries of a failed journal
-    write.
+    ``field`` bounds the targets (cm); ``patches``: discs ``(x, y, radius)`` (cm) off the field
+    whose points are accepted too (calibration reference patches).  ``max_queue`` caps waiting
+    requests (further ones get ``queue_full``).  ``max_recent_rejections``: rejections of
+    never-accepted requests kept in memory for duplicates.  ``storage_retry_s``: seconds between
+    retries of a failed journal write.
     """
 
     def __init__(
@@ -147,6 +148,7 @@ class Executor:
         publish: Callable[[Message], None],
         kinematics: Kinematics | None = None,
         field: Field = ((0.0, 20.0), (0.0, 30.0)),
+        patches: Sequence[tuple[float, float, float]] = (),
         sequencer: Sequencer | None = None,
         max_queue: int = 4096,
         max_recent_rejections: int = MAX_RECENT_REJECTIONS,
@@ -156,6 +158,7 @@ class Executor:
         self.journal = journal
         self.kinematics = kinematics or getattr(driver, "kinematics", None) or Kinematics()
         self.field = field
+        self.patches = tuple((float(px), float(py), float(pr)) for px, py, pr in patches)
         self.sequencer = sequencer or Sequencer("edge")
         self.max_queue = int(max_queue)
         self.max_recent_rejections = int(max_recent_rejections)
@@ -531,7 +534,8 @@ class Executor:
                 self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
                 return
             (x0, x1), (y0, y1) = self.field
-            if not (x0 <= x <= x1 and y0 <= y <= y1):
+            on_patch = any(math.hypot(x - px, y - py) <= pr for px, py, pr in self.patches)
+            if not (x0 <= x <= x1 and y0 <= y <= y1) and not on_patch:
                 self._refuse_target(
                     rid, mission, (x, y), motion_s, Reason.OFF_FIELD,
                     f"target ({x:g}, {y:g}) cm is outside the field "

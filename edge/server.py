@@ -39,6 +39,7 @@ import collections
 import hashlib
 import logging
 import threading
+from collections.abc import Sequence
 
 import msgpack
 import zenoh
@@ -84,6 +85,7 @@ class EdgeServer:
         *,
         kinematics: Kinematics | None = None,
         field: Field = ((0.0, 20.0), (0.0, 30.0)),
+        patches: Sequence[tuple[float, float, float]] = (),
         sender: str | None = None,
         heartbeat: float = 1.0,
         cache_samples: int = 10000,
@@ -105,6 +107,7 @@ class EdgeServer:
             publish=self._publish,
             kinematics=kinematics,
             field=field,
+            patches=patches,
             sequencer=self.sequencer,
         )
         self.max_inbox = int(max_inbox)

@@ -16,7 +16,8 @@ Spelling, one per quantity:
 * the name of the true shape of a simulated scene is ``shape`` in the logs (as
   ``sim.scene.Scene.describe()`` gives it; a scene map spelling it ``model`` is upgraded when
   read, :data:`OLD_SCENE_KEYS`), and ``model`` in the summary JSON's ``scene`` field only
-  (:data:`SUMMARY_SCENE_SHAPE`): that file is a published contract (version 1) and keeps it.
+  (:data:`SUMMARY_SCENE_SHAPE`): that file is a published contract (versions 1 and 2) and
+  keeps it.
 
 Units: lengths in cm, angles in degrees, log evidences and information in nats, times in
 seconds (``*_s``), wall-clock stamps in seconds (``time``) or nanoseconds (``*_ns``) since the
@@ -44,6 +45,27 @@ D_BLACK = 0.0
 """Expected reading on black (sensor units)."""
 SIGMA = 0.1
 """Sensor noise standard deviation (sensor units)."""
+
+# the sensor model's broad default priors (``SensorModel.calibrating()``, ``--calibrate``): wide
+# enough for a LEGO light sensor scaled so that white reads about 1 and black about 0, and for the
+# simulated scenes of the issue-12 goals (d_white 0.5-0.9, d_black 0.05-0.4, sigma 0.03-0.12,
+# FWHM 0.3-2.5 cm), which sit well inside them
+D_WHITE_PRIOR = (0.3, 1.2)
+"""Uniform prior range of an inferred level on white (sensor units)."""
+D_BLACK_PRIOR = (-0.1, 0.6)
+"""Uniform prior range of an inferred level on black (sensor units)."""
+SIGMA_PRIOR = (0.01, 0.3)
+"""Uniform prior range of an inferred noise sd (sensor units)."""
+PSF_FWHM_PRIOR = (0.0, 3.5)
+"""Uniform prior range of an inferred footprint FWHM, cm (0: a point)."""
+PATCHES = ((5.0, -10.0, "white"), (15.0, -10.0, "black"))
+"""Calibration reference patches of the simulated workspace: (x cm, y cm, colour), the centres of
+cards of radius 5 cm whose edge is 5 cm below the field's lower edge (so a footprint read at a
+centre sees only the card, and one read on the field does not see it), within the default arm's
+reach (``protocol.kinematics``); ``sim.scene.DEFAULT_PATCHES`` places the same cards."""
+CALIBRATION_COST = 1.0
+"""Cost of a reading on a reference patch, in field readings: a candidate's score is its expected
+information divided by its cost in readings (a field reading costs 1)."""
 
 MODEL = "circle"
 """Hypothesis family fitted by default."""
@@ -77,6 +99,20 @@ SEARCH_SPACING_CM = 0.5
 """Spacing of the candidate grid while the shape is still searched for, cm."""
 K_HYPOTHESES = 150
 """K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
+MISFIT_ALPHA = 0.05
+"""False-alarm budget of the model check over a whole mission (``ground.science.check``)."""
+BOUNDARY_Z = 3.0
+"""The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
+posterior sds from it (``ground.science.check``)."""
+BOUNDARY_SD_FACTOR = 2.0
+"""... and the parameter's sd is below this many tolerances (early posteriors are not judged)."""
+BOUNDARY_MASS = 0.5
+"""A bound is pressed when, the box widened there, more than this posterior mass lies beyond;
+the truth is outside the box when, the mission done in the widened box, more than this lies
+beyond."""
+BOUNDARY_WIDENINGS = 2
+"""How many times a mission may widen its prior box at pressed bounds before it stops as
+``prior_boundary``."""
 
 EDGE_WAIT_S = 30.0
 """Seconds a ground waits for its instrument's edge to appear before the mission ends with an
@@ -152,15 +188,18 @@ OLD_EVIDENCE_KEYS = {"log_z": "log_evidence", "log_z_err": "log_evidence_err"}
 OLD_SCENE_KEYS = {"model": "shape"}
 """Old -> current keys of a :class:`SceneRecord` (a scene described as the summary does)."""
 SUMMARY_SCENE_SHAPE = "model"
-"""Key of the true shape's name in the summary's ``scene`` (version 1 contract; the logs say
-``shape``)."""
+"""Key of the true shape's name in the summary's ``scene`` (the summary's contract since
+version 1; the logs say ``shape``)."""
 
 # =============================================================================================
 # Records shared by several others
 
-StopReason = Literal["converged", "max_measurements", "uninformative"]
-"""Why a mission stopped."""
-STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative")
+StopReason = Literal["converged", "max_measurements", "uninformative", "model_misfit",
+                     "prior_boundary"]
+"""Why a mission stopped (``model_misfit``, ``prior_boundary``: the model check failed,
+:mod:`ground.science.check`)."""
+STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative",
+                                        "model_misfit", "prior_boundary")
 
 
 class FieldRecord(TypedDict):
@@ -218,8 +257,15 @@ class MissionConfigRecord(TypedDict):
 
     #: Hypothesis family fitted (``circle`` or ``square``).
     model: str
-    #: Sensor levels and noise.
+    #: Sensor levels and noise (the truth's, or what the ground is told when ``sensor`` is
+    #: None).
     levels: LevelsRecord
+    #: The sensor model (``ground.science.sensor.SensorModel.to_dict()``: each of ``d_white``,
+    #: ``d_black``, ``sigma``, ``psf_fwhm`` as ``{"value"}`` or ``{"low", "high"}``); None: the
+    #: point sensor with ``levels`` known (configs before issue 12 have no such field).
+    sensor: NotRequired[dict[str, dict[str, float]] | None]
+    #: Calibration reference patches the ground may read: ``{"x_cm", "y_cm", "colour"}``.
+    patches: NotRequired[list[dict[str, Any]]]
     #: The field, cm.
     field: FieldRecord
     #: Stopping tolerance on every posterior sd, cm.
@@ -329,8 +375,11 @@ class StepRecord(TypedDict):
     #: Which hypotheses scored the candidates, and how many.
     scoring_source: str
     scoring_size: int
-    #: Inquiry criterion used (``entropy``, ``variance`` or ``discriminate``).
+    #: Inquiry criterion used (``entropy``, ``variance``, ``discriminate`` or ``information``:
+    #: mutual information under a sensor model with a footprint or inferred parameters).
     criterion: str
+    #: The chosen point is a calibration patch (logs before issue 12 have no such field).
+    calibration: NotRequired[bool]
     #: Compute time of this step's inference and inquiry, s.
     inference_s: float
     inquiry_s: float
@@ -349,7 +398,8 @@ class ReadingRecord(TypedDict):
     #: Where the ground asked for it, cm.
     requested_x: float | None
     requested_y: float | None
-    #: What else the source knows (request id, joint angles in degrees, ...).
+    #: What else the source knows (request id, joint angles in degrees, ...); a reading of a
+    #: calibration patch has ``calibration: true`` and ``patch: "white"|"black"``.
     extras: dict[str, Any]
 
 
@@ -451,9 +501,11 @@ class EventRecord(TypedDict):
 
 
 # =============================================================================================
-# The summary JSON (``ii mission --summary``), version 1
+# The summary JSON (``ii mission --summary``), version 2 (version 1 files are still read)
 
-SUMMARY_VERSION = 1
+SUMMARY_VERSION = 2
+SUMMARY_VERSIONS = (1, 2)
+"""Summary versions :func:`ground.mission.summary.validate_summary` accepts."""
 
 
 class SummaryScene(TypedDict):
@@ -471,7 +523,8 @@ class SummaryScene(TypedDict):
 
 
 class SummaryParam(TypedDict):
-    """One parameter of the summary's estimate (model units)."""
+    """One parameter of the summary's estimate (model units; a sensor parameter's are reading
+    units, ``psf_fwhm`` cm)."""
 
     mean: float
     sd: float
@@ -486,6 +539,8 @@ class SummaryParam(TypedDict):
 
 class SummaryEstimate(TypedDict):
     model: str
+    #: The shape's parameters, then (version 2) every inferred sensor parameter by name:
+    #: ``d_white``, ``d_black``, ``sigma`` (reading units), ``psf_fwhm`` (cm).
     params: dict[str, SummaryParam]
 
 
@@ -495,6 +550,8 @@ class SummaryMeasurement(TypedDict):
     x: float
     y: float
     value: float
+    #: A reading of a calibration reference patch (version 2; absent on field readings).
+    calibration: NotRequired[bool]
 
 
 class SummaryTiming(TypedDict):
@@ -503,6 +560,47 @@ class SummaryTiming(TypedDict):
     wall_s: float
     inference_s_median: float
     inquiry_s_median: float
+
+
+class SummaryBoundary(TypedDict):
+    """A prior bound the final posterior presses against (``ground.science.check``)."""
+
+    #: Parameter, ``low`` or ``high``, and the bound (model units).
+    name: str
+    side: str
+    bound: float
+    #: The posterior mean's distance from the bound in posterior sds.
+    z: float
+    #: Posterior mass beyond the bound once the box is widened there.
+    beyond: NotRequired[float]
+    #: ``outside``: the mission, its box widened, found the truth beyond the given bound;
+    #: ``pressed``: the posterior presses against a bound the ground could not widen further.
+    kind: str
+
+
+class SummaryModelCheck(TypedDict):
+    """The final model check (version 2): the posterior predictive check of the readings and
+    the prior-boundary check."""
+
+    #: Posterior mean of the sum of squared standardized residuals (about ``n`` if the model
+    #: is right) and its posterior predictive p-value.
+    statistic: float
+    p_value: float
+    #: The alarm level the p-value was held against.
+    level: float
+    #: Readings checked.
+    n: int
+    #: p_value below level.
+    misfit: bool
+    #: The bounds pressed against (empty: none).
+    prior_boundary: list[SummaryBoundary]
+    #: Neither a misfit nor a pressed bound.
+    ok: bool
+    #: What to change (empty when ok).
+    advice: str
+    #: The prior ranges the ground widened at pressed bounds, ``{name: [lo, hi]}`` (empty: the
+    #: box given was kept).
+    widened: dict[str, list[float]]
 
 
 class Summary(TypedDict):
@@ -520,6 +618,8 @@ class Summary(TypedDict):
     measurements: list[SummaryMeasurement]
     timing: SummaryTiming
     seed: int
+    #: The final model check (version 2).
+    model_check: NotRequired[SummaryModelCheck]
 
 
 # =============================================================================================

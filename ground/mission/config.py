@@ -17,6 +17,7 @@ from ground.records import (
     CONFIRM_N_LIVE,
     DECIDE_MODELS,
     MAX_MEASUREMENTS,
+    MISFIT_ALPHA,
     MODEL,
     MODEL_AUTO,
     N_LIVE,
@@ -24,9 +25,31 @@ from ground.records import (
     TOLERANCE_CM,
 )
 from ground.science.inquiry import CostTerm, InquiryConfig, Reachable, travel_distance
-from ground.science.models import Field, Levels, Model, make_model
+from ground.science.models import Field, Levels, Model, make_model, model_class
+from ground.science.sensor import Patch, SensorModel
 
 DEFAULT_N_LIVE = N_LIVE
+
+
+def check_prior(prior: Any, model: str) -> dict[str, tuple[float, float]]:
+    """The prior box ``{name: (lo, hi)}`` checked against the fitted ``model``'s parameters
+    (ValueError naming the first bad entry: an unknown name, an empty or non-finite range, a
+    size that is not positive); returns it with float pairs."""
+    names = model_class(model)().names
+    out: dict[str, tuple[float, float]] = {}
+    for name, rng in dict(prior or {}).items():
+        if name not in names:
+            raise ValueError(f"prior: {model} has no parameter {name!r} ({', '.join(names)})")
+        try:
+            lo, hi = (float(v) for v in rng)
+        except (TypeError, ValueError):
+            raise ValueError(f"prior: {name} needs a range (lo, hi), got {rng!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"prior: {name}={lo:g}:{hi:g} is not a range (need LO < HI, "
+                             f"finite)")
+        out[name] = (lo, hi)
+    make_model(model, prior=out)  # the model's own checks (e.g. a size must stay > 0)
+    return out
 
 
 @dataclass(frozen=True)
@@ -67,9 +90,23 @@ class MissionConfig:
     evidence_every_step: compute every compared model's evidence at every step (slower).
     reachable: ``reachable(x, y) -> bool mask`` of the arm's workspace (default: the field);
         ``reachable_name`` describes it in logs.
+    sensor: what the ground believes about its sensor (:class:`ground.science.sensor.
+        SensorModel`: levels, noise and footprint, each known or inferred); None means
+        ``SensorModel.from_levels(levels)``, the point sensor with known levels (the plateau
+        path, as before issue 12).  Inferred sensor parameters are fitted with the shape and
+        reported beside its parameters.
+    patches: calibration reference patches of known colour the ground may read (off the field,
+        reachable); a reading of one is a candidate when some level or the noise is inferred,
+        and competes with field readings on expected information per unit cost
+        (``InquiryConfig.calibration_cost``).
     mission_id: optional id carried into logs.
     scene: plain description of the simulated scene (``sim.scene.Scene.describe()``), carried
         into logs and figures only; the loop never looks at it.
+    misfit_alpha: false-alarm budget of the model check over the whole mission
+        (:mod:`ground.science.check`; 0 turns the check off).
+    prior: the prior box by parameter name, ``{"x0": (lo, hi), ...}`` (model units), for the
+        fitted model and every compared model that has the parameter; a parameter not named
+        keeps its default range (the paper's: the centre on the field, ``r`` in 1-15 cm).
     """
 
     model: str = MODEL
@@ -90,8 +127,25 @@ class MissionConfig:
     reachable_name: str = "field"
     mission_id: str | None = None
     scene: dict[str, Any] | None = None
+    sensor: SensorModel | None = None
+    patches: tuple[Patch, ...] = ()
+
+    misfit_alpha: float = MISFIT_ALPHA
+    prior: dict[str, tuple[float, float]] = dfield(default_factory=dict)
 
     def __post_init__(self) -> None:
+        prior_model = self.compare_models[0] if self.model == MODEL_AUTO else self.model
+        object.__setattr__(self, "prior", check_prior(self.prior, prior_model))
+        if self.sensor is not None and not isinstance(self.sensor, SensorModel):
+            raise ValueError(f"mission: sensor must be a SensorModel or None, got "
+                             f"{type(self.sensor).__name__}")
+        object.__setattr__(self, "patches", tuple(self.patches))
+        for p in self.patches:
+            if not isinstance(p, Patch):
+                raise ValueError(f"mission: patches must be Patch values, got {p!r}")
+            if bool(self.field.contains(p.x_cm, p.y_cm)):
+                raise ValueError(f"mission: patch at ({p.x_cm}, {p.y_cm}) cm lies on the field; "
+                                 f"a reference patch must be off it")
         if self.model == MODEL_AUTO:  # ground.mission.auto: the compared models, in turn
             if len(self.compare_models) < 2:
                 raise ValueError("mission: model auto needs two or more compare_models")
@@ -99,6 +153,8 @@ class MissionConfig:
             make_model(self.model)  # raises ValueError naming an unknown model
         for m in self.compare_models:
             make_model(m)
+        if not (math.isfinite(self.misfit_alpha) and 0 <= self.misfit_alpha < 1):
+            raise ValueError(f"mission: misfit_alpha must be in [0, 1), got {self.misfit_alpha}")
         if not (math.isfinite(self.tolerance_cm) and self.tolerance_cm > 0):
             raise ValueError(f"mission: tolerance_cm must be > 0, got {self.tolerance_cm}")
         if int(self.max_measurements) != self.max_measurements or self.max_measurements < 0:
@@ -119,8 +175,16 @@ class MissionConfig:
         if not (math.isfinite(self.confirm_margin) and self.confirm_margin >= 1):
             raise ValueError(f"mission: confirm_margin must be >= 1, got {self.confirm_margin}")
 
+    @property
+    def sensor_model(self) -> SensorModel:
+        """The sensor model in force: ``sensor``, or the point sensor with ``levels`` known."""
+        return self.sensor if self.sensor is not None else SensorModel.from_levels(self.levels)
+
     def make_model(self, name: str | None = None) -> Model:
-        return make_model(name or self.model, self.levels, self.field)
+        """The model ``name`` (default: the fitted one) with this mission's sensor, field and
+        prior box (the parameters of :attr:`prior` it has)."""
+        return make_model(name or self.model, self.levels, self.field, sensor=self.sensor,
+                          prior=self.prior)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data description (what ``on_start`` observers receive)."""
@@ -142,6 +206,10 @@ class MissionConfig:
             "reachable": self.reachable_name,
             "mission_id": self.mission_id,
             "scene": self.scene,
+            "sensor": None if self.sensor is None else self.sensor.to_dict(),
+            "patches": [p.to_dict() for p in self.patches],
+            "misfit_alpha": float(self.misfit_alpha),
+            "prior": {k: [float(lo), float(hi)] for k, (lo, hi) in self.prior.items()},
         }
 
     @classmethod
@@ -168,6 +236,8 @@ class MissionConfig:
                              f"{reachable_name!r}")
         fld = d.pop("field", None) or {}
         levels = d.pop("levels", None) or {}
+        sensor = d.pop("sensor", None)
+        patches = tuple(Patch.from_dict(p) for p in d.pop("patches", None) or ())
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(k for k in d if k not in names)
         if unknown:
@@ -176,14 +246,18 @@ class MissionConfig:
         kw: dict[str, Any] = dict(d)
         if "compare_models" in kw:
             kw["compare_models"] = tuple(kw["compare_models"])
+        if "prior" in kw:
+            kw["prior"] = {k: (float(v[0]), float(v[1])) for k, v in dict(kw["prior"]).items()}
         return cls(
             levels=Levels(**levels),
             field=Field(tuple(fld.get("x", (0.0, 20.0))), tuple(fld.get("y", (0.0, 30.0)))),
             inquiry=InquiryConfig(costs=tuple(costs), **inq),
             reachable=None,
             reachable_name=reachable_name or "field",
+            sensor=None if sensor is None else SensorModel.from_dict(sensor),
+            patches=patches,
             **kw,
         )
 
 
-__all__ = ["DEFAULT_N_LIVE", "MissionConfig"]
+__all__ = ["DEFAULT_N_LIVE", "MissionConfig", "check_prior"]

@@ -68,6 +68,13 @@ import numpy as np
 from ground.mission.config import MissionConfig
 from ground.mission.sources import Measurement, ReadingSource
 from ground.science import nested
+from ground.science.check import (
+    MAX_WIDENINGS,
+    ModelCheck,
+    check_model,
+    outside_box,
+    widened_box,
+)
 from ground.science.inquiry import (
     CostContext,
     Decision,
@@ -76,6 +83,7 @@ from ground.science.inquiry import (
     StopDecision,
     choose_discriminating_point,
     choose_point,
+    choose_point_information,
     parameter_tolerances,
     posterior_box,
     posterior_stats,
@@ -84,6 +92,7 @@ from ground.science.inquiry import (
     top_weight_points,
 )
 from ground.science.models import Data, Model
+from ground.science.sensor import Patch
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
 PURPOSE_INFER = 0
@@ -92,7 +101,10 @@ PURPOSE_HYPOTHESES = 2
 PURPOSE_SCORING = 3
 PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
+PURPOSE_BOUNDARY = 6
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
+CHECK_POINTS = 2000
+"""Heaviest weighted posterior points the model check averages over."""
 
 
 def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
@@ -120,8 +132,13 @@ class Step:
     chosen_information: its expected information (nats).
     stop, converged, stop_reason: the stopping decision (reason None while going on).
     scoring_source, scoring_size: which hypotheses scored the candidates and how many.
-    criterion: the inquiry criterion used at this step (``entropy`` or ``variance``).
+    criterion: the inquiry criterion used at this step (``entropy``, ``variance``,
+        ``discriminate`` or ``information``).
     inference_s, inquiry_s: compute time of this step (s).
+    calibration: the chosen point is a calibration reference patch (its reading is marked
+        ``extras["calibration"] = True``).
+    model_check: :meth:`ground.science.check.ModelCheck.to_dict` of this step's posterior
+        (statistic, p-value, alarm level, prior-boundary flags, ok, advice).
     """
 
     n: int
@@ -150,6 +167,8 @@ class Step:
     criterion: str
     inference_s: float
     inquiry_s: float
+    calibration: bool = False
+    model_check: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -170,6 +189,8 @@ class MissionResult:
     comparison: with ``--model auto`` (:mod:`ground.mission.auto`), every compared model's
         parameters and evidence, the winner, its lead and the verdict
         (:class:`ground.records.ModelComparison`); None for one fitted model.
+    model_check: the final step's model check (:meth:`ground.science.check.ModelCheck.to_dict`;
+        ``stop_reason`` is ``model_misfit`` or ``prior_boundary`` when it failed).
     """
 
     converged: bool
@@ -183,6 +204,7 @@ class MissionResult:
     seed: int
     config: dict[str, Any]
     comparison: dict[str, Any] | None = None
+    model_check: dict[str, Any] | None = None
 
     def interval_covers(self, truth: Mapping[str, float] | Sequence[float]) -> dict[str, bool]:
         """Is each true parameter inside its 95% credible interval (periodic ones unwrapped)?"""
@@ -217,6 +239,9 @@ def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
     ones, or
     rejection samples (box around the nested posterior), else pooled with the dead points."""
     iq = config.inquiry
+    if model.sensor is not None:  # no likelihood bound to reject under: the weighted points
+        theta, w = top_weight_points(res.theta, res.log_w, iq.information_points)
+        return ScoringSet(theta, w, "dead points")
     if iq.scoring == "resampled":
         k = len(hypotheses)
         return ScoringSet(hypotheses, np.full(k, 1.0 / k), "resampled")
@@ -421,10 +446,13 @@ class Mission:
         self._step: Step | None = None
         self._posterior: Posterior | None = None
         self._pending: tuple[float, float] | None = None
+        self._pending_patch: Patch | None = None
         self._result: MissionResult | None = None
         for meas in known:  # taken before this mission (another model's): no step, no notice
             self._data = self._data.append(*meas.point, meas.value)
             self._measurements.append(meas)
+        self._box = dict(config.prior)  # the prior box in force (widened by the model check)
+        self._widened = 0
 
     # ---- state
 
@@ -507,33 +535,69 @@ class Mission:
                     self._divergences.append(n)
                 self._record(meas)
 
+    def _patch_of(self, meas: Measurement) -> Patch | None:
+        """The calibration patch a reading was taken on: the pending choice's, or (a prior
+        reading) the one its extras name, matched by colour and requested point."""
+        if self._pending_patch is not None:
+            return self._pending_patch
+        ex = meas.extras or {}
+        if not ex.get("calibration"):
+            return None
+        colour = ex.get("patch")
+        req = (meas.requested_x, meas.requested_y)
+        for p in self.config.patches:
+            if (colour in (None, p.colour)) and req == (p.x_cm, p.y_cm):
+                return p
+        if colour in ("white", "black"):
+            x, y = meas.point
+            return Patch(x, y, colour)
+        raise ValueError(f"mission: reading {self.n + 1} is marked as a calibration reading but "
+                         f"names no patch colour and matches none of the configured patches")
+
     def _record(self, meas: Measurement) -> None:
+        patch = self._patch_of(meas)
+        if patch is not None:
+            meas = dataclasses.replace(meas, extras={**(meas.extras or {}), "calibration": True,
+                                                     "patch": patch.colour})
         px, py = meas.point
-        self._data = self._data.append(px, py, meas.value)
+        self._data = self._data.append(px, py, meas.value,
+                                       None if patch is None else patch.white_fraction)
         self._measurements.append(meas)
         self._pending = None
+        self._pending_patch = None
         _notify(self._observers, "on_reading", self.n, meas)
 
     def _run_step(self) -> None:
         """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
         config, model, data = self.config, self._model, self._data
+        sensed = model.sensor is not None
+        # readings of a calibration patch inform only inferred sensor parameters; the two-level
+        # inquiry looks at the field's readings (nested sampling adds the patches' constant)
+        fdata = data if sensed else data.field_only()
         n = self.n
         other_models = self._other_models
         # ---- inference on the readings so far
         t0 = time.perf_counter()
-        res = _infer(model, data, config, n, PURPOSE_INFER)
-        stats, tol, decision = _assess(model, res, config, n)
-        confirmed = False
-        near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
-        if config.confirm_n_live and (decision.converged or near):
-            _notify(self._observers, "on_progress", n, "confirming the stop: nested sampling "
-                    f"with {config.confirm_n_live} live points")
-            res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+        while True:
+            res = _infer(model, data, config, n, PURPOSE_INFER)
             stats, tol, decision = _assess(model, res, config, n)
-            confirmed = True
+            confirmed = False
+            near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
+            if config.confirm_n_live and (decision.converged or near):
+                _notify(self._observers, "on_progress", n, "confirming the stop: nested "
+                        f"sampling with {config.confirm_n_live} live points")
+                res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+                stats, tol, decision = _assess(model, res, config, n)
+                confirmed = True
+            check = self._check(res, stats, tol, final=decision.stop)
+            if not self._widen(check):
+                break
+            model = self._model  # the box squeezed the posterior: infer again in a wider one
         hyp = np.asarray(res.posterior_samples(config.inquiry.k_hypotheses,
                                                step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         models = {config.model: _evidence(res)}
+        if check.stop_reason is not None:  # the model check failed: stop, saying why
+            decision = StopDecision(True, False, check.stop_reason)
         final = decision.stop
         t1 = time.perf_counter()
 
@@ -541,23 +605,34 @@ class Mission:
         choice: Decision | None = None
         scoring = None
         last = self._measurements[-1].point if self._measurements else None
-        if not final:
+        if not final and sensed:
             scoring = _scoring_set(model, data, res, hyp, config, n)
+            choice = choose_point_information(
+                model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
+                reachable=config.reachable, context=CostContext(position=last, n=n),
+                data=data, patches=config.patches,
+            )
+            if choice.max_information < config.inquiry.min_information:
+                decision = StopDecision(True, False, "uninformative")
+                final = True
+        elif not final:
+            scoring = _scoring_set(model, fdata, res, hyp, config, n)
             choice = choose_point(
                 model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
                 reachable=config.reachable, context=CostContext(position=last, n=n), scale=tol,
-                data=data,
+                data=fdata,
             )
             if choice.max_information < config.inquiry.min_information:
                 decision = StopDecision(True, False, "uninformative")
                 final = True
         t2 = time.perf_counter()
-        deciding = decision.converged and config.decide_models > 0 and bool(other_models)
+        deciding = (decision.converged and config.decide_models > 0 and bool(other_models)
+                    and not sensed)
         runs = {config.model: (model, res)}
         if final or config.evidence_every_step or deciding:
             for name in other_models:
                 idx = list(config.compare_models).index(name)
-                other = config.make_model(name)
+                other = dataclasses.replace(config, prior=self._box).make_model(name)
                 _notify(self._observers, "on_progress", n, f"evidence of {name}")
                 r = _infer(other, data, config, n, PURPOSE_EVIDENCE + idx,
                            config.confirm_n_live if confirmed else None)
@@ -566,10 +641,14 @@ class Mission:
         t3 = time.perf_counter()
         if deciding and n < config.max_measurements and not models_decided(
                 models, config.decide_models):
-            choice = _discriminate(runs, models, data, config, n, last, {config.model: hyp})
+            choice = _discriminate(runs, models, fdata, config, n, last, {config.model: hyp})
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False
+        if check.ok and final != check.final:  # uninformative, or going on to decide models:
+            check = self._check(res, stats, tol, final=final)  # judged as what it now is
+            if check.stop_reason is not None:
+                decision, final = StopDecision(True, False, check.stop_reason), True
         t4 = time.perf_counter()
         self._inference_s.append((t1 - t0) + (t3 - t2))
         self._inquiry_s.append((t2 - t1) + (t4 - t3))
@@ -592,6 +671,8 @@ class Mission:
             scoring_size=scoring.weights.size if scoring else 0,
             criterion=choice.criterion if choice else "",
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
+            calibration=bool(not final and choice is not None and choice.chosen_patch is not None),
+            model_check=check.to_dict(),
         )
         self._step = step
         self._posterior = Posterior(
@@ -603,13 +684,40 @@ class Mission:
         )
         _notify(self._observers, "on_step", step)
         if final:
-            self._finish(stats, tol, decision, models)
+            self._finish(stats, tol, decision, models, check)
         else:
             assert choice is not None
             self._pending = choice.chosen
+            self._pending_patch = choice.chosen_patch
+
+    def _check(self, res: Any, stats: PosteriorStats, tol: np.ndarray, *, final: bool
+               ) -> ModelCheck:
+        """The model check (:func:`ground.science.check.check_model`) of a step's posterior,
+        judged as the mission's last step when ``final``."""
+        theta, w = top_weight_points(res.theta, res.log_w, CHECK_POINTS)
+        config = self.config
+        check = check_model(self._model, self._data, theta, w, stats=stats, tolerances=tol,
+                            final=final, alpha=config.misfit_alpha, n_live=config.n_live,
+                            rng=step_rng(config.seed, self.n, PURPOSE_BOUNDARY + self._widened))
+        if self._widened:
+            check = outside_box(check, config.make_model(), self._model, res.theta,
+                                np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
+        return check
+
+    def _widen(self, check: ModelCheck) -> bool:
+        """Widen the prior box at the bounds ``check`` found pressed (at most
+        ``MAX_WIDENINGS`` times a mission) so that the readings can say where the truth lies;
+        False when there is nothing to widen, or no widening left."""
+        pressed = [f for f in check.boundary if f.kind == "pressed"]
+        if not pressed or self._widened >= MAX_WIDENINGS:
+            return False
+        self._box = widened_box(self._model, pressed, self._box)
+        self._model = dataclasses.replace(self.config, prior=self._box).make_model()
+        self._widened += 1
+        return True
 
     def _finish(self, stats: PosteriorStats, tol: np.ndarray, decision: StopDecision,
-                models: Mapping[str, Mapping[str, float]]) -> None:
+                models: Mapping[str, Mapping[str, float]], check: ModelCheck) -> None:
         model, config = self._model, self.config
         periods = stats.periods
         params = {}
@@ -633,6 +741,7 @@ class Mission:
             resume_divergences=self._divergences,
             seed=int(config.seed),
             config=config.to_dict(),
+            model_check=check.to_dict(),
         )
         _notify(self._observers, "on_finish", self._result)
 

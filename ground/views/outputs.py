@@ -170,6 +170,7 @@ def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionR
             tolerance=config.tolerance_cm, which=which, combined=outputs.plot_combined,
             caption=caption_of(_described(scene) or config.scene, config.seed,
                                config.mission_id),
+            calibration=[bool((m.extras or {}).get("calibration")) for m in result.measurements],
         )
         print(f"figures: {', '.join(str(p) for p in paths)}", file=out)
 
