@@ -417,5 +417,5 @@ def test_a_version_1_summary_is_still_read_as_it_is(base_run, tmp_path: Path) ->
     path = tmp_path / "v1.json"
     path.write_text(json.dumps(v1))
     assert read_summary(path) == v1
-    with pytest.raises(ValueError, match="version 3"):
+    with pytest.raises(ValueError, match=r"version\W+3"):
         validate_summary({**s, "version": 3})

@@ -214,7 +214,9 @@ def test_the_summary_schema_takes_versions_1_and_2_and_validate_summary_uses_it(
     no_check = _v2(summary)
     del no_check["model_check"]
     _invalid(no_check, schema, "missing field 'model_check'")
-    v1_misfit = copy.deepcopy(summary)
+    v1_misfit = copy.deepcopy(summary)  # version 1 has no model check, nor its stop reasons
+    v1_misfit["version"] = 1
+    v1_misfit.pop("model_check", None)
     v1_misfit["stop_reason"] = "model_misfit"
     _invalid(v1_misfit, schema, "is not one of")
     broken = copy.deepcopy(summary)

@@ -47,7 +47,7 @@ class Ellipse(Model):
     name: str = "ellipse"
 
     @property
-    def params(self) -> tuple[Parameter, ...]:
+    def shape_params(self) -> tuple[Parameter, ...]:
         return (Parameter("x0", "cm", *self.field.x), Parameter("y0", "cm", *self.field.y),
                 Parameter("a", "cm", *self.semi), Parameter("b", "cm", *self.semi),
                 Parameter("angle", "deg", *self.angle))
