@@ -251,3 +251,14 @@ def test_sigkill_real_mission_recover_and_resume(tmp_path: Path) -> None:
         assert np.array_equal(a["mean"], b["mean"])
     assert [e["kind"] for e in done.events] == ["resumed", "restart"]
     assert replay(killed).ok
+
+
+def test_a_field_added_since_an_old_log_was_written_is_not_a_replay_difference() -> None:
+    old = {"n": 3, "mean": [1.0, 2.0], "chosen": [1.0, 2.0]}
+    new = {**old, "model_check": {"p_value": 0.5}, "calibration": False}
+    assert compare_records(old, new, newer_b=True) == []
+    assert sorted(compare_records(old, new)) == ["calibration: only in second",
+                                                 "model_check: only in second"]
+    # a field the old log has and the replay lacks is still a difference, and so is a value
+    assert compare_records(new, old, newer_b=True) != []
+    assert compare_records(old, {**new, "n": 4}, newer_b=True) == ["n: 3 != 4"]

@@ -70,11 +70,13 @@ IGNORED_KEYS = frozenset({"timings", "inference_s", "inquiry_s", "time", "wall_s
 
 
 def compare_records(a: Any, b: Any, *, ignore: frozenset[str] = IGNORED_KEYS,
-                    rtol: float = 0.0, where: str = "") -> list[str]:
+                    rtol: float = 0.0, where: str = "", newer_b: bool = False) -> list[str]:
     """Differences between two plain-data records (empty list if equal).
 
     Floats are compared exactly unless ``rtol`` > 0; NaN equals NaN.  Map keys in ``ignore``
-    are skipped.  Each difference names its path, e.g. ``chosen.x: 3.1 != 3.2``.
+    are skipped.  ``newer_b``: ``b`` was written by a newer version than ``a`` (a replay of an
+    older log), so a map key only in ``b`` is a field added since, not a difference.  Each
+    difference names its path, e.g. ``chosen.x: 3.1 != 3.2``.
     """
     out: list[str] = []
     if isinstance(a, dict) and isinstance(b, dict):
@@ -82,16 +84,20 @@ def compare_records(a: Any, b: Any, *, ignore: frozenset[str] = IGNORED_KEYS,
             if k in ignore:
                 continue
             p = f"{where}.{k}" if where else str(k)
+            if k not in a and newer_b:
+                continue
             if k not in a or k not in b:
                 out.append(f"{p}: only in {'first' if k in a else 'second'}")
                 continue
-            out.extend(compare_records(a[k], b[k], ignore=ignore, rtol=rtol, where=p))
+            out.extend(compare_records(a[k], b[k], ignore=ignore, rtol=rtol, where=p,
+                                       newer_b=newer_b))
         return out
     if isinstance(a, list | tuple) and isinstance(b, list | tuple):
         if len(a) != len(b):
             return [f"{where}: length {len(a)} != {len(b)}"]
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            out.extend(compare_records(x, y, ignore=ignore, rtol=rtol, where=f"{where}[{i}]"))
+            out.extend(compare_records(x, y, ignore=ignore, rtol=rtol, where=f"{where}[{i}]",
+                                       newer_b=newer_b))
             if len(out) > 20:
                 break
         return out

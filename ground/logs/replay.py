@@ -122,7 +122,8 @@ class _Comparer:
                 self.report.decision_divergences.extend(f"{label}: {x}" for x in d)
         others = {k: v for k, v in logged.items() if k not in DECISION_KEYS}
         mine = {k: v for k, v in rec.items() if k not in DECISION_KEYS}
-        d = compare_records(others, mine, ignore=REPLAY_IGNORED, rtol=self.rtol)
+        # fields added since an older log was written are not differences
+        d = compare_records(others, mine, ignore=REPLAY_IGNORED, rtol=self.rtol, newer_b=True)
         self.report.number_divergences.extend(f"{label}: {x}" for x in d)
 
 
@@ -163,6 +164,6 @@ def replay(path: str | Path, *, rtol: float = 0.0,
                 f"requested at")
         if log.result is not None:
             d = compare_records(log.result, upgrade_record(TOPIC_RESULT, plain(result)),
-                                ignore=REPLAY_IGNORED, rtol=rtol)
+                                ignore=REPLAY_IGNORED, rtol=rtol, newer_b=True)
             report.result_divergences.extend(d)
     return report
