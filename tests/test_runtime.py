@@ -381,7 +381,8 @@ def test_ground_stops_cleanly_on_sigterm_while_waiting_for_its_edge(tmp_path: Pa
         g = Proc("ground", ground_argv(endpoint, extra=["--log", str(tmp_path / "m.mcap"),
                                                        "--edge-wait", "60"]), cwd=tmp_path)
         procs.append(g)
-        time.sleep(3.0)  # started, waiting for an edge that never comes
+        g.wait_for(r"^scene:", stream="err")  # its mission started (under load, a fixed
+        time.sleep(1.0)  # sleep could signal it while Python still imports): waiting for an edge
         t0 = time.monotonic()
         g.proc.send_signal(signal.SIGTERM)
         assert g.wait(20) == 128 + signal.SIGTERM, g.tail()
