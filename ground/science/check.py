@@ -84,6 +84,7 @@ from ground.records import (
     MISFIT_ALPHA,
 )
 from ground.science import nested
+from ground.science.sensor import SENSOR_PARAMETERS
 
 MAX_WIDENINGS = BOUNDARY_WIDENINGS
 """How many times a mission may widen its prior box (:func:`widened_box`)."""
@@ -424,7 +425,7 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
     misfit = bool(p < level)
     flags: list[BoundaryFlag] = []
     if final or misfit:
-        shape = {p_.name for p_ in getattr(model, "shape_params", model.params)}
+        shape = set(model.names) - set(SENSOR_PARAMETERS)
         near = [f for f in near_bounds(model.names, stats.mean, stats.sd, model.low, model.high,
                                        stats.periods, tolerances) if f.name in shape]
         flags = boundary_test(model, data, near, rng=rng, n_live=n_live)
