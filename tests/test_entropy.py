@@ -12,7 +12,9 @@ from ground.science.entropy import (
     MixtureEntropy,
     binary_entropy,
     direct_mixture_entropy,
+    expected_noise_entropy,
     histogram_entropy,
+    mixture_information,
     noise_entropy,
 )
 from ground.science.models import Levels
@@ -121,3 +123,58 @@ def test_histogram_estimator_weights_and_coarse_bins() -> None:
     ins[:3, 1] = True
     hs = np.array([histogram_entropy(ins, lv, np.random.default_rng(s)) for s in range(20)])
     assert np.all(hs[:, 0] > hs[:, 1])
+
+
+# --------------------------------------------------------------------------------------------
+# The many-Gaussian predictive of a sensor model: mutual information
+
+
+def brute_mixture_entropy(mu: np.ndarray, sigma: np.ndarray, w: np.ndarray) -> float:
+    """-int p log p of sum_i w_i N(mu_i, sigma_i), straight from the definition with scipy."""
+    w = w / w.sum()
+    norm = w / (sigma * math.sqrt(2 * math.pi))
+
+    def f(d: float) -> float:
+        v = float(np.sum(norm * np.exp(-0.5 * ((d - mu) / sigma) ** 2)))
+        return -v * math.log(v) if v > 0 else 0.0
+
+    lo, hi = mu.min() - 12 * sigma.max(), mu.max() + 12 * sigma.max()
+    edges = np.linspace(lo, hi, 300)
+    return sum(quad(f, a, b, limit=200, epsabs=1e-13)[0] for a, b in zip(edges, edges[1:],
+                                                                          strict=False))
+
+
+@pytest.mark.parametrize("spread", [1.0, 1.6, 30.0], ids=["one-sd", "narrow-sds", "prior-sds"])
+def test_mixture_information_matches_brute_force_integration(spread: float) -> None:
+    rng = np.random.default_rng(int(spread * 10))
+    n, m = 25, 3
+    mu = rng.uniform(0.0, 1.0, (n, m))
+    mu[:, 2] = np.where(rng.random(n) < 0.5, 0.8, 0.2)  # two clusters of predictions
+    sigma = 0.01 * np.exp(rng.uniform(0.0, math.log(spread), n)) if spread > 1 else np.full(n, 0.07)
+    w = rng.random(n)
+    h, info = mixture_information(mu, sigma, w)
+    noise = expected_noise_entropy(sigma, w / w.sum())
+    tol = 5e-4 if spread > 20 else 1e-4  # the stated accuracy: coarser nodes for a wide spread
+    for j in range(m):
+        want = brute_mixture_entropy(mu[:, j], sigma, w)
+        assert h[j] == pytest.approx(want, abs=tol)
+        assert info[j] == pytest.approx(want - noise, abs=tol)
+        assert info[j] >= -tol
+
+
+def test_mixture_information_with_constant_noise_is_eq_14() -> None:
+    """Two levels and one noise sd: the mutual information is the tabulated two-level one."""
+    for lv in LEVELS[:3]:
+        table = MixtureEntropy(lv)
+        ws = np.array([0.003, 0.1, 0.5, 0.9])
+        mu = np.array([[lv.d_white] * len(ws), [lv.d_black] * len(ws)])
+        info = np.array([mixture_information(mu[:, [k]], lv.sigma, np.array([x, 1 - x]))[1][0]
+                         for k, x in enumerate(ws)])
+        np.testing.assert_allclose(info, table.information(ws), atol=2e-5)
+
+
+def test_mixture_information_refuses_bad_input() -> None:
+    with pytest.raises(ValueError, match="weights"):
+        mixture_information(np.zeros((3, 2)), 0.1, np.ones(2))
+    with pytest.raises(ValueError, match="sigma"):
+        mixture_information(np.zeros((3, 2)), np.array([0.1, 0.0, 0.1]), np.ones(3))

@@ -110,3 +110,55 @@ def test_a_prior_calibration_reading_stays_marked_and_off_the_plateau_data() -> 
     assert ms[0].extras == {"calibration": True, "patch": "white"}
     assert "calibration" not in ms[1].extras
     assert mission.step.calibration is False
+
+
+def _calibrating(cost: float, **kw) -> MissionConfig:
+    from ground.science.inquiry import InquiryConfig
+
+    inquiry = InquiryConfig(spacing_cm=4.0, search_spacing_cm=None, refine_levels=0,
+                            information_points=200, calibration_cost=cost)
+    return MissionConfig(sensor=SensorModel.calibrating(), n_live=40, confirm_n_live=0,
+                         patches=(Patch(5.0, -4.0, "white"), Patch(15.0, -4.0, "black")),
+                         inquiry=inquiry, **kw)
+
+
+def test_a_calibrating_mission_reads_a_patch_worth_it_and_marks_the_reading() -> None:
+    mission = Mission(_calibrating(1e-3, max_measurements=2))
+    point = mission.next_point()
+    step = mission.step
+    assert step.criterion == "information" and step.calibration
+    assert point in {(5.0, -4.0), (15.0, -4.0)}
+    n_field = len(step.candidates_x) - 2
+    assert (step.candidates_x[n_field:].tolist(), step.candidates_y[n_field:].tolist()) == (
+        [5.0, 15.0], [-4.0, -4.0])
+    mission.tell(*point, 0.85 if point == (5.0, -4.0) else 0.15)
+    mission.tell(*mission.next_point(), 0.1)
+    assert mission.next_point() is None
+    first = mission.result.measurements[0]
+    assert first.extras["calibration"] is True
+    assert first.extras["patch"] == ("white" if point == (5.0, -4.0) else "black")
+    params = mission.result.estimate["params"]
+    assert list(params) == ["x0", "y0", "r", "d_white", "d_black", "sigma", "psf_fwhm"]
+    assert params["sigma"]["unit"] == "reading" and params["psf_fwhm"]["unit"] == "cm"
+    assert params["d_white"]["tolerance"] == pytest.approx(D_WHITE_PRIOR[1] - D_WHITE_PRIOR[0])
+
+
+def test_a_patch_not_worth_its_cost_is_not_read() -> None:
+    mission = Mission(_calibrating(1e6, max_measurements=1))
+    point = mission.next_point()
+    assert not mission.step.calibration and point not in {(5.0, -4.0), (15.0, -4.0)}
+
+
+def test_a_sensor_told_its_levels_never_reads_a_patch() -> None:
+    from ground.science.inquiry import InquiryConfig
+
+    config = MissionConfig(sensor=SensorModel.from_levels(Levels(), psf_fwhm=1.5), n_live=40,
+                           confirm_n_live=0, max_measurements=1,
+                           patches=(Patch(5.0, -4.0, "white"),),
+                           inquiry=InquiryConfig(spacing_cm=4.0, search_spacing_cm=None,
+                                                 refine_levels=0, calibration_cost=1e-6))
+    mission = Mission(config)
+    mission.next_point()
+    step = mission.step
+    assert step.criterion == "information" and not step.calibration
+    assert 5.0 not in step.candidates_x.tolist() or -4.0 not in step.candidates_y.tolist()

@@ -286,7 +286,7 @@ _MI_STEP = 0.25  # reading-grid step, in units of the narrowest noise sd
 _MI_RATIO = 1.05  # ratio of successive noise-sd nodes
 _MI_MARGIN = 8.0  # grid margin beyond the extreme predicted means, in widest noise sds
 _MI_MAX_GRID = 8192
-_MI_MAX_NODES = 24  # a wider spread of sds (a broad prior) gets a larger node ratio
+_MI_MAX_NODES = 48  # a wider spread of sds (a broad prior) gets a larger node ratio
 _MI_CHUNK = 1 << 20  # candidates x sd nodes x grid points held at once
 _MI_POINTS = 1 << 17  # hypotheses x candidates binned at once (temporaries stay in cache)
 
@@ -314,11 +314,14 @@ def mixture_information(mu: np.ndarray, sigma: np.ndarray | float, weights: np.n
     Method (vectorized over candidates):
 
     1. Noise sds: geometric nodes ``s_k`` from the smallest to the largest ``sigma_i``, ratio
-       1.05 (at most 24 nodes: a wider spread, such as the broad prior before any reading, gets
-       a larger ratio, 1.16 for the default prior's 30-fold range); each hypothesis' weight is
+       1.05 (at most 48 nodes: a wider spread, such as the broad prior before any reading, gets
+       a larger ratio, 1.075 for the default prior's 30-fold range); each hypothesis' weight is
        split between the two nodes around it so that its variance is kept (``a s_k^2 + (1 - a)
-       s_{k+1}^2 = sigma_i^2``), which changes only the fourth and higher moments (measured
-       entropy error: 2e-5 nats at ratio 1.05, 2e-4 at 1.15).
+       s_{k+1}^2 = sigma_i^2``), which changes only the fourth and higher moments.
+
+    Accuracy (against adaptive quadrature of the exact mixture, tests/test_entropy.py): better
+    than 1e-4 nats for noise sds spread up to 1.6-fold (ratio 1.05), 5e-4 nats for a 30-fold
+    spread (ratio 1.075); 1e-5 nats for one common sd.
     2. Means: the weights are binned onto a reading grid of step ``delta = s / 4`` by
        quadratic (triangular-shaped-cloud) assignment to the three nearest nodes, which keeps
        each component's mean and adds exactly ``delta^2 / 4`` to its variance whatever its

@@ -13,12 +13,13 @@ Disc (radius ``r``, point at distance ``d`` from its centre)
     is 0 or 1 to better than 1e-16), and the curvature coordinate ``z = c/(c + r/s)``, ``c = 3``,
     on ``[0, 1]`` in 1024 steps (``z = 0`` is the straight edge, ``f = Phi(t)``; ``z = 1`` a
     disc of radius 0).  ``z`` depends only on the hypothesis, so its weights cost nothing per
-    reading point.  Error bound: :data:`DISC_ERROR_BOUND` = 2e-5 (absolute, in ``f``); the
+    reading point.  Error bound: :data:`DISC_ERROR_BOUND` = 2.5e-5 (absolute, in ``f``): the
     bilinear bound ``(h_t^2 max|f_tt| + h_z^2 max|f_zz|) / 8`` from the table's own second
-    differences is 1.7e-5, and the largest error measured against the exact CDF, over 4e5
-    random points and the cell midpoints where bilinear interpolation is worst, is 1.0e-5
-    (tests/test_footprint.py checks both).  A reading error of ``(d_white - d_black) * 2e-5`` is
-    a thousandth of the smallest noise sd the default priors allow (0.01).
+    differences (over the entries interpolation reaches) is 2.3e-5, and the largest error
+    measured against the exact CDF, over random points and the cell midpoints where bilinear
+    interpolation is worst, is 1.0e-5 (tests/test_footprint.py checks both).  A reading error of
+    ``(d_white - d_black) * 2.5e-5`` is 1/400 of the smallest noise sd the default priors allow
+    (0.01).
 Square (half-side ``h``, the point at ``(u, v)`` in the square's own frame)
     The isotropic Gaussian factorizes along the square's axes:
     ``f = [Phi((h - u)/s) - Phi((-h - u)/s)] [Phi((h - v)/s) - Phi((-h - v)/s)]``, exact to the
@@ -41,7 +42,7 @@ __all__ = [
 
 DISC_T = 8.5
 """Half-width of the table's depth axis, footprint sds: beyond it the disc's ``f`` is 0 or 1."""
-DISC_ERROR_BOUND = 2e-5
+DISC_ERROR_BOUND = 2.5e-5
 """Bound on ``|disc_mass - disc_mass_exact|`` (absolute error of ``f``)."""
 _NT = 1361  # depth nodes: step 17 / 1360 = 0.0125 sd
 _NZ = 1025  # curvature nodes: step 1 / 1024

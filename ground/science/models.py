@@ -559,7 +559,7 @@ class Circle(Model):
     def coverage(self, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
                  s: np.ndarray | float) -> np.ndarray:
         """The footprint's mass over each disc: the tabulated non-central chi-square CDF
-        (:func:`ground.science.footprint.disc_mass`, error <= 2e-5)."""
+        (:func:`ground.science.footprint.disc_mass`, error <= 2.5e-5)."""
         theta = np.atleast_2d(theta)
         d = np.hypot(np.asarray(x, dtype=float)[None, :] - theta[:, 0:1],
                      np.asarray(y, dtype=float)[None, :] - theta[:, 1:2])

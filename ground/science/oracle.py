@@ -43,12 +43,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ground.science.models import Circle, Data, Model, Square
 
-__all__ = ["OracleResult", "oracle"]
+__all__ = ["OracleResult", "oracle", "sensor_oracle"]
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,9 @@ class OracleResult:
         sd: posterior standard deviation per parameter, shape (ndim,).
         names: parameter names.
         n_evals: points of the outer parameters evaluated (each integrates the size exactly).
-        box_low, box_high: the support box of the outer parameters (x0, y0[, angle]).
+        box_low, box_high: the support box of the outer parameters (x0, y0[, angle]); for
+            :func:`sensor_oracle`, of the grid parameters in unit-cube coordinates.
+        outside_fraction: the share of the evidence counted on the coarse grid outside the box.
     """
 
     log_z: float
@@ -73,6 +76,7 @@ class OracleResult:
     n_evals: int
     box_low: np.ndarray
     box_high: np.ndarray
+    outside_fraction: float = 0.0
 
 
 def _distances(model: Model, outer: np.ndarray, data: Data) -> np.ndarray:
@@ -218,6 +222,8 @@ def oracle(
     """
     if not isinstance(model, (Circle, Square)):
         raise ValueError(f"oracle: model must be a circle or a square, got {type(model).__name__}")
+    if model.sensor is not None:
+        raise ValueError("oracle: the model has a sensor model; use sensor_oracle()")
     outer_idx = [0, 1] if isinstance(model, Circle) else [0, 1, 3]
     D = len(outer_idx)
     if n_points is None:
@@ -282,4 +288,141 @@ def oracle(
         n_evals=n_evals,
         box_low=blo,
         box_high=bhi,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Sensor models: grid quadrature of a smooth likelihood
+
+
+def sensor_oracle(
+    model: Model,
+    data: Data,
+    *,
+    per_axis: int = 24,
+    coarse: int = 12,
+    margin: float = 8.0,
+    tail: float = 1e-9,
+    zooms: int = 4,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
+    chunk: int = 1 << 15,
+) -> OracleResult:
+    """Evidence and posterior means/sds of a model with a sensor model, by grid quadrature.
+
+    The integrand is the likelihood nested sampling itself is given
+    (:func:`ground.science.collapse.collapsed`: an inferred level, and an inferred noise sd, are
+    integrated in closed form or by Gauss-Legendre, checked against brute-force quadrature in
+    tests/test_collapse.py), over the remaining parameters in the unit cube of their uniform
+    prior.  With a footprint the integrand is smooth, so the midpoint rule converges fast (for
+    an integrand that has fallen to nothing at the box's faces, spectrally).
+
+    1. Coarse midpoint grids of ``coarse`` cells per axis find the support: the first over the
+       whole prior, each next one (at most ``zooms`` in all, while the box shrinks to less than
+       half) over the bounding box of the previous grid's heaviest cells, those holding all but
+       ``tail`` of its mass and every cell within ``margin`` nats of the largest value seen,
+       grown by one cell each side (a likelihood with an integrated noise sd has heavy,
+       Student-t-like tails, so a box by value alone would stay as wide as the prior); the
+       cells left out keep their coarse value (together below ``tail`` of the mass).  When
+       the coarse grids cannot resolve the peak (a narrow posterior in several dimensions: its
+       cells then look no heavier than the tails) the support ``box`` (unit-cube corners) may
+       be given instead, snapped out to the coarse cells; those outside it count at their
+       coarse value, ``outside_fraction`` of the result says how much that was, and half of it
+       is added to ``log_z_err``.
+    2. On that box, midpoint grids of ``per_axis`` and ``per_axis / 2`` cells per axis give
+       ``Z_N`` and ``Z_{N/2}``; ``log_z_err = |Z_N - Z_{N/2}| / (3 Z)`` (Richardson, for an
+       ``h^2`` rule; the cells outside the box keep their coarse value).
+
+    Means and sds are those of the grid parameters (the collapsed ones are reported as nan).
+    Cost: ``coarse^D + per_axis^D (1 + 2^-D)`` likelihood evaluations for ``D`` grid dimensions.
+    """
+    from ground.science.collapse import collapsed
+
+    if model.sensor is None:
+        raise ValueError("sensor_oracle: the model has no sensor model (use oracle())")
+    inner = collapsed(model)
+    like: Any = inner if inner is not None else model
+    d = like.ndim
+    if per_axis < 4 or coarse < 2:
+        raise ValueError("sensor_oracle: per_axis must be >= 4 and coarse >= 2")
+
+    def log_f(u: np.ndarray) -> np.ndarray:
+        out = np.empty(len(u))
+        for i in range(0, len(u), chunk):
+            out[i : i + chunk] = like.log_likelihood(like.from_unit(u[i : i + chunk]), data)
+        return out
+
+    def grid(lo: np.ndarray, hi: np.ndarray, counts: int) -> tuple[np.ndarray, float]:
+        h = (hi - lo) / counts
+        axes = [lo[i] + h[i] * (np.arange(counts) + 0.5) for i in range(d)]
+        pts = np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+        return pts, float(np.prod(h))
+
+    # pass 1: the support, zooming in: each coarse grid keeps the cells within ``margin`` nats
+    # of the largest seen, grown by one cell; the cells left out are counted at that grid
+    blo, bhi = np.zeros(d), np.ones(d)
+    peak = -math.inf
+    outs: list[tuple[np.ndarray, float]] = []
+    n_evals = 0
+    if box is not None:  # the support given, snapped out to the coarse cells: they count the rest
+        blo = np.floor(np.clip(box[0], 0.0, 1.0) * coarse) / coarse
+        bhi = np.ceil(np.clip(box[1], 0.0, 1.0) * coarse) / coarse
+        cpts, cvol = grid(np.zeros(d), np.ones(d), coarse)
+        out = ~np.all((cpts >= blo) & (cpts <= bhi), axis=1)
+        lc = log_f(cpts[out])
+        n_evals += int(out.sum())
+        if len(lc):
+            peak = float(lc.max())
+        outs.append((lc, cvol))
+    for _ in range(0 if box is not None else zooms):
+        cpts, cvol = grid(blo, bhi, coarse)
+        lc = log_f(cpts)
+        n_evals += len(cpts)
+        peak = max(peak, float(lc.max()))
+        # the heaviest cells holding all but ``tail`` of this grid's mass, and every cell
+        # within ``margin`` nats of the peak
+        order = np.argsort(lc)[::-1]
+        cum = np.cumsum(np.exp(lc[order] - peak))
+        heavy = order[: int(np.searchsorted(cum, (1.0 - tail) * cum[-1])) + 1]
+        keep = np.union1d(heavy, np.flatnonzero(lc >= peak - margin))
+        idx = np.stack(np.unravel_index(keep, (coarse,) * d), axis=1)
+        h = (bhi - blo) / coarse
+        nlo = blo + h * np.maximum(idx.min(axis=0) - 1, 0)
+        nhi = blo + h * np.minimum(idx.max(axis=0) + 2, coarse)
+        out = ~np.all((cpts >= nlo - 1e-12) & (cpts <= nhi + 1e-12), axis=1)
+        outs.append((lc[out], cvol))
+        shrunk = float(np.prod((nhi - nlo) / (bhi - blo)))
+        blo, bhi = nlo, nhi
+        if shrunk > 0.5:
+            break
+    # pass 2: two fine grids on the box
+    sums = []
+    for counts in (per_axis, max(per_axis // 2, 2)):
+        pts, vol = grid(blo, bhi, counts)
+        lf = log_f(pts)
+        ref = max(float(lf.max()), peak)
+        w = np.exp(lf - ref) * vol
+        sums.append((ref, float(w.sum()), w, pts))
+    ref, z, w, pts = sums[0]
+    z_half = sums[1][1] * math.exp(sums[1][0] - ref)
+    z_out = float(sum((np.exp(lo_c - ref) * vol_c).sum() for lo_c, vol_c in outs))
+    z_tot = z + z_out
+    log_z = ref + math.log(z_tot)
+    err = abs(z - z_half) / 3.0 / z_tot
+    if box is not None:  # the coarse outside, counted as uncertain by half its value
+        err += 0.5 * z_out / z_tot
+    theta = like.from_unit(pts)
+    p = w / w.sum()
+    mean_g = p @ theta
+    sd_g = np.sqrt(np.maximum(p @ (theta - mean_g) ** 2, 0.0))
+    mean = np.full(model.ndim, np.nan)
+    sd = np.full(model.ndim, np.nan)
+    names = list(like.names)
+    for i, n in enumerate(model.names):
+        if n in names:
+            mean[i] = mean_g[names.index(n)]
+            sd[i] = sd_g[names.index(n)]
+    return OracleResult(
+        log_z=float(log_z), log_z_err=float(err), mean=mean, sd=sd, names=tuple(model.names),
+        n_evals=n_evals + per_axis**d + max(per_axis // 2, 2) ** d, box_low=blo, box_high=bhi,
+        outside_fraction=z_out / z_tot,
     )
