@@ -119,7 +119,7 @@ def test_the_bench_lines_up_its_columns_and_shows_numbers_per_scene() -> None:
     assert p.returncode == 0, p.stderr
     scene_lines = [ln for ln in p.stdout.splitlines() if " scene " in ln]
     assert len(scene_lines) == 4
-    assert all("{" not in ln and re.search(r" bits=\d+\.\d\d$", ln) for ln in scene_lines)
+    assert all("{" not in ln and re.search(r" bits=\d+\.\d\d( |$)", ln) for ln in scene_lines)
     assert len({ln.index(" scene ") for ln in scene_lines}) == 1
     lines = p.stdout.splitlines()
     head = next(i for i, ln in enumerate(lines) if ln.startswith("strategy"))

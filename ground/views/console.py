@@ -70,6 +70,10 @@ class ProgressPrinter:
                   f"patch: {measurement.value:.3f}".replace("the  patch", "a patch"),
                   file=self.stream, flush=True)
 
+    def on_progress(self, n: int, text: str) -> None:
+        """Long work inside a step (a confirming run, a model's evidence) is starting."""
+        print(f"[{n:3d} readings] {text} ...", file=self.stream, flush=True)
+
 
 def check_line(check: Mapping[str, Any] | None) -> str:
     """One line for a failed model check (empty when it passed or was not made): which check
@@ -85,10 +89,6 @@ def check_line(check: Mapping[str, Any] | None) -> str:
                 f"{check['level']:.2g}, sum of squared standardized residuals "
                 f"{check['statistic']:.1f} over {check['n']} readings)")
     return f"model check: {what}: {check.get('advice', '')}"
-
-    def on_progress(self, n: int, text: str) -> None:
-        """Long work inside a step (a confirming run, a model's evidence) is starting."""
-        print(f"[{n:3d} readings] {text} ...", file=self.stream, flush=True)
 
 
 class Progress:
