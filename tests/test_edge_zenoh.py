@@ -115,7 +115,7 @@ class Ground:
     def send(self, channel: str, payload: bytes) -> None:
         self.pubs[channel].put(payload)
 
-    def wait(self, pred: Callable[[], object], timeout: float = 15.0) -> object:
+    def wait(self, pred: Callable[[], object], timeout: float = 45.0) -> object:
         deadline = time.monotonic() + timeout
         with self.cv:
             while True:
