@@ -77,6 +77,11 @@ MAX_MEASUREMENTS = 200
 """Stop after this many readings."""
 N_LIVE = 400
 """Nested-sampling live points of a step's inference."""
+SENSOR_MAX_CALLS = 3_000_000
+"""Likelihood-call budget of one nested-sampling run under a sensor model (a footprint or
+inferred sensor parameters): a posterior whose mass lies on a thin curved shell (circles through
+a few white readings, seen with a sharp footprint) can cost ellipsoid bounds 1e-5 acceptance;
+the run then stops early (``NestedResult.converged`` False) instead of taking minutes."""
 CONFIRM_N_LIVE = 4 * N_LIVE
 """Live points of the finer run that confirms a stop (0: no confirmation)."""
 CONFIRM_MARGIN = 1.1

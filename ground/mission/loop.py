@@ -18,6 +18,15 @@ on the final readings.  With ``decide_models``, a step whose parameters are sett
 best model does not yet lead by that many nats measures the point that best tells the models
 apart instead of stopping (criterion ``discriminate``).
 
+Under a sensor model with a footprint or inferred sensor parameters (``MissionConfig.sensor``)
+the posterior includes the inferred sensor parameters (reported beside the shape's; their
+tolerance is their prior width, so the stop waits for the shape only), the candidates are
+scored by the mutual information between the reading and all parameters (criterion
+``information``: :func:`ground.science.inquiry.choose_point_information`), and the calibration
+patches (``MissionConfig.patches``) are candidates too when a level or the noise is inferred; a
+reading taken on one is marked ``extras["calibration"] = True`` (with ``extras["patch"]``, its
+colour) and its step ``calibration = True``.  ``decide_models`` is not used there.
+
 Two ways to run it
 ------------------
 * Ask/tell: :class:`Mission` is the stepper.  ``next_point()`` runs the next step and returns the
@@ -67,6 +76,7 @@ import numpy as np
 
 from ground.mission.config import MissionConfig
 from ground.mission.sources import Measurement, ReadingSource
+from ground.records import SENSOR_MAX_CALLS
 from ground.science import nested
 from ground.science.inquiry import (
     CostContext,
@@ -209,8 +219,11 @@ class MissionResult:
 
 def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int,
            n_live: int | None = None) -> Any:
+    kw = {} if model.sensor is None else {"max_calls": SENSOR_MAX_CALLS * (n_live or
+                                                                          config.n_live)
+                                          // config.n_live}
     return nested.run_nested(model, data, n_live=n_live or config.n_live,
-                             rng=step_rng(config.seed, n, purpose))
+                             rng=step_rng(config.seed, n, purpose), **kw)
 
 
 def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,

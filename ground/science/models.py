@@ -5,6 +5,13 @@ over a box (Knuth, Erner & Frasso 2007, eqs. 5-7).  A hypothesis predicts the li
 point: ``d_white`` inside the shape and ``d_black`` outside, and a reading is that level plus
 Gaussian noise of standard deviation ``sigma`` (eq. 8).
 
+With a sensor model (``Model.sensor``, :class:`ground.science.sensor.SensorModel`) the
+prediction is ``d_black + (d_white - d_black) f`` with ``f`` the footprint's white fraction
+(:meth:`Model.coverage`, :mod:`ground.science.footprint`), each of ``d_white``, ``d_black``,
+``sigma`` and ``psf_fwhm`` known or inferred; the inferred ones follow the shape's parameters in
+``theta`` (:attr:`Model.sensor_params`) and the likelihood is continuous.  The paper's sensor (a
+point, everything known) is normalized to no sensor model: the two-level path.
+
 Shape knowledge lives with the shape: a model class answers "draw me" (:meth:`Model.outlines`,
 outline points in cm), "parse me" (:meth:`Model.parse` reads ``circle:X0,Y0,R``-style text;
 :meth:`Model.syntax` writes the form), "my period" (:attr:`Model.periods`, e.g. a square's

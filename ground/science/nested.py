@@ -90,6 +90,19 @@ non-convex here, which defeats random walks).
 * Adaptation: the batch size is the number of points still needed divided by the acceptance measured
   on the previous batch (times 1.3, at least 256, at most ``max_batch``).
 
+Sensor models (a footprint, or inferred sensor parameters)
+---------------------------------------------------------
+The likelihood is continuous there (no plateaus).  An inferred level and an inferred noise sd are
+integrated out analytically first (:mod:`ground.science.collapse`: a truncated Gaussian, an
+incomplete gamma function, or a 24-point Gauss-Legendre rule in ``ln sigma`` for both), the
+sampler runs on the remaining parameters, and each weighted point is then completed with draws
+of the integrated ones from their exact conditional posterior; the evidence is the same.  Their
+likelihood comes from additive per-reading statistics whose partial sums bound it from above, so
+proposals are screened on stages of 2, 2, 4, 4, 8, ... readings (those the live points fit worst
+first) and dropped as soon as the bound falls below the threshold; exact, like the two-level
+screening.  Readings of a calibration patch (``Data.known_f``) enter with their known white
+fraction; for a two-level model their likelihood is a constant, added to ``ln Z``.
+
 Termination and error bar
 -------------------------
 The run stops when the remaining evidence is at most a fraction ``dlogz`` of the accumulated one,
