@@ -188,12 +188,23 @@ def test_a_damaged_journal_tail_never_makes_the_edge_read_again(
         edge = EdgeProcess(router, k.instrument, journal)
         edges.append(edge)
         n0 = len(g.readings)
-        for req in reqs:  # the ground retries every id (e.g. a resumed mission)
-            g.send("measure", encode(req))
-        g.wait(lambda: len(g.readings) >= n0 + len(reqs))  # noqa: B023
+        deadline = time.monotonic() + 60.0
+        while True:  # the ground retries every id until answered (e.g. a resumed mission);
+            # a put before the new edge's subscriber has reached the router is lost
+            got = {m.request_id for m in g.readings[n0:]}
+            if got >= set(values) or time.monotonic() > deadline:
+                break
+            for req in reqs:
+                if req.request_id not in got:
+                    g.send("measure", encode(req))
+            try:
+                g.wait(lambda: {m.request_id for m in g.readings[n0:]} >= set(values),  # noqa: B023
+                       timeout=2.0)
+            except AssertionError:
+                pass
         time.sleep(0.3)  # a second, fresh reading would arrive by now
         again = g.readings[n0:]
-        assert sorted(m.request_id for m in again) == sorted(values), case
+        assert {m.request_id for m in again} == set(values), case
         assert all(m.replay and m.value == values[m.request_id] for m in again), case
         assert edge.stop() == 0
         assert readings_sent(journal, k.instrument) == dict.fromkeys(values, 1), case
