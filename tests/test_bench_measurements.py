@@ -54,6 +54,7 @@ def test_fixed_raster_is_the_finest_per_scene_spacing() -> None:
     assert fixed_raster(rows, Field()) is None
 
 
+@pytest.mark.slow
 def test_bench_cli_runs_a_small_family_and_refuses_bad_options() -> None:
     p = subprocess.run([*II, "bench", "measurements", "--scenes", "1", "--strategies", "ours",
                         "--scene-size", "6,8", "--quiet"], capture_output=True, text=True,

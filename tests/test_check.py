@@ -149,6 +149,7 @@ def test_a_footprint_the_ground_ignores_is_a_misfit_pointing_at_the_footprint() 
     assert "--assume-psf" in res.model_check["advice"]
 
 
+@pytest.mark.slow
 def test_a_right_model_passes_its_check_and_reports_it() -> None:
     res, steps, _ = _mission(simulated_scene("circle", (12.0, 17.0, 4.0)))
     assert res.stop_reason == "converged"

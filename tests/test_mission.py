@@ -159,6 +159,7 @@ def test_the_reported_posterior_is_the_confirming_run(base_run) -> None:
     assert all(v["settled"] for v in est.values())
 
 
+@pytest.mark.slow
 def test_resume_from_prior_readings_reaches_the_same_decisions(base_run) -> None:
     res, rec = base_run
     k = res.n_measurements // 2

@@ -127,6 +127,7 @@ def to_old_spelling(topic: str, obj: dict) -> dict | None:
     return None
 
 
+@pytest.mark.slow
 def test_a_log_in_old_spelling_replays_reports_and_reads(mission_log, tmp_path: Path,
                                                          capsys) -> None:
     """A log whose steps spell the evidence ``log_z`` (as before issue 11) replays without a
@@ -172,6 +173,7 @@ def test_replay_of_truncated_log_stops_at_its_end(mission_log, tmp_path: Path) -
         len(log.steps) > len(log.readings))
 
 
+@pytest.mark.slow
 def test_cli_info_and_report(mission_log, tmp_path: Path, capsys) -> None:
     path, _, result = mission_log
     assert ii(["log", "info", str(path)]) == 0
