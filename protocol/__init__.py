@@ -5,6 +5,7 @@ This package imports neither ``edge`` nor ``ground`` (nor ``sim``): both sides d
 * :mod:`protocol.messages` -- message dataclasses, :func:`encode`, strict :func:`decode`.
 * :mod:`protocol.keys` -- every Zenoh key expression (``protocol.keys.keys(name)``),
   instrument-name validation.
+* :mod:`protocol.plans` -- walking a contingent plan (the rule edge and ground share).
 * :mod:`protocol.errors` -- the typed :class:`ProtocolError` family.
 """
 
@@ -23,6 +24,7 @@ from protocol.messages import (
     KINDS,
     MAX_BATCH,
     MAX_MESSAGE_BYTES,
+    MAX_PLAN_NODES,
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
     Abort,
@@ -33,6 +35,8 @@ from protocol.messages import (
     MissionStart,
     MissionStop,
     Motion,
+    Plan,
+    PlanNode,
     Reading,
     Reason,
     Rejection,
@@ -48,6 +52,7 @@ __all__ = [
     "KINDS",
     "MAX_BATCH",
     "MAX_MESSAGE_BYTES",
+    "MAX_PLAN_NODES",
     "MESSAGE_TYPES",
     "PROTOCOL_VERSION",
     "Abort",
@@ -64,6 +69,8 @@ __all__ = [
     "Motion",
     "NonFiniteError",
     "OversizeError",
+    "Plan",
+    "PlanNode",
     "ProtocolError",
     "Reading",
     "Reason",

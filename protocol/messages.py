@@ -60,6 +60,12 @@ MAX_MESSAGE_BYTES = 256 * 1024
 MAX_BATCH = 1024
 """Most targets in one :class:`MeasureBatch`."""
 
+MAX_PLAN_NODES = 512
+"""Most nodes in one :class:`Plan` (a ternary tree 5 levels deep has 121; binary 8 deep, 255)."""
+
+MAX_PLAN_CLASSES = 8
+"""Most outcome classes of one planned reading (``len(bounds) + 1``)."""
+
 MAX_ID_LEN = 128
 """Longest request id, mission id or sender name, characters."""
 
@@ -114,6 +120,8 @@ class Reason(StrEnum):
     DRIVER_ERROR = "driver_error"  # the arm or sensor failed while executing
     STORAGE_ERROR = "storage_error"  # the edge could not write its journal (disk full?); it
     # keeps the request and answers it once a write succeeds: not final, wait (or retry)
+    STALE_PLAN = "stale_plan"  # a plan whose version is not above the mission's accepted plan
+    PLAN_CANCELLED = "plan_cancelled"  # a planned node dropped by a newer plan before it started
 
 
 class EdgeState(StrEnum):
@@ -232,7 +240,9 @@ def _check_value(where: str, tp: Any, value: Any, meta: dict) -> Any:
                 raise OversizeError(f"{where}: {len(value)} items exceed the limit {limit}")
             if len(value) < meta.get("min_len", 0):
                 raise FieldError(f"{where}: needs at least {meta['min_len']} item(s)")
-            return tuple(_check_value(f"{where}[{i}]", args[0], v, {}) for i, v in enumerate(value))
+            item = {k: v for k, v in meta.items() if k not in ("min_len", "max_len", "since")}
+            return tuple(_check_value(f"{where}[{i}]", args[0], v, item)
+                         for i, v in enumerate(value))
         if len(value) != len(args):
             raise FieldError(f"{where}: expected {len(args)} items, got {len(value)}")
         pairs = enumerate(zip(args, value, strict=True))
@@ -263,15 +273,22 @@ def _validate(obj: Any) -> None:
 
 
 def _from_fields(cls: type, data: dict, where: str) -> Any:
-    """Build a dataclass ``cls`` from a map that must hold exactly its fields."""
-    names = [f.name for f in dataclasses.fields(cls)]
-    missing = [n for n in names if n not in data]
+    """Build a dataclass ``cls`` from a map that must hold exactly its fields.
+
+    A field added after protocol version 1 first shipped is marked ``since`` in its metadata: a
+    peer that predates it omits it, and the field then takes its default.  Every other field is
+    required.
+    """
+    fields = dataclasses.fields(cls)
+    names = [f.name for f in fields]
+    late = {f.name for f in fields if f.metadata.get("since")}
+    missing = [n for n in names if n not in data and n not in late]
     if missing:
         raise FieldError(f"{where}: missing field(s) {', '.join(missing)}")
     extra = [str(k)[:40] for k in data if k not in names]
     if extra:
         raise FieldError(f"{where}: unexpected field(s) {', '.join(extra)}")
-    return cls(**{n: data[n] for n in names})
+    return cls(**{n: data[n] for n in names if n in data})
 
 
 def _to_wire(value: Any) -> Any:
@@ -370,6 +387,8 @@ class Reading(Message):
     edge wall clock when the request was accepted and when the sensor was read (Unix s).
     Ranges of ``value``, ``joints``, ``motors`` and the times: see the module docstring.
     ``replay``: true when this is a repeat answered from the journal (no new move).
+    ``plan_version``: the :class:`Plan` version whose node this reading answers (0: a plain
+    :class:`MeasureRequest` or batch target); optional on the wire (added with plans).
     """
 
     KIND: ClassVar[str] = "reading"
@@ -387,6 +406,7 @@ class Reading(Message):
     t_read: float = _meta(min=0.0, max=MAX_TIME)
     motion: Motion = Motion.HOME
     replay: bool = False
+    plan_version: int = _meta(0, min=0, since=2)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -457,6 +477,77 @@ class Reset(Message):
     request_id: str = _meta(**_ID)
 
 
+@dataclass(frozen=True, kw_only=True)
+class PlanNode:
+    """One node of a :class:`Plan`: a reading to take if the walk reaches it.
+
+    ``request_id``: the node's id, a request id like any other (at most one reading per id).
+    ``x, y``: the point (cm, field frame).  ``parent``: index of the parent node in the plan's
+    ``nodes`` (-1 for the root, which is ``nodes[0]``; a parent always comes before its
+    children).  ``branch``: the outcome class of the parent's reading that leads here.
+    ``bounds``: ascending class boundaries of this node's own reading (sensor units): the reading
+    ``v`` falls in class ``c`` = the number of bounds ``<= v`` (:func:`protocol.plans.class_of`);
+    ``()`` for a leaf that has no children.
+    """
+
+    request_id: str = _meta(**_ID)
+    x: float
+    y: float
+    parent: int = _meta(-1, min=-1, max=MAX_PLAN_NODES - 1)
+    branch: int = _meta(0, min=0, max=MAX_PLAN_CLASSES - 1)
+    bounds: tuple[float, ...] = _meta((), max_len=MAX_PLAN_CLASSES - 1,
+                                      min=VALUE_RANGE[0], max=VALUE_RANGE[1])
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Plan(Message):
+    """Ground -> edge: a contingent plan, the tree of the next readings for each outcome.
+
+    The edge walks it by itself (:func:`protocol.plans.next_node`): from the root, past every
+    node it has already read (following the child of that reading's class), to the first node
+    not yet read, which it executes; it waits when the walk leaves the tree.  ``version``
+    increases with every plan of a mission; a plan whose version is not above the accepted one
+    is stale and rejected (:attr:`Reason.STALE_PLAN`), and an accepted plan replaces the previous
+    one: its nodes not yet started are dropped.  ``request_id`` names the plan itself.
+    """
+
+    KIND: ClassVar[str] = "plan"
+
+    request_id: str = _meta(**_ID)
+    version: int = _meta(min=1)
+    nodes: tuple[PlanNode, ...] = _meta(min_len=1, max_len=MAX_PLAN_NODES)
+    motion: Motion = Motion.HOME
+
+    def _extra_checks(self) -> None:
+        ids = [n.request_id for n in self.nodes]
+        if len(set(ids)) != len(ids) or self.request_id in ids:
+            dup = next((i for i in ids if ids.count(i) > 1), self.request_id)
+            raise FieldError(f"{self.KIND}.nodes: request id {dup!r} appears more than once")
+        taken: set[tuple[int, int]] = set()
+        for i, node in enumerate(self.nodes):
+            where = f"{self.KIND}.nodes[{i}]"
+            if list(node.bounds) != sorted(node.bounds):
+                raise FieldError(f"{where}.bounds: must be ascending")
+            if i == 0:
+                if node.parent != -1:
+                    raise FieldError(f"{where}.parent: the root (node 0) must have parent -1")
+                continue
+            if not 0 <= node.parent < i:
+                raise FieldError(f"{where}.parent: {node.parent} is not an earlier node "
+                                 f"(0..{i - 1})")
+            classes = len(self.nodes[node.parent].bounds) + 1
+            if len(self.nodes[node.parent].bounds) == 0 or node.branch >= classes:
+                raise FieldError(f"{where}.branch: {node.branch} is not a class of node "
+                                 f"{node.parent} (it has {classes - 1} bound(s))")
+            if (node.parent, node.branch) in taken:
+                raise FieldError(f"{where}: node {node.parent} already has a child for class "
+                                 f"{node.branch}")
+            taken.add((node.parent, node.branch))
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     MeasureRequest,
     MeasureBatch,
@@ -467,6 +558,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     MissionStop,
     Abort,
     Reset,
+    Plan,
 )
 KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
 """Wire kind -> message class."""
@@ -474,6 +566,7 @@ KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
 COMMAND_TYPES: tuple[type[Message], ...] = (
     MeasureRequest,
     MeasureBatch,
+    Plan,
     MissionStart,
     MissionStop,
     Abort,

@@ -205,7 +205,8 @@ def _object_schema(cls: type, defs: dict[str, Any]) -> dict[str, Any]:
     fields = dataclasses.fields(cls)
     props = {f.name: _field_schema(hints[f.name], f.metadata, defs) for f in fields}
     return {"type": "object", "description": _doc(cls), "properties": props,
-            "required": [f.name for f in fields], "additionalProperties": False}
+            "required": [f.name for f in fields if not f.metadata.get("since")],
+            "additionalProperties": False}
 
 
 def message_schema(cls: type, *, version: int, kind: str) -> dict[str, Any]:

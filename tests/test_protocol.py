@@ -60,7 +60,8 @@ def strategy_for(tp: typing.Any, f: dataclasses.Field | _Bounds | None) -> st.Se
             return st.floats(min_value=meta.get("min", -1e300), max_value=meta.get("max", 1e9))
         return finite
     if tp is int:
-        return st.integers(min_value=0, max_value=2**63 - 1)
+        return st.integers(min_value=max(meta.get("min", 0), 0),
+                           max_value=meta.get("max", 2**63 - 1))
     if tp is bool:
         return st.booleans()
     if isinstance(tp, type) and issubclass(tp, StrEnum):
@@ -78,11 +79,41 @@ def strategy_for(tp: typing.Any, f: dataclasses.Field | _Bounds | None) -> st.Se
     raise AssertionError(tp)
 
 
+levels = st.floats(min_value=-1024.0, max_value=2048.0)
+
+
+@st.composite
+def plan_nodes(draw: st.DrawFn) -> tuple[messages.PlanNode, ...]:
+    """A valid plan tree: parents before children, one child per class of a parent."""
+    n = draw(st.integers(min_value=1, max_value=12))
+    names = draw(st.lists(ids, min_size=n, max_size=n, unique=True))
+    nodes: list[messages.PlanNode] = []
+    free: list[tuple[int, int]] = []  # (parent, class) slots not yet taken
+    for i in range(n):
+        if i and not free:
+            break
+        parent, branch = (-1, 0) if i == 0 else free.pop(draw(st.integers(0, len(free) - 1)))
+        bounds = tuple(sorted(draw(st.lists(levels, max_size=3))))
+        nodes.append(messages.PlanNode(request_id=names[i], x=draw(finite), y=draw(finite),
+                                       parent=parent, branch=branch, bounds=bounds))
+        free += [(i, c) for c in range(len(bounds) + 1)] if bounds else []
+    return tuple(nodes)
+
+
 def message_strategy(cls: type) -> st.SearchStrategy:
     hints = typing.get_type_hints(cls)
-    return st.builds(
-        cls, **{f.name: strategy_for(hints[f.name], f) for f in dataclasses.fields(cls)}
-    )
+    fields = {f.name: strategy_for(hints[f.name], f) for f in dataclasses.fields(cls)
+              if not (cls is messages.Plan and f.name == "nodes")}
+    if cls is messages.Plan:
+        @st.composite
+        def plans(draw: st.DrawFn) -> messages.Plan:
+            nodes = draw(plan_nodes())
+            taken = {n.request_id for n in nodes}
+            kw = {k: draw(v) for k, v in fields.items() if k != "request_id"}
+            rid = draw(ids.filter(lambda r: r not in taken))
+            return messages.Plan(request_id=rid, nodes=nodes, **kw)
+        return plans()
+    return st.builds(cls, **fields)
 
 
 any_message = st.one_of(*(message_strategy(c) for c in MESSAGE_TYPES))
