@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from edge.lease import LEASE_S
 from protocol.cli import Parser, add_version_argument, add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
 from protocol.kinematics import ArmConfig, Kinematics, load_arm_config
@@ -244,6 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--heartbeat", type=float, default=1.0, help="seconds between status messages")
     p.add_argument(
+        "--lease",
+        type=float,
+        default=LEASE_S,
+        metavar="S",
+        help=f"lease time: a ground's lease on this instrument expires this many seconds after "
+        f"its last command or renewal (default {LEASE_S:g}; 0: no lease, every ground may "
+        f"command; see edge/lease.py)",
+    )
+    p.add_argument(
         "--cache",
         type=int,
         default=10000,
@@ -307,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
         instrument = validate_instrument(args.instrument)
         if not args.heartbeat > 0:
             raise ValueError(f"--heartbeat must be > 0 s, got {args.heartbeat}")
+        if not 0 <= args.lease <= 86400:
+            raise ValueError(f"--lease must be within [0, 86400] s, got {args.lease}")
         if not args.time_scale >= 0:
             raise ValueError(f"--time-scale must be >= 0, got {args.time_scale}")
         dw, db = _floats(args.levels, 2, "--levels")
@@ -437,6 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         heartbeat=args.heartbeat,
         cache_samples=args.cache,
         protocol_log=protocol_log,
+        lease_s=args.lease or None,
     )
     try:
         server.start()

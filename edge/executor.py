@@ -29,7 +29,12 @@ Rules:
 * :class:`~protocol.messages.Abort` drops the queued requests of a mission (answered
   ``aborted``) and homes the arm; with ``emergency=True`` it halts the motors at once, latches
   the STOPPED state (journaled, so it survives restarts) and refuses everything until
-  :class:`~protocol.messages.Reset`.
+  :class:`~protocol.messages.Reset`;
+* with a ``lease`` (:class:`edge.lease.LeaseKeeper`), a command that would act (a new request
+  that passed validation, a mission command, an abort that is no emergency stop, a reset) from a
+  ground that does not hold the instrument's lease is rejected (``lease_held``, naming the
+  holder); it never reaches the queue.  Duplicates of known ids are answered as before (from
+  the journal: nothing runs twice); a MissionStop from the holder releases the lease.
 
 Lengths cm, angles degrees, times seconds (Unix time for timestamps).
 """
@@ -46,6 +51,7 @@ from collections.abc import Callable, Sequence
 
 from edge.driver import Driver, DriverError, EmergencyStopped
 from edge.journal import Accepted, Journal, JournalWriteError
+from edge.lease import LeaseKeeper
 from protocol import errors
 from protocol.kinematics import Kinematics, UnreachableError
 from protocol.messages import (
@@ -153,8 +159,11 @@ class Executor:
         max_queue: int = 4096,
         max_recent_rejections: int = MAX_RECENT_REJECTIONS,
         storage_retry_s: float = STORAGE_RETRY_S,
+        lease: LeaseKeeper | None = None,
     ) -> None:
         self.driver = driver
+        self.lease = lease
+        """The instrument's lease (:mod:`edge.lease`); None: every sender may command."""
         self.journal = journal
         self.kinematics = kinematics or getattr(driver, "kinematics", None) or Kinematics()
         self.field = field
@@ -443,12 +452,28 @@ class Executor:
             rid = getattr(msg, "request_id", "")
             self._reject(rid, Reason.DRIVER_ERROR, f"internal error: {exc}", msg.mission)
 
+    def _lease_refuses(self, msg: Message, rids: tuple[str, ...]) -> bool:
+        """The lease hook (:mod:`edge.lease`): True, after rejecting ``rids`` with
+        ``lease_held`` (the message names the holder), when another ground holds the lease."""
+        if self.lease is None:
+            return False
+        text = self.lease.admit_command(msg, rids)
+        if text is None:
+            return False
+        for rid in rids or ("",):
+            self._reject(rid, Reason.LEASE_HELD, text, msg.mission)
+        return True
+
     def submit(self, msg: Message) -> None:
         """Process one decoded command."""
         if isinstance(msg, MeasureRequest | MeasureBatch):
             for t in msg.targets():
-                self._on_target(t.request_id, t.x, t.y, msg.mission, msg.motion)
-        elif isinstance(msg, Abort):
+                self._on_target(t.request_id, t.x, t.y, msg.mission, msg.motion, msg)
+            return
+        rid = getattr(msg, "request_id", "")
+        if self._lease_refuses(msg, (rid,) if rid else ()):
+            return
+        if isinstance(msg, Abort):
             self._on_abort(msg)
         elif isinstance(msg, Reset):
             self._on_reset(msg)
@@ -462,6 +487,8 @@ class Executor:
             with self._cv:
                 self._queue.append(_HOME)
                 self._cv.notify_all()
+            if self.lease is not None:
+                self.lease.release(msg.sender)
             log.info("mission %r stopped", msg.mission)
             self.publish_status()
         else:
@@ -485,7 +512,8 @@ class Executor:
         self._reject(rid, Reason.DUPLICATE_CONFLICT,
                      f"request id {rid!r} was already used for {what}", mission)
 
-    def _on_target(self, rid: str, x: float, y: float, mission: str, motion: Motion) -> None:
+    def _on_target(self, rid: str, x: float, y: float, mission: str, motion: Motion,
+                   msg: Message | None = None) -> None:
         motion_s = str(motion)
         with self._cv:
             waiting = self._unwritten_ids.get(rid)
@@ -546,6 +574,8 @@ class Executor:
                 self.kinematics.inverse(x, y)
             except UnreachableError as exc:
                 self._refuse_target(rid, mission, (x, y), motion_s, exc.reason, str(exc))
+                return
+            if msg is not None and self._lease_refuses(msg, (rid,)):
                 return
             if len(self._queued_ids) + len(self._unwritten_ids) >= self.max_queue:
                 self._reject(rid, Reason.QUEUE_FULL, f"{self.max_queue} requests waiting", mission)

@@ -57,7 +57,7 @@ MAX_RECORD = 1 << 20
 JOURNAL_VERSION = 1
 RECORD_TYPES = frozenset(
     {"header", "accepted", "started", "answer", "estop", "abort", "unabort", "conflict",
-     "new_journal"}
+     "new_journal", "lease", "lease_end", "lease_refused"}
 )
 
 
@@ -265,6 +265,15 @@ class Journal:
         self.n_readings = 0
         self.estop = False
         self.aborted_missions: set[str] = set()
+        self.lease: dict | None = None
+        """The last lease grant not ended (``holder``, ``mission``, ``epoch``, ``time``), or
+        None; see :mod:`edge.lease`."""
+        self.lease_epoch = 0
+        """Number of lease grants journaled (the epoch of the last one)."""
+        self.lease_holders: set[str] = set()
+        """Every ground that ever held the lease."""
+        self.lease_refused: dict[str, str] = {}
+        """Request id -> sender of the stale requests refused because another held the lease."""
         self.torn_bytes = 0
         """Bytes of a torn last record found and truncated when the file was opened."""
         self.n_records = 0
@@ -361,6 +370,15 @@ class Journal:
             self.aborted_missions.add(rec["mission"])
         elif t == "unabort":
             self.aborted_missions.discard(rec["mission"])
+        elif t == "lease":
+            self.lease = {k: rec[k] for k in ("holder", "mission", "epoch", "time")}
+            self.lease_epoch = max(self.lease_epoch, int(rec["epoch"]))
+            self.lease_holders.add(str(rec["holder"]))
+        elif t == "lease_end":
+            if self.lease is not None and self.lease["epoch"] == rec["epoch"]:
+                self.lease = None
+        elif t == "lease_refused":
+            self.lease_refused[str(rec["rid"])] = str(rec["sender"])
         else:
             raise JournalCorruptError(f"unknown record type {t!r}")
 
@@ -497,6 +515,31 @@ class Journal:
                 self._append({"t": "abort", "mission": mission, "time": time.time()})
             elif not aborted and mission in self.aborted_missions:
                 self._append({"t": "unabort", "mission": mission, "time": time.time()})
+
+    def grant_lease(self, holder: str, mission: str) -> int:
+        """Journal that ``holder`` was granted the lease for ``mission``; returns its epoch."""
+        with self._lock:
+            epoch = self.lease_epoch + 1
+            self._append({"t": "lease", "holder": holder, "mission": mission, "epoch": epoch,
+                          "time": time.time()})
+            return epoch
+
+    def end_lease(self, epoch: int, why: str) -> None:
+        """Journal that the lease of ``epoch`` ended (``why``: expired, released)."""
+        with self._lock:
+            if self.lease is not None and self.lease["epoch"] == epoch:
+                self._append({"t": "lease_end", "epoch": int(epoch), "why": why,
+                              "holder": self.lease["holder"], "time": time.time()})
+
+    def refuse_stale(self, request_id: str, sender: str, holder: str, mission: str) -> bool:
+        """Journal a stale request (from a ground that no longer holds the lease), once per
+        request id; True if a record was written."""
+        with self._lock:
+            if request_id in self.lease_refused:
+                return False
+            self._append({"t": "lease_refused", "rid": request_id, "sender": sender,
+                          "holder": holder, "mission": mission, "time": time.time()})
+            return True
 
     def acknowledge_new(self) -> None:
         """Journal that the operator started this journal afresh (``--new-journal``) beside an

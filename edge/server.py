@@ -18,6 +18,9 @@ Declared entities (keys from :mod:`protocol.keys`):
 * publisher on ``ii/<i>/status``: a :class:`~protocol.messages.Status` every ``heartbeat``
   seconds and on every change;
 * liveliness token ``ii/<i>/alive/edge``;
+* queryable ``ii/<i>/query/lease``: a :class:`~protocol.messages.LeaseRequest` answered with a
+  :class:`~protocol.messages.Lease` (see :mod:`edge.lease`; ``lease_s=None`` serves without
+  a lease);
 * queryable ``ii/<i>/query/journal``: replies with journaled answers (see :mod:`protocol.keys`;
   every reply has the same key, so query with ``consolidation=zenoh.ConsolidationMode.NONE``).
 
@@ -48,18 +51,21 @@ import zenoh.ext as zext
 from edge.driver import Driver
 from edge.executor import ANSWER_REASONS, Executor, Field
 from edge.journal import Journal
+from edge.lease import LEASE_S, LeaseKeeper
 from edge.protolog import ProtocolLog
-from protocol.errors import KeyExprError
+from protocol.errors import KeyExprError, ProtocolError
 from protocol.keys import Keys, parse_journal_parameters
 from protocol.kinematics import Kinematics
 from protocol.messages import (
     MAX_MESSAGE_BYTES,
+    LeaseRequest,
     Message,
     Reading,
     Reason,
     Rejection,
     Sequencer,
     Status,
+    decode,
     encode,
 )
 from protocol.session import zenoh_config  # noqa: F401 - re-exported for callers
@@ -93,6 +99,7 @@ class EdgeServer:
         max_inbox: int = 10000,
         max_inbox_bytes: int = 64 << 20,
         protocol_log: ProtocolLog | None = None,
+        lease_s: float | None = LEASE_S,
     ) -> None:
         self.session = session
         self.protocol_log = protocol_log
@@ -109,6 +116,7 @@ class EdgeServer:
             field=field,
             patches=patches,
             sequencer=self.sequencer,
+            lease=None if lease_s is None else LeaseKeeper(journal, lease_s=lease_s),
         )
         self.max_inbox = int(max_inbox)
         self.max_inbox_bytes = int(max_inbox_bytes)
@@ -157,6 +165,8 @@ class EdgeServer:
         self._pub_status = self.session.declare_publisher(k.status)
         self._token = self.session.liveliness().declare_token(k.alive_edge)
         self._queryable = self.session.declare_queryable(k.query_journal, self._on_query)
+        self._lease_queryable = self.session.declare_queryable(k.query_lease,
+                                                               self._on_lease_query)
         # presence of the ground (its liveliness token): logged when it comes and goes
         self._ground_presence = self.session.liveliness().declare_subscriber(
             k.alive_ground, self._on_ground_alive, history=True
@@ -167,6 +177,7 @@ class EdgeServer:
             self._pub_status,
             self._token,
             self._queryable,
+            self._lease_queryable,
             self._ground_presence,
         ]
         self.executor.start()
@@ -304,6 +315,28 @@ class EdgeServer:
                 query.reply(self.keys.query_journal, data)
                 if self.protocol_log is not None:
                     self.protocol_log.log("sent", self.keys.query_journal, data)
+
+
+    def _on_lease_query(self, query: zenoh.Query) -> None:
+        """A :class:`LeaseRequest` (the query's payload) answered with a :class:`Lease`."""
+        with query:
+            lease = self.executor.lease
+            payload = b"" if query.payload is None else query.payload.to_bytes()
+            if self.protocol_log is not None:
+                self.protocol_log.log("received", self.keys.query_lease,
+                                      payload[:MAX_MESSAGE_BYTES])
+            try:
+                req = decode(payload, LeaseRequest)
+            except ProtocolError as exc:
+                query.reply_err(f"lease request: {exc}"[:2000].encode())
+                return
+            if lease is None:
+                query.reply_err(b"lease request: this edge runs without a lease (--lease 0)")
+                return
+            data = encode(self.sequencer.stamp(lease.request(req)))  # type: ignore[arg-type]
+            query.reply(self.keys.query_lease, data)
+            if self.protocol_log is not None:
+                self.protocol_log.log("sent", self.keys.query_lease, data)
 
 
 def _is_answer(msg: Message) -> bool:

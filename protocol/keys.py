@@ -11,6 +11,10 @@ Layout (``<i>`` is the instrument name, validated against :data:`INSTRUMENT_PATT
     ii/<i>/alive/edge      liveliness token of the edge
     ii/<i>/alive/ground    liveliness token of the ground
     ii/<i>/query/journal   edge queryable: journaled answers by request id or mission
+    ii/<i>/query/lease     edge queryable: LeaseRequest payload -> Lease reply (edge.lease)
+    ii/<i>/fleet/mission/<m>  a submitted mission's record (ground.remote.pool; put by
+                           ``ii submit``, stored and answered by every pool worker)
+    ii/<i>/fleet/state/<m>    a mission's state (queued/running/done/failed), put by workers
 
 Request ids (:func:`request_id`): reading ``index`` of mission ``m`` is
 ``<m>.r<index:05d>.<tag>``, where ``tag`` is 16 hex digits of HMAC-SHA256 keyed with a random
@@ -131,6 +135,18 @@ class Keys:
     def query_journal(self) -> str:
         return f"{self.base}/query/journal"
 
+    @property
+    def query_lease(self) -> str:
+        return f"{self.base}/query/lease"
+
+    def fleet_mission(self, mission: str) -> str:
+        """Key of the submission record of ``mission`` (see :mod:`ground.remote.pool`)."""
+        return f"{self.base}/fleet/mission/{_check_id(mission)}"
+
+    def fleet_state(self, mission: str) -> str:
+        """Key of the state record of ``mission``."""
+        return f"{self.base}/fleet/state/{_check_id(mission)}"
+
     def kinds_for(self, key: str) -> tuple[type[Message], ...]:
         """Message classes allowed on ``key`` (empty tuple for keys that carry none)."""
         return {
@@ -146,6 +162,32 @@ class Keys:
 def keys(instrument: str = DEFAULT_INSTRUMENT) -> Keys:
     """The :class:`Keys` of ``instrument`` (validated)."""
     return Keys(instrument)
+
+
+def _check_id(mission: str) -> str:
+    if not isinstance(mission, str) or not ID_PATTERN.fullmatch(mission) or len(
+            mission) > MAX_ID_LEN:
+        raise KeyExprError(f"mission id {str(mission)[:80]!r} is not valid ({ID_PATTERN.pattern})")
+    return mission
+
+
+FLEET_MISSIONS = f"{ROOT}/*/fleet/mission/*"
+"""Every submission record of the fleet."""
+
+FLEET_STATES = f"{ROOT}/*/fleet/state/*"
+"""Every mission-state record of the fleet."""
+
+FLEET_ALL = f"{ROOT}/*/fleet/**"
+"""Submission and state records of the fleet."""
+
+
+def fleet_record_of(key: str) -> tuple[str, str, str]:
+    """``(instrument, "mission"|"state", mission id)`` of a concrete fleet key; KeyExprError."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "fleet" or parts[3] not in (
+            "mission", "state"):
+        raise KeyExprError(f"key {str(key)[:80]!r} is no fleet record key")
+    return validate_instrument(parts[1]), parts[3], _check_id(parts[4])
 
 
 ALL_EDGES_ALIVE = f"{ROOT}/*/alive/edge"

@@ -114,6 +114,8 @@ class Reason(StrEnum):
     DRIVER_ERROR = "driver_error"  # the arm or sensor failed while executing
     STORAGE_ERROR = "storage_error"  # the edge could not write its journal (disk full?); it
     # keeps the request and answers it once a write succeeds: not final, wait (or retry)
+    LEASE_HELD = "lease_held"  # another ground holds the instrument's lease (the message names
+    # it); final for this sender until the lease expires or is released (see edge.lease)
 
 
 class EdgeState(StrEnum):
@@ -457,6 +459,41 @@ class Reset(Message):
     request_id: str = _meta(**_ID)
 
 
+@dataclass(frozen=True, kw_only=True)
+class LeaseRequest(Message):
+    """Ground -> edge (the payload of a query on ``ii/<i>/query/lease``): ask for, renew or
+    (``release=True``) give back the instrument's lease for ``mission``.  The envelope's
+    ``sender`` is the ground asking (the would-be holder)."""
+
+    KIND: ClassVar[str] = "lease_request"
+
+    request_id: str = _meta(**_ID)
+    release: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class Lease(Message):
+    """Edge -> ground (the reply to a :class:`LeaseRequest`): who holds the lease now.
+
+    ``granted``: the asking ground holds it (after this request; false for a release).
+    ``holder``: the ground holding it (``""``: nobody); ``holder_mission``: the mission it was
+    granted for.  ``ttl_s``: seconds until it expires without renewal (edge clock);
+    ``lease_s``: the edge's lease time, s.  ``epoch``: grant number, +1 each time the lease
+    passes to a ground (journaled: a restarted edge goes on counting).
+    """
+
+    KIND: ClassVar[str] = "lease"
+
+    request_id: str = _meta(**_ID)
+    granted: bool
+    holder: str = _meta("", pattern=SENDER_PATTERN)
+    holder_mission: str = _meta("", **_MISSION)
+    ttl_s: float = _meta(0.0, min=0.0, max=86400.0)
+    lease_s: float = _meta(min=0.0, max=86400.0)
+    epoch: int = 0
+    message: str = _meta("", max_len=MAX_TEXT_LEN)
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     MeasureRequest,
     MeasureBatch,
@@ -467,6 +504,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     MissionStop,
     Abort,
     Reset,
+    LeaseRequest,
+    Lease,
 )
 KINDS: dict[str, type[Message]] = {cls.KIND: cls for cls in MESSAGE_TYPES}
 """Wire kind -> message class."""
