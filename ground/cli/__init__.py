@@ -27,6 +27,7 @@ SUBCOMMANDS: list[str] = [
     "sim.link.cli",
     "ground.cli.router",
     "ground.cli.runtime",
+    "ground.cli.fleet",
 ]
 
 

@@ -74,6 +74,24 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--stats", metavar="PATH.json", default=None,
                    help="write link statistics (requests, retries, latencies) here")
     r.add_argument("--log-level", default="WARNING", help="Python log level (default WARNING)")
+    q = p.add_argument_group("pool (ii ground --pool: missions from ii submit)")
+    q.add_argument("--pool", action="store_true",
+                   help="run a pool worker: take submitted missions (ii submit) one lease at a "
+                        "time from their edges, take over those of dead workers; the mission "
+                        "options are the submissions'")
+    q.add_argument("--worker", default=None, metavar="NAME",
+                   help="this worker's name (default HOST-PID); its lease holder name is "
+                        "ground/pool/NAME")
+    q.add_argument("--summary-dir", type=Path, default=None, metavar="DIR",
+                   help="with --pool: write each mission's summary here as <mission>.json")
+    q.add_argument("--state-dir", type=Path, default=None, metavar="DIR",
+                   help="with --pool: keep this worker's replica of the fleet's records here "
+                        "(reloaded on restart)")
+    q.add_argument("--max-missions", type=int, default=8, metavar="N",
+                   help="with --pool: missions run at once (default 8)")
+    q.add_argument("--spread", type=float, default=1.0, metavar="S",
+                   help="with --pool: a worker running k missions waits k x S before taking "
+                        "another (default 1)")
 
 
 def instruments(args: argparse.Namespace) -> tuple[str, ...]:
@@ -112,10 +130,35 @@ def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
     )
 
 
+def run_pool_worker(args: argparse.Namespace) -> int:
+    """``ii ground --pool``: a pool worker (:func:`ground.remote.pool.run_pool`)."""
+    from ground.remote.pool import PoolConfig, run_pool
+
+    prog = "ii ground --pool"
+    try:
+        check_rules(args, GROUND_RULES)
+        runtime = runtime_config(args)
+        kw = {} if args.worker is None else {"worker": args.worker}
+        config = PoolConfig(
+            log_dir=None if args.no_log else Path(args.log_dir), summary_dir=args.summary_dir,
+            state_dir=args.state_dir, max_missions=args.max_missions, spread_s=args.spread,
+            retry_s=runtime.retry_s, reading_timeout_s=runtime.reading_timeout_s,
+            edge_wait_s=runtime.edge_wait_s, zenoh=runtime.zenoh, prog=prog, **kw)
+        for d in (config.summary_dir, config.log_dir, config.state_dir):
+            if d is not None:
+                d.mkdir(parents=True, exist_ok=True)
+    except Exception as exc:  # noqa: BLE001 - ValueError, OSError
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    return run_pool(config)
+
+
 def run(args: argparse.Namespace) -> int:
     """``ii ground``: run the missions, close everything; exit code (0 ok, 1 failed, 2 usage)."""
     logging.basicConfig(level=str(args.log_level).upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.pool:
+        return run_pool_worker(args)
     try:  # every option and output path, before any work
         check_rules(args, MISSION_RULES)
         check_rules(args, GROUND_RULES)

@@ -159,6 +159,11 @@ class _Mission:
     writer: Any = None
     opened: MissionOutputs | None = None
     prior: list[dict] = dataclasses.field(default_factory=list)
+    nonce: str | None = None  # a pool mission's request nonce (None: a new one)
+    sender: str | None = None  # the ground's name in its messages (the edge's lease holder)
+    takeover: list[Any] | None = None  # readings already taken by another ground (a pool
+    # worker taking over: fetched from the edge's journal), replayed before new requests
+    context: dict[str, Any] = dataclasses.field(default_factory=dict)  # added to the log's
 
     def close_outputs(self) -> None:
         """Close the source and the log/live view once (prints the log's path)."""
@@ -199,11 +204,12 @@ def _prepare(m: _Mission, session: Any) -> None:
         print(f"resuming mission {mission_id} from {log_path} ({len(prior)} readings)",
               file=m.err, flush=True)
     else:
-        nonce = new_request_nonce()
+        nonce = m.nonce or new_request_nonce()
+        prior = list(m.takeover or [])
         opened = MissionOutputs(
             outputs, dataclasses.replace(config, mission_id=mission_id or new_mission_id()),
             scene, context={"source": "zenoh", "instrument": m.instrument,
-                            "request_nonce": nonce})
+                            "request_nonce": nonce, **m.context})
         m.writer = opened.writer
     m.opened = opened
     m.prior = prior
@@ -211,7 +217,8 @@ def _prepare(m: _Mission, session: Any) -> None:
     m.source = ZenohReadingSource(
         session, m.instrument, opened.config.mission_id, start_index=len(prior),
         retry_s=runtime.retry_s, timeout_s=runtime.reading_timeout_s,
-        edge_wait_s=runtime.edge_wait_s, motion=runtime.motion, sender=f"ground/{m.instrument}",
+        edge_wait_s=runtime.edge_wait_s, motion=runtime.motion,
+        sender=m.sender or f"ground/{m.instrument}",
         nonce=nonce,
         protocol_log=None if writer is None else writer.log_protocol,
         event_log=None if writer is None else writer.log_event,

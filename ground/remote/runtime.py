@@ -122,6 +122,27 @@ WARN_EVERY = 1000
 every this-many-th occurrence."""
 
 
+def reading_measurement(answer: Reading, **extras: Any) -> Measurement:
+    """The :class:`Measurement` of an edge's reading: value at the reached point (cm), with the
+    request id, target (cm), joints and motors (deg), move time (s), read time (Unix s) and the
+    edge's sender and seq in its extras, plus ``extras`` (e.g. attempts, latency_s)."""
+    return Measurement(
+        value=answer.value, x=answer.x, y=answer.y,
+        extras={
+            "request_id": answer.request_id,
+            "target_x": answer.target_x,
+            "target_y": answer.target_y,
+            "joints": list(answer.joints),
+            "motors": list(answer.motors),
+            "move_time": answer.move_time,
+            "t_read": answer.t_read,
+            "edge_sender": answer.sender,
+            "edge_seq": answer.seq,
+            **extras,
+        },
+    )
+
+
 class LinkError(RuntimeError):
     """The edge refused a request for good, or no reading came within the timeout."""
 
@@ -512,22 +533,7 @@ class ZenohReadingSource:
                         if (request_index(r, self.mission_id, nonce=self.nonce) or 0)
                         < self.index]:
                 del self._early[old]
-        return Measurement(
-            value=answer.value, x=answer.x, y=answer.y,
-            extras={
-                "request_id": rid,
-                "target_x": answer.target_x,
-                "target_y": answer.target_y,
-                "joints": list(answer.joints),
-                "motors": list(answer.motors),
-                "move_time": answer.move_time,
-                "t_read": answer.t_read,
-                "edge_sender": answer.sender,
-                "edge_seq": answer.seq,
-                "attempts": attempts,
-                "latency_s": latency,
-            },
-        )
+        return reading_measurement(answer, attempts=attempts, latency_s=latency)
 
     def _first_interval(self) -> float:
         base = self.retry_s
@@ -857,5 +863,5 @@ class ZenohReadingSource:
 
 __all__ = [
     "EARLY_WINDOW", "LinkError", "LinkStats", "ReadingRejected", "ReadingTimeout",
-    "ZenohReadingSource", "request_id",
+    "ZenohReadingSource", "reading_measurement", "request_id",
 ]

@@ -1,0 +1,161 @@
+"""Mission control for a fleet: ``ii submit``, ``ii missions`` and a pool of ground workers
+(``ii ground --pool``) with the edge's lease as the arbiter, and failover when a worker is
+SIGKILLed: every mission finishes on another worker with 0 lost and 0 duplicated readings
+(checked against each edge's journal), and each mission's readings equal the same mission run
+alone (``ii mission --inproc``, same seed and scene)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from runtimeutil import (
+    FAST,
+    PYTHON,
+    Proc,
+    edge_argv,
+    env,
+    exactly_once,
+    free_endpoint,
+    processes,
+    router_argv,
+)
+
+pytestmark = pytest.mark.slow
+
+LEASE_S = 3.0
+TOL = ["--tolerance", "0.5"]
+FLEET = {"alpha": ("circle:11,16,4.5", 5), "bravo": ("circle:7,20,3.5", 6),
+         "charlie": ("circle:13,10,5", 7)}
+
+
+def ii(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([PYTHON, "-m", "ground", *argv], env=env(), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def alone(tmp: Path, scene: str, seed: int) -> dict:
+    out = tmp / f"alone.{seed}.json"
+    subprocess.run([PYTHON, "-m", "ground", "mission", "--inproc", "--no-log", "--quiet",
+                    "--scene", scene, "--seed", str(seed), *FAST, *TOL, "--summary", str(out)],
+                   check=True, env=env(), cwd=tmp, capture_output=True, timeout=300)
+    return json.loads(out.read_text())
+
+
+def worker(endpoint: str, tmp: Path, name: str) -> Proc:
+    return Proc(name, [PYTHON, "-m", "ground", "ground", "--pool", "--worker", name, "--mode",
+                       "client", "--connect", endpoint, "--log-dir", str(tmp / "logs"),
+                       "--summary-dir", str(tmp / "sums"), "--log-level", "WARNING"], cwd=tmp)
+
+
+def missions(endpoint: str) -> dict[str, dict]:
+    got = ii("missions", "--connect", endpoint, "--json")
+    assert got.returncode == 0, got.stderr
+    return {r["mission_id"]: r for r in json.loads(got.stdout)}
+
+
+def test_a_killed_worker_s_missions_finish_on_another_with_nothing_lost_or_taken_twice(
+        tmp_path: Path) -> None:
+    ref = {n: alone(tmp_path, scene, seed) for n, (scene, seed) in FLEET.items()}
+    endpoint = free_endpoint()
+    with processes() as procs:
+        r = Proc("router", router_argv(endpoint))
+        procs.append(r)
+        r.wait_for("router ready")
+        for name, (scene, seed) in FLEET.items():
+            e = Proc(f"edge-{name}", edge_argv(endpoint, tmp_path / f"{name}.journal",
+                                               instrument=name, scene=scene, seed=seed,
+                                               extra=["--time-scale", "0.3", "--lease",
+                                                      str(LEASE_S)]))
+            procs.append(e)
+            e.wait_for("edge ready")
+        workers = {n: worker(endpoint, tmp_path, n) for n in ("w1", "w2")}
+        procs.extend(workers.values())
+        for w in workers.values():
+            w.wait_for("pool worker ready", stream="err")
+        # a submission while no mission option is valid is refused before any work
+        bad = ii("submit", "--connect", endpoint, "--instrument", "no/such")
+        assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        for name, (scene, seed) in FLEET.items():
+            got = ii("submit", "--connect", endpoint, "--instrument", name, "--mission-id",
+                     f"m-{name}", "--seed", str(seed), "--scene", scene, *FAST, *TOL)
+            assert got.returncode == 0, got.stderr
+            assert got.stdout.strip() == f"m-{name}"  # the id, at once
+        # kill the worker holding a mission once that mission has a few readings
+        victim = None
+        deadline = time.monotonic() + 120
+        while victim is None:
+            assert time.monotonic() < deadline, "no mission got going"
+            for row in missions(endpoint).values():
+                if row["state"] == "running" and row["readings"] >= 3:
+                    victim = row
+                    break
+            else:
+                time.sleep(0.5)
+        workers[victim["worker"]].kill()
+        t_kill = time.monotonic()
+        other = workers["w2" if victim["worker"] == "w1" else "w1"]
+        other.wait_for(f"{victim['mission_id']}: taking over at reading", timeout_s=60,
+                       stream="err")
+        grant_s = time.monotonic() - t_kill
+        other.wait_for(f"{victim['mission_id']}: first new reading after the takeover",
+                       timeout_s=60, stream="err")
+        takeover_s = time.monotonic() - t_kill
+        print(f"\nfailover: kill -> lease granted to the other worker {grant_s:.2f} s, -> first "
+              f"new reading {takeover_s:.2f} s (lease {LEASE_S:g} s; goal <= {2 * LEASE_S:g} s)")
+        print("\n".join(ln for ln in other.err if "after the" in ln))
+        deadline = time.monotonic() + 300
+        while True:
+            rows = missions(endpoint)
+            if all(rows.get(f"m-{n}", {}).get("state") in ("done", "failed") for n in FLEET):
+                break
+            assert time.monotonic() < deadline, rows
+            time.sleep(1.0)
+        assert other.alive()
+    for name in FLEET:
+        row = rows[f"m-{name}"]
+        assert row["state"] == "done" and row["converged"], row
+        got = json.loads((tmp_path / "sums" / f"m-{name}.json").read_text())
+        assert got["n_measurements"] == ref[name]["n_measurements"], name
+        for a, b in zip(got["measurements"], ref[name]["measurements"], strict=True):
+            assert a["x"] == pytest.approx(b["x"], abs=1e-9)
+            assert a["y"] == pytest.approx(b["y"], abs=1e-9)
+            assert a["value"] == pytest.approx(b["value"], abs=1e-9)
+        log = tmp_path / "logs" / f"m-{name}.{row['worker']}.mcap"
+        exactly_once(tmp_path / f"{name}.journal", log, f"m-{name}",
+                     expected=ref[name]["n_measurements"])
+    taken = rows[victim["mission_id"]]
+    assert taken["worker"] != victim["worker"] and taken["takeover_at"] >= 3
+    from ground.logs.reader import load_mission
+
+    events = [e for e in load_mission(tmp_path / "logs" / (
+        f"{victim['mission_id']}.{taken['worker']}.mcap")).events if e.get("kind") == "takeover"]
+    assert [e["at_reading"] for e in events] == [taken["takeover_at"]]
+    # the lease passes within one lease time (plus a worker tick and a query); the first new
+    # reading then needs the replay of the readings so far and one arm move (printed above)
+    assert grant_s <= LEASE_S + 1.0
+
+
+def test_submit_wait_follows_the_mission_and_no_worker_means_exit_1(tmp_path: Path) -> None:
+    endpoint = free_endpoint()
+    with processes() as procs:
+        r = Proc("router", router_argv(endpoint))
+        procs.append(r)
+        r.wait_for("router ready")
+        lonely = ii("submit", "--connect", endpoint, "--instrument", "sim", "--ack-timeout",
+                    "1", *FAST)
+        assert lonely.returncode == 1 and "no pool worker" in lonely.stderr, lonely.stderr
+        e = Proc("edge", edge_argv(endpoint, tmp_path / "sim.journal"))
+        procs.append(e)
+        e.wait_for("edge ready")
+        w = worker(endpoint, tmp_path, "solo")
+        procs.append(w)
+        w.wait_for("pool worker ready", stream="err")
+        got = ii("submit", "--connect", endpoint, "--instrument", "sim", "--mission-id", "mw",
+                 "--wait", *FAST, *TOL, timeout=300)
+        assert got.returncode == 0, got.stderr
+        assert "mw done on solo" in got.stderr
+        assert missions(endpoint)["mw"]["state"] == "done"
