@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ground import records as R
-from ground.bench import inference, link, measurements, models
+from ground.bench import fleet, inference, link, measurements, models
 from ground.bench.inference import InferenceBenchConfig
 from ground.bench.link import PROFILES, LinkBenchConfig
 from ground.bench.measurements import FAMILIES, STRATEGIES, MeasurementsBenchConfig
@@ -207,6 +207,48 @@ def run_models(args: argparse.Namespace) -> int:
     return models.run(config)
 
 
+# --------------------------------------------------------------------------- fleet
+
+
+def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench fleet``."""
+    p.add_argument("--instruments", type=int, default=3,
+                   help="simulated instruments, one mission each (default 3; the issue's "
+                        "goal: 20)")
+    p.add_argument("--workers", type=int, default=2, help="pool workers (default 2; goal: 3)")
+    p.add_argument("--over", type=float, default=10.0, metavar="S",
+                   help="submit the missions evenly over this many seconds (default 10)")
+    p.add_argument("--seed", type=int, default=1, help="mission i has seed SEED + i")
+    p.add_argument("--n-live", type=int, default=120, help="live points (default 120)")
+    p.add_argument("--tolerance", type=float, default=0.5, metavar="CM",
+                   help="mission tolerance, cm (default 0.5)")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="the edges' wall seconds per simulated second of motion (default 1)")
+    p.add_argument("--lease", type=float, default=3.0, metavar="S",
+                   help="the edges' lease time (default 3)")
+    p.add_argument("--timeout", type=float, default=1800.0, metavar="S",
+                   help="give up after this long (default 1800)")
+    p.add_argument("--no-compare", action="store_true",
+                   help="do not run each mission alone (--inproc) to compare readings")
+    p.add_argument("--run-dir", type=Path, default=None, help="keep the run's files here")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write the figures here")
+
+
+def run_fleet(args: argparse.Namespace) -> int:
+    """``ii bench fleet`` (exit code 2 on bad options)."""
+    try:
+        config = fleet.FleetBenchConfig(
+            instruments=args.instruments, workers=args.workers, over_s=args.over,
+            seed=args.seed, n_live=args.n_live, tolerance_cm=args.tolerance,
+            time_scale=args.time_scale, lease_s=args.lease, timeout_s=args.timeout,
+            compare=not args.no_compare, run_dir=args.run_dir,
+            json_path=None if args.json is None else Path(args.json))
+    except ValueError as exc:
+        print(f"ii bench fleet: {exc}", file=sys.stderr)
+        return 2
+    return fleet.run(config)
+
+
 # --------------------------------------------------------------------------- ii bench
 
 # name -> (add its options, run it, help)
@@ -231,6 +273,11 @@ BENCHES: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
         add_link_arguments, run_link,
         "a mission over Zenoh (router, edge, ground processes) under emulated links: wall "
         "time and round trips per reading, as a ratio to the ideal (readings x RTT + compute)",
+    ),
+    "fleet": (
+        add_fleet_arguments, run_fleet,
+        "N simulated instruments and W pool workers (ii ground --pool), missions submitted "
+        "over T s: converged, missions per hour per worker, CPU per reading, equal to --inproc",
     ),
 }
 
