@@ -337,41 +337,53 @@ class LeaseHolder:
     it to another ground or when no renewal succeeded for :data:`FENCE_FRACTION` of it."""
 
     def __init__(self, session: zenoh.Session, sub: Submission, sender: str, lease: Lease,
-                 on_lost: Any) -> None:
+                 on_lost: Any, *, asked_at: float | None = None) -> None:
         self.session, self.sub, self.sender = session, sub, sender
         self.lease_s = max(0.3, lease.lease_s)
         self.on_lost = on_lost
         self.lost = False
-        self._last_ok = time.monotonic()
+        # when the request that got the lease was sent (monotonic s): the edge's lease runs
+        # from its arrival, later, so fencing from here stops this worker first
+        self._last_ok = time.monotonic() if asked_at is None else asked_at
         self._stop = threading.Event()
         self._seq = Sequencer(sender, start=1 << 20)
         self._thread = threading.Thread(target=self._run, daemon=True,
                                         name=f"lease-{sub.mission_id}")
         self._thread.start()
 
+    def _lose(self, why: str) -> None:
+        if self._stop.is_set():
+            return
+        self.lost = True
+        log.warning("%s: lease lost (%s): this worker stops commanding", self.sub.mission_id,
+                    why)
+        try:
+            self.on_lost(why)
+        except Exception:  # noqa: BLE001
+            log.exception("lease-loss handler failed")
+
     def _run(self) -> None:
-        while not self._stop.wait(self.lease_s / 3):
-            lease = request_lease(self.session, self.sub.instrument, self.sub.mission_id,
-                                  self.sender, timeout_s=self.lease_s / 3,
-                                  sequencer=self._seq)
-            now = time.monotonic()
-            why = ""
-            if lease is not None and lease.granted:
-                self._last_ok = now
-                continue
-            if lease is not None:
-                why = f"the edge gave the lease to {lease.holder or 'nobody'}"
-            elif now - self._last_ok >= FENCE_FRACTION * self.lease_s:
-                why = f"no lease renewal for {now - self._last_ok:.1f} s"
-            if why and not self._stop.is_set():
-                self.lost = True
-                log.warning("%s: lease lost (%s): this worker stops commanding",
-                            self.sub.mission_id, why)
-                try:
-                    self.on_lost(why)
-                except Exception:  # noqa: BLE001
-                    log.exception("lease-loss handler failed")
+        period = self.lease_s / 3
+        next_renew = self._last_ok + period
+        while True:
+            fence_at = self._last_ok + FENCE_FRACTION * self.lease_s
+            if self._stop.wait(max(0.0, min(next_renew, fence_at) - time.monotonic())):
                 return
+            sent = time.monotonic()
+            if sent >= fence_at:
+                self._lose(f"no lease renewal for {sent - self._last_ok:.1f} s")
+                return
+            lease = request_lease(self.session, self.sub.instrument, self.sub.mission_id,
+                                  self.sender, timeout_s=max(0.05, min(period, fence_at - sent)),
+                                  sequencer=self._seq)
+            if lease is not None and lease.granted:
+                self._last_ok = sent
+                next_renew = sent + period
+            elif lease is not None:
+                self._lose(f"the edge gave the lease to {lease.holder or 'nobody'}")
+                return
+            else:
+                next_renew = time.monotonic() + 0.1 * self.lease_s
 
     def stop(self) -> None:
         self._stop.set()
@@ -555,24 +567,25 @@ class PoolWorker:
                 continue
             if now < self._next_try.get(mid, 0.0):
                 continue
+            asked_at = time.monotonic()
             lease = request_lease(self.session, sub.instrument, mid, self.config.sender)
             if lease is None or not lease.granted:
                 self._next_try[mid] = now + (2.0 if lease is None else self.config.tick_s)
                 continue
             self._eligible.pop(mid, None)
-            self._launch(sub, lease)
+            self._launch(sub, lease, asked_at)
             load += 1
             busy.add(sub.instrument)
 
-    def _launch(self, sub: Submission, lease: Lease) -> None:
-        t = threading.Thread(target=self._run, args=(sub, lease), daemon=True,
+    def _launch(self, sub: Submission, lease: Lease, asked_at: float) -> None:
+        t = threading.Thread(target=self._run, args=(sub, lease, asked_at), daemon=True,
                              name=f"pool-{sub.mission_id}")
         with self._lock:
             self.running[sub.mission_id] = t
             self._instruments[sub.instrument] = sub.mission_id
         t.start()
 
-    def _run(self, sub: Submission, lease: Lease) -> None:
+    def _run(self, sub: Submission, lease: Lease, asked_at: float) -> None:
         mid = sub.mission_id
         t_granted = time.monotonic()
         holder: LeaseHolder | None = None
@@ -583,7 +596,8 @@ class PoolWorker:
                 if m is not None and m.source is not None:
                     m.source.close()
 
-            holder = LeaseHolder(self.session, sub, self.config.sender, lease, lost)
+            holder = LeaseHolder(self.session, sub, self.config.sender, lease, lost,
+                                 asked_at=asked_at)
             config = sub.mission_config()
             prior = [dataclasses.replace(reading_measurement(r), requested_x=r.target_x,
                                          requested_y=r.target_y)
