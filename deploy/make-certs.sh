@@ -24,8 +24,10 @@
 #   ca.pem ca-key.pem                  the private CA (keep ca-key.pem off the hosts)
 #   router.pem router-key.pem          CN=ii-router
 #   ground.pem ground-key.pem          CN=ii-ground   (the router's access control keys on it)
+#   submitter.pem submitter-key.pem    CN=ii-submitter (may ii submit and read the fleet)
+#   reader.pem reader-key.pem          CN=ii-reader   (may only read the fleet: ii missions)
 #   edge-NAME.pem edge-NAME-key.pem    CN=ii-edge-NAME, per instrument (likewise)
-#   router.password ground.password edge-NAME.password
+#   router.password ground.password submitter.password reader.password edge-NAME.password
 #                                      random passwords of zenoh's user/password authentication
 #                                      (users router, ground, edge-NAME; router's is used to mesh)
 #   users.txt                          the router's user:password dictionary of those users
@@ -124,7 +126,7 @@ if [[ ${#INSTRUMENTS[@]} -eq 0 ]]; then
 fi
 printf '%s\n' "${INSTRUMENTS[@]}" >instruments.txt.new
 mv instruments.txt.new instruments.txt
-HOSTS=(router ground)
+HOSTS=(router ground submitter reader)
 for name in "${INSTRUMENTS[@]}"; do
     HOSTS+=("edge-$name")
 done

@@ -22,7 +22,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 UNITS = REPO / "deploy" / "systemd"
 RENDER = REPO / "deploy" / "render_config.py"
-GOALS = {"ii-router.service": 3.0, "ii-ground.service": 3.0, "ii-edge@lab1.service": 4.5}
+GOALS = {"ii-router.service": 3.0, "ii-ground.service": 3.0, "ii-ground@1.service": 3.0,
+         "ii-edge@lab1.service": 4.5}
 HARDENING = ("SystemCallFilter", "RestrictNamespaces", "ProtectKernelLogs", "ProtectClock",
              "ProtectHostname", "ProtectProc", "RestrictSUIDSGID", "RestrictRealtime",
              "PrivateMounts", "CapabilityBoundingSet", "NoNewPrivileges", "ProtectSystem")
@@ -64,7 +65,10 @@ def test_unit_runs_as_its_own_user_with_the_hardening_and_no_password(unit: str)
     assert s["CapabilityBoundingSet"] == [""]  # empty: no capability at all
     assert s["ProtectProc"] == ["invisible"]
     users = {u: _settings(u)["User"] for u in GOALS}
-    assert len({tuple(v) for v in users.values()}) == len(GOALS), users
+    # one user per role: a ground's (ii-ground and its pool workers ii-ground@N), the router's,
+    # the edges'
+    roles = {u.split("@")[0].removesuffix(".service") for u in GOALS}
+    assert len({tuple(v) for v in users.values()}) == len(roles), users
     assert s["User"][0].startswith("ii-") and s["User"][0] != "root"
     exec_start = " ".join(s["ExecStart"])
     # a password only as a file in the unit's credentials directory (%d), never as a value
@@ -78,6 +82,7 @@ def test_unit_runs_as_its_own_user_with_the_hardening_and_no_password(unit: str)
 @pytest.mark.parametrize(("unit", "role", "extra"), [
     ("ii-router.service", "router", ["--instrument", "lab1"]),
     ("ii-ground.service", "ground", ["--connect", "tls/localhost:7447"]),
+    ("ii-ground@1.service", "ground", ["--connect", "tls/localhost:7447"]),
     ("ii-edge@lab1.service", "edge", ["--instrument", "lab1", "--connect", "tls/g:7447"]),
 ])
 def test_unit_credentials_are_what_its_rendered_config_names(unit: str, role: str,

@@ -326,7 +326,8 @@ def test_make_certs_is_idempotent_and_gives_each_instrument_its_own_identity(
     assert "edge.pem" not in files  # no identity shared by every edge
     assert oct((out / "edge-A-key.pem").stat().st_mode & 0o777) == "0o600"
     users = (out / "users.txt").read_text().splitlines()
-    assert users == [f"{r}:{_password(out, r)}" for r in ("router", "ground", "edge-A", "edge-B")]
+    assert users == [f"{r}:{_password(out, r)}" for r in ("router", "ground", "submitter",
+                                                          "reader", "edge-A", "edge-B")]
     assert len({_password(out, r) for r in ("router", "ground", "edge-A", "edge-B")}) == 4
     assert (out / "instruments.txt").read_text().split() == ["A", "B"]
 
