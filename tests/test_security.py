@@ -872,3 +872,58 @@ def test_mission_runs_through_the_secured_router(pki: Path, tmp_path: Path) -> N
                 proc.wait(timeout=10)
             if proc.stdout:
                 proc.stdout.close()
+
+
+def test_a_submitter_may_submit_and_a_reader_may_only_read_the_fleet(
+    deployment: Deployment, open_client: Callable[..., zenoh.Session]
+) -> None:
+    """The fleet's records (ground/remote/pool.py) through the secured router: a submitter
+    (CN=ii-submitter, user submitter) puts a submission that a pool worker's replica keeps; a
+    reader (CN=ii-reader) reads it back but may neither submit nor command an arm."""
+    from ground.remote.pool import FleetBook, Submission, fetch_records
+
+    def as_identity(who: str) -> zenoh.Session:
+        pki = deployment.pki
+        return open_client("ground", transport__link__tls__connect_certificate=str(
+            pki / f"{who}.pem"), transport__link__tls__connect_private_key=str(
+            pki / f"{who}-key.pem"), transport__auth__usrpwd__user=who,
+            transport__auth__usrpwd__password=_password(pki, who))
+
+    router = deployment.router
+    worker = open_client("ground")
+    book = FleetBook()
+    entities = [worker.declare_subscriber("ii/*/fleet/**", book.on_sample),
+                worker.declare_queryable("ii/*/fleet/**", book.on_query)]
+    submitter, reader = as_identity("submitter"), as_identity("reader")
+    commands = Inbox()
+    entities.append(open_client("edge-x").declare_subscriber("ii/x/cmd/**", commands))
+
+    def sub(mid: str) -> Submission:
+        return Submission(mission_id=mid, instrument="x", config={}, nonce="0" * 32,
+                          submitted=time.time())
+
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while "ok1" not in book.missions:
+            assert time.monotonic() < deadline, "the submitter's record never reached the worker"
+            submitter.put("ii/x/fleet/mission/ok1", sub("ok1").to_bytes())
+            time.sleep(0.25)
+        seen = FleetBook()
+        deadline = time.monotonic() + WAIT_S
+        while "ok1" not in seen.missions:  # the reader reads it through the worker's replica
+            assert time.monotonic() < deadline, "the reader got no record"
+            fetch_records(reader, seen, timeout_s=1.0)
+        mark = router.offset()
+        reader.put("ii/x/fleet/mission/evil", sub("evil").to_bytes())
+        reader.put("ii/x/cmd/measure", b"from a reader")
+        submitter.put("ii/x/cmd/measure", b"from a submitter")
+        _denied(router, mark, reader, r"CertCommonName\(ii-reader\)\+Username\(reader\)",
+                "ii/x/fleet/mission/evil")
+        _denied(router, mark, submitter,
+                r"CertCommonName\(ii-submitter\)\+Username\(submitter\)", "ii/x/cmd/measure")
+        time.sleep(SETTLE_S)
+        assert "evil" not in book.missions
+        assert not commands.payloads()
+    finally:
+        for e in entities:
+            e.undeclare()
