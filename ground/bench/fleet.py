@@ -191,6 +191,72 @@ def _points(summary: dict[str, Any]) -> list[tuple[float, float, float]]:
     return [(m["x"], m["y"], m["value"]) for m in summary["measurements"]]
 
 
+def router_fanout(*, messages: int = 20000, subscribers: int = 3, size: int = 200,
+                  timeout_s: float = 120.0) -> dict[str, Any]:
+    """Push ``messages`` puts of ``size`` bytes through one ``ii router`` process to
+    ``subscribers`` client sessions (all in this process: a lower bound, the Python callbacks
+    share this process's core); deliveries per second and this process's CPU per delivery."""
+    import threading
+
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory(prefix="ii-bench-router-") as tmp:
+        router = Child("router", router_argv(endpoint), Path(tmp) / "router.log")
+        sessions: list[Any] = []
+        try:
+            router.wait_line("router ready", 60)
+
+            def open_client() -> Any:
+                cfg = zenoh.Config()
+                cfg.insert_json5("mode", json.dumps("client"))
+                cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+                cfg.insert_json5("scouting/multicast/enabled", "false")
+                s = zenoh.open(cfg)
+                sessions.append(s)
+                return s
+
+            got = [0]
+            lock = threading.Lock()
+            done = threading.Event()
+            total = messages * subscribers
+
+            def on_sample(_sample: Any) -> None:
+                with lock:
+                    got[0] += 1
+                    if got[0] >= total:
+                        done.set()
+
+            subs = [open_client().declare_subscriber("ii/bench/fanout", on_sample)
+                    for _ in range(subscribers)]
+            pub_session = open_client()
+            pub = pub_session.declare_publisher(
+                "ii/bench/fanout", congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(1.0)  # the subscriptions reach the router
+            payload = b"x" * size
+            r0 = _cpu_s(router.proc.pid)
+            c0 = time.process_time()
+            t0 = time.monotonic()
+            for _ in range(messages):
+                pub.put(payload)
+            done.wait(timeout_s)
+            wall = time.monotonic() - t0
+            cpu = time.process_time() - c0
+            router_cpu = _cpu_s(router.proc.pid) - r0
+            for sub in subs:
+                sub.undeclare()
+            pub.undeclare()
+        finally:
+            for s in sessions:
+                s.close()
+            router.stop()
+    return {"messages": messages, "subscribers": subscribers, "size": size,
+            "delivered": got[0], "wall_s": wall,
+            "deliveries_per_s": got[0] / wall, "router_cpu_s": router_cpu,
+            "router_cpu_per_delivery_us": 1e6 * router_cpu / max(1, got[0]),
+            "client_cpu_s": cpu}
+
+
 def format_figures(f: dict[str, Any]) -> str:
     """The figures as lines for the terminal."""
     lines = [
@@ -233,4 +299,5 @@ def run(config: FleetBenchConfig) -> int:
     return 0 if ok else 1
 
 
-__all__ = ["FleetBenchConfig", "format_figures", "run", "run_fleet", "scenes"]
+__all__ = ["FleetBenchConfig", "format_figures", "router_fanout", "run", "run_fleet",
+           "scenes"]

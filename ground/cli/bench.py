@@ -231,11 +231,25 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-compare", action="store_true",
                    help="do not run each mission alone (--inproc) to compare readings")
     p.add_argument("--run-dir", type=Path, default=None, help="keep the run's files here")
+    p.add_argument("--router-fanout", type=int, default=0, metavar="MESSAGES",
+                   help="instead: push MESSAGES 200-byte puts through one router to "
+                        "--workers subscribers; deliveries/s and router CPU per delivery")
     p.add_argument("--json", metavar="PATH", default=None, help="also write the figures here")
 
 
 def run_fleet(args: argparse.Namespace) -> int:
     """``ii bench fleet`` (exit code 2 on bad options)."""
+    if args.router_fanout:
+        if not 1 <= args.router_fanout <= 10_000_000 or not 1 <= args.workers <= 64:
+            print("ii bench fleet: --router-fanout must be within 1..1e7 and --workers within "
+                  "1..64", file=sys.stderr)
+            return 2
+        f = fleet.router_fanout(messages=args.router_fanout, subscribers=args.workers)
+        print(f"router fan-out: {f['messages']} puts of {f['size']} B to {f['subscribers']} "
+              f"subscribers: {f['delivered']} delivered in {f['wall_s']:.2f} s = "
+              f"{f['deliveries_per_s']:.0f} deliveries/s; router CPU {f['router_cpu_s']:.2f} s "
+              f"= {f['router_cpu_per_delivery_us']:.1f} us per delivery")
+        return 0 if f["delivered"] == f["messages"] * f["subscribers"] else 1
     try:
         config = fleet.FleetBenchConfig(
             instruments=args.instruments, workers=args.workers, over_s=args.over,
