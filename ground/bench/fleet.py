@@ -144,7 +144,7 @@ def run_fleet(config: FleetBenchConfig, run_dir: Path) -> dict[str, Any]:
                 break
             if time.monotonic() > deadline:
                 raise RuntimeError(f"missions not finished after {config.timeout_s:g} s")
-            time.sleep(2.0)
+            time.sleep(max(2.0, config.instruments / 4))  # each look is a process
         wall = time.monotonic() - t0
         cpu = {w.name: _cpu_s(w.proc.pid) for w in workers}
     finally:
