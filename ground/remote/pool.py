@@ -570,7 +570,10 @@ class PoolWorker:
             asked_at = time.monotonic()
             lease = request_lease(self.session, sub.instrument, mid, self.config.sender)
             if lease is None or not lease.granted:
-                self._next_try[mid] = now + (2.0 if lease is None else self.config.tick_s)
+                # held by another: it cannot pass before its expiry (unless released, when
+                # the mission's state turns terminal or a next mission waits), so ask again then
+                wait = 2.0 if lease is None else max(self.config.tick_s, lease.ttl_s)
+                self._next_try[mid] = now + wait
                 continue
             self._eligible.pop(mid, None)
             self._launch(sub, lease, asked_at)
