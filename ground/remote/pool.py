@@ -689,6 +689,11 @@ def submit_mission(session: zenoh.Session, sub: Submission, *,
         except Exception:  # noqa: BLE001
             holders = set()
         if holders and sub.mission_id in book.missions:
+            time.sleep(0.3)  # the other workers' subscribers: count them too
+            try:
+                holders |= fetch_records(session, FleetBook(), timeout_s=1.0, selector=key)
+            except Exception:  # noqa: BLE001
+                pass
             return len(holders)
         if time.monotonic() >= deadline:
             return 0
