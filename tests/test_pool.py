@@ -84,17 +84,25 @@ def test_a_killed_worker_s_missions_finish_on_another_with_nothing_lost_or_taken
                      f"m-{name}", "--seed", str(seed), "--scene", scene, *FAST, *TOL)
             assert got.returncode == 0, got.stderr
             assert got.stdout.strip() == f"m-{name}"  # the id, at once
-        # kill the worker holding a mission once that mission has a few readings
+        # kill the worker holding a mission once that mission has 3 readings (read from the
+        # edge's journal: the holder of its lease, the readings of its mission)
+        from edge.journal import read_records
+
         victim = None
         deadline = time.monotonic() + 120
         while victim is None:
             assert time.monotonic() < deadline, "no mission got going"
-            for row in missions(endpoint).values():
-                if row["state"] == "running" and row["readings"] >= 3:
-                    victim = row
+            for name in FLEET:
+                recs = read_records(tmp_path / f"{name}.journal")
+                grants = [r for r in recs if r["t"] == "lease"]
+                n = sum(1 for r in recs if r["t"] == "answer" and r["kind"] == "reading")
+                if grants and n >= 3 and not any(
+                        r["t"] == "lease_end" and r["epoch"] == grants[-1]["epoch"] for r in recs):
+                    victim = {"worker": grants[-1]["holder"].rsplit("/", 1)[-1],
+                              "mission_id": f"m-{name}"}
                     break
             else:
-                time.sleep(0.5)
+                time.sleep(0.1)
         workers[victim["worker"]].kill()
         t_kill = time.monotonic()
         other = workers["w2" if victim["worker"] == "w1" else "w1"]
