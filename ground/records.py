@@ -106,6 +106,23 @@ K_HYPOTHESES = 150
 """K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
 MISFIT_ALPHA = 0.05
 """False-alarm budget of the model check over a whole mission (``ground.science.check``)."""
+PLAN_DEPTH = 1
+"""Readings a contingent plan holds along each branch (1: one reading per round trip, the
+behaviour before issue 13)."""
+PLAN_DEPTH_AUTO = "auto"
+"""``--plan-depth auto``: the depth from the measured round trip, move and compute times."""
+PLAN_MAX_DEPTH = 6
+"""Deepest plan the mission makes (a binary tree of 63 nodes at most)."""
+PLAN_KEEP = 0.85
+"""The next planned node is kept (its subtree extended rather than replaced) when its expected
+information under the full posterior is at least this fraction of the best candidate's (the
+variance criterion's own floor, ``InquiryConfig.entropy_floor``)."""
+PLAN_STOP_MARGIN = 1.1
+"""A plan branch ends (the edge waits for the ground) when every sd of the posterior
+reweighted on the path is below this many tolerances: the ground's full inference, which
+confirms stops from ``CONFIRM_MARGIN`` tolerances on, decides there."""
+PLAN_MIN_BRANCH = 1e-3
+"""A branch the walk reaches with a smaller predicted probability gets no node."""
 BOUNDARY_Z = 3.0
 """The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
 posterior sds from it (``ground.science.check``)."""

@@ -21,6 +21,9 @@ from ground.records import (
     MODEL,
     MODEL_AUTO,
     N_LIVE,
+    PLAN_DEPTH,
+    PLAN_DEPTH_AUTO,
+    PLAN_MAX_DEPTH,
     SEED,
     TOLERANCE_CM,
 )
@@ -107,6 +110,11 @@ class MissionConfig:
     prior: the prior box by parameter name, ``{"x0": (lo, hi), ...}`` (model units), for the
         fitted model and every compared model that has the parameter; a parameter not named
         keeps its default range (the paper's: the centre on the field, ``r`` in 1-15 cm).
+    plan_depth: readings ahead the mission plans, 1 to ``PLAN_MAX_DEPTH`` (a contingent plan,
+        :mod:`ground.science.plan`: the next point and, for each outcome class of its reading,
+        the next after it, ``plan_depth`` levels deep), or ``"auto"``: 1 until the remote
+        runtime measures the link (:meth:`ground.mission.loop.Mission.set_plan_depth`).  1 is the
+        mission of one reading per round trip, decisions unchanged.
     """
 
     model: str = MODEL
@@ -132,8 +140,14 @@ class MissionConfig:
 
     misfit_alpha: float = MISFIT_ALPHA
     prior: dict[str, tuple[float, float]] = dfield(default_factory=dict)
+    plan_depth: int | str = PLAN_DEPTH
 
     def __post_init__(self) -> None:
+        if self.plan_depth != PLAN_DEPTH_AUTO and not (
+                isinstance(self.plan_depth, int) and not isinstance(self.plan_depth, bool)
+                and 1 <= self.plan_depth <= PLAN_MAX_DEPTH):
+            raise ValueError(f"mission: plan_depth must be 1 to {PLAN_MAX_DEPTH} or "
+                             f"{PLAN_DEPTH_AUTO!r}, got {self.plan_depth!r}")
         prior_model = self.compare_models[0] if self.model == MODEL_AUTO else self.model
         object.__setattr__(self, "prior", check_prior(self.prior, prior_model))
         if self.sensor is not None and not isinstance(self.sensor, SensorModel):
@@ -210,6 +224,7 @@ class MissionConfig:
             "patches": [p.to_dict() for p in self.patches],
             "misfit_alpha": float(self.misfit_alpha),
             "prior": {k: [float(lo), float(hi)] for k, (lo, hi) in self.prior.items()},
+            "plan_depth": self.plan_depth,
         }
 
     @classmethod

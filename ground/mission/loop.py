@@ -66,6 +66,7 @@ Lengths in cm, angles in degrees, log evidences in nats, times in seconds.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -76,7 +77,14 @@ import numpy as np
 
 from ground.mission.config import MissionConfig
 from ground.mission.sources import Measurement, ReadingSource
-from ground.records import SENSOR_MAX_CALLS
+from ground.records import (
+    PLAN_DEPTH_AUTO,
+    PLAN_KEEP,
+    PLAN_MAX_DEPTH,
+    PLAN_MIN_BRANCH,
+    PLAN_STOP_MARGIN,
+    SENSOR_MAX_CALLS,
+)
 from ground.science import nested
 from ground.science.check import (
     MAX_WIDENINGS,
@@ -97,12 +105,15 @@ from ground.science.inquiry import (
     parameter_tolerances,
     posterior_box,
     posterior_stats,
+    predicted_information,
     rejection_posterior,
     stop_rule,
     top_weight_points,
 )
 from ground.science.models import Data, Model
+from ground.science.plan import Choice, Chooser, PlanNode, PlanTree, Skeleton, grow, reading_classes
 from ground.science.sensor import Patch
+from protocol.plans import next_node
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
 PURPOSE_INFER = 0
@@ -112,6 +123,7 @@ PURPOSE_SCORING = 3
 PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
 PURPOSE_BOUNDARY = 6
+PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 CHECK_POINTS = 2000
 """Heaviest weighted posterior points the model check averages over."""
@@ -149,6 +161,8 @@ class Step:
         ``extras["calibration"] = True``).
     model_check: :meth:`ground.science.check.ModelCheck.to_dict` of this step's posterior
         (statistic, p-value, alarm level, prior-boundary flags, ok, advice).
+    plan: with ``plan_depth > 1``, the contingent plan this step made (rooted at ``chosen``;
+        :class:`ground.science.plan.PlanTree`), else None; plan_s: its compute time (s).
     """
 
     n: int
@@ -179,6 +193,8 @@ class Step:
     inquiry_s: float
     calibration: bool = False
     model_check: dict[str, Any] | None = None
+    plan: PlanTree | None = None
+    plan_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -466,6 +482,14 @@ class Mission:
             self._measurements.append(meas)
         self._box = dict(config.prior)  # the prior box in force (widened by the model check)
         self._widened = 0
+        # contingent plans (issue 13): the current tree, every node issued, the readings by node
+        self._depth = 1 if config.plan_depth == PLAN_DEPTH_AUTO else int(config.plan_depth)
+        self._plan: PlanTree | None = None
+        self._plan_version = 0
+        self._next_key = 0
+        self._issued: dict[int, PlanNode] = {}
+        self._node_values: dict[int, float] = {}
+        self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
 
     # ---- state
 
@@ -523,6 +547,10 @@ class Mission:
         else:
             meas = Measurement(value=_finite("value", value), x=_finite("x_cm", x_cm),
                                y=_finite("y_cm", y_cm), requested_x=cx, requested_y=cy)
+        if self._plan is not None and self._plan.n == self.n:  # the plan's root was read
+            key = self._plan.nodes[0].key
+            assert key is not None
+            self._node_values[key] = meas.value
         self._record(meas)
 
     def posterior(self) -> Posterior:
@@ -531,6 +559,154 @@ class Mission:
         assert self._posterior is not None
         return self._posterior
 
+    # ---- contingent plans (issue 13)
+
+    @property
+    def plan_depth(self) -> int:
+        """Readings ahead the next plan holds along each branch (1: the next point alone)."""
+        return self._depth
+
+    def set_plan_depth(self, depth: int) -> None:
+        """Plan ``depth`` readings ahead from the next step on (1 to ``PLAN_MAX_DEPTH``; e.g.
+        :func:`ground.science.plan.choose_depth` of the measured round trip, move and compute
+        times, for ``plan_depth="auto"``).  ValueError outside that range."""
+        if isinstance(depth, bool) or int(depth) != depth or not 1 <= depth <= PLAN_MAX_DEPTH:
+            raise ValueError(f"plan depth must be 1 to {PLAN_MAX_DEPTH}, got {depth!r}")
+        self._depth = int(depth)
+
+    def plan(self) -> PlanTree | None:
+        """The contingent plan rooted at the point :meth:`next_point` returns (None once done).
+
+        ``nodes[0]`` is that point; every node has a stable ``key`` (an int unique within the
+        mission: a node kept into a later plan keeps it), its point, ``parent`` index, the
+        ``branch`` (class of the parent's reading leading here) and the ``bounds`` of its own
+        reading; ``version`` increases with every new plan.  With ``plan_depth`` 1 it is the
+        root alone (no child: the edge waits for the next plan after one reading).
+
+        How the remote runtime uses it: send ``protocol.messages.Plan(request_id=...,
+        version=tree.version, nodes=tree.protocol_nodes(id_of))`` with ``id_of(key) -> request
+        id`` (one id per key, kept for the mission); when readings arrive, hand every one not
+        yet told to :meth:`tell_planned` as ``(key, Measurement)`` in the order the edge took
+        them (the ids mapped back to keys), then call :meth:`plan` again and send the new tree
+        if its ``version`` is new (a tree of the same version is the one already sent).
+        """
+        self._advance()
+        if self._result is not None:
+            return None
+        if self._plan is None or self._plan.n != self.n:  # depth 1: the root alone, on demand
+            assert self._plan_ctx is not None and self._pending is not None
+            model, scoring, choice = self._plan_ctx
+            patch = self._pending_patch
+            root = Skeleton(None, *self._pending, -1, 0, None,
+                            None if patch is None else patch.white_fraction,
+                            choice.best_information)
+            bounds, _ = reading_classes(model, scoring.theta, scoring.weights, root.x, root.y,
+                                        root.known_f)
+            node = PlanNode(key=None, x=root.x, y=root.y, parent=-1, branch=0, bounds=bounds,
+                            depth=0, reach=1.0, mean=(), sd=(), known_f=root.known_f,
+                            information=root.information)
+            self._plan = self._issue([node])
+        return self._plan
+
+    def tell_planned(self, readings: Iterable[tuple[int, Measurement]], *,
+                     plan_version: int | None = None) -> None:
+        """Hand over readings of plan nodes, ``(key, Measurement)`` in the order they were taken
+        (the path the edge walked; several at once after an outage).  Each is recorded as a
+        reading of its node's point (``extras["plan_node"]``: the key, ``"plan_version"``: the
+        plan it came from, default the current one); the next step conditions on them all.
+        RuntimeError for a key no plan issued, a node already read, or a mission that is done.
+        """
+        if self._result is not None:
+            raise RuntimeError(f"tell_planned: the mission is done (stop: "
+                               f"{self._result.stop_reason}); no reading is wanted")
+        version = self._plan_version if plan_version is None else int(plan_version)
+        for key, meas in readings:
+            node = self._issued.get(key)
+            if node is None:
+                raise RuntimeError(f"tell_planned: no plan issued a node {key!r}")
+            if key in self._node_values:
+                raise RuntimeError(f"tell_planned: node {key} was already read")
+            if not isinstance(meas, Measurement):
+                meas = Measurement.from_any(meas)
+            meas = dataclasses.replace(meas, requested_x=node.x, requested_y=node.y, extras={
+                **(meas.extras or {}), "plan_node": int(key), "plan_version": version})
+            self._pending_patch = self._patch_at(node)
+            self._node_values[key] = meas.value
+            self._record(meas)
+
+    def _patch_at(self, node: PlanNode) -> Patch | None:
+        """The calibration patch a plan node reads (None on the field)."""
+        if node.known_f is None:
+            return None
+        return next((p for p in self.config.patches if (p.x_cm, p.y_cm) == (node.x, node.y)),
+                    None)
+
+    def _issue(self, nodes: Sequence[PlanNode]) -> PlanTree:
+        """Number the new nodes, make them the current plan (a new version)."""
+        out = []
+        for node in nodes:
+            if node.key is None:
+                node = dataclasses.replace(node, key=self._next_key)
+                self._next_key += 1
+            self._issued.setdefault(node.key, node)
+            out.append(node)
+        self._plan_version += 1
+        self._plan = PlanTree(tuple(out), self._plan_version, self.n)
+        return self._plan
+
+    def _kept(self, model: Model, scoring: ScoringSet, choice: Decision) -> list[Skeleton]:
+        """The root of the next plan and the nodes kept below it: the current plan's next unread
+        node and its subtree when the full posterior still values its reading (expected
+        information at least ``PLAN_KEEP`` of the best candidate's), else the step's choice."""
+        patch = choice.chosen_patch
+        fresh = [Skeleton(None, *choice.chosen, -1, 0, None,
+                          None if patch is None else patch.white_fraction,
+                          choice.best_information)]
+        tree = self._plan
+        if tree is None:
+            return fresh
+        nxt = tree.next_unread(self._node_values)
+        if nxt is None:
+            return fresh
+        node = tree.nodes[nxt]
+        kf = None if node.known_f is None else np.array([node.known_f])
+        info = float(predicted_information(model, scoring.theta, scoring.weights,
+                                           np.array([node.x]), np.array([node.y]), kf)[1][0])
+        if not info >= PLAN_KEEP * choice.max_information:
+            return fresh
+        sub = tree.subtree(nxt)
+        where = {i: j for j, i in enumerate(sub)}
+        return [Skeleton(tree.nodes[i].key, tree.nodes[i].x, tree.nodes[i].y,
+                         -1 if j == 0 else where[tree.nodes[i].parent],
+                         0 if j == 0 else tree.nodes[i].branch, tree.nodes[i].bounds,
+                         tree.nodes[i].known_f, info if j == 0 else tree.nodes[i].information)
+                for j, i in enumerate(sub)]
+
+    def _chooser(self, model: Model, tol: np.ndarray, sensed: bool) -> Chooser:
+        """The step's criterion for the nodes below a plan's root (its own random stream per
+        node: ``default_rng([seed, n, PURPOSE_PLAN, k])``)."""
+        config = self.config
+        iq = config.inquiry
+        count = itertools.count()
+
+        def choose(scoring: ScoringSet, data: Data, n: int) -> Choice | None:
+            rng = np.random.default_rng([int(config.seed), int(n), PURPOSE_PLAN, next(count)])
+            ctx = CostContext(position=(float(data.x[-1]), float(data.y[-1])) if len(data)
+                              else None, n=n)
+            if sensed:
+                d = choose_point_information(model, scoring, rng, iq, reachable=config.reachable,
+                                             context=ctx, data=data, patches=config.patches)
+            else:
+                d = choose_point(model, scoring, rng, iq, reachable=config.reachable,
+                                 context=ctx, scale=tol, data=data)
+            if d.max_information < iq.min_information:
+                return None
+            p = d.chosen_patch
+            return Choice(*d.chosen, None if p is None else p.white_fraction,
+                          d.best_information)
+
+        return choose
+
     # ---- the loop
 
     def _advance(self) -> None:
@@ -538,6 +714,8 @@ class Mission:
         answer the points they can)."""
         while self._result is None and self._pending is None:
             self._run_step()
+            if self._pending is not None and self._replay_planned():
+                continue
             if self._pending is not None and self.n < len(self._prior):
                 cx, cy = self._pending
                 n = self.n
@@ -547,6 +725,39 @@ class Mission:
                 elif (meas.requested_x, meas.requested_y) != (cx, cy):
                     self._divergences.append(n)
                 self._record(meas)
+
+    def _replay_planned(self) -> bool:
+        """Prior readings of plan nodes (``extras["plan_node"]``) told as the original mission
+        was told them: the run of readings from one plan version at once.  A node this replay
+        did not issue at that point is a divergence (its reading is told as a plain one)."""
+        n = self.n
+        if n >= len(self._prior) or self._plan is None:
+            return False
+        ex = self._prior[n].extras or {}
+        if "plan_node" not in ex:
+            return False
+        version = ex.get("plan_version")
+        batch = []
+        while (n + len(batch) < len(self._prior)
+               and (self._prior[n + len(batch)].extras or {}).get("plan_version") == version
+               and "plan_node" in (self._prior[n + len(batch)].extras or {})):
+            batch.append(self._prior[n + len(batch)])
+        path = []
+        values = dict(self._node_values)
+        for meas in batch:
+            key = int(meas.extras["plan_node"])
+            node = self._issued.get(key)
+            req = (meas.requested_x, meas.requested_y)
+            if node is None or key in values or (req[0] is not None and req != (node.x, node.y)):
+                break
+            path.append((key, meas))
+            values[key] = meas.value
+        if len(path) < len(batch):
+            self._divergences.append(n + len(path))
+        if not path:
+            return False
+        self.tell_planned(path, plan_version=None if version is None else int(version))
+        return True
 
     def _patch_of(self, meas: Measurement) -> Patch | None:
         """The calibration patch a reading was taken on: the pending choice's, or (a prior
@@ -665,6 +876,24 @@ class Mission:
         t4 = time.perf_counter()
         self._inference_s.append((t1 - t0) + (t3 - t2))
         self._inquiry_s.append((t2 - t1) + (t4 - t3))
+        plan = None
+        chosen = None if final or choice is None else choice.chosen
+        chosen_info = None if choice is None else choice.best_information
+        chosen_patch = None if choice is None else choice.chosen_patch
+        if choice is not None and scoring is not None:
+            self._plan_ctx = (model, scoring, choice)
+        if (not final and choice is not None and scoring is not None and self._depth > 1
+                and choice.criterion != "discriminate"):
+            kept = self._kept(model, scoring, choice)
+            nodes = grow(model, scoring, data if sensed else fdata, kept, depth=self._depth,
+                         choose=self._chooser(model, tol, sensed), tolerances=tol, n=n,
+                         max_measurements=config.max_measurements,
+                         stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH)
+            plan = self._issue(nodes)
+            root = plan.nodes[0]
+            chosen, chosen_info = (root.x, root.y), root.information
+            chosen_patch = self._patch_at(root)
+        plan_s = time.perf_counter() - t4
 
         empty = np.empty(0)
         step = Step(
@@ -677,15 +906,15 @@ class Mission:
             entropy=choice.entropy if choice else empty,
             information=choice.information if choice else empty,
             n_coarse=choice.n_coarse if choice else 0,
-            chosen=None if final or choice is None else choice.chosen,
-            chosen_information=None if choice is None else choice.best_information,
+            chosen=chosen,
+            chosen_information=chosen_info,
             stop=final, converged=decision.converged, stop_reason=decision.reason,
             scoring_source=scoring.source if scoring else "",
             scoring_size=scoring.weights.size if scoring else 0,
             criterion=choice.criterion if choice else "",
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
-            calibration=bool(not final and choice is not None and choice.chosen_patch is not None),
-            model_check=check.to_dict(),
+            calibration=bool(not final and chosen_patch is not None),
+            model_check=check.to_dict(), plan=plan, plan_s=plan_s,
         )
         self._step = step
         self._posterior = Posterior(
@@ -699,9 +928,9 @@ class Mission:
         if final:
             self._finish(stats, tol, decision, models, check)
         else:
-            assert choice is not None
-            self._pending = choice.chosen
-            self._pending_patch = choice.chosen_patch
+            assert choice is not None and chosen is not None
+            self._pending = chosen
+            self._pending_patch = chosen_patch
 
     def _check(self, res: Any, stats: PosteriorStats, tol: np.ndarray, *, final: bool
                ) -> ModelCheck:
@@ -764,8 +993,14 @@ def run_mission(
     source: ReadingSource | None,
     observers: Iterable[MissionObserver] = (),
     prior_readings: Iterable[Measurement | Mapping[str, Any]] = (),
+    *,
+    edge_lag: int | None = None,
 ) -> MissionResult:
     """Run a mission: choose points, take readings from ``source``, infer, until stopped.
+
+    With ``config.plan_depth > 1`` the points are a contingent plan's, walked by the
+    in-process edge emulator :func:`run_planned` (``edge_lag``: readings the edge takes per
+    ground update; None: the whole path the plan holds, the outage case).
 
     The :class:`Mission` stepper, each point it asks for answered by ``source.measure(x_cm,
     y_cm)`` (a Measurement, or a map :meth:`Measurement.from_any` reads).  ``source`` may be None
@@ -773,6 +1008,8 @@ def run_mission(
     observers see every step and reading (see the module docstring).
     """
     mission = Mission(config, observers, prior_readings)
+    if mission.plan_depth > 1:
+        return run_planned(mission, source, edge_lag=edge_lag)
     while (point := mission.next_point()) is not None:
         if source is None:
             raise ValueError("mission: no reading source and the prior readings ran out")
@@ -780,6 +1017,43 @@ def run_mission(
         if not isinstance(meas, Measurement):
             meas = Measurement.from_any(meas)
         mission.tell(meas)
+    assert mission.result is not None
+    return mission.result
+
+
+def run_planned(mission: Mission, source: ReadingSource | None, *,
+                edge_lag: int | None = None) -> MissionResult:
+    """The mission against an in-process emulation of the edge walking its plans.
+
+    After every plan the emulated edge walks it by the edge's own rule
+    (:func:`protocol.plans.next_node`): it executes the next unread node, reads it, follows the
+    child of that reading's class, and goes on until the walk leaves the tree or it has taken
+    ``edge_lag`` readings (None: no limit, the edge took every reading the plan holds before
+    the ground heard of any: an outage, the worst case); then the ground is told them all at
+    once (:meth:`Mission.tell_planned`, in path order) and plans again.  Deterministic:
+    the same seed gives the same readings, steps and result.
+    """
+    if edge_lag is not None and edge_lag < 1:
+        raise ValueError(f"edge lag must be >= 1 reading or None, got {edge_lag}")
+    while (tree := mission.plan()) is not None:
+        if source is None:
+            raise ValueError("mission: no reading source and the prior readings ran out")
+        version = tree.version
+        nodes = tree.protocol_nodes(str)
+        values: dict[str, float] = {}
+        batch: list[tuple[int, Measurement]] = []
+        while edge_lag is None or len(batch) < edge_lag:
+            i = next_node(nodes, values)
+            if i is None:
+                break
+            node = tree.nodes[i]
+            meas = source.measure(node.x, node.y)
+            if not isinstance(meas, Measurement):
+                meas = Measurement.from_any(meas)
+            values[nodes[i].request_id] = meas.value
+            assert node.key is not None
+            batch.append((node.key, meas))
+        mission.tell_planned(batch, plan_version=version)
     assert mission.result is not None
     return mission.result
 
@@ -796,5 +1070,5 @@ class StepRecorder:
 
 __all__ = [
     "Mission", "MissionObserver", "MissionResult", "Posterior", "Step", "StepRecorder",
-    "model_lead", "models_decided", "run_mission", "step_rng",
+    "model_lead", "models_decided", "run_mission", "run_planned", "step_rng",
 ]

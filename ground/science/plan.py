@@ -1,0 +1,337 @@
+"""Contingent plans: the mission's greedy inquiry made D readings ahead (issue 13).
+
+A plan is a tree of readings.  Its root is the point the mission would measure now; each node
+splits its own reading into outcome classes at ``bounds`` (class ``c`` = the number of bounds
+``<= value``, :func:`protocol.plans.class_of`), and the child for class ``c`` is the point the
+same criterion chooses once the posterior is conditioned on the event "the reading fell in
+class c".  That conditioning is an exact Bayesian update of weighted posterior samples:
+
+    w_i  <-  w_i * P(class c | theta_i),    P(c | theta) = Phi((b_hi - mu)/s) - Phi((b_lo - mu)/s)
+
+with ``mu`` the reading hypothesis ``theta`` predicts at the node's point and ``s`` its noise sd
+(:func:`class_probabilities`).  A point sensor with known levels predicts ``d_white`` or
+``d_black``: one bound at their midpoint, two classes (black, white).  Under a sensor model
+(footprint, inferred levels or noise) the predicted reading is continuous: three classes with
+bounds at the predictive distribution's terciles (:func:`predictive_bounds`), black / edge /
+white.
+
+A branch gets no child (the walk leaves the tree there and the edge waits for the ground) when
+its outcome is improbable (``min_branch`` of the reach), when the reweighted posterior already
+meets the stopping rule, or nearly (every sd below ``stop_margin`` times its tolerance: the
+ground's full inference, which confirms stops, decides there), or when the criterion finds no
+informative point.
+
+Nothing here does I/O or keeps state; the mission (:mod:`ground.mission.loop`) supplies the
+criterion as a callable and assigns the nodes' keys.  Vectorized over samples and candidates.
+Lengths in cm, readings in sensor units, probabilities in [0, 1].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+
+from ground.science.inquiry import ScoringSet, posterior_stats, stop_rule
+from ground.science.models import Data, Model
+from protocol.messages import PlanNode as ProtocolNode
+from protocol.plans import next_node
+
+PRUNE_WEIGHT = 1e-9
+"""Reweighted samples below this fraction of the total are dropped before a child is chosen
+(their influence on any expectation is below that fraction)."""
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What the criterion picked for a node: point (cm), the white fraction a calibration patch
+    has there (None on the field), and the expected information of its reading (nats)."""
+
+    x: float
+    y: float
+    known_f: float | None = None
+    information: float = 0.0
+
+
+Chooser = Callable[[ScoringSet, Data, int], Choice | None]
+"""``choose(scoring, data, n) -> Choice | None``: the mission's criterion applied to weighted
+samples ``scoring`` with the readings ``data`` (the hypothetical path's points appended, values
+irrelevant) after ``n`` readings; None when no point is informative."""
+
+
+@dataclass(frozen=True)
+class PlanNode:
+    """One node of a :class:`PlanTree` (plain data; what logs, figures and the remote runtime use).
+
+    key: stable local id of the node within the mission (None for a node not yet numbered).
+    x, y: the point (cm).  parent: index of the parent node in the tree (-1 for the root);
+    branch: outcome class of the parent's reading that leads here.  bounds: ascending class
+    boundaries of this node's own reading (sensor units).  depth: 0 at the root.
+    reach: predicted probability that the walk reaches this node from the root.
+    mean, sd: the reweighted posterior this node was chosen with (model units).
+    known_f: white fraction of a calibration patch at the node (None on the field).
+    information: expected information of the node's reading (nats).
+    """
+
+    key: int | None
+    x: float
+    y: float
+    parent: int
+    branch: int
+    bounds: tuple[float, ...]
+    depth: int
+    reach: float
+    mean: tuple[float, ...]
+    sd: tuple[float, ...]
+    known_f: float | None = None
+    information: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlanTree:
+    """A contingent plan: ``nodes`` (parents before children, ``nodes[0]`` the root),
+    ``version`` (increases with every plan of a mission, from 1) and ``n``, the readings the
+    root's posterior was conditioned on."""
+
+    nodes: tuple[PlanNode, ...]
+    version: int
+    n: int
+
+    @property
+    def depth(self) -> int:
+        """Levels of the tree (1: the root alone)."""
+        return 1 + max(n.depth for n in self.nodes)
+
+    @property
+    def leaves(self) -> int:
+        """Nodes without a child."""
+        parents = {n.parent for n in self.nodes}
+        return sum(1 for i in range(len(self.nodes)) if i not in parents)
+
+    def index_of(self, key: int) -> int | None:
+        """Index of the node with ``key`` (None if the tree has none)."""
+        return next((i for i, n in enumerate(self.nodes) if n.key == key), None)
+
+    def child(self, index: int, value: float) -> int | None:
+        """Index of the child the reading ``value`` at node ``index`` leads to (None: none)."""
+        c = int(np.searchsorted(self.nodes[index].bounds, value, side="right"))
+        return next((i for i, n in enumerate(self.nodes) if n.parent == index and n.branch == c),
+                    None)
+
+    def subtree(self, index: int) -> list[int]:
+        """Indices of node ``index`` and its descendants, parents before children."""
+        out = [index]
+        for i in range(index + 1, len(self.nodes)):
+            if self.nodes[i].parent in out:
+                out.append(i)
+        return out
+
+    def protocol_nodes(self, request_id_of: Callable[[int], str]) -> tuple[ProtocolNode, ...]:
+        """The nodes as :class:`protocol.messages.PlanNode` values, each node's request id
+        ``request_id_of(key)`` (one id per key for the whole mission)."""
+        return tuple(ProtocolNode(request_id=request_id_of(_key(n)), x=n.x, y=n.y,
+                                  parent=n.parent, branch=n.branch, bounds=n.bounds)
+                     for n in self.nodes)
+
+    def next_unread(self, values: Mapping[int, float]) -> int | None:
+        """Index of the node the edge executes next given the readings by node key ``values``
+        (:func:`protocol.plans.next_node`, the edge's own rule), None when the walk has left
+        the tree."""
+        return next_node(self.protocol_nodes(str), {str(k): v for k, v in values.items()})
+
+    def points(self) -> np.ndarray:
+        """Every node's point (k, 2), cm."""
+        return np.array([(n.x, n.y) for n in self.nodes], dtype=float).reshape(-1, 2)
+
+
+def _key(node: PlanNode) -> int:
+    if node.key is None:
+        raise ValueError("plan: a node without a key cannot be sent (number it first)")
+    return node.key
+
+
+def class_probabilities(mu: np.ndarray, sigma: np.ndarray | float,
+                        bounds: Sequence[float]) -> np.ndarray:
+    """``P(class c | theta_i)`` (n, C) of a reading ``N(mu_i, sigma_i)`` (sensor units) against
+    ascending ``bounds`` (C = len(bounds) + 1; class c lies between bounds c-1 and c)."""
+    mu = np.asarray(mu, dtype=float).reshape(-1, 1)
+    s = np.broadcast_to(np.asarray(sigma, dtype=float).reshape(-1, 1), mu.shape)
+    b = np.asarray(bounds, dtype=float).reshape(1, -1)
+    cdf = ndtr((b - mu) / s)
+    ones = np.ones_like(mu)
+    return np.diff(np.concatenate([0 * ones, cdf, ones], axis=1), axis=1)
+
+
+def predictive_bounds(mu: np.ndarray, sigma: np.ndarray | float, weights: np.ndarray,
+                      classes: int = 3) -> tuple[float, ...]:
+    """Bounds splitting the predictive mixture ``sum_i w_i N(mu_i, sigma_i)`` into ``classes``
+    equally probable classes (its quantiles ``1/classes, 2/classes, ...``), sensor units.
+    Bisection on the mixture's CDF, vectorized over the quantiles."""
+    mu = np.asarray(mu, dtype=float).ravel()
+    s = np.broadcast_to(np.asarray(sigma, dtype=float).ravel(), mu.shape)
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    q = np.arange(1, classes) / classes
+    lo = np.full(q.shape, float(np.min(mu - 6 * s)))
+    hi = np.full(q.shape, float(np.max(mu + 6 * s)))
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        cdf = w @ ndtr((mid[None, :] - mu[:, None]) / s[:, None])
+        below = cdf < q
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    out = 0.5 * (lo + hi)
+    return tuple(float(v) for v in np.maximum.accumulate(out))
+
+
+def reading_classes(model: Model, theta: np.ndarray, weights: np.ndarray, x: float, y: float,
+                    known_f: float | None = None) -> tuple[tuple[float, ...], np.ndarray]:
+    """The class bounds of a reading at (x, y) cm and ``P(class | theta_i)`` (n, C).
+
+    A point sensor with known levels: one bound at the midpoint of ``d_white`` and ``d_black``.
+    Otherwise (footprint, inferred levels or noise) the terciles of the predictive reading
+    under ``weights`` (:func:`predictive_bounds`).  ``known_f``: the white fraction of a
+    calibration patch there."""
+    kf = None if known_f is None else np.array([float(known_f)])
+    mu = model.predict(theta, np.array([x]), np.array([y]), kf)[:, 0]
+    sigma = model.sensor_values(theta)[2]
+    point = model.sensor.levels if model.sensor is not None and model.sensor.is_point_known \
+        else (model.levels if model.sensor is None else None)
+    if point is not None:
+        bounds: tuple[float, ...] = (0.5 * (point.d_white + point.d_black),)
+    else:
+        bounds = predictive_bounds(mu, sigma, weights)
+    return bounds, class_probabilities(mu, sigma, bounds)
+
+
+def _class_probs(model: Model, theta: np.ndarray, node: PlanNode) -> np.ndarray:
+    """``P(class | theta_i)`` (n, C) of the reading at ``node`` against its own bounds."""
+    kf = None if node.known_f is None else np.array([node.known_f])
+    mu = model.predict(theta, np.array([node.x]), np.array([node.y]), kf)[:, 0]
+    return class_probabilities(mu, model.sensor_values(theta)[2], node.bounds)
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """A node kept from an earlier plan (the surviving subtree re-rooted at index 0): its key,
+    point (cm), parent index (-1 root), branch, bounds and the patch white fraction there."""
+
+    key: int | None
+    x: float
+    y: float
+    parent: int
+    branch: int
+    bounds: tuple[float, ...] | None
+    known_f: float | None = None
+    information: float = 0.0
+
+
+def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton], *,
+         depth: int, choose: Chooser, tolerances: np.ndarray, n: int, max_measurements: int,
+         stop_margin: float = 1.0, min_branch: float = 1e-3) -> list[PlanNode]:
+    """The plan ``depth`` levels deep below ``kept[0]`` (the root: the next point to measure).
+
+    ``scoring``: weighted posterior samples after ``n`` readings ``data``; ``kept``: nodes of
+    an earlier plan that survive (``kept[0]`` the root, parents before children; a root alone
+    for a fresh plan); each keeps its point, bounds and key.  Every class of every node above
+    the last level gets a child unless the outcome reaches the node with probability below
+    ``min_branch``, or the posterior reweighted on the path already meets the stopping rule
+    (sd < tolerance, or ``n + readings >= max_measurements``) or has every sd below
+    ``stop_margin`` times its tolerance, or ``choose`` finds nothing informative.  A kept node
+    below such a branch is dropped with its subtree.
+
+    Returns the nodes (new ones with ``key`` None), parents before children.  Cost: one
+    ``choose`` per new node, on the samples whose reweighted weight is not negligible.
+    """
+    if depth < 1:
+        raise ValueError(f"plan: depth must be >= 1, got {depth}")
+    if not kept or kept[0].parent != -1:
+        raise ValueError("plan: the kept nodes must start with the root (parent -1)")
+    theta_all = np.asarray(scoring.theta)
+    tol = np.asarray(tolerances, dtype=float)
+    out: list[PlanNode] = []
+    # per output node: (sample indices, normalized weights, data along the path)
+    state: list[tuple[np.ndarray, np.ndarray, Data]] = []
+    kids_of: dict[int, dict[int, int]] = {}
+    for k, s in enumerate(kept[1:], 1):
+        kids_of.setdefault(s.parent, {})[s.branch] = k
+
+    def add(s: Skeleton | Choice, parent: int, branch: int, idx: np.ndarray, w: np.ndarray,
+            path: Data, reach: float, key: int | None, bounds: tuple[float, ...] | None) -> int:
+        th = theta_all[idx]
+        kf = s.known_f
+        if bounds is None:
+            bounds, _ = reading_classes(model, th, w, s.x, s.y, kf)
+        st = posterior_stats(model, th, w)
+        out.append(PlanNode(key=key, x=float(s.x), y=float(s.y), parent=parent, branch=branch,
+                            bounds=tuple(bounds), depth=0 if parent < 0 else
+                            out[parent].depth + 1, reach=float(reach),
+                            mean=tuple(float(v) for v in st.mean),
+                            sd=tuple(float(v) for v in st.sd), known_f=kf,
+                            information=float(s.information)))
+        state.append((idx, w, path.append(s.x, s.y, 0.0, kf)))
+        return len(out) - 1
+
+    w0 = np.asarray(scoring.weights, dtype=float)
+    idx0 = np.flatnonzero(w0 > PRUNE_WEIGHT * w0.sum())
+    root = kept[0]
+    add(root, -1, 0, idx0, w0[idx0] / w0[idx0].sum(), data, 1.0, root.key, root.bounds)
+    src_of = {0: 0}  # output index -> kept index
+    i = 0
+    while i < len(out):
+        node = out[i]
+        if node.depth >= depth - 1:
+            i += 1
+            continue
+        idx, w, path = state[i]
+        th = theta_all[idx]
+        prob = _class_probs(model, th, node)
+        reads = n + node.depth + 1  # readings once this node is read
+        kept_kids = kids_of.get(src_of.get(i, -1), {}) if i in src_of else {}
+        for c in range(len(node.bounds) + 1):
+            wc = w * prob[:, c]
+            pc = float(wc.sum())
+            reach = node.reach * pc
+            if reach < min_branch or pc <= 0:
+                continue
+            keep = wc > PRUNE_WEIGHT * pc
+            cidx, cw = idx[keep], wc[keep] / wc[keep].sum()
+            st = posterior_stats(model, theta_all[cidx], cw)
+            if (stop_rule(st.sd, tol, reads, max_measurements).stop
+                    or bool(np.all(st.sd < stop_margin * tol))):
+                continue
+            if c in kept_kids:
+                s = kept[kept_kids[c]]
+                j = add(s, i, c, cidx, cw, path, reach, s.key, s.bounds)
+                src_of[j] = kept_kids[c]
+                continue
+            picked = choose(ScoringSet(theta_all[cidx], cw, scoring.source), path, reads)
+            if picked is None:
+                continue
+            add(picked, i, c, cidx, cw, path, reach, None, None)
+        i += 1
+    return out
+
+
+def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: int) -> int:
+    """Plan depth that keeps the edge busy while a reading goes to the ground, is thought about
+    and its plan comes back: ``1 + ceil((rtt_s + compute_s) / move_s)`` readings ahead (rtt_s:
+    round trip, move_s: the arm's time per reading, compute_s: the ground's per step; seconds),
+    capped at ``max_depth``.  1 when the link and the compute cost nothing."""
+    for name, v in (("rtt_s", rtt_s), ("move_s", move_s), ("compute_s", compute_s)):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"plan depth: {name} must be a finite time >= 0 s, got {v}")
+    if max_depth < 1:
+        raise ValueError(f"plan depth: max_depth must be >= 1, got {max_depth}")
+    wait = rtt_s + compute_s
+    if wait <= 0:
+        return 1
+    if move_s <= 0:
+        return max_depth
+    return int(min(max_depth, 1 + np.ceil(wait / move_s)))
+
+
+__all__ = ["Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton", "choose_depth",
+           "class_probabilities", "grow", "predictive_bounds", "reading_classes"]
