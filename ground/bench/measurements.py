@@ -13,6 +13,10 @@ same scenes with the same sensor noise sequence, until every parameter's posteri
   scoring with many weighted samples buys).
 * ``paper``: the paper's inquiry: K = 150 equally weighted hypotheses, one simulated reading per
   hypothesis, histogram entropy, a single jittered grid (no refinement).
+* ``ours-d4``: ``ours`` planning 4 readings ahead (issue 13: :mod:`ground.science.plan`), its
+  plans walked by the in-process edge emulator to their leaves before the ground hears of any
+  reading (the outage, worst case); ``ours-d4-lag1``: the same edge telling every reading
+  before it goes on (the plan kept and extended while the full posterior agrees with it).
 * ``random``: readings at uniformly random points of the field.  Inference is run only on a
   geometric schedule of reading counts and then bisected, so the reported count is the first
   count on that search at which the posterior meets the tolerance.
@@ -85,7 +89,13 @@ ADAPTIVE: dict[str, InquiryConfig] = {
     "ours-k150": InquiryConfig(scoring="resampled"),
     "paper": InquiryConfig(criterion="entropy", estimator="histogram", scoring="resampled",
                            refine_levels=0, search_spacing_cm=None),
+    "ours-d4": InquiryConfig(),
+    "ours-d4-lag1": InquiryConfig(),
 }
+PLANNED: dict[str, tuple[int, int | None]] = {"ours-d4": (4, None), "ours-d4-lag1": (4, 1)}
+"""Strategies that plan ahead (issue 13): (plan depth, the emulated edge's readings per ground
+update, None: the whole path a plan holds, the outage case; see
+:func:`ground.mission.loop.run_planned`)."""
 STRATEGIES = (*ADAPTIVE, "random", "raster")
 WIDE_PRIOR = {"x0": (-10.0, 30.0), "y0": (-10.0, 40.0)}
 """The ``offfield`` family's ``wide`` ground's prior box (cm): it holds every off-field centre
@@ -200,13 +210,14 @@ def _covers(model: Any, theta: np.ndarray, weights: np.ndarray, truth: Sequence[
 
 def run_adaptive(name: str, scene: Any, i: int, seed: int, config: MeasurementsBenchConfig
                  ) -> SceneResult:
-    """An adaptive strategy on one scene: a full mission."""
+    """An adaptive strategy on one scene: a full mission (planned ones: :data:`PLANNED`)."""
+    depth, lag = PLANNED.get(name, (1, None))
     cfg = MissionConfig(model=config.model, levels=config.levels,
                         tolerance_cm=config.tolerance_cm,
                         max_measurements=config.max_measurements, seed=seed,
                         n_live=config.n_live, inquiry=ADAPTIVE[name],
-                        compare_models=(config.model,))
-    res = run_mission(cfg, SceneSource(scene, seed=seed))
+                        compare_models=(config.model,), plan_depth=depth)
+    res = run_mission(cfg, SceneSource(scene, seed=seed), edge_lag=lag)
     truth = list(scene.shape.params)
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
     return SceneResult(name, i, truth, res.n_measurements, res.converged,

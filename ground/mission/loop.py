@@ -162,7 +162,8 @@ class Step:
     model_check: :meth:`ground.science.check.ModelCheck.to_dict` of this step's posterior
         (statistic, p-value, alarm level, prior-boundary flags, ok, advice).
     plan: with ``plan_depth > 1``, the contingent plan this step made (rooted at ``chosen``;
-        :class:`ground.science.plan.PlanTree`), else None; plan_s: its compute time (s).
+        :class:`ground.science.plan.PlanTree`), else None; plan_s, plan_cpu_s: its compute
+        time, wall clock and this process's CPU (s).
     """
 
     n: int
@@ -195,6 +196,7 @@ class Step:
     model_check: dict[str, Any] | None = None
     plan: PlanTree | None = None
     plan_s: float = 0.0
+    plan_cpu_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -873,7 +875,7 @@ class Mission:
             check = self._check(res, stats, tol, final=final)  # judged as what it now is
             if check.stop_reason is not None:
                 decision, final = StopDecision(True, False, check.stop_reason), True
-        t4 = time.perf_counter()
+        t4, c4 = time.perf_counter(), time.process_time()
         self._inference_s.append((t1 - t0) + (t3 - t2))
         self._inquiry_s.append((t2 - t1) + (t4 - t3))
         plan = None
@@ -894,6 +896,7 @@ class Mission:
             chosen, chosen_info = (root.x, root.y), root.information
             chosen_patch = self._patch_at(root)
         plan_s = time.perf_counter() - t4
+        plan_cpu_s = time.process_time() - c4
 
         empty = np.empty(0)
         step = Step(
@@ -914,7 +917,7 @@ class Mission:
             criterion=choice.criterion if choice else "",
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
             calibration=bool(not final and chosen_patch is not None),
-            model_check=check.to_dict(), plan=plan, plan_s=plan_s,
+            model_check=check.to_dict(), plan=plan, plan_s=plan_s, plan_cpu_s=plan_cpu_s,
         )
         self._step = step
         self._posterior = Posterior(

@@ -948,8 +948,11 @@ class PosteriorStats:
         return (t >= self.lo) & (t <= self.hi)
 
 
-def posterior_stats(model: Model, theta: np.ndarray, weights: np.ndarray) -> PosteriorStats:
-    """Weighted statistics of posterior points ``theta`` (n, d) with ``weights`` (n,)."""
+def posterior_stats(model: Model, theta: np.ndarray, weights: np.ndarray, *,
+                    intervals: bool = True) -> PosteriorStats:
+    """Weighted statistics of posterior points ``theta`` (n, d) with ``weights`` (n,);
+    ``intervals=False`` skips the 95% interval (``lo = hi = mean``: the mean and sd alone, for
+    the many posteriors a plan reweights)."""
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     wts = np.asarray(weights, dtype=float)
     wts = wts / wts.sum()
@@ -966,6 +969,8 @@ def posterior_stats(model: Model, theta: np.ndarray, weights: np.ndarray) -> Pos
     u = stats.unwrap(theta)
     mu = wts @ u
     sd = np.sqrt(np.maximum(wts @ (u - mu) ** 2, 0.0))
+    if not intervals:
+        return PosteriorStats(model.names, mean, sd, mean.copy(), mean.copy(), periods, low)
     lo = np.empty_like(mean)
     hi = np.empty_like(mean)
     for i in range(theta.shape[1]):

@@ -264,7 +264,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
         kf = s.known_f
         if bounds is None:
             bounds, _ = reading_classes(model, th, w, s.x, s.y, kf)
-        st = posterior_stats(model, th, w)
+        st = posterior_stats(model, th, w, intervals=False)
         out.append(PlanNode(key=key, x=float(s.x), y=float(s.y), parent=parent, branch=branch,
                             bounds=tuple(bounds), depth=0 if parent < 0 else
                             out[parent].depth + 1, reach=float(reach),
@@ -298,7 +298,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
                 continue
             keep = wc > PRUNE_WEIGHT * pc
             cidx, cw = idx[keep], wc[keep] / wc[keep].sum()
-            st = posterior_stats(model, theta_all[cidx], cw)
+            st = posterior_stats(model, theta_all[cidx], cw, intervals=False)
             if (stop_rule(st.sd, tol, reads, max_measurements).stop
                     or bool(np.all(st.sd < stop_margin * tol))):
                 continue
