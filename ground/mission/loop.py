@@ -895,8 +895,8 @@ class Mission:
             root = plan.nodes[0]
             chosen, chosen_info = (root.x, root.y), root.information
             chosen_patch = self._patch_at(root)
-        plan_s = time.perf_counter() - t4
-        plan_cpu_s = time.process_time() - c4
+        plan_s = 0.0 if plan is None else time.perf_counter() - t4
+        plan_cpu_s = 0.0 if plan is None else time.process_time() - c4
 
         empty = np.empty(0)
         step = Step(

@@ -1,0 +1,216 @@
+"""Contingent plans on the ground (issue 13): the planner (ground.science.plan), the mission's
+plan API (Mission.plan / tell_planned) and the in-process edge emulator (run_planned)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from ground.mission.config import MissionConfig
+from ground.mission.loop import Mission, StepRecorder, run_mission, run_planned
+from ground.mission.sources import SceneSource, simulated_scene
+from ground.science.inquiry import ScoringSet
+from ground.science.models import Data, make_model
+from ground.science.plan import (
+    Choice,
+    PlanTree,
+    Skeleton,
+    choose_depth,
+    class_probabilities,
+    grow,
+    predictive_bounds,
+    reading_classes,
+)
+from protocol.messages import Plan
+from protocol.plans import next_node
+
+SCENE = simulated_scene("circle", (11.0, 16.0, 4.5))
+# small and quick: few live points, no confirming run, a loose tolerance (about 10 readings)
+CFG = MissionConfig(seed=4, n_live=80, confirm_n_live=0, tolerance_cm=0.8,
+                    compare_models=("circle",))
+
+
+def test_class_probabilities_are_the_gaussian_mass_between_the_bounds() -> None:
+    mu = np.array([0.0, 1.0, 0.4])
+    p = class_probabilities(mu, 0.1, (0.3, 0.7))
+    np.testing.assert_allclose(p.sum(axis=1), 1.0)
+    np.testing.assert_allclose(p[:, 0], ndtr((0.3 - mu) / 0.1))
+    np.testing.assert_allclose(p[:, 2], 1.0 - ndtr((0.7 - mu) / 0.1))
+
+
+def test_predictive_bounds_split_the_mixture_into_equally_probable_classes() -> None:
+    rng = np.random.default_rng(1)
+    mu = rng.uniform(0.0, 1.0, 500)
+    w = rng.random(500)
+    b = predictive_bounds(mu, 0.05, w, classes=3)
+    p = (w / w.sum()) @ class_probabilities(mu, 0.05, b)
+    np.testing.assert_allclose(p, 1 / 3, atol=1e-6)
+
+
+def test_reweighting_on_a_class_is_the_posterior_given_that_event() -> None:
+    """Prior samples reweighted by P(class | theta) against samples selected by simulating the
+    reading and keeping those that fell in the class (the event's exact posterior), over 20
+    seeds: z-scores of the mean within the Monte Carlo error."""
+    model = make_model("circle")
+    x, y = 10.0, 15.0
+    z = []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        theta = model.sample_prior(20_000, rng)
+        w = np.full(len(theta), 1 / len(theta))
+        bounds, p = reading_classes(model, theta, w, x, y)
+        assert bounds == (0.5,)
+        w1 = w * p[:, 1]
+        w1 /= w1.sum()
+        mean_rw = w1 @ theta
+        # the event simulated on fresh prior samples
+        t2 = model.sample_prior(20_000, rng)
+        v = model.predict(t2, np.array([x]), np.array([y]))[:, 0] + 0.1 * rng.standard_normal(
+            len(t2))
+        sel = t2[v >= bounds[0]]
+        sd = sel.std(axis=0) * np.sqrt(1 / len(sel) + np.sum(w1**2))
+        z.append((sel.mean(axis=0) - mean_rw) / sd)
+    z = np.array(z)
+    assert abs(z.mean()) < 0.6
+    assert 0.5 < z.std() < 1.6
+
+
+def _posterior(model, n_samples=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    theta = model.sample_prior(n_samples, rng)
+    return ScoringSet(theta, np.full(n_samples, 1 / n_samples), "resampled")
+
+
+def _grid_chooser(points):
+    """A criterion over a fixed list of points: the one whose white probability is nearest 1/2."""
+    model = make_model("circle")
+
+    def choose(scoring, data, n):
+        ins = model.inside(scoring.theta, points[:, 0], points[:, 1])
+        w = scoring.weights @ ins
+        k = int(np.argmin(abs(w - 0.5)))
+        return Choice(float(points[k, 0]), float(points[k, 1]), None, float(1 - abs(w[k] - .5)))
+
+    return choose
+
+
+def test_a_plan_of_depth_d_is_a_valid_protocol_tree_with_a_child_per_class() -> None:
+    model = make_model("circle")
+    sc = _posterior(model)
+    pts = np.array([(x, y) for x in range(1, 20, 3) for y in range(1, 30, 3)], float)
+    nodes = grow(model, sc, Data.empty(), [Skeleton(None, 10.0, 15.0, -1, 0, None)], depth=4,
+                 choose=_grid_chooser(pts), tolerances=np.full(3, 0.25), n=0,
+                 max_measurements=200)
+    assert len(nodes) == 15  # 1 + 2 + 4 + 8: nothing is near the stop yet
+    assert max(n.depth for n in nodes) == 3
+    numbered = [dataclasses.replace(n, key=i) for i, n in enumerate(nodes)]
+    tree = PlanTree(tuple(numbered), 1, 0)
+    plan = Plan(request_id="p1", version=1, nodes=tree.protocol_nodes(lambda k: f"n{k}"))
+    # every path of readings walks to a leaf and then leaves the tree
+    for cls in range(8):
+        values: dict[str, float] = {}
+        for level in range(4):
+            i = next_node(plan, values)
+            assert i is not None and nodes[i].depth == level
+            values[plan.nodes[i].request_id] = 1.0 if (cls >> level) & 1 else 0.0
+        assert next_node(plan, values) is None
+    # children reach probabilities add up to their parent's
+    for i, n in enumerate(nodes):
+        kids = [c for c in nodes if c.parent == i]
+        if kids:
+            assert sum(k.reach for k in kids) == pytest.approx(n.reach, rel=1e-9)
+
+
+def test_a_branch_whose_reweighted_posterior_meets_the_stop_gets_no_child() -> None:
+    model = make_model("circle")
+    sc = _posterior(model)
+    pts = np.array([(10.0, 15.0), (5.0, 5.0)])
+    nodes = grow(model, sc, Data.empty(), [Skeleton(None, 10.0, 15.0, -1, 0, None)], depth=4,
+                 choose=_grid_chooser(pts), tolerances=np.full(3, 100.0), n=0,
+                 max_measurements=200)
+    assert len(nodes) == 1
+    # and at the reading cap: one reading left, so the root is the last
+    nodes = grow(model, sc, Data.empty(), [Skeleton(None, 10.0, 15.0, -1, 0, None)], depth=4,
+                 choose=_grid_chooser(pts), tolerances=np.full(3, 0.25), n=199,
+                 max_measurements=200)
+    assert len(nodes) == 1
+
+
+def test_a_kept_subtree_keeps_its_points_keys_and_bounds_and_gains_a_level() -> None:
+    model = make_model("circle")
+    sc = _posterior(model)
+    pts = np.array([(x, y) for x in range(1, 20, 3) for y in range(1, 30, 3)], float)
+    kept = [Skeleton(7, 10.0, 15.0, -1, 0, (0.5,)), Skeleton(8, 4.0, 4.0, 0, 1, (0.5,))]
+    nodes = grow(model, sc, Data.empty(), kept, depth=3, choose=_grid_chooser(pts),
+                 tolerances=np.full(3, 0.25), n=0, max_measurements=200)
+    assert (nodes[0].key, nodes[0].x, nodes[0].y) == (7, 10.0, 15.0)
+    kid = [n for n in nodes if n.parent == 0 and n.branch == 1]
+    assert len(kid) == 1 and (kid[0].key, kid[0].x, kid[0].y) == (8, 4.0, 4.0)
+    assert len(nodes) == 7 and sum(n.key is None for n in nodes) == 5
+
+
+def test_choose_depth_covers_the_round_trip_and_the_compute_with_readings() -> None:
+    assert choose_depth(rtt_s=0.0, move_s=1.0, compute_s=0.0, max_depth=6) == 1
+    assert choose_depth(rtt_s=2.0, move_s=1.0, compute_s=0.5, max_depth=6) == 4
+    assert choose_depth(rtt_s=10.0, move_s=1.0, compute_s=0.5, max_depth=6) == 6
+    with pytest.raises(ValueError, match="rtt_s"):
+        choose_depth(rtt_s=-1.0, move_s=1.0, compute_s=0.0, max_depth=6)
+
+
+def test_depth_one_plans_change_no_decision() -> None:
+    """Walking the 1-deep plans (the root alone) gives the same readings and result as the
+    ask/tell loop."""
+    a = run_mission(CFG, SceneSource(SCENE, seed=4))
+    m = Mission(CFG)
+    b = run_planned(m, SceneSource(SCENE, seed=4))
+    assert [(r.x, r.y, r.value) for r in a.measurements] == [
+        (r.x, r.y, r.value) for r in b.measurements]
+    assert a.estimate == b.estimate and a.models == b.models
+
+
+def test_a_planned_mission_reads_each_node_once_and_replays_from_its_readings() -> None:
+    cfg = dataclasses.replace(CFG, plan_depth=3)
+    rec = StepRecorder()
+    res = run_mission(cfg, SceneSource(SCENE, seed=4), [rec])
+    assert res.converged
+    keys = [m.extras["plan_node"] for m in res.measurements]
+    assert len(keys) == len(set(keys))
+    planned = [s for s in rec.steps if s.plan is not None]
+    assert planned and all(s.plan.depth <= 3 for s in planned)
+    assert any(s.plan.depth == 3 for s in planned)
+    assert len(rec.steps) < res.n_measurements  # several readings per ground update
+    # every reading's point is its node's point, in the plan of the version it names
+    trees = {s.plan.version: s.plan for s in planned}
+    for m in res.measurements:
+        node = next(n for n in trees[m.extras["plan_version"]].nodes
+                    if n.key == m.extras["plan_node"])
+        assert (m.requested_x, m.requested_y) == (node.x, node.y)
+    # resumed from its readings, the mission makes the same plans and result
+    rec2 = StepRecorder()
+    again = run_mission(cfg, None, [rec2], prior_readings=res.measurements)
+    assert again.resume_divergences == []
+    assert again.estimate == res.estimate
+    assert [s.plan.version for s in rec2.steps if s.plan] == [s.plan.version for s in planned]
+
+
+def test_tell_planned_refuses_an_unknown_node_and_a_node_read_twice() -> None:
+    m = Mission(dataclasses.replace(CFG, plan_depth=2))
+    tree = m.plan()
+    assert tree is not None and tree.nodes[0].key is not None
+    meas = SceneSource(SCENE, seed=4).measure(tree.nodes[0].x, tree.nodes[0].y)
+    with pytest.raises(RuntimeError, match="no plan issued"):
+        m.tell_planned([(999, meas)])
+    m.tell_planned([(tree.nodes[0].key, meas)])
+    with pytest.raises(RuntimeError, match="already read"):
+        m.tell_planned([(tree.nodes[0].key, meas)])
+
+
+def test_a_plan_depth_outside_its_range_is_refused() -> None:
+    with pytest.raises(ValueError, match="plan_depth"):
+        MissionConfig(plan_depth=0)
+    with pytest.raises(ValueError, match="plan_depth"):
+        MissionConfig(plan_depth="deep")
+    assert MissionConfig(plan_depth="auto").plan_depth == "auto"
