@@ -318,6 +318,9 @@ class MissionConfigRecord(TypedDict):
     mission_id: str | None
     #: The simulated scene carried into logs and figures (None for a real arm).
     scene: SceneRecord | None
+    #: Readings planned ahead (1 to ``PLAN_MAX_DEPTH``) or ``"auto"`` (configs before issue 13
+    #: have no such field: 1).
+    plan_depth: NotRequired[int | str]
 
 
 # =============================================================================================
@@ -355,6 +358,54 @@ class MissionMetadata(TypedDict):
     software_version: str
     #: Start time, ISO 8601 UTC.
     started_utc: str
+
+
+class PlanNodeRecord(TypedDict):
+    """One node of a contingent plan (``ground.science.plan.PlanNode``)."""
+
+    #: Stable id of the node within the mission (the edge's request id is made from it).
+    key: int
+    #: The point, cm.
+    x: float
+    y: float
+    #: Index of the parent node in the plan's nodes (-1: the root).
+    parent: int
+    #: Outcome class of the parent's reading that leads here.
+    branch: int
+    #: Ascending class boundaries of this node's own reading (sensor units).
+    bounds: list[float]
+    #: Level in the tree (0: the root).
+    depth: int
+    #: Predicted probability that the walk reaches this node from the root.
+    reach: float
+    #: Mean and sd of the reweighted posterior this node was chosen with (model units).
+    mean: list[float]
+    sd: list[float]
+    #: White fraction of the calibration patch at the node (None: on the field).
+    known_f: float | None
+    #: Expected information of the node's reading, nats.
+    information: float
+
+
+class PlanRecord(TypedDict):
+    """A contingent plan (``ground.science.plan.PlanTree``)."""
+
+    #: Nodes, parents before children; ``nodes[0]`` is the root, the step's ``chosen`` point.
+    nodes: list[PlanNodeRecord]
+    #: Plan version (1, 2, ... within a mission).
+    version: int
+    #: Readings the root's posterior was conditioned on.
+    n: int
+
+
+class ReweightedRecord(TypedDict):
+    """The posterior a plan predicted for a step: its samples reweighted by the outcome
+    classes of the readings told since (model units)."""
+
+    #: Readings reweighted on.
+    readings: int
+    mean: list[float]
+    sd: list[float]
 
 
 class StepRecord(TypedDict):
@@ -405,6 +456,14 @@ class StepRecord(TypedDict):
     #: Compute time of this step's inference and inquiry, s.
     inference_s: float
     inquiry_s: float
+    #: The contingent plan this step made (``plan_depth`` > 1), else None (logs before issue
+    #: 13 have no plan fields).
+    plan: NotRequired[PlanRecord | None]
+    #: Its compute time, wall clock and CPU, s.
+    plan_s: NotRequired[float]
+    plan_cpu_s: NotRequired[float]
+    #: The plan's prediction of this step's posterior (None without a plan).
+    reweighted: NotRequired[ReweightedRecord | None]
 
 
 class ReadingRecord(TypedDict):
@@ -421,7 +480,8 @@ class ReadingRecord(TypedDict):
     requested_x: float | None
     requested_y: float | None
     #: What else the source knows (request id, joint angles in degrees, ...); a reading of a
-    #: calibration patch has ``calibration: true`` and ``patch: "white"|"black"``.
+    #: calibration patch has ``calibration: true`` and ``patch: "white"|"black"``; a reading of
+    #: a plan node ``plan_node`` (its key) and ``plan_version`` (the plan it came from).
     extras: dict[str, Any]
 
 

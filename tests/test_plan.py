@@ -214,3 +214,43 @@ def test_a_plan_depth_outside_its_range_is_refused() -> None:
     with pytest.raises(ValueError, match="plan_depth"):
         MissionConfig(plan_depth="deep")
     assert MissionConfig(plan_depth="auto").plan_depth == "auto"
+
+
+def test_a_planned_mission_log_passes_its_schemas_and_replays(tmp_path) -> None:
+    import msgpack
+    from mcap.reader import make_reader
+
+    from ground.logs import schemas as gs
+    from ground.logs.reader import load_mission
+    from ground.logs.replay import replay
+    from ground.logs.writer import MissionLogWriter
+    from ground.views.display import FoxgloveChannels
+    from protocol import schema as ps
+
+    path = tmp_path / "planned.mcap"
+    cfg = dataclasses.replace(CFG, plan_depth=3, scene=SCENE.describe())
+    writer = MissionLogWriter(path, scene=SCENE.describe(), channels=[FoxgloveChannels()],
+                              fsync=False)
+    result = run_mission(cfg, SceneSource(SCENE, seed=4), [writer])
+    writer.close()
+    checked = 0
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            s = gs.topic_schema(channel.topic)
+            if s is None or channel.message_encoding == "json":
+                continue
+            rec = msgpack.unpackb(message.data, raw=False)
+            assert ps.errors(rec, s) == [], channel.topic
+            checked += 1
+    assert checked
+    log = load_mission(path)
+    plans = [s["plan"] for s in log.steps if s.get("plan")]
+    assert plans and all(p["nodes"][0]["parent"] == -1 for p in plans)
+    assert [p["version"] for p in plans] == sorted({p["version"] for p in plans})
+    # every reading names its node; the step after a walked plan holds its reweighted posterior
+    assert all("plan_node" in r["extras"] for r in log.readings)
+    assert any(s.get("reweighted") for s in log.steps)
+    assert len(log.readings) == result.n_measurements
+    report = replay(path)
+    assert report.ok, report
+    assert report.steps_compared == len(log.steps)

@@ -197,6 +197,18 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
     g.add_argument("--scoring", choices=("weighted", "resampled"), default="weighted",
                    help="hypotheses that score candidates: all weighted posterior samples "
                         f"(default) or the K = {R.K_HYPOTHESES} resampled ones, as in the paper")
+    g.add_argument("--plan-depth", default=str(R.PLAN_DEPTH), metavar="D|auto",
+                   help="readings the ground plans ahead: a contingent plan, D levels deep, of "
+                        "the next point and the next after each outcome of its reading, walked "
+                        "by the edge without waiting for the ground (1 to "
+                        f"{R.PLAN_MAX_DEPTH}; default {R.PLAN_DEPTH}: one reading per round "
+                        f"trip); {R.PLAN_DEPTH_AUTO}: from the measured round trip, move and "
+                        "compute times")
+    if not ground:
+        g.add_argument("--edge-lag", type=int, default=None, metavar="N",
+                       help="with --inproc and --plan-depth > 1: readings the emulated edge "
+                            "takes from a plan before the ground hears of them (default: all "
+                            "the plan holds, as during an outage)")
     g = p.add_argument_group("output")
     g.add_argument("--summary", metavar="PATH.json", default=None,
                    help="write the mission summary (versioned JSON) here")
@@ -338,6 +350,10 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
                             estimator=args.estimator, scoring=args.scoring,
                             criterion=args.criterion)
     sensor = make_sensor(args)
+    plan_depth = plan_depth_arg(getattr(args, "plan_depth", str(R.PLAN_DEPTH)))
+    lag = getattr(args, "edge_lag", None)
+    if lag is not None and lag < 1:
+        raise ValueError(f"--edge-lag must be >= 1 reading, got {lag}")
     prior = {}
     if args.prior:
         try:
@@ -351,7 +367,23 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         decide_models=args.decide_models,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
         sensor=sensor, patches=tuple(Patch(x, y, c) for x, y, c in R.PATCHES), prior=prior,
+        plan_depth=plan_depth,
     )
+
+
+def plan_depth_arg(text: Any) -> int | str:
+    """``--plan-depth``: an integer 1 to ``PLAN_MAX_DEPTH`` or ``auto`` (ValueError naming the
+    option)."""
+    if str(text).strip() == R.PLAN_DEPTH_AUTO:
+        return R.PLAN_DEPTH_AUTO
+    try:
+        depth = int(str(text))
+    except ValueError:
+        depth = 0
+    if not 1 <= depth <= R.PLAN_MAX_DEPTH:
+        raise ValueError(f"--plan-depth must be 1 to {R.PLAN_MAX_DEPTH} or "
+                         f"{R.PLAN_DEPTH_AUTO}, got {text!r}")
+    return depth
 
 
 def output_config(args: argparse.Namespace) -> OutputConfig:
@@ -368,9 +400,12 @@ def output_config(args: argparse.Namespace) -> OutputConfig:
     )
 
 
-def run_inproc(config: MissionConfig, scene: Any, outputs: OutputConfig) -> int:
+def run_inproc(config: MissionConfig, scene: Any, outputs: OutputConfig, *,
+               edge_lag: int | None = None) -> int:
     """Run the mission ``config`` in this process against the simulated ``scene`` (a
-    :class:`sim.scene.Scene`), writing ``outputs``; exit code."""
+    :class:`sim.scene.Scene`), writing ``outputs``; exit code.  With ``plan_depth > 1`` its
+    plans are walked by the in-process edge emulator (:func:`ground.mission.loop.run_planned`;
+    ``edge_lag``: readings per ground update, None: all a plan holds)."""
     print(scene_line(scene.describe()), file=sys.stderr)
     recorder = StepRecorder()
     try:  # the MCAP log and live view; the log observes first
@@ -382,7 +417,8 @@ def run_inproc(config: MissionConfig, scene: Any, outputs: OutputConfig) -> int:
     observers: list[Any] = [*opened.observers, recorder]
     if outputs.progress:
         observers.append(ProgressPrinter())
-    result = run_mission(config, SceneSource(scene, seed=config.seed), observers)
+    result = run_mission(config, SceneSource(scene, seed=config.seed), observers,
+                         edge_lag=edge_lag)
     print_report(result)
     write_outputs(outputs, config, result, recorder.steps, scene)
     opened.close()
@@ -407,7 +443,7 @@ def run(args: argparse.Namespace) -> int:
             print("ii mission: --inproc runs the simulated sensor only (no --driver)",
                   file=sys.stderr)
             return 2
-        return run_inproc(config, scene, outputs)
+        return run_inproc(config, scene, outputs, edge_lag=args.edge_lag)
     if args.driver == "sim":
         return run_orchestrated(config, outputs)
     try:

@@ -277,11 +277,14 @@ class AutoMission:
 
 def run_mission(config: MissionConfig, source: ReadingSource | None,
                 observers: Iterable[MissionObserver] = (),
-                prior_readings: Iterable[Measurement | Mapping[str, Any]] = ()) -> MissionResult:
+                prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
+                edge_lag: int | None = None) -> MissionResult:
     """Run the mission of ``config`` with ``source`` answering: an :class:`AutoMission` for
-    ``model="auto"``, else :func:`ground.mission.loop.run_mission`; the result."""
+    ``model="auto"`` (one reading at a time: its phases ask and tell, whatever
+    ``plan_depth``), else :func:`ground.mission.loop.run_mission` (``edge_lag``: see there);
+    the result."""
     if config.model != MODEL_AUTO:
-        return run_one_model(config, source, observers, prior_readings)
+        return run_one_model(config, source, observers, prior_readings, edge_lag=edge_lag)
     mission = AutoMission(config, observers, prior_readings)
     while (point := mission.next_point()) is not None:
         if source is None:

@@ -111,7 +111,16 @@ from ground.science.inquiry import (
     top_weight_points,
 )
 from ground.science.models import Data, Model
-from ground.science.plan import Choice, Chooser, PlanNode, PlanTree, Skeleton, grow, reading_classes
+from ground.science.plan import (
+    Choice,
+    Chooser,
+    PlanNode,
+    PlanTree,
+    Skeleton,
+    grow,
+    node_class_probabilities,
+    reading_classes,
+)
 from ground.science.sensor import Patch
 from protocol.plans import next_node
 
@@ -164,6 +173,10 @@ class Step:
     plan: with ``plan_depth > 1``, the contingent plan this step made (rooted at ``chosen``;
         :class:`ground.science.plan.PlanTree`), else None; plan_s, plan_cpu_s: its compute
         time, wall clock and this process's CPU (s).
+    reweighted: with plans, the posterior the last plan predicted for this step: the samples
+        that planned it reweighted by the outcome classes of the readings told since
+        (``{"readings", "mean", "sd"}``, model units), beside this step's full posterior
+        (``mean``, ``sd``); None without a plan.
     """
 
     n: int
@@ -197,6 +210,7 @@ class Step:
     plan: PlanTree | None = None
     plan_s: float = 0.0
     plan_cpu_s: float = 0.0
+    reweighted: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -492,6 +506,8 @@ class Mission:
         self._issued: dict[int, PlanNode] = {}
         self._node_values: dict[int, float] = {}
         self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
+        self._plan_basis: tuple[Model, ScoringSet] | None = None  # the samples of the plan
+        self._told: list[tuple[PlanNode, float]] = []  # plan nodes read since the last step
 
     # ---- state
 
@@ -553,6 +569,7 @@ class Mission:
             key = self._plan.nodes[0].key
             assert key is not None
             self._node_values[key] = meas.value
+            self._told.append((self._plan.nodes[0], meas.value))
         self._record(meas)
 
     def posterior(self) -> Posterior:
@@ -634,7 +651,26 @@ class Mission:
                 **(meas.extras or {}), "plan_node": int(key), "plan_version": version})
             self._pending_patch = self._patch_at(node)
             self._node_values[key] = meas.value
+            self._told.append((node, meas.value))
             self._record(meas)
+
+    def _reweighted(self) -> dict[str, Any] | None:
+        """The posterior the plan predicted for the readings told since the last step: its
+        samples reweighted by ``P(class of each reading | theta)`` (mean and sd; None when no
+        plan was walked)."""
+        told, self._told = self._told, []
+        if not told or self._plan_basis is None:
+            return None
+        model, scoring = self._plan_basis
+        w = np.array(scoring.weights, dtype=float)
+        for node, value in told:
+            c = int(np.searchsorted(node.bounds, value, side="right"))
+            w = w * node_class_probabilities(model, scoring.theta, node)[:, c]
+        if not w.sum() > 0:
+            return None
+        st = posterior_stats(model, scoring.theta, w / w.sum(), intervals=False)
+        return {"readings": len(told), "mean": [float(v) for v in st.mean],
+                "sd": [float(v) for v in st.sd]}
 
     def _patch_at(self, node: PlanNode) -> Patch | None:
         """The calibration patch a plan node reads (None on the field)."""
@@ -797,6 +833,7 @@ class Mission:
         """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
         config, model, data = self.config, self._model, self._data
         sensed = model.sensor is not None
+        reweighted = self._reweighted()
         # readings of a calibration patch inform only inferred sensor parameters; the two-level
         # inquiry looks at the field's readings (nested sampling adds the patches' constant)
         fdata = data if sensed else data.field_only()
@@ -892,6 +929,7 @@ class Mission:
                          max_measurements=config.max_measurements,
                          stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH)
             plan = self._issue(nodes)
+            self._plan_basis = (model, scoring)
             root = plan.nodes[0]
             chosen, chosen_info = (root.x, root.y), root.information
             chosen_patch = self._patch_at(root)
@@ -918,6 +956,7 @@ class Mission:
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
             calibration=bool(not final and chosen_patch is not None),
             model_check=check.to_dict(), plan=plan, plan_s=plan_s, plan_cpu_s=plan_cpu_s,
+            reweighted=reweighted,
         )
         self._step = step
         self._posterior = Posterior(

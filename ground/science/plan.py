@@ -206,7 +206,7 @@ def reading_classes(model: Model, theta: np.ndarray, weights: np.ndarray, x: flo
     return bounds, class_probabilities(mu, sigma, bounds)
 
 
-def _class_probs(model: Model, theta: np.ndarray, node: PlanNode) -> np.ndarray:
+def node_class_probabilities(model: Model, theta: np.ndarray, node: PlanNode) -> np.ndarray:
     """``P(class | theta_i)`` (n, C) of the reading at ``node`` against its own bounds."""
     kf = None if node.known_f is None else np.array([node.known_f])
     mu = model.predict(theta, np.array([node.x]), np.array([node.y]), kf)[:, 0]
@@ -287,7 +287,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
             continue
         idx, w, path = state[i]
         th = theta_all[idx]
-        prob = _class_probs(model, th, node)
+        prob = node_class_probabilities(model, th, node)
         reads = n + node.depth + 1  # readings once this node is read
         kept_kids = kids_of.get(src_of.get(i, -1), {}) if i in src_of else {}
         for c in range(len(node.bounds) + 1):
@@ -334,4 +334,5 @@ def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: in
 
 
 __all__ = ["Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton", "choose_depth",
-           "class_probabilities", "grow", "predictive_bounds", "reading_classes"]
+           "class_probabilities", "grow", "node_class_probabilities", "predictive_bounds",
+           "reading_classes"]
