@@ -189,6 +189,9 @@ TOPIC_ENTROPY = "/display/entropy"
 """Grid: entropy of the predicted reading over the candidate lattice (float32 ``entropy``)."""
 TOPIC_ENTROPY_POINTS = "/display/entropy_points"
 """SceneUpdate: the entropy of candidates off a lattice, as coloured cubes."""
+TOPIC_PLAN = "/display/plan"
+"""SceneUpdate: the contingent plan of the step (its nodes, the root first, and the branches
+from each node to its children)."""
 TOPIC_ARM = "/display/arm"
 """FrameTransforms: ``field`` -> ``sensor`` at the point of the last reading."""
 TOPIC_JOINTS = "/display/joints"
@@ -199,7 +202,7 @@ TOPIC_PLOT_POSTERIOR = "/plot/posterior"
 TOPIC_PLOT_READING = "/plot/reading"
 """:class:`PlotReading` every reading."""
 DISPLAY_TOPICS = (TOPIC_FIELD, TOPIC_TRUTH, TOPIC_HYPOTHESES, TOPIC_READINGS, TOPIC_NEXT,
-                  TOPIC_ENTROPY, TOPIC_ENTROPY_POINTS, TOPIC_ARM, TOPIC_JOINTS,
+                  TOPIC_PLAN, TOPIC_ENTROPY, TOPIC_ENTROPY_POINTS, TOPIC_ARM, TOPIC_JOINTS,
                   TOPIC_PLOT_POSTERIOR, TOPIC_PLOT_READING)
 
 # =============================================================================================
@@ -750,3 +753,20 @@ def reading_point(r: Mapping[str, Any]) -> tuple[float, float]:
             return float(r[kx]), float(r[ky])
     raise ValueError(f"mission log: reading {r.get('n')} has no point (x, y)")
 
+
+def plan_nodes(step: Any) -> list[tuple[float, float, int, float]]:
+    """The nodes of a step's contingent plan as ``(x_cm, y_cm, parent index, reach)`` (parent
+    -1 for the root; reach: predicted probability that the walk gets there), from a
+    :class:`StepRecord` or a ``ground.mission.loop.Step``; [] when the step made no plan."""
+    plan = step.get("plan") if isinstance(step, Mapping) else getattr(step, "plan", None)
+    if not plan:
+        return []
+    nodes = plan.get("nodes", ()) if isinstance(plan, Mapping) else getattr(plan, "nodes", ())
+    out = []
+    for n in nodes:
+        d = n if isinstance(n, Mapping) else {k: getattr(n, k, None)
+                                              for k in ("x", "y", "parent", "reach")}
+        reach = d.get("reach")
+        out.append((float(d["x"]), float(d["y"]), int(d["parent"]),
+                    1.0 if reach is None else float(reach)))
+    return out

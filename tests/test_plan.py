@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 from scipy.special import ndtr
+from test_missionlog import _pb_fields
 
 from ground.mission.config import MissionConfig
 from ground.mission.loop import Mission, StepRecorder, run_mission, run_planned
@@ -224,6 +225,7 @@ def test_a_planned_mission_log_passes_its_schemas_and_replays(tmp_path) -> None:
     from ground.logs.reader import load_mission
     from ground.logs.replay import replay
     from ground.logs.writer import MissionLogWriter
+    from ground.records import TOPIC_PLAN
     from ground.views.display import FoxgloveChannels
     from protocol import schema as ps
 
@@ -234,8 +236,11 @@ def test_a_planned_mission_log_passes_its_schemas_and_replays(tmp_path) -> None:
     result = run_mission(cfg, SceneSource(SCENE, seed=4), [writer])
     writer.close()
     checked = 0
+    plan_entities = []
     with open(path, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages():
+            if channel.topic == TOPIC_PLAN:
+                plan_entities += [_pb_fields(e) for e in _pb_fields(message.data).get(2, [])]
             s = gs.topic_schema(channel.topic)
             if s is None or channel.message_encoding == "json":
                 continue
@@ -243,6 +248,12 @@ def test_a_planned_mission_log_passes_its_schemas_and_replays(tmp_path) -> None:
             assert ps.errors(rec, s) == [], channel.topic
             checked += 1
     assert checked
+    # Foxglove (foxglove.SceneUpdate: entities = 2; SceneEntity: id = 3, spheres = 9,
+    # lines = 11; LinePrimitive: points = 5): the plan's points below the root as spheres,
+    # its branches as one line list, two points per branch
+    assert plan_entities and all(e[3] == [b"plan"] for e in plan_entities)
+    assert any(len(e.get(9, [])) >= 2
+               and len(_pb_fields(e[11][0])[5]) == 2 * len(e[9]) for e in plan_entities)
     log = load_mission(path)
     plans = [s["plan"] for s in log.steps if s.get("plan")]
     assert plans and all(p["nodes"][0]["parent"] == -1 for p in plans)
@@ -254,3 +265,24 @@ def test_a_planned_mission_log_passes_its_schemas_and_replays(tmp_path) -> None:
     report = replay(path)
     assert report.ok, report
     assert report.steps_compared == len(log.steps)
+
+
+def test_figure_2_draws_the_planned_points_of_the_current_tree() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from ground.views.plots import figure2
+
+    rec = StepRecorder()
+    run_mission(dataclasses.replace(CFG, plan_depth=3, max_measurements=4),
+                SceneSource(SCENE, seed=4), [rec])
+    step = next(s for s in rec.steps if s.plan is not None and len(s.plan.nodes) > 1)
+    fig = figure2(step)
+    labels = [t.get_text() for ax in fig.axes if ax.get_legend()
+              for t in ax.get_legend().get_texts()]
+    assert f"planned points ({len(step.plan.nodes) - 1}, {step.plan.depth} levels)" in labels
+    ax = fig.axes[0]
+    rings = [c for c in ax.collections if c.get_offsets().shape[0] == len(step.plan.nodes) - 1]
+    assert rings
+    np.testing.assert_allclose(sorted(map(tuple, rings[0].get_offsets())),
+                               sorted((n.x, n.y) for n in step.plan.nodes[1:]))

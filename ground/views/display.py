@@ -17,6 +17,9 @@ Topics (frame ``field``: origin at the field's (0, 0) corner, x along the 20 cm 
   posterior mean, every step;
 * ``/display/readings`` SceneUpdate -- every reading so far, a sphere shaded by its value;
 * ``/display/next`` SceneUpdate -- the point chosen for the next reading;
+* ``/display/plan`` SceneUpdate -- the step's contingent plan (``--plan-depth`` > 1): a sphere
+  per planned point below the root (more opaque the likelier the walk gets there) and a line
+  from each node to its children; deleted when a step makes no plan;
 * ``/display/entropy`` Grid -- entropy of the predicted reading over the candidate grid (float32
   field ``entropy``, nats or bits as the inquiry reports them); candidates that do not lie on a
   regular lattice are drawn instead as coloured cubes on ``/display/entropy_points``;
@@ -54,6 +57,7 @@ from ground.records import (
     TOPIC_HYPOTHESES,
     TOPIC_JOINTS,
     TOPIC_NEXT,
+    TOPIC_PLAN,
     TOPIC_PLOT_POSTERIOR,
     TOPIC_PLOT_READING,
     TOPIC_READINGS,
@@ -62,6 +66,7 @@ from ground.records import (
     ReadingRecord,
     SceneRecord,
     StepRecord,
+    plan_nodes,
     reading_point,
 )
 from ground.science.models import MODELS
@@ -295,6 +300,7 @@ class DisplayState:
     truth: tuple[str, list[float]] | None = None
     readings: list[tuple[float, float, float]] = field(default_factory=list)
     max_hypotheses: int = K_HYPOTHESES
+    plan_shown: bool = False
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any],
@@ -373,6 +379,9 @@ class DisplayState:
             out.append(encode(TOPIC_NEXT, fm.SceneUpdate(
                 deletions=[fm.SceneEntityDeletion(timestamp=ts, id="next",
                                                   type=fm.SceneEntityDeletionType.MatchingId)])))
+        plan = self._plan(step, ts)
+        if plan is not None:
+            out.append(plan)
         plot: dict[str, Any] = {"n": _first(step, "n", default=len(self.readings))}
         names = step.get("names") or []
         for key in ("mean", "sd"):
@@ -393,6 +402,29 @@ class DisplayState:
             plot["chosen_information"] = float(ci)
         out.append(encode(TOPIC_PLOT_POSTERIOR, plot))
         return out
+
+    def _plan(self, step: Mapping[str, Any], ts: fm.Timestamp) -> DisplayMessage | None:
+        """The step's plan on ``/display/plan``: its points and branches; a deletion when the
+        step has none but an earlier one was shown; None when there is nothing to say."""
+        nodes = plan_nodes(step)
+        if not nodes:
+            if not self.plan_shown:
+                return None
+            self.plan_shown = False
+            return encode(TOPIC_PLAN, fm.SceneUpdate(deletions=[fm.SceneEntityDeletion(
+                timestamp=ts, id="plan", type=fm.SceneEntityDeletionType.MatchingId)]))
+        self.plan_shown = True
+        spheres = [fm.SpherePrimitive(pose=_pose(x, y, 0.0035),
+                                      size=fm.Vector3(x=0.005, y=0.005, z=0.005),
+                                      color=_color(1.0, 0.2, 0.8, 0.25 + 0.75 * reach))
+                   for x, y, parent, reach in nodes if parent >= 0]
+        ends = [(nodes[p][:2], (x, y)) for x, y, p, _ in nodes if 0 <= p < len(nodes)]
+        lines = [fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineList, thickness=1.0,
+                                  scale_invariant=True, points=_points(np.array(ends), 0.0035),
+                                  color=_color(1.0, 0.2, 0.8, 0.6))] if ends else []
+        ent = fm.SceneEntity(timestamp=ts, frame_id=FRAME, id="plan", spheres=spheres,
+                             lines=lines)
+        return encode(TOPIC_PLAN, fm.SceneUpdate(entities=[ent]))
 
     def _entropy(self, cand: tuple[np.ndarray, np.ndarray, np.ndarray],
                  ts: fm.Timestamp) -> DisplayMessage:

@@ -3,8 +3,9 @@ mission, built with foxglove-sdk's layout types (:mod:`foxglove.layouts`).
 
 Left, a 3D panel looking down on the field (frame ``field``): the black field, the true shape
 (green, simulation only), the K posterior hypotheses (pale blue) and their mean (orange), the
-readings so far (grey spheres, lighter = higher reading), the next point (red) and the sensor
-frame of the last reading.  Middle, a second 3D panel with the entropy grid of the candidate
+readings so far (grey spheres, lighter = higher reading), the next point (red), the contingent
+plan's points and branches (magenta, with ``--plan-depth`` > 1) and the sensor frame of the last
+reading.  Middle, a second 3D panel with the entropy grid of the candidate
 readings (colour map over the ``entropy`` field, nats), the readings and the next point.
 Right, three plots over the readings count: the posterior sd of every parameter (cm; a
 square's angle in degrees), the log evidence of circle and square (nats), and each reading's
@@ -30,7 +31,8 @@ LAYOUT_FILE = Path(__file__).resolve().parents[2] / "deploy" / "foxglove" / "lay
 PARAMETERS = ("x0", "y0", "r", "half", "angle")
 """Parameters plotted (a circle's and a square's; a missing one draws nothing)."""
 
-_SCENE = (R.TOPIC_FIELD, R.TOPIC_TRUTH, R.TOPIC_HYPOTHESES, R.TOPIC_READINGS, R.TOPIC_NEXT)
+_SCENE = (R.TOPIC_FIELD, R.TOPIC_TRUTH, R.TOPIC_HYPOTHESES, R.TOPIC_READINGS, R.TOPIC_NEXT,
+          R.TOPIC_PLAN)
 
 
 def _top_down(distance: float = 0.55) -> fl.ThreeDeeCameraState:

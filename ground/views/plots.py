@@ -26,13 +26,15 @@ from matplotlib.axes import Axes
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 
-from ground.records import FIELD_X, FIELD_Y
+from ground.records import FIELD_X, FIELD_Y, plan_nodes
 from ground.science.models import model_class
 
 HYP_COLOR = "#ff9f1c"
 MEAN_COLOR = "#ffd166"
 BAND_COLOR = "#ff9f1c"
 TRUTH_COLOR = "white"
+PLAN_COLOR = "#e040c0"
+"""The contingent plan's points and branches (Figure 2's field panel)."""
 CHOSEN_COLOR = "#e71d36"
 CROSS_WHITE = "#2ec4b6"
 CROSS_BLACK = "#ff4fa3"
@@ -254,6 +256,9 @@ def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] 
                                   facecolor=CHOSEN_COLOR, edgecolor="white", linewidth=1.2,
                                   zorder=5,
                                   label="next reading: calibration" if calib else "next reading"))
+    nodes = plan_nodes(step) if chosen is not None else []
+    if len(nodes) > 1:
+        handles += _draw_plan(ax, nodes)
     off = [rc[cal, :2]]
     if chosen is not None:
         off.append(np.asarray([chosen], dtype=float))
@@ -263,6 +268,30 @@ def _draw_field(ax: Axes, step: Any, fld: FieldRanges, truth: Mapping[str, Any] 
               fontsize=8, frameon=True, facecolor=LEGEND_FACE, edgecolor="none")
     what = "final state" if chosen is None else "field and posterior hypotheses"
     ax.set_title(f"{n} reading{'s' if n != 1 else ''}: {what}")
+
+
+def _draw_plan(ax: Axes, nodes: Sequence[tuple[float, float, int, float]]) -> list[Any]:
+    """The contingent plan's points below the root (hollow rings, more opaque the likelier the
+    walk reaches them) and its branches (thin lines from each node to its children); returns
+    the legend handles."""
+    from matplotlib.collections import LineCollection
+
+    segs = [[nodes[p][:2], (x, y)] for x, y, p, _ in nodes if 0 <= p < len(nodes)]
+    ax.add_collection(LineCollection(segs, colors=PLAN_COLOR, linewidths=0.8, alpha=0.7,
+                                     linestyles="--", zorder=4.5))
+    below = np.array([(x, y, r) for x, y, p, r in nodes if p >= 0], dtype=float)
+    colors = np.tile(matplotlib.colors.to_rgba(PLAN_COLOR), (len(below), 1))
+    colors[:, 3] = 0.3 + 0.7 * np.clip(below[:, 2], 0.0, 1.0)
+    ax.scatter(below[:, 0], below[:, 1], s=40, facecolor="none", edgecolor=colors,
+               linewidth=1.4, zorder=4.6)
+    depth = 1
+    level = {0: 0}
+    for i, (_, _, p, _) in enumerate(nodes):
+        if p >= 0:
+            level[i] = level[p] + 1
+            depth = max(depth, level[i] + 1)
+    return [ax.scatter([], [], s=40, facecolor="none", edgecolor=PLAN_COLOR, linewidth=1.4,
+                       label=f"planned points ({len(nodes) - 1}, {depth} levels)")]
 
 
 def plt_line(color: str, label: str, **kw: Any) -> Any:
