@@ -465,6 +465,8 @@ class StepRecord(TypedDict):
     #: Its compute time, wall clock and CPU, s.
     plan_s: NotRequired[float]
     plan_cpu_s: NotRequired[float]
+    #: CPU time of this step's inference and inquiry (the plan not included), s.
+    step_cpu_s: NotRequired[float]
     #: The plan's prediction of this step's posterior (None without a plan).
     reweighted: NotRequired[ReweightedRecord | None]
 

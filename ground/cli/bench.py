@@ -15,10 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ground import records as R
-from ground.bench import inference, link, measurements, models
+from ground.bench import inference, link, measurements, models, plan
 from ground.bench.inference import InferenceBenchConfig
 from ground.bench.link import PROFILES, LinkBenchConfig
 from ground.bench.measurements import FAMILIES, STRATEGIES, MeasurementsBenchConfig
+from ground.bench.plan import PlanBenchConfig
 from ground.cli.mission import levels_arg, make_levels
 
 # --------------------------------------------------------------------------- inference
@@ -207,6 +208,33 @@ def run_models(args: argparse.Namespace) -> int:
     return models.run(config)
 
 
+# --------------------------------------------------------------------------- plan
+
+
+def add_plan_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench plan``."""
+    p.add_argument("--scenes", type=int, default=3, help="scenes from the prior (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the scenes (default 0)")
+    p.add_argument("--depth", type=int, default=4,
+                   help=f"plan depth, 2 to {R.PLAN_MAX_DEPTH} (default 4)")
+    p.add_argument("--tolerance", type=float, default=R.TOLERANCE_CM, metavar="CM",
+                   help=f"posterior sd tolerance, cm (default {R.TOLERANCE_CM:g})")
+    p.add_argument("--n-live", type=int, default=R.N_LIVE, help="nested-sampling live points")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write the per-step rows")
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    """``ii bench plan`` (exit code 2 on bad options)."""
+    try:
+        config = PlanBenchConfig(scenes=args.scenes, seed=args.seed, depth=args.depth,
+                                 n_live=args.n_live, tolerance_cm=args.tolerance,
+                                 json_path=None if args.json is None else Path(args.json))
+    except ValueError as exc:
+        print(f"ii bench plan: {exc}", file=sys.stderr)
+        return 2
+    return plan.run(config)
+
+
 # --------------------------------------------------------------------------- ii bench
 
 # name -> (add its options, run it, help)
@@ -226,6 +254,11 @@ BENCHES: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
         add_models_arguments, run_models,
         "--model auto against the true model on circle and square scenes from the priors: "
         "how often auto names the true shape and its extra readings",
+    ),
+    "plan": (
+        add_plan_arguments, run_plan,
+        "what a contingent plan costs the ground: compute of one plan extension (2^(D-1) new "
+        "leaves) against an ordinary step, missions on scenes from the prior (issue 13)",
     ),
     "link": (
         add_link_arguments, run_link,

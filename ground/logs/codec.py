@@ -66,7 +66,7 @@ def unpack(data: bytes) -> Any:
 
 IGNORED_KEYS = frozenset({"timings", "inference_s", "inquiry_s", "time", "wall_s", "elapsed_s",
                           "t_received", "t_read", "move_time", "timestamp", "plan_s",
-                          "plan_cpu_s"})
+                          "plan_cpu_s", "step_cpu_s"})
 """Keys that hold wall-clock measurements, ignored when checking that two runs agree."""
 
 

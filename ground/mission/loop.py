@@ -177,6 +177,8 @@ class Step:
         that planned it reweighted by the outcome classes of the readings told since
         (``{"readings", "mean", "sd"}``, model units), beside this step's full posterior
         (``mean``, ``sd``); None without a plan.
+    step_cpu_s: this process's CPU time of the step's inference and inquiry, the plan not
+        included (s).
     """
 
     n: int
@@ -211,6 +213,7 @@ class Step:
     plan_s: float = 0.0
     plan_cpu_s: float = 0.0
     reweighted: dict[str, Any] | None = None
+    step_cpu_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -840,7 +843,7 @@ class Mission:
         n = self.n
         other_models = self._other_models
         # ---- inference on the readings so far
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         while True:
             res = _infer(model, data, config, n, PURPOSE_INFER)
             stats, tol, decision = _assess(model, res, config, n)
@@ -935,6 +938,7 @@ class Mission:
             chosen_patch = self._patch_at(root)
         plan_s = 0.0 if plan is None else time.perf_counter() - t4
         plan_cpu_s = 0.0 if plan is None else time.process_time() - c4
+        step_cpu_s = c4 - c0
 
         empty = np.empty(0)
         step = Step(
@@ -956,7 +960,7 @@ class Mission:
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
             calibration=bool(not final and chosen_patch is not None),
             model_check=check.to_dict(), plan=plan, plan_s=plan_s, plan_cpu_s=plan_cpu_s,
-            reweighted=reweighted,
+            reweighted=reweighted, step_cpu_s=step_cpu_s,
         )
         self._step = step
         self._posterior = Posterior(
