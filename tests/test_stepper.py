@@ -51,7 +51,7 @@ def _same_steps(a: list[Step], b: list[Step]) -> None:
     assert len(a) == len(b)
     for sa, sb in zip(a, b, strict=True):
         for f in dataclasses.fields(Step):
-            if f.name in ("inference_s", "inquiry_s"):
+            if f.name in ("inference_s", "inquiry_s", "plan_s", "plan_cpu_s", "step_cpu_s"):
                 continue
             va, vb = getattr(sa, f.name), getattr(sb, f.name)
             if isinstance(va, np.ndarray):
