@@ -308,3 +308,33 @@ def test_ii_bench_plan_prints_the_extension_figures_and_refuses_a_bad_depth(tmp_
     p = subprocess.run([*ii, "bench", "plan", "--depth", "1"], capture_output=True, text=True,
                        timeout=60)
     assert p.returncode == 2 and p.stderr.strip() == "ii bench plan: --depth must be 2 to 6, got 1"
+
+
+def test_a_footprint_reading_branches_on_three_equally_probable_classes() -> None:
+    from ground.science.models import Levels
+    from ground.science.sensor import SensorModel
+
+    model = make_model("circle", sensor=SensorModel.from_levels(Levels(), psf_fwhm=2.0))
+    sc = _posterior(model)
+    pts = np.array([(x, y) for x in range(1, 20, 3) for y in range(1, 30, 3)], float)
+    nodes = grow(model, sc, Data.empty(), [Skeleton(None, 10.0, 15.0, -1, 0, None)], depth=2,
+                 choose=_grid_chooser(pts), tolerances=np.full(3, 0.25), n=0,
+                 max_measurements=200)
+    assert len(nodes[0].bounds) == 2 and len(nodes) == 4
+    assert sorted(n.branch for n in nodes[1:]) == [0, 1, 2]
+    np.testing.assert_allclose([n.reach for n in nodes[1:]], 1 / 3, atol=1e-6)
+
+
+def test_a_planned_mission_with_a_sensor_model_plans_with_its_criterion() -> None:
+    from ground.science.models import Levels
+    from ground.science.sensor import SensorModel
+
+    scene = simulated_scene("circle", (11.0, 16.0, 4.5), Levels(), psf_fwhm=2.0)
+    cfg = dataclasses.replace(CFG, plan_depth=2, max_measurements=4,
+                              sensor=SensorModel.from_levels(Levels(), psf_fwhm=2.0))
+    rec = StepRecorder()
+    res = run_mission(cfg, SceneSource(scene, seed=4), [rec])
+    assert res.n_measurements == 4
+    plans = [s.plan for s in rec.steps if s.plan is not None]
+    assert plans and all(len(p.nodes[0].bounds) == 2 for p in plans)
+    assert all(s.criterion == "information" for s in rec.steps if s.plan is not None)
