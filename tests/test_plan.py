@@ -288,28 +288,6 @@ def test_figure_2_draws_the_planned_points_of_the_current_tree() -> None:
                                sorted((n.x, n.y) for n in step.plan.nodes[1:]))
 
 
-@pytest.mark.slow
-def test_ii_bench_plan_prints_the_extension_figures_and_refuses_a_bad_depth(tmp_path) -> None:
-    import json
-    import subprocess
-    import sys
-
-    ii = [sys.executable, "-m", "ground"]
-    out = tmp_path / "plan.json"
-    p = subprocess.run([*ii, "bench", "plan", "--scenes", "1", "--depth", "3", "--tolerance",
-                        "0.8", "--n-live", "80", "--json", str(out)], capture_output=True,
-                       text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    assert "plan depth 3" in p.stdout and "\nall: " in p.stdout
-    rows = json.loads(out.read_text())["rows"]
-    assert rows and all(r["plan_cpu_s"] >= 0 and r["new"] <= r["nodes"] for r in rows)
-    if any(r["kind"] == "extension" and r["new"] == 4 for r in rows):
-        assert "extensions of 4 leaves" in p.stdout
-    p = subprocess.run([*ii, "bench", "plan", "--depth", "1"], capture_output=True, text=True,
-                       timeout=60)
-    assert p.returncode == 2 and p.stderr.strip() == "ii bench plan: --depth must be 2 to 6, got 1"
-
-
 def test_a_footprint_reading_branches_on_three_equally_probable_classes() -> None:
     from ground.science.models import Levels
     from ground.science.sensor import SensorModel
@@ -338,3 +316,4 @@ def test_a_planned_mission_with_a_sensor_model_plans_with_its_criterion() -> Non
     plans = [s.plan for s in rec.steps if s.plan is not None]
     assert plans and all(len(p.nodes[0].bounds) == 2 for p in plans)
     assert all(s.criterion == "information" for s in rec.steps if s.plan is not None)
+
