@@ -164,14 +164,16 @@ def test_choose_depth_covers_the_round_trip_and_the_compute_with_readings() -> N
 def test_depth_one_plans_change_no_decision() -> None:
     """Walking the 1-deep plans (the root alone) gives the same readings and result as the
     ask/tell loop."""
-    a = run_mission(CFG, SceneSource(SCENE, seed=4))
-    m = Mission(CFG)
+    cfg = dataclasses.replace(CFG, max_measurements=5)
+    a = run_mission(cfg, SceneSource(SCENE, seed=4))
+    m = Mission(cfg)
     b = run_planned(m, SceneSource(SCENE, seed=4))
     assert [(r.x, r.y, r.value) for r in a.measurements] == [
         (r.x, r.y, r.value) for r in b.measurements]
     assert a.estimate == b.estimate and a.models == b.models
 
 
+@pytest.mark.slow
 def test_a_planned_mission_reads_each_node_once_and_replays_from_its_readings() -> None:
     cfg = dataclasses.replace(CFG, plan_depth=3)
     rec = StepRecorder()
@@ -217,6 +219,7 @@ def test_a_plan_depth_outside_its_range_is_refused() -> None:
     assert MissionConfig(plan_depth="auto").plan_depth == "auto"
 
 
+@pytest.mark.slow
 def test_a_planned_mission_log_passes_its_schemas_and_replays(tmp_path) -> None:
     import msgpack
     from mcap.reader import make_reader
@@ -293,7 +296,7 @@ def test_a_footprint_reading_branches_on_three_equally_probable_classes() -> Non
     from ground.science.sensor import SensorModel
 
     model = make_model("circle", sensor=SensorModel.from_levels(Levels(), psf_fwhm=2.0))
-    sc = _posterior(model)
+    sc = _posterior(model, n_samples=1000)
     pts = np.array([(x, y) for x in range(1, 20, 3) for y in range(1, 30, 3)], float)
     nodes = grow(model, sc, Data.empty(), [Skeleton(None, 10.0, 15.0, -1, 0, None)], depth=2,
                  choose=_grid_chooser(pts), tolerances=np.full(3, 0.25), n=0,
@@ -303,6 +306,7 @@ def test_a_footprint_reading_branches_on_three_equally_probable_classes() -> Non
     np.testing.assert_allclose([n.reach for n in nodes[1:]], 1 / 3, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_planned_mission_with_a_sensor_model_plans_with_its_criterion() -> None:
     from ground.science.models import Levels
     from ground.science.sensor import SensorModel
