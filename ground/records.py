@@ -123,6 +123,8 @@ reweighted on the path is below this many tolerances: the ground's full inferenc
 confirms stops from ``CONFIRM_MARGIN`` tolerances on, decides there."""
 PLAN_MIN_BRANCH = 1e-3
 """A branch the walk reaches with a smaller predicted probability gets no node."""
+LOOKAHEAD = 0
+"""Candidate points the two-step lookahead compares (0: the one-step choice, the default)."""
 BOUNDARY_Z = 3.0
 """The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
 posterior sds from it (``ground.science.check``)."""
@@ -324,6 +326,8 @@ class MissionConfigRecord(TypedDict):
     #: Readings planned ahead (1 to ``PLAN_MAX_DEPTH``) or ``"auto"`` (configs before issue 13
     #: have no such field: 1).
     plan_depth: NotRequired[int | str]
+    #: Candidates the two-step lookahead compares (0: one-step; configs before have none).
+    lookahead: NotRequired[int]
 
 
 # =============================================================================================

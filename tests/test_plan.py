@@ -217,6 +217,10 @@ def test_a_plan_depth_outside_its_range_is_refused() -> None:
     with pytest.raises(ValueError, match="plan_depth"):
         MissionConfig(plan_depth="deep")
     assert MissionConfig(plan_depth="auto").plan_depth == "auto"
+    with pytest.raises(ValueError, match="lookahead"):
+        MissionConfig(lookahead=-1)
+    cfg = MissionConfig(plan_depth=3, lookahead=4)
+    assert MissionConfig.from_dict(cfg.to_dict()) == cfg
 
 
 @pytest.mark.slow
@@ -321,3 +325,23 @@ def test_a_planned_mission_with_a_sensor_model_plans_with_its_criterion() -> Non
     assert plans and all(len(p.nodes[0].bounds) == 2 for p in plans)
     assert all(s.criterion == "information" for s in rec.steps if s.plan is not None)
 
+
+
+def test_two_step_lookahead_prefers_the_root_whose_follow_up_tells_more() -> None:
+    """Two candidates with the same information: the one whose outcomes leave a better
+    follow-up wins, and the totals add the follow-ups' information weighted by the outcome
+    probabilities."""
+    from ground.science.plan import lookahead_choice
+
+    model = make_model("circle")
+    sc = _posterior(model, n_samples=2000)
+    follow = {"a": 0.5, "b": 0.1}
+
+    def choose(scoring, data, n):
+        first = "a" if data.x[-1] < 10 else "b"
+        return Choice(1.0, 1.0, None, follow[first])
+
+    cands = [Choice(15.0, 15.0, None, 0.6), Choice(5.0, 15.0, None, 0.6)]
+    best, totals = lookahead_choice(model, sc, Data.empty(), cands, choose=choose, n=0)
+    assert best == 1
+    np.testing.assert_allclose(totals, [0.6 + 0.1, 0.6 + 0.5], atol=2e-3)

@@ -17,6 +17,9 @@ same scenes with the same sensor noise sequence, until every parameter's posteri
   plans walked by the in-process edge emulator to their leaves before the ground hears of any
   reading (the outage, worst case); ``ours-d4-lag1``: the same edge telling every reading
   before it goes on (the plan kept and extended while the full posterior agrees with it).
+* ``ours-look2``: ``ours`` choosing each point by two-step lookahead among its 4 best
+  candidates (the expected information of the reading and of the best follow-up for each
+  outcome; optional part of issue 13).
 * ``random``: readings at uniformly random points of the field.  Inference is run only on a
   geometric schedule of reading counts and then bisected, so the reported count is the first
   count on that search at which the posterior meets the tolerance.
@@ -91,8 +94,11 @@ ADAPTIVE: dict[str, InquiryConfig] = {
                            refine_levels=0, search_spacing_cm=None),
     "ours-d4": InquiryConfig(),
     "ours-d4-lag1": InquiryConfig(),
+    "ours-look2": InquiryConfig(),
 }
 PLANNED: dict[str, tuple[int, int | None]] = {"ours-d4": (4, None), "ours-d4-lag1": (4, 1)}
+LOOKAHEADS: dict[str, int] = {"ours-look2": 4}
+"""Strategies that choose each point by two-step lookahead among this many candidates."""
 """Strategies that plan ahead (issue 13): (plan depth, the emulated edge's readings per ground
 update, None: the whole path a plan holds, the outage case; see
 :func:`ground.mission.loop.run_planned`)."""
@@ -216,7 +222,8 @@ def run_adaptive(name: str, scene: Any, i: int, seed: int, config: MeasurementsB
                         tolerance_cm=config.tolerance_cm,
                         max_measurements=config.max_measurements, seed=seed,
                         n_live=config.n_live, inquiry=ADAPTIVE[name],
-                        compare_models=(config.model,), plan_depth=depth)
+                        compare_models=(config.model,), plan_depth=depth,
+                        lookahead=LOOKAHEADS.get(name, 0))
     res = run_mission(cfg, SceneSource(scene, seed=seed), edge_lag=lag)
     truth = list(scene.shape.params)
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))

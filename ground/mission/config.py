@@ -16,6 +16,7 @@ from ground.records import (
     CONFIRM_MARGIN,
     CONFIRM_N_LIVE,
     DECIDE_MODELS,
+    LOOKAHEAD,
     MAX_MEASUREMENTS,
     MISFIT_ALPHA,
     MODEL,
@@ -115,6 +116,10 @@ class MissionConfig:
         the next after it, ``plan_depth`` levels deep), or ``"auto"``: 1 until the remote
         runtime measures the link (:meth:`ground.mission.loop.Mission.set_plan_depth`).  1 is the
         mission of one reading per round trip, decisions unchanged.
+    lookahead: 0 (default) chooses each point by one step of the criterion; k > 0 compares the
+        k best candidates by two-step lookahead (the expected information of the reading and of
+        the best follow-up for each of its outcomes, :func:`ground.science.plan.
+        lookahead_choice`; the point sensor with known levels only).
     """
 
     model: str = MODEL
@@ -141,8 +146,13 @@ class MissionConfig:
     misfit_alpha: float = MISFIT_ALPHA
     prior: dict[str, tuple[float, float]] = dfield(default_factory=dict)
     plan_depth: int | str = PLAN_DEPTH
+    lookahead: int = LOOKAHEAD
 
     def __post_init__(self) -> None:
+        if isinstance(self.lookahead, bool) or not (isinstance(self.lookahead, int)
+                                                    and 0 <= self.lookahead <= 50):
+            raise ValueError(f"mission: lookahead must be 0 to 50 candidates, got "
+                             f"{self.lookahead!r}")
         if self.plan_depth != PLAN_DEPTH_AUTO and not (
                 isinstance(self.plan_depth, int) and not isinstance(self.plan_depth, bool)
                 and 1 <= self.plan_depth <= PLAN_MAX_DEPTH):
@@ -225,6 +235,7 @@ class MissionConfig:
             "misfit_alpha": float(self.misfit_alpha),
             "prior": {k: [float(lo), float(hi)] for k, (lo, hi) in self.prior.items()},
             "plan_depth": self.plan_depth,
+            "lookahead": int(self.lookahead),
         }
 
     @classmethod

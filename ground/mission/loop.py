@@ -118,6 +118,7 @@ from ground.science.plan import (
     PlanTree,
     Skeleton,
     grow,
+    lookahead_choice,
     node_class_probabilities,
     reading_classes,
 )
@@ -133,6 +134,7 @@ PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
 PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
+PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 CHECK_POINTS = 2000
 """Heaviest weighted posterior points the model check averages over."""
@@ -723,15 +725,32 @@ class Mission:
                          tree.nodes[i].known_f, info if j == 0 else tree.nodes[i].information)
                 for j, i in enumerate(sub)]
 
-    def _chooser(self, model: Model, tol: np.ndarray, sensed: bool) -> Chooser:
+    def _look_ahead(self, model: Model, scoring: ScoringSet, data: Data, tol: np.ndarray, n: int,
+                    choice: Decision) -> Decision:
+        """The step's choice re-made by two-step lookahead among its ``config.lookahead`` best
+        candidates by score (distinct points; the entropy floor of the variance criterion kept)
+        (:func:`ground.science.plan.lookahead_choice`)."""
+        floor = self.config.inquiry.entropy_floor if choice.criterion == "variance" else 0.0
+        ok = choice.information >= floor * choice.max_information
+        order = [int(i) for i in np.argsort(np.where(ok, choice.score, -np.inf))[::-1]
+                 if ok[i]][: self.config.lookahead]
+        cands = [Choice(float(choice.x[i]), float(choice.y[i]), None,
+                        float(choice.information[i])) for i in order]
+        best, _ = lookahead_choice(model, scoring, data, cands,
+                                   choose=self._chooser(model, tol, False, purpose=PURPOSE_LOOK),
+                                   n=n)
+        return dataclasses.replace(choice, index=order[best])
+
+    def _chooser(self, model: Model, tol: np.ndarray, sensed: bool, *,
+                 purpose: int = PURPOSE_PLAN) -> Chooser:
         """The step's criterion for the nodes below a plan's root (its own random stream per
-        node: ``default_rng([seed, n, PURPOSE_PLAN, k])``)."""
+        node: ``default_rng([seed, n, purpose, k])``, ``PURPOSE_PLAN`` by default)."""
         config = self.config
         iq = config.inquiry
         count = itertools.count()
 
         def choose(scoring: ScoringSet, data: Data, n: int) -> Choice | None:
-            rng = np.random.default_rng([int(config.seed), int(n), PURPOSE_PLAN, next(count)])
+            rng = np.random.default_rng([int(config.seed), int(n), purpose, next(count)])
             ctx = CostContext(position=(float(data.x[-1]), float(data.y[-1])) if len(data)
                               else None, n=n)
             if sensed:
@@ -891,6 +910,8 @@ class Mission:
             if choice.max_information < config.inquiry.min_information:
                 decision = StopDecision(True, False, "uninformative")
                 final = True
+            elif config.lookahead:
+                choice = self._look_ahead(model, scoring, fdata, tol, n, choice)
         t2 = time.perf_counter()
         deciding = (decision.converged and config.decide_models > 0 and bool(other_models)
                     and not sensed)

@@ -315,6 +315,37 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
     return out
 
 
+def lookahead_choice(model: Model, scoring: ScoringSet, data: Data,
+                     candidates: Sequence[Choice], *, choose: Chooser, n: int,
+                     min_branch: float = 1e-3) -> tuple[int, list[float]]:
+    """Two-step lookahead: the candidate root whose reading, followed by the best next reading
+    for its outcome, expects the most information (nats): ``I(root) + sum_c P(c) I(best
+    follow-up | c)``, each follow-up chosen by ``choose`` on the samples reweighted by
+    ``P(c | theta)`` (outcomes less probable than ``min_branch`` count 0).  Returns the index of
+    the best candidate and every candidate's two-step information.  Cost: one ``choose`` per
+    candidate and outcome class."""
+    if not candidates:
+        raise ValueError("lookahead: no candidate")
+    theta = np.asarray(scoring.theta)
+    w = np.asarray(scoring.weights, dtype=float)
+    totals = []
+    for cand in candidates:
+        _, prob = reading_classes(model, theta, w, cand.x, cand.y, cand.known_f)
+        path = data.append(cand.x, cand.y, 0.0, cand.known_f)
+        total = float(cand.information)
+        for c in range(prob.shape[1]):
+            wc = w * prob[:, c]
+            pc = float(wc.sum())
+            if pc < min_branch:
+                continue
+            keep = wc > PRUNE_WEIGHT * pc
+            picked = choose(ScoringSet(theta[keep], wc[keep] / wc[keep].sum(), scoring.source),
+                            path, n + 1)
+            total += pc * (0.0 if picked is None else float(picked.information))
+        totals.append(total)
+    return int(np.argmax(totals)), totals
+
+
 def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: int) -> int:
     """Plan depth that keeps the edge busy while a reading goes to the ground, is thought about
     and its plan comes back: ``1 + ceil((rtt_s + compute_s) / move_s)`` readings ahead (rtt_s:
@@ -334,5 +365,5 @@ def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: in
 
 
 __all__ = ["Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton", "choose_depth",
-           "class_probabilities", "grow", "node_class_probabilities", "predictive_bounds",
-           "reading_classes"]
+           "class_probabilities", "grow", "lookahead_choice", "node_class_probabilities",
+           "predictive_bounds", "reading_classes"]
