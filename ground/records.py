@@ -106,6 +106,25 @@ K_HYPOTHESES = 150
 """K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
 MISFIT_ALPHA = 0.05
 """False-alarm budget of the model check over a whole mission (``ground.science.check``)."""
+PLAN_DEPTH = 1
+"""Readings a contingent plan holds along each branch (1: one reading per round trip, the
+behaviour before issue 13)."""
+PLAN_DEPTH_AUTO = "auto"
+"""``--plan-depth auto``: the depth from the measured round trip, move and compute times."""
+PLAN_MAX_DEPTH = 6
+"""Deepest plan the mission makes (a binary tree of 63 nodes at most)."""
+PLAN_KEEP = 0.85
+"""The next planned node is kept (its subtree extended rather than replaced) when its expected
+information under the full posterior is at least this fraction of the best candidate's (the
+variance criterion's own floor, ``InquiryConfig.entropy_floor``)."""
+PLAN_STOP_MARGIN = 1.1
+"""A plan branch ends (the edge waits for the ground) when every sd of the posterior
+reweighted on the path is below this many tolerances: the ground's full inference, which
+confirms stops from ``CONFIRM_MARGIN`` tolerances on, decides there."""
+PLAN_MIN_BRANCH = 1e-3
+"""A branch the walk reaches with a smaller predicted probability gets no node."""
+LOOKAHEAD = 0
+"""Candidate points the two-step lookahead compares (0: the one-step choice, the default)."""
 BOUNDARY_Z = 3.0
 """The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
 posterior sds from it (``ground.science.check``)."""
@@ -172,6 +191,9 @@ TOPIC_ENTROPY = "/display/entropy"
 """Grid: entropy of the predicted reading over the candidate lattice (float32 ``entropy``)."""
 TOPIC_ENTROPY_POINTS = "/display/entropy_points"
 """SceneUpdate: the entropy of candidates off a lattice, as coloured cubes."""
+TOPIC_PLAN = "/display/plan"
+"""SceneUpdate: the contingent plan of the step (its nodes, the root first, and the branches
+from each node to its children)."""
 TOPIC_ARM = "/display/arm"
 """FrameTransforms: ``field`` -> ``sensor`` at the point of the last reading."""
 TOPIC_JOINTS = "/display/joints"
@@ -182,7 +204,7 @@ TOPIC_PLOT_POSTERIOR = "/plot/posterior"
 TOPIC_PLOT_READING = "/plot/reading"
 """:class:`PlotReading` every reading."""
 DISPLAY_TOPICS = (TOPIC_FIELD, TOPIC_TRUTH, TOPIC_HYPOTHESES, TOPIC_READINGS, TOPIC_NEXT,
-                  TOPIC_ENTROPY, TOPIC_ENTROPY_POINTS, TOPIC_ARM, TOPIC_JOINTS,
+                  TOPIC_PLAN, TOPIC_ENTROPY, TOPIC_ENTROPY_POINTS, TOPIC_ARM, TOPIC_JOINTS,
                   TOPIC_PLOT_POSTERIOR, TOPIC_PLOT_READING)
 
 # =============================================================================================
@@ -301,6 +323,11 @@ class MissionConfigRecord(TypedDict):
     mission_id: str | None
     #: The simulated scene carried into logs and figures (None for a real arm).
     scene: SceneRecord | None
+    #: Readings planned ahead (1 to ``PLAN_MAX_DEPTH``) or ``"auto"`` (configs before issue 13
+    #: have no such field: 1).
+    plan_depth: NotRequired[int | str]
+    #: Candidates the two-step lookahead compares (0: one-step; configs before have none).
+    lookahead: NotRequired[int]
 
 
 # =============================================================================================
@@ -338,6 +365,54 @@ class MissionMetadata(TypedDict):
     software_version: str
     #: Start time, ISO 8601 UTC.
     started_utc: str
+
+
+class PlanNodeRecord(TypedDict):
+    """One node of a contingent plan (``ground.science.plan.PlanNode``)."""
+
+    #: Stable id of the node within the mission (the edge's request id is made from it).
+    key: int
+    #: The point, cm.
+    x: float
+    y: float
+    #: Index of the parent node in the plan's nodes (-1: the root).
+    parent: int
+    #: Outcome class of the parent's reading that leads here.
+    branch: int
+    #: Ascending class boundaries of this node's own reading (sensor units).
+    bounds: list[float]
+    #: Level in the tree (0: the root).
+    depth: int
+    #: Predicted probability that the walk reaches this node from the root.
+    reach: float
+    #: Mean and sd of the reweighted posterior this node was chosen with (model units).
+    mean: list[float]
+    sd: list[float]
+    #: White fraction of the calibration patch at the node (None: on the field).
+    known_f: float | None
+    #: Expected information of the node's reading, nats.
+    information: float
+
+
+class PlanRecord(TypedDict):
+    """A contingent plan (``ground.science.plan.PlanTree``)."""
+
+    #: Nodes, parents before children; ``nodes[0]`` is the root, the step's ``chosen`` point.
+    nodes: list[PlanNodeRecord]
+    #: Plan version (1, 2, ... within a mission).
+    version: int
+    #: Readings the root's posterior was conditioned on.
+    n: int
+
+
+class ReweightedRecord(TypedDict):
+    """The posterior a plan predicted for a step: its samples reweighted by the outcome
+    classes of the readings told since (model units)."""
+
+    #: Readings reweighted on.
+    readings: int
+    mean: list[float]
+    sd: list[float]
 
 
 class StepRecord(TypedDict):
@@ -388,6 +463,16 @@ class StepRecord(TypedDict):
     #: Compute time of this step's inference and inquiry, s.
     inference_s: float
     inquiry_s: float
+    #: The contingent plan this step made (``plan_depth`` > 1), else None (logs before issue
+    #: 13 have no plan fields).
+    plan: NotRequired[PlanRecord | None]
+    #: Its compute time, wall clock and CPU, s.
+    plan_s: NotRequired[float]
+    plan_cpu_s: NotRequired[float]
+    #: CPU time of this step's inference and inquiry (the plan not included), s.
+    step_cpu_s: NotRequired[float]
+    #: The plan's prediction of this step's posterior (None without a plan).
+    reweighted: NotRequired[ReweightedRecord | None]
 
 
 class ReadingRecord(TypedDict):
@@ -404,7 +489,8 @@ class ReadingRecord(TypedDict):
     requested_x: float | None
     requested_y: float | None
     #: What else the source knows (request id, joint angles in degrees, ...); a reading of a
-    #: calibration patch has ``calibration: true`` and ``patch: "white"|"black"``.
+    #: calibration patch has ``calibration: true`` and ``patch: "white"|"black"``; a reading of
+    #: a plan node ``plan_node`` (its key) and ``plan_version`` (the plan it came from).
     extras: dict[str, Any]
 
 
@@ -673,3 +759,20 @@ def reading_point(r: Mapping[str, Any]) -> tuple[float, float]:
             return float(r[kx]), float(r[ky])
     raise ValueError(f"mission log: reading {r.get('n')} has no point (x, y)")
 
+
+def plan_nodes(step: Any) -> list[tuple[float, float, int, float]]:
+    """The nodes of a step's contingent plan as ``(x_cm, y_cm, parent index, reach)`` (parent
+    -1 for the root; reach: predicted probability that the walk gets there), from a
+    :class:`StepRecord` or a ``ground.mission.loop.Step``; [] when the step made no plan."""
+    plan = step.get("plan") if isinstance(step, Mapping) else getattr(step, "plan", None)
+    if not plan:
+        return []
+    nodes = plan.get("nodes", ()) if isinstance(plan, Mapping) else getattr(plan, "nodes", ())
+    out = []
+    for n in nodes:
+        d = n if isinstance(n, Mapping) else {k: getattr(n, k, None)
+                                              for k in ("x", "y", "parent", "reach")}
+        reach = d.get("reach")
+        out.append((float(d["x"]), float(d["y"]), int(d["parent"]),
+                    1.0 if reach is None else float(reach)))
+    return out
