@@ -29,7 +29,10 @@ Rules:
 * :class:`~protocol.messages.Abort` drops the queued requests of a mission (answered
   ``aborted``) and homes the arm; with ``emergency=True`` it halts the motors at once, latches
   the STOPPED state (journaled, so it survives restarts) and refuses everything until
-  :class:`~protocol.messages.Reset`.
+  :class:`~protocol.messages.Reset`;
+* a :class:`~protocol.messages.Plan` (on the measure channel) is checked node by node and, once
+  accepted and journaled, walked by the worker whenever nothing else is queued: see
+  :mod:`edge.plans` for the walking, replacement, staleness and recovery rules.
 
 Lengths cm, angles degrees, times seconds (Unix time for timestamps).
 """
@@ -46,6 +49,7 @@ from collections.abc import Callable, Sequence
 
 from edge.driver import Driver, DriverError, EmergencyStopped
 from edge.journal import Accepted, Journal, JournalWriteError
+from edge.plans import JournalReadings, check_plan
 from protocol import errors
 from protocol.kinematics import Kinematics, UnreachableError
 from protocol.messages import (
@@ -57,6 +61,7 @@ from protocol.messages import (
     MissionStart,
     MissionStop,
     Motion,
+    Plan,
     Reading,
     Reason,
     Rejection,
@@ -64,13 +69,15 @@ from protocol.messages import (
     Sequencer,
     Status,
     decode,
+    encode,
     request_id_of,
 )
+from protocol.plans import next_node
 
 log = logging.getLogger("edge.executor")
 
 CHANNEL_KINDS: dict[str, tuple[type[Message], ...]] = {
-    "measure": (MeasureRequest, MeasureBatch),
+    "measure": (MeasureRequest, MeasureBatch, Plan),
     "mission": (MissionStart, MissionStop),
     "abort": (Abort, Reset),
 }
@@ -183,6 +190,7 @@ class Executor:
         self._storage_problem: str | None = None
         self._estop_mem: bool | None = None  # latch not yet journaled (write failed)
         self._aborted_mem: dict[str, bool] = {}  # mission aborts not yet journaled
+        self._plans: dict[str, Plan] = {}  # mission -> its accepted plan being walked
         self.rejected = 0
         """Commands rejected so far (any reason)."""
         self.storage_errors = 0
@@ -201,6 +209,13 @@ class Executor:
             if self._running:
                 return
             self.driver.sync_readings(self.journal.n_readings)
+            for mission in list(self.journal.plans):
+                cur = self.journal.plan_of(mission)
+                if cur is not None:
+                    plan = decode(cur[1], Plan)
+                    self._plans[mission] = plan  # type: ignore[assignment]
+                    log.info("reloaded plan version %d of mission %r from the journal",
+                             cur[0], mission)
             pending = self.journal.pending()
             if self._stopped():
                 self.driver.emergency_stop()
@@ -236,7 +251,8 @@ class Executor:
         timeout."""
         deadline = time.monotonic() + timeout
         with self._cv:
-            while self._queue or self._current is not None or self._unwritten:
+            while (self._queue or self._current is not None or self._unwritten
+                   or self._plan_candidate() is not None):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -283,7 +299,7 @@ class Executor:
                 state = EdgeState.STOPPING if self._thread is not None else EdgeState.STARTING
             elif self._storage_problem is not None:
                 state = EdgeState.UNHEALTHY
-            elif self._queue or self._current is not None:
+            elif self._queue or self._current is not None or self._plan_candidate():
                 state = EdgeState.BUSY
             else:
                 state = EdgeState.IDLE
@@ -448,6 +464,8 @@ class Executor:
         if isinstance(msg, MeasureRequest | MeasureBatch):
             for t in msg.targets():
                 self._on_target(t.request_id, t.x, t.y, msg.mission, msg.motion)
+        elif isinstance(msg, Plan):
+            self._on_plan(msg)
         elif isinstance(msg, Abort):
             self._on_abort(msg)
         elif isinstance(msg, Reset):
@@ -460,6 +478,7 @@ class Executor:
             self.publish_status()
         elif isinstance(msg, MissionStop):
             with self._cv:
+                self._end_plans(msg.mission, "stop")
                 self._queue.append(_HOME)
                 self._cv.notify_all()
             log.info("mission %r stopped", msg.mission)
@@ -533,19 +552,9 @@ class Executor:
             if self._aborted(mission):
                 self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
                 return
-            (x0, x1), (y0, y1) = self.field
-            on_patch = any(math.hypot(x - px, y - py) <= pr for px, py, pr in self.patches)
-            if not (x0 <= x <= x1 and y0 <= y <= y1) and not on_patch:
-                self._refuse_target(
-                    rid, mission, (x, y), motion_s, Reason.OFF_FIELD,
-                    f"target ({x:g}, {y:g}) cm is outside the field "
-                    f"[{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] cm",
-                )
-                return
-            try:
-                self.kinematics.inverse(x, y)
-            except UnreachableError as exc:
-                self._refuse_target(rid, mission, (x, y), motion_s, exc.reason, str(exc))
+            problem = self._target_problem(x, y)
+            if problem is not None:
+                self._refuse_target(rid, mission, (x, y), motion_s, *problem)
                 return
             if len(self._queued_ids) + len(self._unwritten_ids) >= self.max_queue:
                 self._reject(rid, Reason.QUEUE_FULL, f"{self.max_queue} requests waiting", mission)
@@ -560,6 +569,128 @@ class Executor:
             self._queue.append(acc)
             self._queued_ids.add(rid)
             self._cv.notify_all()
+
+    def _target_problem(self, x: float, y: float) -> tuple[Reason, str] | None:
+        """Why the target (x, y) cm cannot be measured (off the field and every patch, out of
+        the arm's reach), or None."""
+        (x0, x1), (y0, y1) = self.field
+        on_patch = any(math.hypot(x - px, y - py) <= pr for px, py, pr in self.patches)
+        if not (x0 <= x <= x1 and y0 <= y <= y1) and not on_patch:
+            return (Reason.OFF_FIELD, f"target ({x:g}, {y:g}) cm is outside the field "
+                    f"[{x0:g}, {x1:g}] x [{y0:g}, {y1:g}] cm")
+        try:
+            self.kinematics.inverse(x, y)
+        except UnreachableError as exc:
+            return exc.reason, str(exc)
+        return None
+
+    # ------------------------------------------------------------------ plans
+
+    def _on_plan(self, plan: Plan) -> None:
+        """Check, journal and adopt a contingent plan (see :mod:`edge.plans`)."""
+        rid, mission = plan.request_id, plan.mission
+        with self._cv:
+            current = self._plans.get(mission)
+            if current is not None and current.request_id == rid and \
+                    current.version == plan.version:
+                log.info("duplicate of the accepted plan %s (version %d) ignored", rid,
+                         plan.version)
+                return
+            if self.journal.known(rid):  # a plan id answered before (stale), or reused
+                answer = self.journal.answer_of(rid)
+                if answer is not None:
+                    self._publish(dataclasses.replace(answer, replay=True))
+                else:
+                    self._conflict(rid, mission, "a measure request")
+                return
+            if self._stopped():
+                self._reject(rid, Reason.STOPPED, "emergency stop latched; send reset", mission)
+                return
+            if self._aborted(mission):
+                self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
+                return
+            accepted = self.journal.plan_version(mission)
+            if plan.version <= accepted:
+                rej = self.sequencer.stamp(Rejection(
+                    mission=mission, request_id=rid, reason=Reason.STALE_PLAN,
+                    message=f"plan {rid} version {plan.version} is not above the accepted "
+                            f"version {accepted} of mission {mission!r}; accepted={accepted}"))
+                self.rejected += 1
+                log.warning("rejecting %s: stale_plan (version %d <= %d)", rid, plan.version,
+                            accepted)
+                try:
+                    self.journal.answer(rej)
+                except JournalWriteError as exc:
+                    log.warning("stale plan %s not journaled: %s", rid, exc)
+                self._send(rej)
+                return
+            problem = check_plan(plan, self.journal, self._target_problem)
+            if problem is not None:
+                self._reject(rid, problem[0], problem[1], mission)
+                return
+            try:
+                self.journal.plan(mission, plan.version, encode(plan))
+            except JournalWriteError as exc:
+                self._storage_failed(exc, None)
+                self._reject(rid, Reason.STORAGE_ERROR, f"the edge cannot write its journal "
+                             f"({exc}); send the plan again", mission)
+                return
+            self._storage_ok()
+            self._plans[mission] = plan
+            log.info("plan %s version %d of mission %r accepted (%d nodes)", rid, plan.version,
+                     mission, len(plan.nodes))
+            self._cv.notify_all()
+        self.publish_status()
+
+    def _end_plans(self, mission: str, why: str) -> None:
+        """Called with the lock held: walk no further in ``mission``'s plan ('' = every
+        mission's), journaled so a restart does not resume it."""
+        for m in [m for m in self._plans if not mission or m == mission]:
+            try:
+                self.journal.end_plan(m, why)
+            except JournalWriteError as exc:  # not resumed in memory; resumed after a restart
+                log.error("the end of mission %r's plan not journaled: %s", m, exc)
+            del self._plans[m]
+            log.info("plan of mission %r ended (%s)", m, why)
+
+    def _plan_candidate(self) -> tuple[str, Plan, int] | None:
+        """Called with the lock held: the (mission, plan, node index) the worker would execute
+        next, or None (nothing to walk, the walk waits, or the edge is stopped)."""
+        if self._stopped() or not self._plans:
+            return None
+        readings = JournalReadings(self.journal)
+        for mission, plan in self._plans.items():
+            if self._aborted(mission):
+                continue
+            i = next_node(plan, readings)
+            if i is None:
+                continue
+            rid = plan.nodes[i].request_id
+            if self.journal.known(rid) or rid in self._queued_ids or rid == self._current:
+                continue  # answered by a rejection (the walk waits), or running already
+            return mission, plan, i
+        return None
+
+    def _plan_next(self) -> Accepted | None:
+        """Called with the lock held by the idle worker: journal the next node of a plan as
+        accepted (with why) and return it, or None."""
+        found = self._plan_candidate()
+        if found is None:
+            return None
+        mission, plan, i = found
+        node = plan.nodes[i]
+        acc = Accepted(node.request_id, mission, float(node.x), float(node.y),
+                       plan.motion.value, time.time(), plan.version, i, node.parent,
+                       node.branch if node.parent >= 0 else -1)
+        try:
+            self.journal.accept(acc)
+        except JournalWriteError as exc:  # tried again at the worker's next wake-up
+            self._storage_failed(exc, None)
+            return None
+        self._storage_ok()
+        log.info("plan version %d node %d (%s): parent %d read class %d", plan.version, i,
+                 node.request_id, node.parent, acc.branch)
+        return acc
 
     def _refuse_target(self, rid: str, mission: str, target: tuple[float, float], motion: str,
                        reason: Reason, text: str) -> None:
@@ -642,11 +773,13 @@ class Executor:
             if msg.emergency:
                 self.driver.emergency_stop()
                 self._set_estop(True)
+                self._end_plans("", "estop")
                 n = self._drop_queued("", "emergency stop")
                 log.error("EMERGENCY STOP (%s); %d queued request(s) dropped", msg.message, n)
             else:
                 if msg.mission:
                     self._set_aborted(msg.mission, True)
+                self._end_plans(msg.mission, "abort")
                 n = self._drop_queued(msg.mission, f"mission aborted: {msg.message}".strip(": "))
                 self._queue.append(_HOME)
                 log.warning("abort of mission %r: %d queued request(s) dropped", msg.mission, n)
@@ -671,6 +804,11 @@ class Executor:
         while True:
             with self._cv:
                 while self._running and not self._queue and not self._retry_due():
+                    node = self._plan_next()
+                    if node is not None:  # taken at once: a plan node is never queued ahead
+                        self._queue.append(node)
+                        self._queued_ids.add(node.request_id)
+                        break
                     wait = 0.5
                     if self._unwritten:
                         wait = min(wait, max(0.0, self._next_retry - time.monotonic()))
@@ -772,6 +910,7 @@ class Executor:
                 t_received=acc.t_received,
                 t_read=t_read,
                 motion=Motion(acc.motion),
+                plan_version=acc.plan_version,
             )
         except errors.ProtocolError as exc:  # e.g. a sensor value outside the reading range
             self._answer_rejection(acc, Reason.DRIVER_ERROR, f"reading out of range: {exc}")

@@ -57,7 +57,7 @@ MAX_RECORD = 1 << 20
 JOURNAL_VERSION = 1
 RECORD_TYPES = frozenset(
     {"header", "accepted", "started", "answer", "estop", "abort", "unabort", "conflict",
-     "new_journal"}
+     "new_journal", "plan", "plan_end"}
 )
 
 
@@ -88,7 +88,13 @@ class JournalWriteError(JournalError):
 
 @dataclass(frozen=True)
 class Accepted:
-    """An accepted measure request: id, mission, target (cm), motion, acceptance time (Unix s)."""
+    """An accepted measure request: id, mission, target (cm), motion, acceptance time (Unix s).
+
+    A node of a contingent plan (see :mod:`edge.plans`) also carries why it was executed:
+    ``plan_version`` (0: a plain request), ``node`` (its index in that plan), ``parent`` (the
+    index of the node whose reading led here, -1 for the root) and ``branch`` (that reading's
+    outcome class; -1 for the root).
+    """
 
     request_id: str
     mission: str
@@ -96,6 +102,10 @@ class Accepted:
     y: float
     motion: str
     t_received: float
+    plan_version: int = 0
+    node: int = -1
+    parent: int = -1
+    branch: int = -1
 
 
 # --------------------------------------------------------------------------- scanning
@@ -265,6 +275,12 @@ class Journal:
         self.n_readings = 0
         self.estop = False
         self.aborted_missions: set[str] = set()
+        self.plans: dict[str, tuple[int, bytes]] = {}
+        """Mission -> (version, encoded :class:`~protocol.messages.Plan`) of its newest
+        accepted plan (kept after the plan ended, for the staleness of later ones)."""
+        self.ended_plans: dict[str, int] = {}
+        """Mission -> version of its newest plan that was ended (mission stop, abort, emergency
+        stop): the edge walks no further in it."""
         self.torn_bytes = 0
         """Bytes of a torn last record found and truncated when the file was opened."""
         self.n_records = 0
@@ -331,7 +347,9 @@ class Journal:
             st.acknowledged = float(rec["time"])
         elif t == "accepted":
             acc = Accepted(
-                rec["rid"], rec["mission"], rec["x"], rec["y"], rec["motion"], rec["t_received"]
+                rec["rid"], rec["mission"], rec["x"], rec["y"], rec["motion"], rec["t_received"],
+                int(rec.get("plan_version", 0)), int(rec.get("node", -1)),
+                int(rec.get("parent", -1)), int(rec.get("branch", -1)),
             )
             e = self._entries.setdefault(acc.request_id, _Entry())
             e.accepted = acc
@@ -361,6 +379,10 @@ class Journal:
             self.aborted_missions.add(rec["mission"])
         elif t == "unabort":
             self.aborted_missions.discard(rec["mission"])
+        elif t == "plan":
+            self.plans[rec["mission"]] = (int(rec["version"]), bytes(rec["msg"]))
+        elif t == "plan_end":
+            self.ended_plans[rec["mission"]] = int(rec["version"])
         else:
             raise JournalCorruptError(f"unknown record type {t!r}")
 
@@ -420,17 +442,55 @@ class Journal:
         with self._lock:
             if acc.request_id in self._entries:
                 raise JournalError(f"request {acc.request_id!r} is already in the journal")
-            self._append(
-                {
-                    "t": "accepted",
-                    "rid": acc.request_id,
-                    "mission": acc.mission,
-                    "x": acc.x,
-                    "y": acc.y,
-                    "motion": acc.motion,
-                    "t_received": acc.t_received,
-                }
-            )
+            rec = {
+                "t": "accepted",
+                "rid": acc.request_id,
+                "mission": acc.mission,
+                "x": acc.x,
+                "y": acc.y,
+                "motion": acc.motion,
+                "t_received": acc.t_received,
+            }
+            if acc.plan_version:  # why this node of a plan was executed
+                rec.update(plan_version=acc.plan_version, node=acc.node, parent=acc.parent,
+                           branch=acc.branch)
+            self._append(rec)
+
+    def plan(self, mission: str, version: int, msg: bytes) -> None:
+        """Journal an accepted contingent plan (``msg``: the encoded
+        :class:`~protocol.messages.Plan`) of ``mission``; it replaces the mission's older one."""
+        with self._lock:
+            old = self.plans.get(mission)
+            if old is not None and old[0] >= version:
+                raise JournalError(f"plan version {version} of mission {mission!r} is not above "
+                                   f"the journaled {old[0]}")
+            self._append({"t": "plan", "mission": mission, "version": int(version),
+                          "msg": bytes(msg), "time": time.time()})
+
+    def end_plan(self, mission: str, why: str) -> None:
+        """Journal that the edge walks no further in ``mission``'s current plan (``why``:
+        ``stop``, ``abort``, ``estop``); no-op without one, or if it already ended."""
+        with self._lock:
+            cur = self.plans.get(mission)
+            if cur is None or self.ended_plans.get(mission) == cur[0]:
+                return
+            self._append({"t": "plan_end", "mission": mission, "version": cur[0], "why": why,
+                          "time": time.time()})
+
+    def plan_of(self, mission: str) -> tuple[int, bytes] | None:
+        """(version, encoded plan) of the newest accepted plan of ``mission`` still walked, or
+        None (no plan, or it ended)."""
+        with self._lock:
+            cur = self.plans.get(mission)
+            if cur is None or self.ended_plans.get(mission) == cur[0]:
+                return None
+            return cur
+
+    def plan_version(self, mission: str) -> int:
+        """Version of the newest accepted plan of ``mission`` (0: none)."""
+        with self._lock:
+            cur = self.plans.get(mission)
+            return 0 if cur is None else cur[0]
 
     def start(self, request_id: str) -> int:
         """Journal that the arm is about to move for ``request_id``; returns the attempt number."""

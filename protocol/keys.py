@@ -2,7 +2,7 @@
 
 Layout (``<i>`` is the instrument name, validated against :data:`INSTRUMENT_PATTERN`)::
 
-    ii/<i>/cmd/measure     ground -> edge  MeasureRequest, MeasureBatch
+    ii/<i>/cmd/measure     ground -> edge  MeasureRequest, MeasureBatch, Plan
     ii/<i>/cmd/mission     ground -> edge  MissionStart, MissionStop
     ii/<i>/cmd/abort       ground -> edge  Abort, Reset
     ii/<i>/data/reading    edge -> ground  Reading       (advanced publisher, cached)
@@ -46,6 +46,7 @@ from protocol.messages import (
     Message,
     MissionStart,
     MissionStop,
+    Plan,
     Reading,
     Rejection,
     Reset,
@@ -134,7 +135,7 @@ class Keys:
     def kinds_for(self, key: str) -> tuple[type[Message], ...]:
         """Message classes allowed on ``key`` (empty tuple for keys that carry none)."""
         return {
-            self.cmd_measure: (MeasureRequest, MeasureBatch),
+            self.cmd_measure: (MeasureRequest, MeasureBatch, Plan),
             self.cmd_mission: (MissionStart, MissionStop),
             self.cmd_abort: (Abort, Reset),
             self.data_reading: (Reading,),

@@ -20,6 +20,7 @@ from protocol.messages import (
     MESSAGE_TYPES,
     MeasureBatch,
     MeasureRequest,
+    Plan,
     Reading,
     Reason,
     Rejection,
@@ -357,7 +358,7 @@ def test_keys_layout() -> None:
     assert k.alive_edge == "ii/bench-1/alive/edge"
     assert k.alive_ground == "ii/bench-1/alive/ground"
     assert k.query_journal == "ii/bench-1/query/journal"
-    assert k.kinds_for(k.cmd_measure) == (MeasureRequest, MeasureBatch)
+    assert k.kinds_for(k.cmd_measure) == (MeasureRequest, MeasureBatch, Plan)
     assert keys.instrument_of(k.status) == "bench-1"
 
 
