@@ -27,7 +27,7 @@ from ground.cli.checks import (
 )
 from ground.cli.mission import add_mission_arguments, make_config, make_scene, output_config
 from ground.mission.config import MissionConfig
-from ground.records import EDGE_WAIT_S
+from ground.records import EDGE_WAIT_S, PLAN_DEPTH_AUTO, PLAN_MAX_DEPTH
 from ground.remote.ground import MOTIONS, GroundRuntimeConfig, per_instrument, run_ground
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
@@ -74,6 +74,14 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--stats", metavar="PATH.json", default=None,
                    help="write link statistics (requests, retries, latencies) here")
     r.add_argument("--log-level", default="WARNING", help="Python log level (default WARNING)")
+    r.add_argument("--edge-lag", type=int, default=None, metavar="N",
+                   help="with --plan-depth > 1: hand readings to the mission once N of a plan's "
+                        "walk are in, while the edge walks on (hides the link); default: once the "
+                        "walk leaves the plan (the mission of ii mission --inproc)")
+    if not any(a.dest == "plan_depth" for a in p._actions):  # if the mission options lack it
+        r.add_argument("--plan-depth", default=None, metavar="D|auto",
+                       help=f"readings ahead of each contingent plan, 1 to {PLAN_MAX_DEPTH} or "
+                            "auto (default 1: one reading per round trip)")
 
 
 def instruments(args: argparse.Namespace) -> tuple[str, ...]:
@@ -95,8 +103,19 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
     """The mission of ``--mission-config`` (a :meth:`MissionConfig.to_dict` JSON file), else of
     the mission options, with the scene of ``--scene`` when given (a simulated edge)."""
     if args.mission_config is not None:
-        return MissionConfig.from_dict(json.loads(Path(args.mission_config).read_text()))
-    return make_config(args, make_scene(args) if args.scene is not None else None)
+        config = MissionConfig.from_dict(json.loads(Path(args.mission_config).read_text()))
+    else:
+        config = make_config(args, make_scene(args) if args.scene is not None else None)
+    depth = getattr(args, "plan_depth", None)
+    if depth is not None and config.plan_depth != depth:
+        if depth != PLAN_DEPTH_AUTO:
+            try:
+                depth = int(depth)
+            except ValueError:
+                raise ValueError(f"--plan-depth: expected 1 to {PLAN_MAX_DEPTH} or "
+                                 f"{PLAN_DEPTH_AUTO}, got {depth!r}") from None
+        config = dataclasses.replace(config, plan_depth=depth)
+    return config
 
 
 def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
@@ -108,7 +127,7 @@ def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
         instruments=instruments(args), mission_id=args.mission_id, resume=args.resume,
         retry_s=args.retry, reading_timeout_s=args.reading_timeout, edge_wait_s=args.edge_wait,
         motion=args.motion, stats_path=None if args.stats is None else Path(args.stats),
-        zenoh=z, prog=args.prog_name,
+        edge_lag=args.edge_lag, zenoh=z, prog=args.prog_name,
     )
 
 

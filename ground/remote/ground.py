@@ -41,9 +41,10 @@ from ground.logs.missionlog import new_mission_id
 from ground.logs.writer import LogWriteError
 from ground.mission.auto import run_mission
 from ground.mission.config import MissionConfig
-from ground.mission.loop import StepRecorder
-from ground.records import EDGE_WAIT_S
+from ground.mission.loop import Mission, MissionResult, StepRecorder
+from ground.records import EDGE_WAIT_S, MODEL_AUTO, PLAN_DEPTH_AUTO, PLAN_MAX_DEPTH
 from ground.remote.runtime import LinkError, ZenohReadingSource
+from ground.science.plan import choose_depth
 from ground.views.console import ProgressPrinter, print_report, scene_line
 from ground.views.outputs import (
     MissionOutputs,
@@ -73,6 +74,11 @@ class GroundRuntimeConfig:
         (:class:`ground.remote.runtime.LinkError` naming the instrument).
     motion: arm motion per reading, ``home`` (as in the paper) or ``direct``.
     stats_path: write link statistics (requests, retries, latencies) here as JSON.
+    edge_lag: with a contingent plan (``MissionConfig.plan_depth`` > 1), hand the readings to
+        the mission as soon as this many of a plan's walk are in (the edge walks on meanwhile
+        and the next plan extends the surviving branch: the link is hidden); None: once the
+        edge's walk has left the plan's tree (the edge then waits for the next plan; the same
+        mission as ``ii mission --inproc`` with that plan depth).
     zenoh: the Zenoh session's options.
     prog: the command named at the start of error lines (``ii mission`` for its ground).
     """
@@ -85,6 +91,7 @@ class GroundRuntimeConfig:
     edge_wait_s: float = EDGE_WAIT_S
     motion: str = "home"
     stats_path: Path | None = None
+    edge_lag: int | None = None
     zenoh: ZenohOptions = ZenohOptions(mode="client")
     prog: str = "ii ground"
 
@@ -95,6 +102,11 @@ class GroundRuntimeConfig:
             validate_instrument(n)
         if len(set(self.instruments)) != len(self.instruments):
             raise ValueError(f"ground: an instrument is named twice in {list(self.instruments)}")
+        if self.edge_lag is not None and (isinstance(self.edge_lag, bool)
+                                          or not isinstance(self.edge_lag, int)
+                                          or self.edge_lag < 1):
+            raise ValueError(f"ground: edge lag must be a whole number of readings >= 1, got "
+                             f"{self.edge_lag!r}")
         if self.motion not in MOTIONS:
             raise ValueError(f"ground: motion must be one of {', '.join(MOTIONS)}, got "
                              f"{self.motion!r}")
@@ -234,7 +246,11 @@ def _run_one(m: _Mission) -> None:
             observers.append(ProgressPrinter(m.err))
         m.source.start()
         m.source.begin_mission(note=f"ground mission on {m.instrument}")
-        result = run_mission(config, m.source, observers, prior_readings=m.prior)
+        if config.plan_depth != 1 and config.model != MODEL_AUTO:
+            result = run_remote_planned(config, m.source, observers, prior_readings=m.prior,
+                                        edge_lag=m.runtime.edge_lag)
+        else:
+            result = run_mission(config, m.source, observers, prior_readings=m.prior)
         m.result = result
         m.source.end_mission()
         print_report(result, m.out)
@@ -264,6 +280,38 @@ def _run_one(m: _Mission) -> None:
             m.out.flush()
         except Exception:  # noqa: BLE001
             pass
+
+
+def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
+                       observers: list[Any], *, prior_readings: list[dict],
+                       edge_lag: int | None = None) -> MissionResult:
+    """The mission with contingent plans against a remote edge: each plan of
+    :meth:`ground.mission.loop.Mission.plan` goes to the edge
+    (:meth:`~ground.remote.runtime.ZenohReadingSource.walk_plan`) and the readings of its walk
+    come back to :meth:`~ground.mission.loop.Mission.tell_planned` (the loop of
+    :func:`ground.mission.loop.run_planned`, the edge being the real one).
+
+    ``plan_depth="auto"``: after each batch the depth is :func:`choose_depth` of the smoothed
+    round trip (s), the median move time of the readings so far (s) and the last step's compute
+    time (s).
+    """
+    mission = Mission(config, observers, prior_readings)
+    moves: list[float] = []
+    while (tree := mission.plan()) is not None:
+        batch = source.walk_plan(tree, tell_after=edge_lag)
+        if not batch:  # every node of this tree was told: plan again from the readings
+            continue
+        mission.tell_planned(batch, plan_version=tree.version)
+        if config.plan_depth == PLAN_DEPTH_AUTO:
+            moves += [float(m.extras.get("move_time", 0.0)) for _, m in batch]
+            step = mission.step
+            compute = 0.0 if step is None else float(step.inference_s + step.inquiry_s)
+            rtt = float(source.srtt or 0.0)
+            mission.set_plan_depth(choose_depth(
+                rtt_s=rtt, move_s=sorted(moves)[len(moves) // 2], compute_s=compute,
+                max_depth=PLAN_MAX_DEPTH))
+    assert mission.result is not None
+    return mission.result
 
 
 def _os_error(exc: OSError) -> str:
@@ -373,4 +421,5 @@ def run_ground(config: MissionConfig, outputs: OutputConfig,
     return code
 
 
-__all__ = ["GroundRuntimeConfig", "MOTIONS", "per_instrument", "run_ground"]
+__all__ = ["GroundRuntimeConfig", "MOTIONS", "per_instrument", "run_ground",
+           "run_remote_planned"]

@@ -30,6 +30,16 @@ Exactly-once, end to end:
   another point), the journaled reading is used: it was taken once for this id and is counted
   once, at the point where it was taken.
 
+Contingent plans (:meth:`ZenohReadingSource.walk_plan`, issue 13): the ground sends the edge a
+:class:`~protocol.messages.Plan` (a tree of the next readings for each outcome class; node
+``key`` -> request id :meth:`ZenohReadingSource.plan_request_id`, one id per key for the whole
+mission) and receives the readings the edge takes while walking it, by the same paths as a
+plain request's (advanced subscriber, journal-query replies: after an outage several arrive at
+once).  A plan is re-sent with the same version until its readings come (the edge ignores a
+duplicate of its accepted plan); a ``stale_plan`` answer (a resumed ground whose versions
+restart below the edge's) moves this ground's versions above the edge's accepted one.  Each
+node's reading is accepted once, for its node's point; copies are counted as duplicates.
+
 Presence: the ground declares the liveliness token ``ii/<i>/alive/ground`` and follows
 ``ii/<i>/alive/edge`` (history on), so it sees the edge come and go (events go to the log).
 
@@ -58,6 +68,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import threading
 import time
 from collections import Counter
@@ -69,6 +80,7 @@ import zenoh
 import zenoh.ext as zext
 
 from ground.mission.sources import Measurement
+from ground.science.plan import PlanTree
 from protocol import errors
 from protocol.keys import (
     Keys,
@@ -83,6 +95,7 @@ from protocol.messages import (
     MissionStart,
     MissionStop,
     Motion,
+    Plan,
     Reading,
     Reason,
     Rejection,
@@ -91,6 +104,7 @@ from protocol.messages import (
     decode,
     encode,
 )
+from protocol.plans import next_node, walk
 
 log = logging.getLogger("ground.remote.runtime")
 
@@ -117,6 +131,9 @@ which the request is given up."""
 EARLY_WINDOW = 8
 """Readings that arrive before they are asked for are kept only for the next this-many request
 ids of the mission (a resumed ground gets the one it was waiting for); so at most this many."""
+MAX_PLAN_READINGS = 4096
+"""Most plan-node readings kept by one source (those of nodes not issued yet included: a resumed
+ground receives the edge's readings of the plan it re-issues)."""
 WARN_EVERY = 1000
 """Repeated warnings of one kind (dropped messages) are logged at the 1st, 2nd, ... 10th, then
 every this-many-th occurrence."""
@@ -163,13 +180,18 @@ class LinkStats:
     edge_online: int = 0  # edge liveliness token appeared
     edge_offline: int = 0  # edge liveliness token disappeared
     ping_s: float | None = None  # journal-query round trip at start, s
+    plans_sent: int = 0  # Plan publications, re-sends included
+    plan_readings: int = 0  # readings of plan nodes accepted
+    plan_batches: int = 0  # walks handed to the mission (one per plan version told)
+    plan_batch_max: int = 0  # most readings handed over at once
+    stale_plans: int = 0  # stale_plan answers to this ground's plans
     latencies_s: list[float] = field(default_factory=list)
 
     def round_trips_per_reading(self) -> float:
         """Request publications plus retry journal queries per reading (1.0 on a perfect
         link; the catch-up query at start is not counted)."""
         extra = self.journal_queries - (1 if self.ping_s is not None else 0)
-        return (self.requests_sent + max(0, extra)) / max(1, self.readings)
+        return (self.requests_sent + self.plans_sent + max(0, extra)) / max(1, self.readings)
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "latencies_s"}
@@ -267,6 +289,18 @@ class ZenohReadingSource:
         self._querier: Any = None
         self._closed = False
         self._started = False
+        # contingent plans: issued node ids -> key, readings received by node id, when each id
+        # was first sent (monotonic s), ids told to the mission, the plan last sent
+        self._plan_ids: dict[str, int] = {}
+        self._plan_got: dict[str, Reading] = {}
+        self._plan_sent_at: dict[str, float] = {}
+        self._plan_told: set[str] = set()
+        self._plan_offset = 0  # wire version = tree version + offset (see stale_plan)
+        self._plan_failure: Rejection | None = None
+        self._plan_resend = False
+        self._told_values: dict[str, float] = {}  # values of plan nodes told to the mission
+        self._seen_read = 0
+        self._plan_walking: set[str] = set()  # ids of the plan being walked and its nodes
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -512,6 +546,171 @@ class ZenohReadingSource:
                         if (request_index(r, self.mission_id, nonce=self.nonce) or 0)
                         < self.index]:
                 del self._early[old]
+        return self._measurement(answer, rid, attempts, latency)
+
+    # ------------------------------------------------------------------ contingent plans
+
+    def plan_request_id(self, key: int) -> str:
+        """The request id of plan node ``key`` (a :class:`~ground.science.plan.PlanNode` key,
+        unique in the mission): :func:`protocol.keys.request_id` of the mission id + ``.p``,
+        so node ids never meet the plain requests' ids and are as unguessable."""
+        return request_id(f"{self.mission_id}.p", key, nonce=self.nonce)
+
+    def _plan_key(self, rid: str) -> int | None:
+        return request_index(rid, f"{self.mission_id}.p", nonce=self.nonce)
+
+    def _plan_reading(self, msg: Reading, via_query: bool) -> bool:
+        """Called with the lock held: keep a reading of a plan node (True if it is one)."""
+        rid = msg.request_id
+        key = self._plan_ids.get(rid)
+        if key is None:
+            key = self._plan_key(rid)
+            if key is None:
+                return False
+        if rid in self._plan_got or rid in self._plan_told:
+            self.stats.duplicates += 1
+            return True
+        if len(self._plan_got) >= MAX_PLAN_READINGS:
+            self._warn("plan_full", "dropped a reading of plan node %s: %d held", rid,
+                       len(self._plan_got))
+            return True
+        self._plan_got[rid] = msg
+        if via_query:
+            self.stats.via_query += 1
+        self._cv.notify_all()
+        return True
+
+    def _plan_rejection(self, rej: Rejection) -> bool:
+        """Called with the lock held: a rejection of this ground's plan or of a plan node (True
+        if it is one).  ``stale_plan`` moves the versions above the edge's accepted one and
+        re-sends; a final rejection of a plan or node ends :meth:`walk_plan`."""
+        rid = rej.request_id
+        ours = rid.startswith(f"{self.mission_id}.plan") or rid in self._plan_ids
+        if not ours:
+            return False
+        if rid not in self._plan_walking:  # about an older plan or node: nothing to do now
+            self.stats.duplicates += 1
+            return True
+        if rej.reason == Reason.STALE_PLAN:
+            self.stats.stale_plans += 1
+            m = re.search(r"accepted=(\d+)", rej.message)
+            sent = re.search(r"\.plan(\d+)$", rid)
+            if m and sent:
+                accepted, version = int(m.group(1)), int(sent.group(1))
+                self._plan_offset = max(self._plan_offset, self._plan_offset + accepted + 1
+                                        - version)
+            self._plan_resend = True
+        elif rej.reason in TRANSIENT_REASONS or rej.reason in HARDWARE_REASONS:
+            self.stats.deferred += 1
+            log.warning("%s: %s delayed: %s (%s)", self.instrument, rid, rej.reason.value,
+                        rej.message[:200])
+        elif rej.reason not in IGNORED_REASONS:
+            self._plan_failure = rej
+        self._cv.notify_all()
+        return True
+
+    def walk_plan(self, tree: PlanTree, *, tell_after: int | None = None
+                  ) -> list[tuple[int, Measurement]]:
+        """Send ``tree`` to the edge (as a :class:`~protocol.messages.Plan`, unless this
+        version was sent already) and wait for the readings of its walk: returns
+        ``[(key, Measurement), ...]`` of the nodes read along the path, in path order, once the
+        walk has left the tree (the edge waits there) -- or, with ``tell_after``, as soon as
+        that many are in (the edge walks on meanwhile; the caller plans again from them).
+
+        Raises :class:`ReadingRejected` when the edge refuses the plan or a node for good,
+        :class:`ReadingTimeout` when no new reading comes within ``timeout_s``.
+        """
+        if not self._started:
+            self.start()
+        if tell_after is not None and tell_after < 1:
+            raise ValueError(f"tell_after: must be >= 1 reading or None, got {tell_after}")
+        nodes = tree.protocol_nodes(self.plan_request_id)
+        now = time.monotonic()
+        with self._cv:
+            for pn, node in zip(nodes, tree.nodes, strict=True):
+                self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
+                self._plan_sent_at.setdefault(pn.request_id, now)
+            self._plan_failure = None
+            self._plan_walking = {pn.request_id for pn in nodes}
+        t0 = now
+        last_news = now
+        interval = self._first_interval()
+        next_send = now
+        sent_version = -1
+        n_sent = 0
+        while True:
+            with self._cv:
+                values = {rid: r.value for rid, r in self._plan_got.items()}
+                values.update({rid: v for rid, v in self._told_values.items()})
+                path = walk(nodes, values)
+                read = [i for i in path if nodes[i].request_id in values
+                        and nodes[i].request_id not in self._plan_told]
+                left_tree = next_node(nodes, values) is None
+                failure = self._plan_failure
+                resend, self._plan_resend = self._plan_resend, False
+                kick, self._kick = self._kick, False
+                closed = self._closed
+                if read and (left_tree or (tell_after is not None and len(read) >= tell_after)):
+                    break
+                if len(read) > self._seen_read:
+                    last_news = time.monotonic()
+                self._seen_read = len(read)
+            if failure is not None:
+                raise ReadingRejected(failure)
+            if closed:
+                raise LinkError(f"{self.instrument}: source closed while walking plan "
+                                f"{tree.version}")
+            if left_tree and not read:  # nothing to read: the tree's nodes are all told
+                return []
+            if self.timeout_s is not None and time.monotonic() - last_news > self.timeout_s:
+                raise ReadingTimeout(f"{self.instrument}: no reading of plan {tree.version} "
+                                     f"after {self.timeout_s:.0f} s ({n_sent} sends)")
+            version = tree.version + self._plan_offset
+            if version != sent_version or resend or kick or time.monotonic() >= next_send:
+                if version == sent_version and not resend:
+                    self.stats.retries += 1
+                    nxt = next_node(nodes, values)
+                    if nxt is not None:  # the catch-up path: ask the journal for it
+                        self._query_journal(nodes[nxt].request_id)
+                plan_rid = f"{self.mission_id}.plan{version}"
+                msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
+                           nodes=nodes, motion=self.motion)
+                with self._cv:
+                    self._plan_walking.add(plan_rid)
+                self._send(self.keys.cmd_measure, msg)
+                self.stats.plans_sent += 1
+                n_sent += 1
+                if version != sent_version:
+                    interval = self._first_interval()
+                sent_version = version
+                next_send = time.monotonic() + interval
+                interval = min(self.max_retry_s, interval * self.backoff)
+            with self._cv:
+                self._cv.wait(max(0.0, min(0.5, next_send - time.monotonic())))
+        out: list[tuple[int, Measurement]] = []
+        t_now = time.monotonic()
+        with self._cv:
+            for i in read:
+                rid = nodes[i].request_id
+                answer = self._plan_got.pop(rid)
+                self._plan_told.add(rid)
+                self._told_values[rid] = answer.value
+                latency = t_now - self._plan_sent_at.get(rid, t0)
+                self._seen_read = 0
+                self.stats.readings += 1
+                self.stats.plan_readings += 1
+                self.stats.latencies_s.append(latency)
+                key = self._plan_ids[rid]
+                out.append((key, self._measurement(answer, rid, n_sent, latency)))
+            self.stats.plan_batches += 1
+            self.stats.plan_batch_max = max(self.stats.plan_batch_max, len(out))
+            if n_sent and self.srtt is None:
+                self.srtt = min(t_now - t0, self.max_retry_s)
+        return out
+
+    def _measurement(self, answer: Reading, rid: str, attempts: int,
+                     latency: float) -> Measurement:
+        """The mission's :class:`Measurement` of an edge reading."""
         return Measurement(
             value=answer.value, x=answer.x, y=answer.y,
             extras={
@@ -526,6 +725,7 @@ class ZenohReadingSource:
                 "edge_seq": answer.seq,
                 "attempts": attempts,
                 "latency_s": latency,
+                **({"edge_plan_version": answer.plan_version} if answer.plan_version else {}),
             },
         )
 
@@ -712,6 +912,8 @@ class ZenohReadingSource:
             if rid in self._consumed:
                 self.stats.duplicates += 1
                 return
+            if self._plan_reading(msg, via_query):
+                return
             pending = self._pending
             if pending is not None and pending[0] == rid:
                 if self._answer is not None:
@@ -760,6 +962,8 @@ class ZenohReadingSource:
             return None
         if rej.request_id in self._consumed:
             self.stats.duplicates += 1
+            return None
+        if self._plan_rejection(rej):
             return None
         if pending is None or rej.request_id != pending[0] or self._answer is not None:
             if request_index(rej.request_id, self.mission_id, nonce=self.nonce) is None:
