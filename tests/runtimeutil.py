@@ -207,17 +207,24 @@ def log_request_ids(path: Path | str) -> list[str]:
 def exactly_once(journal: Path | str, log: Path | str, mission: str,
                  expected: int | None = None) -> list[str]:
     """Assert no reading was lost or duplicated: every journaled reading of ``mission`` was
-    taken once and is in the mission log once, in request-id order, and vice versa.  Returns
+    taken once and is in the mission log once, in request-id order (plan node ids: in key
+    order), and vice versa.  Returns
     the request ids (made with the request nonce kept in the log's context)."""
     from ground.logs.reader import load_mission
-    from protocol.keys import request_id
+    from protocol.keys import request_id, request_index
 
     j = journal_readings(journal, mission)
     ids = log_request_ids(log)
     nonce = load_mission(log).context.get("request_nonce", "")
     assert all(n == 1 for n in j.values()), f"readings taken twice: {j}"
     assert len(ids) == len(set(ids)), f"reading counted twice in the log: {ids}"
-    assert ids == [request_id(mission, i, nonce=nonce) for i in range(len(ids))], ids
+    if ids and request_index(ids[0], f"{mission}.p", nonce=nonce) is not None:
+        # a planned mission: node ids request_id(<mission>.p, key), keys increasing along
+        # the readings (a node is numbered when a plan first issues it)
+        keys = [request_index(i, f"{mission}.p", nonce=nonce) for i in ids]
+        assert None not in keys and keys == sorted(keys), ids
+    else:
+        assert ids == [request_id(mission, i, nonce=nonce) for i in range(len(ids))], ids
     assert set(ids) == set(j), f"log {sorted(set(ids) ^ set(j))} differ from the journal"
     if expected is not None:
         assert len(ids) == expected, f"{len(ids)} readings, expected {expected}"

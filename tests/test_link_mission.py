@@ -11,11 +11,17 @@ link (same count, points and values), each reading taken once by the edge (journ
 once by the ground (mission log); ``emulated_link`` asserts that no namespace and no process is
 left behind, also when a test fails.  Budget: a fixed easy scene with few readings and small
 nested-sampling settings; faults are triggered by the ground's progress lines.
+
+Every test runs twice: D = 1 (one reading per round trip) and D = 4 (contingent plans: the edge
+walks each plan to its leaves by itself, the ground tells the mission the walk's readings at
+once; its in-process reference is ``run_mission`` with ``plan_depth`` 4, whose emulated edge
+walks the same way).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import time
 from collections.abc import Callable
@@ -32,25 +38,45 @@ SEED = 1
 MISSION_ARGS = ["--tolerance", "0.7"]  # with runtimeutil.FAST (n_live 120): about 10 readings
 PORT = 7447
 
+# the in-process mission of ``ii mission --inproc`` with a plan depth (argv[1]), its summary
+# written to argv[2]; the mission options follow
+REFERENCE_CODE = """
+import argparse, dataclasses, sys
+from pathlib import Path
+from ground.cli.mission import add_mission_arguments, make_config, make_scene
+from ground.mission.auto import run_mission
+from ground.mission.sources import SceneSource
+from ground.mission.summary import build_summary, write_summary
+p = argparse.ArgumentParser()
+add_mission_arguments(p)
+args = p.parse_args(sys.argv[3:])
+scene = make_scene(args)
+config = dataclasses.replace(make_config(args, scene), plan_depth=int(sys.argv[1]))
+result = run_mission(config, SceneSource(scene, seed=config.seed))
+write_summary(Path(sys.argv[2]), build_summary(result, scene))
+"""
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """The same mission in process, without any link."""
+
+@pytest.fixture(scope="module", params=[1, 4], ids=["D1", "D4"])
+def reference(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """The same mission in process, without any link, at plan depth 1 or 4 (``depth``)."""
     tmp = tmp_path_factory.mktemp("ref")
     out = tmp / "ref.json"
-    subprocess.run([PYTHON, "-m", "ground", "mission", "--inproc", "--no-log", "--quiet",
-                    "--scene", SCENE, "--seed", str(SEED), "--n-live", "120", *MISSION_ARGS,
-                    "--summary", str(out)], check=True, env=env(), cwd=tmp,
-                   capture_output=True, timeout=300)
-    return json.loads(out.read_text())
+    depth = int(request.param)
+    subprocess.run([PYTHON, "-c", REFERENCE_CODE, str(depth), str(out), "--scene", SCENE,
+                    "--seed", str(SEED), "--n-live", "120", *MISSION_ARGS], check=True,
+                   env=env(), cwd=tmp, capture_output=True, timeout=300)
+    return {**json.loads(out.read_text()), "depth": depth}
 
 
 def wait_progress(p: HostProcess, n: int, timeout_s: float = 180.0) -> None:
-    """Wait until ``p`` printed the progress line of step ``n`` (``[  n readings]``)."""
+    """Wait until ``p`` printed the progress line of step ``n`` or a later one (``[  k
+    readings]``, k >= n: with plans, the readings of a walk arrive together)."""
     deadline = time.monotonic() + timeout_s
     tag = f"[{n:3d} readings]"
+    rx = re.compile(r"^\[\s*(\d+) readings\]")
     while time.monotonic() < deadline:
-        if any(line.startswith(tag) for line in list(p.stderr_lines)):
+        if any((m := rx.match(line)) and int(m.group(1)) >= n for line in list(p.stderr_lines)):
             return
         if p.proc.poll() is not None:
             break
@@ -78,7 +104,8 @@ def run_link_mission(tmp: Path, reference: dict, mission: str, link_kwargs: dict
         state: dict = {"tmp": tmp, "endpoint": endpoint, "journal": journal}
         state["edge_argv"] = edge_argv(endpoint, journal, seed=SEED, extra=edge_extra)
         state["ground_argv"] = ground_argv(endpoint, scene=SCENE, seed=SEED, extra=[
-            *MISSION_ARGS, "--mission-id", mission, "--log", str(log), "--resume",
+            *MISSION_ARGS, "--plan-depth", str(reference["depth"]),
+            "--mission-id", mission, "--log", str(log), "--resume",
             "--summary", str(summary), "--stats", str(stats_path), "--edge-wait", "120",
             "--log-level", "INFO"])
         state["edge"] = HostProcess(link, "edge", state["edge_argv"], name="edge")

@@ -104,11 +104,13 @@ def _can_emulate() -> str | None:
 
 
 def _wait_progress(log_path: Path, n: int, child: Any, timeout_s: float) -> None:
-    """Wait until the ground's stderr log holds the progress line of step ``n``."""
-    rx = re.compile(rf"^\[\s*{n} readings\]", re.M)
+    """Wait until the ground's stderr log holds the progress line of step ``n`` or a later
+    one (with plans, the readings of a walk arrive together)."""
+    rx = re.compile(r"^\[\s*(\d+) readings\]", re.M)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and child.alive():
-        if log_path.exists() and rx.search(log_path.read_text(errors="replace")):
+        if log_path.exists() and any(int(m.group(1)) >= n for m in
+                                     rx.finditer(log_path.read_text(errors="replace"))):
             return
         time.sleep(0.05)
 
