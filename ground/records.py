@@ -139,6 +139,9 @@ BOUNDARY_WIDENINGS = 2
 EDGE_WAIT_S = 30.0
 """Seconds a ground waits for its instrument's edge to appear before the mission ends with an
 error naming the instrument."""
+PLAN_MOVE_GUESS_S = 1.0
+"""The arm's time per reading (s) the remote ground assumes for ``--plan-depth auto`` until
+readings say (the simulated NXT arm at time scale 1 takes about 1 s with ``home`` motion)."""
 
 LOG_DIR = "missions"
 """Directory of a mission log whose path is not given."""

@@ -1,8 +1,15 @@
-"""``ii bench link``: a whole mission over Zenoh under several links, against the ideal.
+"""``ii bench link``: a whole mission over Zenoh under several links, against loopback.
 
 For each link profile a router and the ground run on the ground host and the edge (simulated
-arm) on the edge host; between the two hosts every frame crosses the userspace link emulator of
-:mod:`sim.link.emulator` (network namespaces: needs root).  Printed per profile:
+arm, moving in real time with ``time_scale`` 1: the NXT move times of :mod:`sim.arm`) on the
+edge host; between the two hosts every frame crosses the userspace link emulator of
+:mod:`sim.link.emulator` (network namespaces: needs root).  Each profile runs at plan depth 1
+and at the chosen depth D (contingent plans, the ground handing readings to the mission every
+``edge_lag`` readings while the edge walks on); the loopback profile at D = 1 runs first, in the
+same bench, as the baseline.  Printed per run:
+
+* plan depth D; ``to loop``: mission wall time / the loopback D = 1 wall time of the same
+  mission (the issue's figure of merit);
 
 * readings, mission wall time (s; from the first inference to the result, startup excluded);
 * ideal = readings x one round trip (2 x one-way delay) + the ground's compute time (s), plus
@@ -11,7 +18,10 @@ arm) on the edge host; between the two hosts every frame crosses the userspace l
 * round trips per reading: measure requests sent (retries included) plus retry journal queries,
   per reading (1.0 on a perfect link); retries; duplicates the ground ignored;
 * ping: the ground's catch-up journal query round trip at start (s); lost frames (both
-  directions, counted by the emulator); latency request -> reading, median and max (s).
+  directions, counted by the emulator); latency request -> reading, median and max (s; for a
+  plan node: from the first plan holding it being sent to its reading's arrival);
+* readings the edge journaled for the mission that the mission did not use (``unused``: a plan
+  replaced after the edge had walked on), never repeated ones.
 
 Without root only the ``loopback`` profile runs (router, edge and ground on 127.0.0.1).
 Benchmarks print figures; they assert nothing about time.
@@ -24,6 +34,7 @@ import os
 import re
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -40,6 +51,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     "delay-250ms": {"link": {"delay_s": 0.25}},
     "delay-1s-loss-10pc": {"link": {"delay_s": 1.0, "loss": 0.10}},
     "outage-10s": {"link": {"delay_s": 0.05}, "outage_s": 10.0},
+    "delay-5s": {"link": {"delay_s": 5.0}},
+    "outage-60s": {"link": {"delay_s": 0.05}, "outage_s": 60.0},
 }
 """Profile name -> LinkEmulator keyword arguments (None: no link) and an optional outage (s)
 started when half of the readings are in."""
@@ -58,6 +71,11 @@ class LinkBenchConfig:
     edge_heartbeat_s: seconds between the edge's status messages (None: the edge's default).
     json_path: also write the rows as JSON here.
     keep_dir: keep each run's logs, journal and mission log under this directory.
+    plan_depth: the chosen D (> 1) each profile also runs at (1: only D = 1; ``"auto"``: the
+        ground chooses it from the measured round trip, move and compute times).
+    edge_lag: readings of a walk handed to the mission at once with D > 1 (None: the whole walk).
+    time_scale: the simulated arm's wall seconds per second of NXT motion (1: real time).
+    transport: Zenoh transport of the link (``tcp``, ``tls``, ``quic``, ``udp``).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -69,14 +87,24 @@ class LinkBenchConfig:
     edge_heartbeat_s: float | None = None
     json_path: Path | None = None
     keep_dir: Path | None = None
+    plan_depth: int | str = "auto"
+    edge_lag: int | None = 1
+    time_scale: float = 1.0
+    transport: str = "tcp"
+
+
+TRANSPORTS = ("tcp", "tls", "quic", "udp")
 
 
 @dataclass
 class Row:
-    """The figures of one profile (times in s)."""
+    """The figures of one run (times in s)."""
 
     profile: str
+    plan_depth: int | str
+    transport: str
     readings: int
+    edge_readings: int
     wall_s: float
     compute_s: float
     rtt_s: float
@@ -90,6 +118,9 @@ class Row:
     lost_frames: int
     latency_median_s: float
     latency_max_s: float
+    tree_depth: int = 1
+    loopback_wall_s: float = float("nan")
+    ratio_to_loopback: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -115,8 +146,25 @@ def _wait_progress(log_path: Path, n: int, child: Any, timeout_s: float) -> None
         time.sleep(0.05)
 
 
-def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
-    """Run one mission under profile ``name``; return its figures (RuntimeError on failure)."""
+def _edge_readings(journal: Path) -> int:
+    """Readings in the edge's journal (one mission per run), counted by ``ii journal dump``
+    in its own process (the ground never imports the edge)."""
+    out = subprocess.run([sys.executable, "-m", "edge", "journal", "dump", str(journal)],
+                         capture_output=True, text=True, timeout=120, check=False).stdout
+    n = 0
+    for line in out.splitlines():
+        try:
+            rec = json.loads(line).get("record", {})
+        except ValueError:
+            continue
+        n += rec.get("t") == "answer" and rec.get("kind") == "reading"
+    return n
+
+
+def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
+                depth: int | str = 1) -> Row:
+    """Run one mission under profile ``name`` at plan depth ``depth``; return its figures
+    (RuntimeError on failure)."""
     prof = PROFILES[name]
     link_kw = prof["link"]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -126,7 +174,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
     try:
         if link_kw is None:
             host = "127.0.0.1"
-            endpoint = f"tcp/{host}:{free_port(host)}"
+            endpoint = f"{config.transport}/{host}:{free_port(host)}"
 
             def argv_on(_host: str, argv: list[str]) -> list[str]:
                 return argv
@@ -134,7 +182,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
             from sim.link.emulator import LinkEmulator
 
             link = LinkEmulator(static_neighbors=True, seed=config.seed, **link_kw).start()
-            endpoint = f"tcp/{link.addr('ground')}:7447"
+            endpoint = f"{config.transport}/{link.addr('ground')}:7447"
 
             def argv_on(h: str, argv: list[str]) -> list[str]:
                 return link.exec_argv(h, argv)  # type: ignore[union-attr]
@@ -146,6 +194,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
         edge = Child("edge", argv_on("edge", [
             py, "-m", "edge", *zopts, "--journal", str(run_dir / "edge.journal"),
             "--scene", config.scene, "--seed", str(config.seed), "--log-level", "WARNING",
+            "--time-scale", str(config.time_scale),
             *([] if config.edge_heartbeat_s is None
               else ["--heartbeat", str(config.edge_heartbeat_s)]),
         ]), run_dir / "edge.log")
@@ -157,6 +206,9 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
             str(config.seed), "--tolerance", str(config.tolerance_cm), "--n-live",
             str(config.n_live),
             "--no-log", "--stats", str(stats_path), "--edge-wait", "120",
+            "--plan-depth", str(depth),
+            *([] if depth == 1 or config.edge_lag is None
+              else ["--edge-lag", str(config.edge_lag)]),
         ]), ground_log)
         children.append(ground)
         if prof.get("outage_s") and link is not None:
@@ -175,6 +227,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
         if link is not None:
             lost = sum(s.lost for s in link.stats().values())
         st = json.loads(stats_path.read_text())["sim"]
+        edge_n = _edge_readings(run_dir / "edge.journal")
     finally:
         for c in reversed(children):
             c.stop()
@@ -187,7 +240,10 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
     outage = float(prof.get("outage_s") or 0.0) if link is not None else 0.0
     ideal = n * rtt + compute + outage
     lat = [float(v) for v in st.get("latencies_s") or []]
-    return Row(profile=name, readings=n, wall_s=wall, compute_s=compute, rtt_s=rtt,
+    return Row(profile=name, plan_depth=depth, tree_depth=max(1, int(st.get("plan_depth_max")
+                                                                     or 1)),
+               transport=config.transport, readings=n,
+               edge_readings=edge_n, wall_s=wall, compute_s=compute, rtt_s=rtt,
                ideal_s=ideal, ratio=wall / ideal if ideal > 0 else float("nan"), outage_s=outage,
                rt_per_reading=float(st["round_trips_per_reading"]), retries=int(st["retries"]),
                duplicates=int(st["duplicates"]), ping_s=st.get("ping_s"), lost_frames=lost,
@@ -197,13 +253,17 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path) -> Row:
 
 def format_rows(rows: list[Row]) -> str:
     """The result table."""
-    head = (f"{'profile':<20} {'readings':>8} {'wall s':>8} {'ideal s':>8} {'ratio':>6} "
+    head = (f"{'profile':<20} {'D':>2} {'readings':>8} {'unused':>6} {'wall s':>8} "
+            f"{'to loop':>7} {'ideal s':>8} {'ratio':>6} "
             f"{'RT/read':>7} {'retries':>7} {'dups':>5} {'ping s':>7} {'lost fr':>7} "
             f"{'lat med':>7} {'lat max':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         ping = "-" if r.ping_s is None else f"{r.ping_s:.3f}"
-        lines.append(f"{r.profile:<20} {r.readings:>8d} {r.wall_s:>8.1f} {r.ideal_s:>8.1f} "
+        d = str(r.plan_depth) if r.plan_depth != "auto" else f"a{r.tree_depth}"
+        lines.append(f"{r.profile:<20} {d:>2} {r.readings:>8d} "
+                     f"{r.edge_readings - r.readings:>6d} {r.wall_s:>8.1f} "
+                     f"{r.ratio_to_loopback:>7.2f} {r.ideal_s:>8.1f} "
                      f"{r.ratio:>6.2f} {r.rt_per_reading:>7.2f} {r.retries:>7d} "
                      f"{r.duplicates:>5d} {ping:>7} {r.lost_frames:>7d} "
                      f"{r.latency_median_s:>7.2f} {r.latency_max_s:>7.2f}")
@@ -225,23 +285,43 @@ def run(config: LinkBenchConfig) -> int:
         if dropped:
             print(f"ii bench link: link emulation {why}; skipping {', '.join(dropped)}",
                   file=sys.stderr)
+    if config.transport not in TRANSPORTS:
+        print(f"ii bench link: --transport: unknown {config.transport!r} (known: "
+              f"{', '.join(TRANSPORTS)})", file=sys.stderr)
+        return 2
+    if config.plan_depth != "auto" and not (isinstance(config.plan_depth, int)
+                                            and config.plan_depth >= 1):
+        print(f"ii bench link: --plan-depth: must be >= 1, got {config.plan_depth!r}",
+              file=sys.stderr)
+        return 2
+    depths = [1] if config.plan_depth == 1 else [1, config.plan_depth]
     rows: list[Row] = []
     keep = config.keep_dir
     base = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="ii-bench-link-"))
     try:
-        for name in names:
-            print(f"running {name} ...", file=sys.stderr, flush=True)
+        runs = [("loopback", 1)] + [(n, d) for n in names for d in depths
+                                    if (n, d) != ("loopback", 1)]
+        for name, depth in runs:
+            print(f"running {name} at D = {depth} ...", file=sys.stderr, flush=True)
             try:
-                rows.append(run_profile(name, config, base / name))
+                rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth))
             except RuntimeError as exc:
                 print(f"ii bench link: {exc}", file=sys.stderr)
                 return 1
+        base_wall = rows[0].wall_s
+        for r in rows:
+            r.loopback_wall_s = base_wall
+            r.ratio_to_loopback = r.wall_s / base_wall if base_wall > 0 else float("nan")
+        if "loopback" not in names:
+            rows = rows[1:]
     finally:
         if not keep:
             shutil.rmtree(base, ignore_errors=True)
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
-          f"cm, n_live {config.n_live}; ideal = readings x 2 x one-way delay + ground compute "
-          f"(+ outage)")
+          f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
+          f"{config.transport}, edge lag {config.edge_lag}; to loop = wall / the loopback D = 1 "
+          f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
+          f"x 2 x one-way delay + ground compute (+ outage)")
     print(format_rows(rows))
     if config.json_path:
         Path(config.json_path).write_text(

@@ -17,7 +17,7 @@ from pathlib import Path
 from ground import records as R
 from ground.bench import inference, link, measurements, models
 from ground.bench.inference import InferenceBenchConfig
-from ground.bench.link import PROFILES, LinkBenchConfig
+from ground.bench.link import PROFILES, TRANSPORTS, LinkBenchConfig
 from ground.bench.measurements import FAMILIES, STRATEGIES, MeasurementsBenchConfig
 from ground.cli.mission import levels_arg, make_levels
 
@@ -167,16 +167,56 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="PATH", default=None, help="also write the rows as JSON")
     p.add_argument("--keep", metavar="DIR", default=None,
                    help="keep each run's logs, journal and mission log under DIR")
+    p.add_argument("--plan-depth", default="auto", metavar="D|auto",
+                   help="each profile also runs with contingent plans D readings deep "
+                        "(default auto: chosen by the ground from the measured round trip, move "
+                        "and compute times; 1: D = 1 only)")
+    p.add_argument("--edge-lag", default="1", metavar="N|none",
+                   help="with D > 1, readings handed to the mission at once while the edge "
+                        "walks on (default 1; none: the whole walk, the edge waits at the leaves)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="the simulated arm's wall seconds per second of NXT motion (default 1: "
+                        "real time)")
+    p.add_argument("--transport", default="tcp", choices=TRANSPORTS,
+                   help="Zenoh transport between the hosts (default tcp)")
+
+
+def _plan_depth(text: str) -> int | str:
+    if str(text) == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"--plan-depth: expected a depth >= 1 or auto, got {text!r}") from None
+
+
+def _edge_lag(text: str) -> int | None:
+    if str(text).lower() == "none":
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"--edge-lag: expected a number of readings >= 1 or none, got {text!r}")
+    return n
 
 
 def run_link(args: argparse.Namespace) -> int:
     """``ii bench link``."""
+    try:
+        depth, lag = _plan_depth(args.plan_depth), _edge_lag(args.edge_lag)
+    except ValueError as exc:
+        print(f"ii bench link: {exc}", file=sys.stderr)
+        return 2
     return link.run(LinkBenchConfig(
         profiles=tuple(n.strip() for n in str(args.profiles).split(",") if n.strip()),
         scene=args.scene, seed=args.seed, tolerance_cm=args.tolerance, n_live=args.n_live,
         timeout_s=args.timeout, edge_heartbeat_s=args.edge_heartbeat,
         json_path=None if args.json is None else Path(args.json),
-        keep_dir=None if args.keep is None else Path(args.keep)))
+        keep_dir=None if args.keep is None else Path(args.keep),
+        plan_depth=depth, edge_lag=lag,
+        time_scale=args.time_scale, transport=args.transport))
 
 
 # --------------------------------------------------------------------------- models

@@ -42,7 +42,13 @@ from ground.logs.writer import LogWriteError
 from ground.mission.auto import run_mission
 from ground.mission.config import MissionConfig
 from ground.mission.loop import Mission, MissionResult, StepRecorder
-from ground.records import EDGE_WAIT_S, MODEL_AUTO, PLAN_DEPTH_AUTO, PLAN_MAX_DEPTH
+from ground.records import (
+    EDGE_WAIT_S,
+    MODEL_AUTO,
+    PLAN_DEPTH_AUTO,
+    PLAN_MAX_DEPTH,
+    PLAN_MOVE_GUESS_S,
+)
 from ground.remote.runtime import LinkError, ZenohReadingSource
 from ground.science.plan import choose_depth
 from ground.views.console import ProgressPrinter, print_report, scene_line
@@ -291,12 +297,16 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     come back to :meth:`~ground.mission.loop.Mission.tell_planned` (the loop of
     :func:`ground.mission.loop.run_planned`, the edge being the real one).
 
-    ``plan_depth="auto"``: after each batch the depth is :func:`choose_depth` of the smoothed
-    round trip (s), the median move time of the readings so far (s) and the last step's compute
-    time (s).
+    ``plan_depth="auto"``: the first plan's depth is :func:`choose_depth` of the catch-up
+    query's round trip and :data:`~ground.records.PLAN_MOVE_GUESS_S`; after each batch, of the
+    smoothed round trip (s), the median move time of the readings so far (s) and the last
+    step's compute time (s).
     """
     mission = Mission(config, observers, prior_readings)
     moves: list[float] = []
+    if config.plan_depth == PLAN_DEPTH_AUTO and source.srtt:  # the catch-up query's round trip
+        mission.set_plan_depth(choose_depth(rtt_s=float(source.srtt), move_s=PLAN_MOVE_GUESS_S,
+                                            compute_s=0.0, max_depth=PLAN_MAX_DEPTH))
     while (tree := mission.plan()) is not None:
         batch = source.walk_plan(tree, tell_after=edge_lag)
         if not batch:  # every node of this tree was told: plan again from the readings

@@ -184,6 +184,7 @@ class LinkStats:
     plan_readings: int = 0  # readings of plan nodes accepted
     plan_batches: int = 0  # walks handed to the mission (one per plan version told)
     plan_batch_max: int = 0  # most readings handed over at once
+    plan_depth_max: int = 0  # deepest plan tree sent (levels)
     stale_plans: int = 0  # stale_plan answers to this ground's plans
     latencies_s: list[float] = field(default_factory=list)
 
@@ -627,6 +628,7 @@ class ZenohReadingSource:
         nodes = tree.protocol_nodes(self.plan_request_id)
         now = time.monotonic()
         with self._cv:
+            self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
             for pn, node in zip(nodes, tree.nodes, strict=True):
                 self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
                 self._plan_sent_at.setdefault(pn.request_id, now)
@@ -650,8 +652,10 @@ class ZenohReadingSource:
                 resend, self._plan_resend = self._plan_resend, False
                 kick, self._kick = self._kick, False
                 closed = self._closed
-                if read and (left_tree or (tell_after is not None and len(read) >= tell_after)):
-                    break
+                ready = bool(read) and (left_tree or (tell_after is not None
+                                                      and len(read) >= tell_after))
+                if ready and sent_version == tree.version + self._plan_offset:
+                    break  # (a new version is sent first: the edge walks on with it)
                 if len(read) > self._seen_read:
                     last_news = time.monotonic()
                 self._seen_read = len(read)
@@ -685,6 +689,8 @@ class ZenohReadingSource:
                 sent_version = version
                 next_send = time.monotonic() + interval
                 interval = min(self.max_retry_s, interval * self.backoff)
+            if ready:  # this version is sent: hand the readings over
+                break
             with self._cv:
                 self._cv.wait(max(0.0, min(0.5, next_send - time.monotonic())))
         out: list[tuple[int, Measurement]] = []
