@@ -30,7 +30,8 @@ SYSTEM_MODULES = frozenset({
     "test_edge_plans_zenoh", "test_edge_zenoh", "test_examples", "test_fleet", "test_fuzz_zenoh",
     "test_ground_disk_full",
     "test_ground_storage_error", "test_ground_trust", "test_link", "test_link_mission",
-    "test_live", "test_nxt_driver", "test_nxt_mission", "test_progress", "test_runtime",
+    "test_live", "test_nxt_driver", "test_nxt_mission", "test_plan_runtime", "test_progress",
+    "test_runtime",
     "test_security",
 })
 

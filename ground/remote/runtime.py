@@ -66,6 +66,7 @@ declared (the caller closes the session: a session left open hangs interpreter e
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import re
@@ -595,7 +596,7 @@ class ZenohReadingSource:
         if rej.reason == Reason.STALE_PLAN:
             self.stats.stale_plans += 1
             m = re.search(r"accepted=(\d+)", rej.message)
-            sent = re.search(r"\.plan(\d+)$", rid)
+            sent = re.search(r"\.plan(\d+)\.", rid)
             if m and sent:
                 accepted, version = int(m.group(1)), int(sent.group(1))
                 self._plan_offset = max(self._plan_offset, self._plan_offset + accepted + 1
@@ -626,6 +627,7 @@ class ZenohReadingSource:
         if tell_after is not None and tell_after < 1:
             raise ValueError(f"tell_after: must be >= 1 reading or None, got {tell_after}")
         nodes = tree.protocol_nodes(self.plan_request_id)
+        digest = hashlib.sha256(repr(nodes).encode()).hexdigest()[:8]
         now = time.monotonic()
         with self._cv:
             self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
@@ -676,7 +678,9 @@ class ZenohReadingSource:
                     nxt = next_node(nodes, values)
                     if nxt is not None:  # the catch-up path: ask the journal for it
                         self._query_journal(nodes[nxt].request_id)
-                plan_rid = f"{self.mission_id}.plan{version}"
+                # the id names the content too: a resumed ground's different tree under a
+                # version the edge accepted already is stale, not a duplicate
+                plan_rid = f"{self.mission_id}.plan{version}.{digest}"
                 msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
                            nodes=nodes, motion=self.motion)
                 with self._cv:

@@ -1,0 +1,117 @@
+"""The ground's Zenoh runtime with contingent plans, against an in-process EdgeServer over a
+real router: walk_plan hands over the readings of the edge's walk in path order, a restarted
+ground's plan below the edge's accepted version is moved above it, and ``ii ground
+--plan-depth 3`` runs the same mission as the in-process planned loop."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+import zenoh
+from runtimeutil import (
+    FAST,
+    PYTHON,
+    SCENE,
+    Proc,
+    edge_argv,
+    env,
+    exactly_once,
+    ground_argv,
+    processes,
+    router_argv,
+)
+from test_runtime import InprocEdge, router  # noqa: F401 - fixture
+
+from ground.remote.runtime import ZenohReadingSource
+from ground.science.plan import PlanNode, PlanTree
+from protocol.keys import new_request_nonce
+from protocol.session import zenoh_config
+from sim.scene import Scene, Sensor, parse_shape
+
+
+def _node(key: int, x: float, y: float, parent: int = -1, branch: int = 0,
+          bounds: tuple[float, ...] = (0.5,)) -> PlanNode:
+    return PlanNode(key=key, x=x, y=y, parent=parent, branch=branch, bounds=bounds, depth=0,
+                    reach=1.0, mean=(), sd=())
+
+
+def test_walk_plan_returns_the_walk_in_path_order_and_a_stale_version_is_moved_above(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    expected = Sensor(Scene(parse_shape(SCENE)), seed=1)
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    nonce = new_request_nonce()
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "pm", edge_wait_s=10, nonce=nonce)
+    try:
+        src.start()
+        # (11, 16) is inside the scene's circle (white: class 1) -> key 2; (3, 5) black -> key 3
+        tree = PlanTree((_node(0, 11.0, 16.0), _node(1, 18.0, 2.0, 0, 0, ()),
+                         _node(2, 3.0, 5.0, 0, 1), _node(3, 4.0, 6.0, 2, 0, ())), 1, 0)
+        got = src.walk_plan(tree)
+        assert [k for k, _ in got] == [0, 2, 3]
+        assert [m.value for _, m in got] == [expected.read(x, y)
+                                             for x, y in ((11.0, 16.0), (3.0, 5.0), (4.0, 6.0))]
+        assert [m.extras["request_id"] for _, m in got] == [src.plan_request_id(k)
+                                                            for k in (0, 2, 3)]
+        assert all(m.extras["edge_plan_version"] == 1 for _, m in got)
+        assert src.stats.plan_readings == 3 and edge.driver.reads == 3
+        src.close()
+
+        # a restarted ground of the same mission numbers its plans from 1 again: the edge
+        # answers stale_plan, and the ground moves its versions above the accepted one
+        src = ZenohReadingSource(session, "sim", "pm", edge_wait_s=10, nonce=nonce)
+        src.start()
+        tree2 = PlanTree((_node(4, 5.0, 7.0, bounds=()),), 1, 3)
+        ((key, m),) = src.walk_plan(tree2)
+        assert key == 4 and m.extras["edge_plan_version"] == 2
+        assert src.stats.stale_plans >= 1
+        assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, 4))
+        assert edge.journal.executions(src.plan_request_id(1)) == 0  # off the walk
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
+REFERENCE_CODE = """
+import argparse, dataclasses, json, sys
+from ground.cli.mission import add_mission_arguments, make_config, make_scene
+from ground.mission.auto import run_mission
+from ground.mission.sources import SceneSource
+p = argparse.ArgumentParser()
+add_mission_arguments(p)
+args = p.parse_args(sys.argv[3:])
+scene = make_scene(args)
+config = dataclasses.replace(make_config(args, scene), plan_depth=int(sys.argv[1]))
+r = run_mission(config, SceneSource(scene, seed=config.seed))
+json.dump([[m.point[0], m.point[1], m.value] for m in r.measurements], open(sys.argv[2], "w"))
+"""
+
+
+def test_ii_ground_with_plans_runs_the_mission_of_the_in_process_planned_loop(
+        tmp_path: Path) -> None:
+    args = ["--scene", SCENE, "--seed", "1", *FAST, "--tolerance", "0.7"]
+    ref = tmp_path / "ref.json"
+    subprocess.run([PYTHON, "-c", REFERENCE_CODE, "3", str(ref), *args], check=True, env=env(),
+                   cwd=tmp_path, capture_output=True, timeout=300)
+    from protocol.session import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port('127.0.0.1')}"
+    journal, log, summary = tmp_path / "e.journal", tmp_path / "m.mcap", tmp_path / "s.json"
+    with processes() as procs:
+        procs.append(router := Proc("router", router_argv(endpoint)))
+        router.wait_for("router ready", 30)
+        procs.append(Proc("edge", edge_argv(endpoint, journal)))
+        procs.append(ground := Proc("ground", ground_argv(endpoint, extra=[
+            "--tolerance", "0.7", "--plan-depth", "3", "--mission-id", "pr", "--log", str(log),
+            "--summary", str(summary)])))
+        assert ground.wait(300) == 0, ground.tail()
+    got = json.loads(summary.read_text())["measurements"]
+    want = json.loads(ref.read_text())
+    assert len(got) == len(want)
+    for m, w in zip(got, want, strict=True):  # the reached point: the edge's kinematics
+        assert (m["x"], m["y"], m["value"]) == pytest.approx(tuple(w), abs=1e-9)
+    exactly_once(journal, log, "pr", expected=len(want))
