@@ -161,6 +161,31 @@ def _edge_readings(journal: Path) -> int:
     return n
 
 
+MAKE_CERTS = Path(__file__).resolve().parents[2] / "deploy" / "make-certs.sh"
+"""The private CA script of ``deploy/`` (the bench's TLS and QUIC runs use its certificates)."""
+
+
+def _tls_configs(run_dir: Path, router_host: str) -> tuple[Path, Path]:
+    """(router config, client config) for a ``tls/`` or ``quic/`` link: certificates of
+    ``deploy/make-certs.sh`` (the router's naming ``router_host``), server authentication only
+    (no access control, no passwords: the bench measures the transport, ``deploy/`` secures
+    it)."""
+    pki = run_dir / "pki"
+    done = subprocess.run(["bash", str(MAKE_CERTS), str(pki), f"router={router_host}", "sim"],
+                          capture_output=True, text=True, timeout=120, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"make-certs.sh failed: {done.stderr[-500:]}")
+    router = run_dir / "router-tls.json5"
+    client = run_dir / "client-tls.json5"
+    router.write_text(json.dumps({"transport": {"link": {"tls": {
+        "root_ca_certificate": str(pki / "ca.pem"),
+        "listen_certificate": str(pki / "router.pem"),
+        "listen_private_key": str(pki / "router-key.pem")}}}}))
+    client.write_text(json.dumps({"transport": {"link": {"tls": {
+        "root_ca_certificate": str(pki / "ca.pem")}}}}))
+    return router, client
+
+
 def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                 depth: int | str = 1) -> Row:
     """Run one mission under profile ``name`` at plan depth ``depth``; return its figures
@@ -188,7 +213,12 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                 return link.exec_argv(h, argv)  # type: ignore[union-attr]
 
         zopts = ["--mode", "client", "--connect", endpoint, "--connect-timeout", "-1"]
-        router = Child("router", argv_on("ground", router_argv(endpoint)), run_dir / "router.log")
+        rargv = router_argv(endpoint)
+        if config.transport in ("tls", "quic"):
+            rcfg, ccfg = _tls_configs(run_dir, endpoint.split("/", 1)[1].rsplit(":", 1)[0])
+            rargv += ["--config", str(rcfg)]
+            zopts += ["--config", str(ccfg)]
+        router = Child("router", argv_on("ground", rargv), run_dir / "router.log")
         children.append(router)
         router.wait_line("router ready", 60)
         edge = Child("edge", argv_on("edge", [
