@@ -223,12 +223,20 @@ def test_bench_link_smoke(tmp_path: Path) -> None:
     """``ii bench link`` runs and reports one row per profile with sane figures."""
     out = tmp_path / "rows.json"
     p = subprocess.run([PYTHON, "-m", "ground", "bench", "link", "--profiles",
-                        "loopback,lan-5ms", "--json", str(out)], env=env(), cwd=tmp_path,
-                       capture_output=True, text=True, timeout=300)
+                        "loopback,lan-5ms", "--plan-depth", "3", "--time-scale", "0.5",
+                        "--json", str(out)], env=env(), cwd=tmp_path,
+                       capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     rows = json.loads(out.read_text())
-    assert [r["profile"] for r in rows] == ["loopback", "lan-5ms"]
+    assert [(r["profile"], r["plan_depth"]) for r in rows] == [
+        ("loopback", 1), ("loopback", 3), ("lan-5ms", 1), ("lan-5ms", 3)]
     for r in rows:
-        assert r["readings"] > 0 and r["wall_s"] > 0
-        assert r["ratio"] >= 0.5 and r["rt_per_reading"] >= 1.0
-    assert "ratio" in p.stdout and "lan-5ms" in p.stdout
+        assert r["readings"] > 0 and r["wall_s"] > 0 and r["edge_readings"] >= r["readings"]
+        assert r["loopback_wall_s"] == rows[0]["wall_s"]
+        assert r["ratio_to_loopback"] == pytest.approx(r["wall_s"] / rows[0]["wall_s"])
+        assert r["ratio"] >= 0.5
+        if r["plan_depth"] == 1:
+            assert r["rt_per_reading"] >= 1.0 and r["tree_depth"] == 1
+        else:
+            assert r["tree_depth"] == 3  # plans were sent
+    assert "to loop" in p.stdout and "lan-5ms" in p.stdout
