@@ -187,6 +187,29 @@ def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
     assert f["mission_wall_s"] >= outage_s
 
 
+def test_f_a_long_outage_the_edge_walks_its_plan_alone(tmp_path: Path, reference: dict) -> None:
+    """With plans (D = 4), a 30 s outage from the first progress line on: the edge goes on
+    taking the planned readings while the link is down (the arm in real time), then waits at the
+    plan's leaves; the readings reach the ground when the link returns, nothing lost, nothing
+    repeated, the same mission as in process."""
+    if reference["depth"] == 1:
+        pytest.skip("one reading per round trip: the edge has nothing planned to walk alone")
+    outage_s = 30.0
+    box: dict = {}
+
+    def outage(link, state: dict) -> None:
+        wait_progress(state["ground"], 1)
+        box["at"] = time.time()
+        link.outage(outage_s)
+
+    run_link_mission(tmp_path, reference, "link-f", {"delay_s": 0.05}, outage,
+                     edge_extra=("--time-scale", "1"), timeout_s=400)
+    t0 = box["at"]
+    during = [t for t in _edge_reading_times(tmp_path / "edge.journal", "link-f")
+              if t0 < t < t0 + outage_s]
+    assert len(during) >= 2, f"{len(during)} reading(s) taken while the link was down"
+
+
 def test_d_edge_killed_and_restarted(tmp_path: Path, reference: dict) -> None:
     def kill_edge(link, state: dict) -> None:
         wait_progress(state["ground"], reference["n_measurements"] // 2)

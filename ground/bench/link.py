@@ -165,25 +165,36 @@ MAKE_CERTS = Path(__file__).resolve().parents[2] / "deploy" / "make-certs.sh"
 """The private CA script of ``deploy/`` (the bench's TLS and QUIC runs use its certificates)."""
 
 
-def _tls_configs(run_dir: Path, router_host: str) -> tuple[Path, Path]:
-    """(router config, client config) for a ``tls/`` or ``quic/`` link: certificates of
-    ``deploy/make-certs.sh`` (the router's naming ``router_host``), server authentication only
-    (no access control, no passwords: the bench measures the transport, ``deploy/`` secures
-    it)."""
-    pki = run_dir / "pki"
-    done = subprocess.run(["bash", str(MAKE_CERTS), str(pki), f"router={router_host}", "sim"],
-                          capture_output=True, text=True, timeout=120, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"make-certs.sh failed: {done.stderr[-500:]}")
-    router = run_dir / "router-tls.json5"
-    client = run_dir / "client-tls.json5"
-    router.write_text(json.dumps({"transport": {"link": {"tls": {
-        "root_ca_certificate": str(pki / "ca.pem"),
-        "listen_certificate": str(pki / "router.pem"),
-        "listen_private_key": str(pki / "router-key.pem")}}}}))
-    client.write_text(json.dumps({"transport": {"link": {"tls": {
-        "root_ca_certificate": str(pki / "ca.pem")}}}}))
-    return router, client
+def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
+                   delay_s: float) -> tuple[Path, Path]:
+    """(router config, client config) files of one run.
+
+    ``tls/`` and ``quic/``: certificates of ``deploy/make-certs.sh`` (the router's naming
+    ``router_host``), server authentication only (no access control, no passwords: the bench
+    measures the transport, ``deploy/`` secures it).  Every transport: the session handshake's
+    open/accept timeouts raised above Zenoh's 10 s default to 10 s + 8 one-way delays (the
+    handshake takes a few round trips: at 5 s one way it never completes within 10 s).
+    """
+    handshake_ms = int(1000 * (10.0 + 8.0 * delay_s))
+    common: dict[str, Any] = {"unicast": {"open_timeout": handshake_ms,
+                                          "accept_timeout": handshake_ms}}
+    router: dict[str, Any] = {"transport": dict(common)}
+    client: dict[str, Any] = {"transport": dict(common)}
+    if transport in ("tls", "quic"):
+        pki = run_dir / "pki"
+        done = subprocess.run(["bash", str(MAKE_CERTS), str(pki), f"router={router_host}",
+                               "sim"], capture_output=True, text=True, timeout=120, check=False)
+        if done.returncode != 0:
+            raise RuntimeError(f"make-certs.sh failed: {done.stderr[-500:]}")
+        router["transport"]["link"] = {"tls": {
+            "root_ca_certificate": str(pki / "ca.pem"),
+            "listen_certificate": str(pki / "router.pem"),
+            "listen_private_key": str(pki / "router-key.pem")}}
+        client["transport"]["link"] = {"tls": {"root_ca_certificate": str(pki / "ca.pem")}}
+    paths = run_dir / "router-zenoh.json5", run_dir / "client-zenoh.json5"
+    for path, cfg in zip(paths, (router, client), strict=True):
+        path.write_text(json.dumps(cfg))
+    return paths
 
 
 def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
@@ -213,11 +224,11 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                 return link.exec_argv(h, argv)  # type: ignore[union-attr]
 
         zopts = ["--mode", "client", "--connect", endpoint, "--connect-timeout", "-1"]
-        rargv = router_argv(endpoint)
-        if config.transport in ("tls", "quic"):
-            rcfg, ccfg = _tls_configs(run_dir, endpoint.split("/", 1)[1].rsplit(":", 1)[0])
-            rargv += ["--config", str(rcfg)]
-            zopts += ["--config", str(ccfg)]
+        delay = float((link_kw or {}).get("delay_s", 0.0))
+        rcfg, ccfg = _zenoh_configs(run_dir, config.transport,
+                                    endpoint.split("/", 1)[1].rsplit(":", 1)[0], delay)
+        rargv = [*router_argv(endpoint), "--config", str(rcfg)]
+        zopts += ["--config", str(ccfg)]
         router = Child("router", argv_on("ground", rargv), run_dir / "router.log")
         children.append(router)
         router.wait_line("router ready", 60)
@@ -235,7 +246,8 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             py, "-m", "ground", "ground", *zopts, "--scene", config.scene, "--seed",
             str(config.seed), "--tolerance", str(config.tolerance_cm), "--n-live",
             str(config.n_live),
-            "--no-log", "--stats", str(stats_path), "--edge-wait", "120",
+            "--no-log", "--stats", str(stats_path),
+            "--edge-wait", str(max(120.0, 60.0 * delay)),
             "--plan-depth", str(depth),
             *([] if depth == 1 or config.edge_lag is None
               else ["--edge-lag", str(config.edge_lag)]),
@@ -326,6 +338,7 @@ def run(config: LinkBenchConfig) -> int:
         return 2
     depths = [1] if config.plan_depth == 1 else [1, config.plan_depth]
     rows: list[Row] = []
+    failed: list[str] = []
     keep = config.keep_dir
     base = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="ii-bench-link-"))
     try:
@@ -335,9 +348,11 @@ def run(config: LinkBenchConfig) -> int:
             print(f"running {name} at D = {depth} ...", file=sys.stderr, flush=True)
             try:
                 rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth))
-            except RuntimeError as exc:
+            except RuntimeError as exc:  # the other runs go on; the exit code says it
                 print(f"ii bench link: {exc}", file=sys.stderr)
-                return 1
+                failed.append(f"{name} at D = {depth}")
+                if not rows:  # no baseline: nothing to compare with
+                    return 1
         base_wall = rows[0].wall_s
         for r in rows:
             r.loopback_wall_s = base_wall
@@ -356,6 +371,9 @@ def run(config: LinkBenchConfig) -> int:
     if config.json_path:
         Path(config.json_path).write_text(
             json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+    if failed:
+        print(f"failed: {', '.join(failed)}")
+        return 1
     return 0
 
 
