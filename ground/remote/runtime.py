@@ -294,6 +294,7 @@ class ZenohReadingSource:
         # contingent plans: issued node ids -> key, readings received by node id, when each id
         # was first sent (monotonic s), ids told to the mission, the plan last sent
         self._plan_ids: dict[str, int] = {}
+        self._plan_points: dict[str, tuple[float, float]] = {}
         self._plan_got: dict[str, Reading] = {}
         self._plan_sent_at: dict[str, float] = {}
         self._plan_told: set[str] = set()
@@ -572,6 +573,10 @@ class ZenohReadingSource:
         if rid in self._plan_got or rid in self._plan_told:
             self.stats.duplicates += 1
             return True
+        point = self._plan_points.get(rid)
+        if point is not None and not self._matches(msg, *point):
+            self._reject_data(msg, "target differs from the plan node's point")
+            return True
         if len(self._plan_got) >= MAX_PLAN_READINGS:
             self._warn("plan_full", "dropped a reading of plan node %s: %d held", rid,
                        len(self._plan_got))
@@ -633,6 +638,11 @@ class ZenohReadingSource:
             self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
             for pn, node in zip(nodes, tree.nodes, strict=True):
                 self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
+                self._plan_points[pn.request_id] = (pn.x, pn.y)
+                early = self._plan_got.get(pn.request_id)
+                if early is not None and not self._matches(early, pn.x, pn.y):
+                    del self._plan_got[pn.request_id]  # kept before its node was issued
+                    self._reject_data(early, "target differs from the plan node's point")
                 self._plan_sent_at.setdefault(pn.request_id, now)
             self._plan_failure = None
             self._plan_walking = {pn.request_id for pn in nodes}
