@@ -111,7 +111,17 @@ from ground.science.inquiry import (
     top_weight_points,
 )
 from ground.science.models import Data, Model
-from ground.science.plan import Choice, Chooser, PlanNode, PlanTree, Skeleton, grow, reading_classes
+from ground.science.plan import (
+    Choice,
+    Chooser,
+    PlanNode,
+    PlanTree,
+    Skeleton,
+    grow,
+    lookahead_choice,
+    node_class_probabilities,
+    reading_classes,
+)
 from ground.science.sensor import Patch
 from protocol.plans import next_node
 
@@ -124,6 +134,7 @@ PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
 PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
+PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 CHECK_POINTS = 2000
 """Heaviest weighted posterior points the model check averages over."""
@@ -162,7 +173,14 @@ class Step:
     model_check: :meth:`ground.science.check.ModelCheck.to_dict` of this step's posterior
         (statistic, p-value, alarm level, prior-boundary flags, ok, advice).
     plan: with ``plan_depth > 1``, the contingent plan this step made (rooted at ``chosen``;
-        :class:`ground.science.plan.PlanTree`), else None; plan_s: its compute time (s).
+        :class:`ground.science.plan.PlanTree`), else None; plan_s, plan_cpu_s: its compute
+        time, wall clock and this process's CPU (s).
+    reweighted: with plans, the posterior the last plan predicted for this step: the samples
+        that planned it reweighted by the outcome classes of the readings told since
+        (``{"readings", "mean", "sd"}``, model units), beside this step's full posterior
+        (``mean``, ``sd``); None without a plan.
+    step_cpu_s: this process's CPU time of the step's inference and inquiry, the plan not
+        included (s).
     """
 
     n: int
@@ -195,6 +213,9 @@ class Step:
     model_check: dict[str, Any] | None = None
     plan: PlanTree | None = None
     plan_s: float = 0.0
+    plan_cpu_s: float = 0.0
+    reweighted: dict[str, Any] | None = None
+    step_cpu_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -490,6 +511,8 @@ class Mission:
         self._issued: dict[int, PlanNode] = {}
         self._node_values: dict[int, float] = {}
         self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
+        self._plan_basis: tuple[Model, ScoringSet] | None = None  # the samples of the plan
+        self._told: list[tuple[PlanNode, float]] = []  # plan nodes read since the last step
 
     # ---- state
 
@@ -551,6 +574,7 @@ class Mission:
             key = self._plan.nodes[0].key
             assert key is not None
             self._node_values[key] = meas.value
+            self._told.append((self._plan.nodes[0], meas.value))
         self._record(meas)
 
     def posterior(self) -> Posterior:
@@ -632,7 +656,26 @@ class Mission:
                 **(meas.extras or {}), "plan_node": int(key), "plan_version": version})
             self._pending_patch = self._patch_at(node)
             self._node_values[key] = meas.value
+            self._told.append((node, meas.value))
             self._record(meas)
+
+    def _reweighted(self) -> dict[str, Any] | None:
+        """The posterior the plan predicted for the readings told since the last step: its
+        samples reweighted by ``P(class of each reading | theta)`` (mean and sd; None when no
+        plan was walked)."""
+        told, self._told = self._told, []
+        if not told or self._plan_basis is None:
+            return None
+        model, scoring = self._plan_basis
+        w = np.array(scoring.weights, dtype=float)
+        for node, value in told:
+            c = int(np.searchsorted(node.bounds, value, side="right"))
+            w = w * node_class_probabilities(model, scoring.theta, node)[:, c]
+        if not w.sum() > 0:
+            return None
+        st = posterior_stats(model, scoring.theta, w / w.sum(), intervals=False)
+        return {"readings": len(told), "mean": [float(v) for v in st.mean],
+                "sd": [float(v) for v in st.sd]}
 
     def _patch_at(self, node: PlanNode) -> Patch | None:
         """The calibration patch a plan node reads (None on the field)."""
@@ -682,15 +725,32 @@ class Mission:
                          tree.nodes[i].known_f, info if j == 0 else tree.nodes[i].information)
                 for j, i in enumerate(sub)]
 
-    def _chooser(self, model: Model, tol: np.ndarray, sensed: bool) -> Chooser:
+    def _look_ahead(self, model: Model, scoring: ScoringSet, data: Data, tol: np.ndarray, n: int,
+                    choice: Decision) -> Decision:
+        """The step's choice re-made by two-step lookahead among its ``config.lookahead`` best
+        candidates by score (distinct points; the entropy floor of the variance criterion kept)
+        (:func:`ground.science.plan.lookahead_choice`)."""
+        floor = self.config.inquiry.entropy_floor if choice.criterion == "variance" else 0.0
+        ok = choice.information >= floor * choice.max_information
+        order = [int(i) for i in np.argsort(np.where(ok, choice.score, -np.inf))[::-1]
+                 if ok[i]][: self.config.lookahead]
+        cands = [Choice(float(choice.x[i]), float(choice.y[i]), None,
+                        float(choice.information[i])) for i in order]
+        best, _ = lookahead_choice(model, scoring, data, cands,
+                                   choose=self._chooser(model, tol, False, purpose=PURPOSE_LOOK),
+                                   n=n)
+        return dataclasses.replace(choice, index=order[best])
+
+    def _chooser(self, model: Model, tol: np.ndarray, sensed: bool, *,
+                 purpose: int = PURPOSE_PLAN) -> Chooser:
         """The step's criterion for the nodes below a plan's root (its own random stream per
-        node: ``default_rng([seed, n, PURPOSE_PLAN, k])``)."""
+        node: ``default_rng([seed, n, purpose, k])``, ``PURPOSE_PLAN`` by default)."""
         config = self.config
         iq = config.inquiry
         count = itertools.count()
 
         def choose(scoring: ScoringSet, data: Data, n: int) -> Choice | None:
-            rng = np.random.default_rng([int(config.seed), int(n), PURPOSE_PLAN, next(count)])
+            rng = np.random.default_rng([int(config.seed), int(n), purpose, next(count)])
             ctx = CostContext(position=(float(data.x[-1]), float(data.y[-1])) if len(data)
                               else None, n=n)
             if sensed:
@@ -795,13 +855,14 @@ class Mission:
         """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
         config, model, data = self.config, self._model, self._data
         sensed = model.sensor is not None
+        reweighted = self._reweighted()
         # readings of a calibration patch inform only inferred sensor parameters; the two-level
         # inquiry looks at the field's readings (nested sampling adds the patches' constant)
         fdata = data if sensed else data.field_only()
         n = self.n
         other_models = self._other_models
         # ---- inference on the readings so far
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         while True:
             res = _infer(model, data, config, n, PURPOSE_INFER)
             stats, tol, decision = _assess(model, res, config, n)
@@ -849,6 +910,8 @@ class Mission:
             if choice.max_information < config.inquiry.min_information:
                 decision = StopDecision(True, False, "uninformative")
                 final = True
+            elif config.lookahead:
+                choice = self._look_ahead(model, scoring, fdata, tol, n, choice)
         t2 = time.perf_counter()
         deciding = (decision.converged and config.decide_models > 0 and bool(other_models)
                     and not sensed)
@@ -873,7 +936,7 @@ class Mission:
             check = self._check(res, stats, tol, final=final)  # judged as what it now is
             if check.stop_reason is not None:
                 decision, final = StopDecision(True, False, check.stop_reason), True
-        t4 = time.perf_counter()
+        t4, c4 = time.perf_counter(), time.process_time()
         self._inference_s.append((t1 - t0) + (t3 - t2))
         self._inquiry_s.append((t2 - t1) + (t4 - t3))
         plan = None
@@ -890,10 +953,13 @@ class Mission:
                          max_measurements=config.max_measurements,
                          stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH)
             plan = self._issue(nodes)
+            self._plan_basis = (model, scoring)
             root = plan.nodes[0]
             chosen, chosen_info = (root.x, root.y), root.information
             chosen_patch = self._patch_at(root)
-        plan_s = time.perf_counter() - t4
+        plan_s = 0.0 if plan is None else time.perf_counter() - t4
+        plan_cpu_s = 0.0 if plan is None else time.process_time() - c4
+        step_cpu_s = c4 - c0
 
         empty = np.empty(0)
         step = Step(
@@ -914,7 +980,8 @@ class Mission:
             criterion=choice.criterion if choice else "",
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
             calibration=bool(not final and chosen_patch is not None),
-            model_check=check.to_dict(), plan=plan, plan_s=plan_s,
+            model_check=check.to_dict(), plan=plan, plan_s=plan_s, plan_cpu_s=plan_cpu_s,
+            reweighted=reweighted, step_cpu_s=step_cpu_s,
         )
         self._step = step
         self._posterior = Posterior(

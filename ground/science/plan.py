@@ -206,7 +206,7 @@ def reading_classes(model: Model, theta: np.ndarray, weights: np.ndarray, x: flo
     return bounds, class_probabilities(mu, sigma, bounds)
 
 
-def _class_probs(model: Model, theta: np.ndarray, node: PlanNode) -> np.ndarray:
+def node_class_probabilities(model: Model, theta: np.ndarray, node: PlanNode) -> np.ndarray:
     """``P(class | theta_i)`` (n, C) of the reading at ``node`` against its own bounds."""
     kf = None if node.known_f is None else np.array([node.known_f])
     mu = model.predict(theta, np.array([node.x]), np.array([node.y]), kf)[:, 0]
@@ -264,7 +264,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
         kf = s.known_f
         if bounds is None:
             bounds, _ = reading_classes(model, th, w, s.x, s.y, kf)
-        st = posterior_stats(model, th, w)
+        st = posterior_stats(model, th, w, intervals=False)
         out.append(PlanNode(key=key, x=float(s.x), y=float(s.y), parent=parent, branch=branch,
                             bounds=tuple(bounds), depth=0 if parent < 0 else
                             out[parent].depth + 1, reach=float(reach),
@@ -287,7 +287,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
             continue
         idx, w, path = state[i]
         th = theta_all[idx]
-        prob = _class_probs(model, th, node)
+        prob = node_class_probabilities(model, th, node)
         reads = n + node.depth + 1  # readings once this node is read
         kept_kids = kids_of.get(src_of.get(i, -1), {}) if i in src_of else {}
         for c in range(len(node.bounds) + 1):
@@ -298,7 +298,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
                 continue
             keep = wc > PRUNE_WEIGHT * pc
             cidx, cw = idx[keep], wc[keep] / wc[keep].sum()
-            st = posterior_stats(model, theta_all[cidx], cw)
+            st = posterior_stats(model, theta_all[cidx], cw, intervals=False)
             if (stop_rule(st.sd, tol, reads, max_measurements).stop
                     or bool(np.all(st.sd < stop_margin * tol))):
                 continue
@@ -313,6 +313,37 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
             add(picked, i, c, cidx, cw, path, reach, None, None)
         i += 1
     return out
+
+
+def lookahead_choice(model: Model, scoring: ScoringSet, data: Data,
+                     candidates: Sequence[Choice], *, choose: Chooser, n: int,
+                     min_branch: float = 1e-3) -> tuple[int, list[float]]:
+    """Two-step lookahead: the candidate root whose reading, followed by the best next reading
+    for its outcome, expects the most information (nats): ``I(root) + sum_c P(c) I(best
+    follow-up | c)``, each follow-up chosen by ``choose`` on the samples reweighted by
+    ``P(c | theta)`` (outcomes less probable than ``min_branch`` count 0).  Returns the index of
+    the best candidate and every candidate's two-step information.  Cost: one ``choose`` per
+    candidate and outcome class."""
+    if not candidates:
+        raise ValueError("lookahead: no candidate")
+    theta = np.asarray(scoring.theta)
+    w = np.asarray(scoring.weights, dtype=float)
+    totals = []
+    for cand in candidates:
+        _, prob = reading_classes(model, theta, w, cand.x, cand.y, cand.known_f)
+        path = data.append(cand.x, cand.y, 0.0, cand.known_f)
+        total = float(cand.information)
+        for c in range(prob.shape[1]):
+            wc = w * prob[:, c]
+            pc = float(wc.sum())
+            if pc < min_branch:
+                continue
+            keep = wc > PRUNE_WEIGHT * pc
+            picked = choose(ScoringSet(theta[keep], wc[keep] / wc[keep].sum(), scoring.source),
+                            path, n + 1)
+            total += pc * (0.0 if picked is None else float(picked.information))
+        totals.append(total)
+    return int(np.argmax(totals)), totals
 
 
 def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: int) -> int:
@@ -334,4 +365,5 @@ def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: in
 
 
 __all__ = ["Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton", "choose_depth",
-           "class_probabilities", "grow", "predictive_bounds", "reading_classes"]
+           "class_probabilities", "grow", "lookahead_choice", "node_class_probabilities",
+           "predictive_bounds", "reading_classes"]
