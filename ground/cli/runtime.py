@@ -27,7 +27,7 @@ from ground.cli.checks import (
 )
 from ground.cli.mission import add_mission_arguments, make_config, make_scene, output_config
 from ground.mission.config import MissionConfig
-from ground.records import EDGE_WAIT_S, PLAN_DEPTH_AUTO, PLAN_MAX_DEPTH
+from ground.records import EDGE_WAIT_S
 from ground.remote.ground import MOTIONS, GroundRuntimeConfig, per_instrument, run_ground
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
@@ -78,10 +78,6 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --plan-depth > 1: hand readings to the mission once N of a plan's "
                         "walk are in, while the edge walks on (hides the link); default: once the "
                         "walk leaves the plan (the mission of ii mission --inproc)")
-    if not any(a.dest == "plan_depth" for a in p._actions):  # if the mission options lack it
-        r.add_argument("--plan-depth", default=None, metavar="D|auto",
-                       help=f"readings ahead of each contingent plan, 1 to {PLAN_MAX_DEPTH} or "
-                            "auto (default 1: one reading per round trip)")
 
 
 def instruments(args: argparse.Namespace) -> tuple[str, ...]:
@@ -103,19 +99,8 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
     """The mission of ``--mission-config`` (a :meth:`MissionConfig.to_dict` JSON file), else of
     the mission options, with the scene of ``--scene`` when given (a simulated edge)."""
     if args.mission_config is not None:
-        config = MissionConfig.from_dict(json.loads(Path(args.mission_config).read_text()))
-    else:
-        config = make_config(args, make_scene(args) if args.scene is not None else None)
-    depth = getattr(args, "plan_depth", None)
-    if depth is not None and config.plan_depth != depth:
-        if depth != PLAN_DEPTH_AUTO:
-            try:
-                depth = int(depth)
-            except ValueError:
-                raise ValueError(f"--plan-depth: expected 1 to {PLAN_MAX_DEPTH} or "
-                                 f"{PLAN_DEPTH_AUTO}, got {depth!r}") from None
-        config = dataclasses.replace(config, plan_depth=depth)
-    return config
+        return MissionConfig.from_dict(json.loads(Path(args.mission_config).read_text()))
+    return make_config(args, make_scene(args) if args.scene is not None else None)
 
 
 def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
