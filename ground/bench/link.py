@@ -76,6 +76,7 @@ class LinkBenchConfig:
     edge_lag: readings of a walk handed to the mission at once with D > 1 (None: the whole walk).
     time_scale: the simulated arm's wall seconds per second of NXT motion (1: real time).
     transport: Zenoh transport of the link (``tcp``, ``tls``, ``quic``, ``udp``).
+    skip_d1: run the profiles at the chosen D only (the loopback D = 1 baseline still runs).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -91,6 +92,7 @@ class LinkBenchConfig:
     edge_lag: int | None = 1
     time_scale: float = 1.0
     transport: str = "tcp"
+    skip_d1: bool = False
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -337,6 +339,8 @@ def run(config: LinkBenchConfig) -> int:
               file=sys.stderr)
         return 2
     depths = [1] if config.plan_depth == 1 else [1, config.plan_depth]
+    if config.skip_d1 and config.plan_depth != 1:
+        depths = [config.plan_depth]
     rows: list[Row] = []
     failed: list[str] = []
     keep = config.keep_dir

@@ -180,6 +180,9 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
                         "real time)")
     p.add_argument("--transport", default="tcp", choices=TRANSPORTS,
                    help="Zenoh transport between the hosts (default tcp)")
+    p.add_argument("--skip-d1", action="store_true",
+                   help="run the profiles at the chosen depth only (the loopback D = 1 baseline "
+                        "still runs)")
 
 
 def _plan_depth(text: str) -> int | str:
@@ -217,7 +220,7 @@ def run_link(args: argparse.Namespace) -> int:
         json_path=None if args.json is None else Path(args.json),
         keep_dir=None if args.keep is None else Path(args.keep),
         plan_depth=depth, edge_lag=lag,
-        time_scale=args.time_scale, transport=args.transport))
+        time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1))
 
 
 # --------------------------------------------------------------------------- models
