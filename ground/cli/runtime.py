@@ -74,6 +74,10 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--stats", metavar="PATH.json", default=None,
                    help="write link statistics (requests, retries, latencies) here")
     r.add_argument("--log-level", default="WARNING", help="Python log level (default WARNING)")
+    r.add_argument("--edge-lag", type=int, default=None, metavar="N",
+                   help="with --plan-depth > 1: hand readings to the mission once N of a plan's "
+                        "walk are in, while the edge walks on (hides the link); default: once the "
+                        "walk leaves the plan (the readings of an in-process mission)")
     q = p.add_argument_group("pool (ii ground --pool: missions from ii submit)")
     q.add_argument("--pool", action="store_true",
                    help="run a pool worker: take submitted missions (ii submit) one lease at a "
@@ -126,7 +130,7 @@ def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
         instruments=instruments(args), mission_id=args.mission_id, resume=args.resume,
         retry_s=args.retry, reading_timeout_s=args.reading_timeout, edge_wait_s=args.edge_wait,
         motion=args.motion, stats_path=None if args.stats is None else Path(args.stats),
-        zenoh=z, prog=args.prog_name,
+        edge_lag=args.edge_lag, zenoh=z, prog=args.prog_name,
     )
 
 
