@@ -40,7 +40,10 @@ sigma 0.1, no footprint) runs beside the others:
   ``inferred`` (infers the FWHM over ``PSF_FWHM_PRIOR``, told the levels) and ``point``;
 * ``levels``: d_white 0.5-0.9, d_black 0.05-0.4, sigma 0.03-0.12, FWHM 0.3-2.5 cm; grounds
   ``calibrate`` (``--calibrate``: everything inferred, the calibration patches on offer) and
-  ``point``;
+  ``point``; ``calibrate`` is the same family (the same scenes) with issue 12's goals for the
+  self-calibrating ground printed after the table (:func:`calibrate_goals`: median readings,
+  converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, median s/step at 15-25
+  readings and its ratio to the point sensor's);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -50,8 +53,10 @@ sigma 0.1, no footprint) runs beside the others:
 
 Printed per ground: readings (median, mean, p90, max), the fraction converged, the stop
 reasons, the fraction of scenes whose every true parameter lies within 2 posterior sd (and per
-parameter, the inferred sensor parameters included), the median compute per step and its ratio
-to the point-sensor ground's in the same run.
+parameter, the inferred sensor parameters included), the median compute per step (wall time:
+inference + inquiry) and its ratio to the point-sensor ground's in the same run, and the CPU time
+per step (the mission's process time over its steps, mean; less noisy on a loaded machine) and
+its ratio.
 """
 
 from __future__ import annotations
@@ -94,6 +99,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "prior": STRATEGIES,
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
+    "calibrate": ("calibrate", "point"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -388,7 +394,7 @@ def family_scene(family: str, seed: int) -> FamilyScene:
     dw, db, sigma, psf = 1.0, 0.0, 0.1, 0.0
     if family == "footprint":
         psf = rng.uniform(1.0, 2.5)
-    elif family == "levels":
+    elif family in ("levels", "calibrate"):
         dw, db = rng.uniform(0.5, 0.9), rng.uniform(0.05, 0.4)
         sigma, psf = rng.uniform(0.03, 0.12), rng.uniform(0.3, 2.5)
     elif family == "misfit-psf":
@@ -440,7 +446,9 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     """One ground on one scene of a family: a full mission; ``extra`` holds the stop reason,
     the calibration readings, and per inferred parameter whether the truth is within 2 sd."""
     cfg = ground_config(family, ground, fs, seed, config)
+    cpu = time.process_time()
     res = run_mission(cfg, SceneSource(fs.scene, seed=seed))
+    cpu = time.process_time() - cpu
     params = res.estimate["params"]
     within = {k: bool(abs(p["mean"] - fs.truth[k]) <= 2.0 * p["sd"])
               for k, p in params.items() if k in fs.truth}
@@ -450,6 +458,7 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     return SceneResult(ground, i, truth, res.n_measurements, res.converged, within, step_s,
                        {"stop_reason": res.stop_reason, "calibration_readings": n_cal,
                         "p_value": (res.model_check or {}).get("p_value"),
+                        "cpu_s": cpu, "steps": len(step_s),
                         "truth_sensor": {k: fs.truth[k] for k in
                                          ("d_white", "d_black", "sigma", "psf_fwhm")}})
 
@@ -475,7 +484,68 @@ def summarize_ground(rows: Sequence[SceneResult]) -> dict[str, Any]:
         "calibration_readings_median": float(np.median(
             [r.extra["calibration_readings"] for r in rows])),
         "step_s_median": float(np.median(steps)) if steps else float("nan"),
+        "step_s_median_near": _near_median(rows),
+        "cpu_s_per_step": (float(sum(r.extra["cpu_s"] for r in rows)
+                                 / max(sum(r.extra["steps"] for r in rows), 1))),
     }
+
+
+NEAR_READINGS = (15, 25)
+"""Readings counts of the steps :func:`_near_median` times (``at about 20 readings``)."""
+
+
+def _near_median(rows: Sequence[SceneResult]) -> float:
+    """Median compute (s, wall) of the steps taken with 15-25 readings (:data:`NEAR_READINGS`;
+    step n of a mission has n readings), over every scene that reached them (nan if none)."""
+    lo, hi = NEAR_READINGS
+    steps = [t for r in rows for t in r.step_s[lo : hi + 1]]
+    return float(np.median(steps)) if steps else float("nan")
+
+
+CALIBRATE_GOALS = {"median_readings": 20.0, "converged": 0.95, "within2": 0.90,
+                   "step_s": 0.3}
+"""Issue 12's goals for the self-calibrating ground: median readings at most 20, converged in
+at least 95 % of the scenes, ``x0, y0, r, d_white, d_black`` within 2 sd in at least 90 %, and
+a median compute per step of at most 0.3 s at about 20 readings."""
+CALIBRATE_WITHIN = ("x0", "y0", "r", "d_white", "d_black")
+"""The parameters the goal's ``within 2 sd`` asks for."""
+
+
+def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | None
+                    ) -> list[str]:
+    """Lines saying, for each goal of :data:`CALIBRATE_GOALS`, the measured figure and whether
+    it is met (``point``: the point-sensor ground's rows of the same run, for the ratios)."""
+    t = summarize_ground(rows)
+    g = CALIBRATE_GOALS
+    within = float(np.mean([all(r.covered.get(k, False) for k in CALIBRATE_WITHIN)
+                            for r in rows]))
+    near = t["step_s_median_near"]
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    lines = [
+        f"goal median readings <= {g['median_readings']:.0f}: {t['median']:.1f} "
+        f"(range {min(r.n for r in rows)}-{max(r.n for r in rows)}) "
+        f"{verdict(t['median'] <= g['median_readings'])}",
+        f"goal converged >= {g['converged']:.2f}: {t['converged']:.2f} "
+        f"{verdict(t['converged'] >= g['converged'])}",
+        f"goal {', '.join(CALIBRATE_WITHIN)} all within 2 sd >= {g['within2']:.2f}: "
+        f"{within:.2f} {verdict(within >= g['within2'])} (per parameter: "
+        + " ".join(f"{k}={t['within2_by'].get(k, float('nan')):.2f}" for k in CALIBRATE_WITHIN)
+        + ")",
+    ]
+    ratio = ""
+    if point:
+        p = summarize_ground(point)
+        ratio = (f"; point sensor {p['step_s_median']:.3f} s/step median, "
+                 f"ratio {t['step_s_median'] / p['step_s_median']:.2f}; CPU per step "
+                 f"{t['cpu_s_per_step']:.3f} s vs {p['cpu_s_per_step']:.3f} s, ratio "
+                 f"{t['cpu_s_per_step'] / p['cpu_s_per_step']:.2f}")
+    lines.append(f"goal median s/step <= {g['step_s']} at {NEAR_READINGS[0]}-{NEAR_READINGS[1]} "
+                 f"readings: {_num(near, 0, 3)} {verdict(near <= g['step_s'])} (all steps "
+                 f"{t['step_s_median']:.3f}{ratio})")
+    return lines
 
 
 def run_family(config: MeasurementsBenchConfig) -> int:
@@ -504,18 +574,25 @@ def run_family(config: MeasurementsBenchConfig) -> int:
         print(f"# {ground}: {time.perf_counter() - t0:.1f} s", flush=True)
     table = {g: summarize_ground(rows) for g, rows in results.items()}
     base = table.get("point", {}).get("step_s_median")
+    cpu_base = table.get("point", {}).get("cpu_s_per_step")
     print()
     print(f"{'ground':10s} {'median':>6s} {'mean':>6s} {'p90':>6s} {'max':>5s} {'conv':>5s} "
-          f"{'in2sd':>6s} {'cal':>4s} {'s/step':>7s} {'x point':>7s}  stop reasons; per-parameter "
-          f"within 2 sd")
+          f"{'in2sd':>6s} {'cal':>4s} {'s/step':>7s} {'x point':>7s} {'cpu/st':>7s} "
+          f"{'x point':>7s}  stop reasons; per-parameter within 2 sd")
     for g, t in table.items():
         reasons = " ".join(f"{k}={v:.2f}" for k, v in t["stop_reasons"].items())
         per = " ".join(f"{k}={v:.2f}" for k, v in t["within2_by"].items())
         ratio = t["step_s_median"] / base if base else float("nan")
+        cpu_ratio = t["cpu_s_per_step"] / cpu_base if cpu_base else float("nan")
         print(f"{g:10s} {t['median']:6.1f} {t['mean']:6.1f} {t['p90']:6.1f} {t['max']:5.0f} "
               f"{t['converged']:5.2f} {t['within2']:6.2f} "
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
-              f"{_num(ratio, 7, 2)}  {reasons}; {per}")
+              f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)}  "
+              f"{reasons}; {per}")
+    if "calibrate" in results:
+        print()
+        for line in calibrate_goals(results["calibrate"], results.get("point")):
+            print(line)
     print(f"total {time.perf_counter() - t_all:.1f} s")
     if config.json_path:
         out = {"args": config.to_dict(), "table": table,

@@ -307,6 +307,7 @@ class NoiseCollapsed(Collapsed):
 
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(24)
+_WIDTHS = 9.0
 
 
 class LevelNoiseCollapsed(Collapsed):
@@ -387,14 +388,16 @@ class LevelNoiseCollapsed(Collapsed):
         a = (self.lo - mean) * root
         b = (self.hi - mean) * root
         upper = a > 0  # both ends above the mean: the upper tails, without cancellation
-        diff = np.where(upper, ndtr(-a) - ndtr(-b), ndtr(b) - ndtr(a))
+        # Phi(b) - Phi(a) = Phi(-a) - Phi(-b): with both ends above the mean, the mirrored ends
+        lo_end = np.where(upper, -b, a)
+        hi_end = np.where(upper, -a, b)
+        diff = ndtr(hi_end) - ndtr(lo_end)
         with np.errstate(divide="ignore"):
             out = np.log(diff)
         tiny = diff < 1e-250  # far out in a tail: in logs
         if tiny.any():
-            at, bt, up = a[tiny], b[tiny], upper[tiny]
-            big = np.where(up, log_ndtr(-at), log_ndtr(bt))
-            small = np.where(up, log_ndtr(-bt), log_ndtr(at))
+            big = log_ndtr(hi_end[tiny])
+            small = log_ndtr(lo_end[tiny])
             with np.errstate(divide="ignore"):
                 out[tiny] = big + np.log1p(-np.exp(np.minimum(small - big, 0.0)))
         return out
@@ -404,7 +407,7 @@ class LevelNoiseCollapsed(Collapsed):
         la, lb = math.log(self.a), math.log(self.b)
         pp = np.maximum(p, 1e-9)
         peak = 0.5 * np.log(np.maximum(s, 1e-300) / pp)
-        width = 9.0 / np.sqrt(2.0 * pp)
+        width = _WIDTHS / np.sqrt(2.0 * pp)
         # beyond a bound the integrand falls away from it at the rate of its slope there
         slope_b = np.maximum(s / self.b**2 - p, 1e-12)
         slope_a = np.maximum(p - s / self.a**2, 1e-12)
