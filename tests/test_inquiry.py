@@ -387,3 +387,45 @@ def test_discriminating_point_is_where_the_models_disagree() -> None:
     with pytest.raises(ValueError, match="two models"):
         choose_discriminating_point([sq], [ScoringSet(square, np.ones(1), "t")], [0.0],
                                     np.random.default_rng(1), InquiryConfig())
+
+
+def test_shape_information_is_the_grouped_mutual_information_when_the_levels_are_gaussian(
+) -> None:
+    """With the levels Gaussian and independent of the shape, ``p(d | shape)`` is a Gaussian and
+    ``information_target="shape"`` is exact: it matches ``H[p(d)] - mean_k H[p(d | shape_k)]``
+    computed from the product set of shapes x level draws, each conditional the mixture over the
+    level draws; it is below the joint information, and a calibration patch tells about 0."""
+    from ground.science.entropy import mixture_information
+    from ground.science.inquiry import predicted_information
+    from ground.science.models import make_model
+    from ground.science.sensor import Inferred, Known, SensorModel
+
+    sensor = SensorModel(Inferred(0.3, 1.2), Inferred(-0.1, 0.6), Known(0.08), Known(1.5))
+    model = make_model("circle", sensor=sensor)
+    rng = np.random.default_rng(3)
+    k, j = 25, 300
+    shapes = np.column_stack([rng.normal(10, 0.6, k), rng.normal(15, 0.6, k),
+                              rng.normal(4, 0.4, k)])
+    levels = rng.multivariate_normal([0.8, 0.2], [[0.03**2, 0.0004], [0.0004, 0.025**2]], j)
+    theta = np.column_stack([np.repeat(shapes, j, axis=0), np.tile(levels, (k, 1))])
+    w = np.full(len(theta), 1.0 / len(theta))
+    x = np.r_[np.linspace(5.0, 15.0, 12), 10.0]
+    y = np.r_[np.full(12, 15.0), 19.0]
+    h_all, joint = predicted_information(model, theta, w, x, y)
+    h_shape, shape = predicted_information(model, theta, w, x, y, target="shape")
+    assert np.array_equal(h_all, h_shape)
+    mu = model.predict(theta, x, y)
+    cond = np.mean([mixture_information(mu[i * j:(i + 1) * j], 0.08, w[:j])[0]
+                    for i in range(k)], axis=0)
+    exact = h_all - cond
+    assert exact.max() > 0.3  # the edge points do tell about the shape
+    np.testing.assert_allclose(shape, exact, atol=0.01)
+    assert np.all(shape <= joint + 1e-9)
+    _, patch = predicted_information(model, theta, w, np.array([5.0, 15.0]),
+                                     np.array([-10.0, -10.0]), np.array([1.0, 0.0]),
+                                     target="shape")
+    _, patch_all = predicted_information(model, theta, w, np.array([5.0, 15.0]),
+                                         np.array([-10.0, -10.0]), np.array([1.0, 0.0]))
+    assert np.all(patch < 0.01) and np.all(patch_all > 0.03)
+    with pytest.raises(ValueError, match="information_target"):
+        InquiryConfig(information_target="sensor")

@@ -43,7 +43,9 @@ sigma 0.1, no footprint) runs beside the others:
   ``point``; ``calibrate`` is the same family (the same scenes) with issue 12's goals for the
   self-calibrating ground printed after the table (:func:`calibrate_goals`: median readings,
   converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, median s/step at 15-25
-  readings and its ratio to the point sensor's);
+  readings and its ratio to the point sensor's) and a third ground, ``calibrate-shape``: the
+  same, its readings chosen by their information about the shape alone, the levels and noise
+  marginalized (``InquiryConfig(information_target="shape")``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -99,7 +101,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "prior": STRATEGIES,
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
-    "calibrate": ("calibrate", "point"),
+    "calibrate": ("calibrate", "point", "calibrate-shape"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -429,16 +431,18 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     elif ground == "inferred":
         sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
                                      psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    elif ground == "calibrate":
+    elif ground in ("calibrate", "calibrate-shape"):
         sensor = SensorModel.calibrating()
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
+    inquiry = InquiryConfig(information_target="shape" if ground == "calibrate-shape" else "all")
     return MissionConfig(model="circle", levels=truth_levels, tolerance_cm=config.tolerance_cm,
                          max_measurements=config.max_measurements, seed=seed,
                          n_live=config.n_live, compare_models=("circle",), sensor=sensor,
-                         patches=tuple(Patch(x, y, c) for x, y, c in PATCHES), prior=prior)
+                         patches=tuple(Patch(x, y, c) for x, y, c in PATCHES), prior=prior,
+                         inquiry=inquiry)
 
 
 def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
@@ -589,10 +593,11 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
               f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)}  "
               f"{reasons}; {per}")
-    if "calibrate" in results:
-        print()
-        for line in calibrate_goals(results["calibrate"], results.get("point")):
-            print(line)
+    for g in ("calibrate", "calibrate-shape"):
+        if g in results:
+            print(f"\nissue 12's goals, ground {g}:")
+            for line in calibrate_goals(results[g], results.get("point")):
+                print(f"  {line}")
     print(f"total {time.perf_counter() - t_all:.1f} s")
     if config.json_path:
         out = {"args": config.to_dict(), "table": table,

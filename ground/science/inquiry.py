@@ -110,6 +110,7 @@ def travel_distance(x: np.ndarray, y: np.ndarray, context: CostContext) -> np.nd
 Estimator = Literal["exact", "histogram"]
 Scoring = Literal["weighted", "resampled"]
 Criterion = Literal["entropy", "variance", "hybrid"]
+InformationTarget = Literal["all", "shape"]
 
 
 @dataclass(frozen=True)
@@ -169,6 +170,11 @@ class InquiryConfig:
         so a patch is read when it is worth ``calibration_cost`` field readings.
     information_points: under a sensor model (footprint or inferred parameters), the heaviest
         weighted posterior points the mutual information is computed from (at most).
+    information_target: under a sensor model, what the mutual information is about: ``all``
+        the parameters (the default), or ``shape``: the shape and the footprint, with the
+        inferred levels and noise sd marginalized (:func:`predicted_information`), so that no
+        reading is chosen for what it tells about the nuisance alone (a calibration patch then
+        scores about 0).
     """
 
     spacing_cm: float = SPACING_CM
@@ -197,8 +203,12 @@ class InquiryConfig:
     costs: tuple[CostTerm, ...] = ()
     calibration_cost: float = CALIBRATION_COST
     information_points: int = 1500
+    information_target: InformationTarget = "all"
 
     def __post_init__(self) -> None:
+        if self.information_target not in ("all", "shape"):
+            raise ValueError(f"inquiry: information_target must be 'all' or 'shape', got "
+                             f"{self.information_target!r}")
         if not (math.isfinite(self.calibration_cost) and self.calibration_cost > 0):
             raise ValueError(f"inquiry: calibration_cost must be > 0 readings, got "
                              f"{self.calibration_cost}")
@@ -583,7 +593,8 @@ _MI_CHUNK = 1 << 19  # hypotheses x candidates of predicted readings held at onc
 
 
 def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
-                          y: np.ndarray, known_f: np.ndarray | None = None
+                          y: np.ndarray, known_f: np.ndarray | None = None, *,
+                          target: InformationTarget = "all"
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Entropy of the predicted reading and its mutual information with the parameters (nats),
     per candidate point (m,), under ``model``'s sensor model.
@@ -594,19 +605,46 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
     :func:`ground.science.entropy.mixture_information` of it.  ``known_f`` (m,): the known white
     fraction of a calibration-patch candidate (1 or 0; NaN for a field point), where the
     prediction is ``d_W`` or ``d_B`` of each hypothesis.
+
+    ``target="shape"``: the information about the shape and the footprint only, the inferred
+    levels and noise sd marginalized, ``I(d; shape) = H[p(d)] - E_shape H[p(d | shape)]``.
+    Given a hypothesis' shape and footprint (white fraction ``f``), the reading ``d_B + (d_W -
+    d_B) f + noise`` is linear in the levels, so ``p(d | shape)`` has the variance ``E[sigma^2]
+    + (1 - f)^2 Var d_B + f^2 Var d_W + 2 f (1 - f) Cov(d_W, d_B)`` (the levels' and noise's
+    posterior moments over all the hypotheses: their dependence on the shape is neglected,
+    which can only widen it) and its entropy is taken as that of a Gaussian of this variance
+    (an upper bound, so the information is at worst understated).  Information is clipped at
+    0 (nats).
     """
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
-    sig = model.sensor_values(theta)[2]
+    dw, db, sig, _ = model.sensor_values(theta)
+    marginal = target == "shape" and model.sensor is not None and bool(
+        {"d_white", "d_black", "sigma"} & set(model.sensor.inferred))
+    if marginal:
+        w = np.asarray(weights, dtype=float) / np.sum(weights)
+        lw = np.broadcast_to(np.asarray(dw, dtype=float).reshape(-1), (len(theta),))
+        lb = np.broadcast_to(np.asarray(db, dtype=float).reshape(-1), (len(theta),))
+        s2 = np.broadcast_to(np.asarray(sig, dtype=float).reshape(-1) ** 2, (len(theta),))
+        cw, cb = lw - w @ lw, lb - w @ lb
+        var_w, var_b, cov = w @ (cw * cw), w @ (cb * cb), w @ (cw * cb)
+        noise2 = float(w @ s2)
     h = np.empty(len(x))
     info = np.empty(len(x))
     step = max(1, _MI_CHUNK // max(len(theta), 1))
     for i in range(0, len(x), step):
         sl = slice(i, i + step)
         kf = None if known_f is None else np.asarray(known_f, dtype=float)[sl]
-        mu = model.predict(theta, x[sl], y[sl], kf)
-        h[sl], info[sl] = mixture_information(mu, sig, weights)
+        if not marginal:
+            h[sl], info[sl] = mixture_information(model.predict(theta, x[sl], y[sl], kf), sig,
+                                                   weights)
+        else:
+            f = model.white_fraction(theta, x[sl], y[sl], kf)
+            h[sl] = mixture_information(db + (dw - db) * f, sig, weights)[0]
+            v = noise2 + (1.0 - f) ** 2 * var_b + f * f * var_w + 2.0 * f * (1.0 - f) * cov
+            cond = w @ (0.5 * np.log(2.0 * math.pi * math.e * np.maximum(v, 1e-300)))
+            info[sl] = np.maximum(h[sl] - cond, 0.0)
     return h, info
 
 
@@ -617,7 +655,8 @@ def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.nd
     ``information / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
     cost in field readings, ``config.calibration_cost`` for a patch).  ``w`` is the posterior
     probability that the point is inside the shape (0 for a patch)."""
-    h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f)
+    h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f,
+                                    target=config.information_target)
     if known_f is None:
         w = inside_moments(model, scoring.theta, scoring.weights, x, y)[0]
     else:
