@@ -560,22 +560,26 @@ def run_family(config: MeasurementsBenchConfig) -> int:
     print(f"# {config.scenes} {family} scenes (base seed {config.seed}), grounds "
           f"{', '.join(grounds)}; tolerance {config.tolerance_cm} cm, n_live {config.n_live}, "
           f"{os.cpu_count()} cpus")
-    results: dict[str, list[SceneResult]] = {}
+    results: dict[str, list[SceneResult]] = {g: [] for g in grounds}
+    spent = dict.fromkeys(grounds, 0.0)
     t_all = time.perf_counter()
-    for ground in grounds:
-        rows = []
-        t0 = time.perf_counter()
-        for i, fs in enumerate(scenes):
+    # scene by scene, every ground in turn: the grounds see the same load on a shared machine
+    # (their compute ratios stay fair) and a run cut short still compares them on its scenes
+    for i, fs in enumerate(scenes):
+        for ground in grounds:
+            t0 = time.perf_counter()
             r = run_ground(family, ground, fs, i, scene_seed(config.seed, i), config)
-            rows.append(r)
+            spent[ground] += time.perf_counter() - t0
+            results[ground].append(r)
             if not config.quiet:
                 truth = ", ".join(f"{k}={v:.2f}" for k, v in fs.truth.items())
                 miss = "".join("y" if c else "n" for c in r.covered.values())
                 print(f"  {ground:9s} scene {i:3d} ({truth}): {r.n:4d} readings "
                       f"{r.extra['stop_reason']:16s} within2sd={miss} "
-                      f"cal={r.extra['calibration_readings']}", flush=True)
-        results[ground] = rows
-        print(f"# {ground}: {time.perf_counter() - t0:.1f} s", flush=True)
+                      f"cal={r.extra['calibration_readings']} "
+                      f"cpu/step={r.extra['cpu_s'] / max(r.extra['steps'], 1):.3f}", flush=True)
+    for ground in grounds:
+        print(f"# {ground}: {spent[ground]:.1f} s", flush=True)
     table = {g: summarize_ground(rows) for g, rows in results.items()}
     base = table.get("point", {}).get("step_s_median")
     cpu_base = table.get("point", {}).get("cpu_s_per_step")
