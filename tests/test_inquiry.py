@@ -427,5 +427,11 @@ def test_shape_information_is_the_grouped_mutual_information_when_the_levels_are
     _, patch_all = predicted_information(model, theta, w, np.array([5.0, 15.0]),
                                          np.array([-10.0, -10.0]), np.array([1.0, 0.0]))
     assert np.all(patch < 0.01) and np.all(patch_all > 0.03)
+    from ground.science.inquiry import score_information
+
+    scored = score_information(model, ScoringSet(theta, w, "dead points"), x, y,
+                               InquiryConfig(information_target="shape"), CostContext())
+    np.testing.assert_allclose(scored.information, joint)  # the stop looks at all of it
+    np.testing.assert_allclose(scored.score, shape + 0.05 * joint)
     with pytest.raises(ValueError, match="information_target"):
         InquiryConfig(information_target="sensor")

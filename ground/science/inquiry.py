@@ -52,7 +52,12 @@ from typing import Literal
 import numpy as np
 
 from ground.records import CALIBRATION_COST, K_HYPOTHESES, SEARCH_SPACING_CM, SPACING_CM
-from ground.science.entropy import MixtureEntropy, histogram_entropy, mixture_information
+from ground.science.entropy import (
+    MixtureEntropy,
+    expected_noise_entropy,
+    histogram_entropy,
+    mixture_information,
+)
 from ground.science.models import Data, Field, Model
 from ground.science.nested import weighted_quantile
 from ground.science.sensor import Patch
@@ -174,7 +179,10 @@ class InquiryConfig:
         the parameters (the default), or ``shape``: the shape and the footprint, with the
         inferred levels and noise sd marginalized (:func:`predicted_information`), so that no
         reading is chosen for what it tells about the nuisance alone (a calibration patch then
-        scores about 0).
+        scores about 0).  The score is then that information plus ``nuisance_weight`` times
+        the information about all the parameters (which the stopping rule's ``uninformative``
+        test and the maps keep using): where the shape's information is nil everywhere the
+        sensor's decides, and a patch keeps a small value.
     """
 
     spacing_cm: float = SPACING_CM
@@ -204,8 +212,11 @@ class InquiryConfig:
     calibration_cost: float = CALIBRATION_COST
     information_points: int = 1500
     information_target: InformationTarget = "all"
+    nuisance_weight: float = 0.05
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.nuisance_weight) and self.nuisance_weight >= 0):
+            raise ValueError(f"inquiry: nuisance_weight must be >= 0, got {self.nuisance_weight}")
         if self.information_target not in ("all", "shape"):
             raise ValueError(f"inquiry: information_target must be 'all' or 'shape', got "
                              f"{self.information_target!r}")
@@ -610,11 +621,11 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
     levels and noise sd marginalized, ``I(d; shape) = H[p(d)] - E_shape H[p(d | shape)]``.
     Given a hypothesis' shape and footprint (white fraction ``f``), the reading ``d_B + (d_W -
     d_B) f + noise`` is linear in the levels, so ``p(d | shape)`` has the variance ``E[sigma^2]
-    + (1 - f)^2 Var d_B + f^2 Var d_W + 2 f (1 - f) Cov(d_W, d_B)`` (the levels' and noise's
-    posterior moments over all the hypotheses: their dependence on the shape is neglected,
-    which can only widen it) and its entropy is taken as that of a Gaussian of this variance
-    (an upper bound, so the information is at worst understated).  Information is clipped at
-    0 (nats).
+    + (1 - f)^2 Var d_B + f^2 Var d_W + 2 f (1 - f) Cov(d_W, d_B)``, the levels' (co)variances
+    given the shape taken from the posterior points as those of a Gaussian
+    (:func:`_level_covariance`), and its entropy is taken as that of a Gaussian of this
+    variance (an upper bound, so the information is at worst understated).  Information is
+    clipped at 0 (nats).
     """
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     x = np.asarray(x, dtype=float)
@@ -624,11 +635,8 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
         {"d_white", "d_black", "sigma"} & set(model.sensor.inferred))
     if marginal:
         w = np.asarray(weights, dtype=float) / np.sum(weights)
-        lw = np.broadcast_to(np.asarray(dw, dtype=float).reshape(-1), (len(theta),))
-        lb = np.broadcast_to(np.asarray(db, dtype=float).reshape(-1), (len(theta),))
+        (var_w, cov), (_, var_b) = _level_covariance(model, theta, w)
         s2 = np.broadcast_to(np.asarray(sig, dtype=float).reshape(-1) ** 2, (len(theta),))
-        cw, cb = lw - w @ lw, lb - w @ lb
-        var_w, var_b, cov = w @ (cw * cw), w @ (cb * cb), w @ (cw * cb)
         noise2 = float(w @ s2)
     h = np.empty(len(x))
     info = np.empty(len(x))
@@ -648,21 +656,55 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
     return h, info
 
 
+def _level_covariance(model: Model, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The covariance (2, 2) of ``(d_white, d_black)`` given the other parameters except the
+    noise sd (shape, footprint), reading units^2: the weighted posterior covariance's Schur
+    complement ``S_LL - S_LS S_SS^-1 S_SL`` (the conditional covariance of a Gaussian; a
+    known level has variance 0).  ``theta`` (n, d) and weights ``w`` (n,) summing to 1."""
+    names = model.names
+    lev = [names.index(k) if k in names else -1 for k in ("d_white", "d_black")]
+    other = [i for i, k in enumerate(names) if k not in ("d_white", "d_black", "sigma")]
+    rows = [i for i in lev if i >= 0]
+    c = theta - w @ theta
+    cov = (c * w[:, None]).T @ c
+    out = np.zeros((2, 2))
+    if not rows:
+        return out
+    s_ll = cov[np.ix_(rows, rows)]
+    s_ls = cov[np.ix_(rows, other)]
+    s_ss = cov[np.ix_(other, other)]
+    cond = s_ll - s_ls @ np.linalg.lstsq(s_ss, s_ls.T, rcond=1e-12)[0]
+    cond = 0.5 * (cond + cond.T)
+    np.fill_diagonal(cond, np.maximum(np.diag(cond), 0.0))
+    keep = [j for j, i in enumerate(lev) if i >= 0]
+    out[np.ix_(keep, keep)] = cond
+    return out
+
+
 def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.ndarray,
                       config: InquiryConfig, context: CostContext, *, cost_readings: float = 1.0,
                       known_f: np.ndarray | None = None) -> Scored:
     """Score candidates by their mutual information per unit cost (:func:`predicted_information`):
-    ``information / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
-    cost in field readings, ``config.calibration_cost`` for a patch).  ``w`` is the posterior
-    probability that the point is inside the shape (0 for a patch)."""
+    ``gain / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
+    cost in field readings, ``config.calibration_cost`` for a patch); ``gain`` is the
+    information about all the parameters, or with ``config.information_target="shape"`` the
+    shape's plus ``config.nuisance_weight`` times it (``information`` stays all of it).
+    ``w`` is the posterior probability that the point is inside the shape (0 for a patch)."""
+    shape = config.information_target == "shape"
     h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f,
                                     target=config.information_target)
+    gain = info
+    if shape:  # the shape's information, the sensor's a little; the stop looks at all of it
+        sig = model.sensor_values(scoring.theta)[2]
+        info = np.maximum(h - expected_noise_entropy(sig, scoring.weights / scoring.weights.sum()),
+                          0.0)
+        gain = gain + config.nuisance_weight * info
     if known_f is None:
         w = inside_moments(model, scoring.theta, scoring.weights, x, y)[0]
     else:
         w = np.zeros(len(x))
     cost = total_cost(config, x, y, context)
-    return Scored(x, y, w, h, info, info, cost, info / cost_readings - cost)
+    return Scored(x, y, w, h, info, gain, cost, gain / cost_readings - cost)
 
 
 def calibration_informs(model: Model) -> bool:
