@@ -433,5 +433,14 @@ def test_shape_information_is_the_grouped_mutual_information_when_the_levels_are
                                InquiryConfig(information_target="shape"), CostContext())
     np.testing.assert_allclose(scored.information, joint)  # the stop looks at all of it
     np.testing.assert_allclose(scored.score, shape + 0.05 * joint)
+    # everything inferred (a noise sd per hypothesis): the levels' covariance given the shape
+    calibrating = make_model("circle", sensor=SensorModel.calibrating())
+    full = np.column_stack([theta[:, :5], rng.uniform(0.07, 0.09, len(theta)),
+                            rng.uniform(1.4, 1.6, len(theta))])
+    both = [score_information(calibrating, ScoringSet(full, w, "dead points"), x, y,
+                              InquiryConfig(information_target=t), CostContext())
+            for t in ("all", "shape")]
+    np.testing.assert_allclose(both[1].information, both[0].information)
+    assert np.all(both[1].gain <= both[0].gain + 1e-9) and both[1].gain.max() > 0.3
     with pytest.raises(ValueError, match="information_target"):
         InquiryConfig(information_target="sensor")

@@ -695,9 +695,9 @@ def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.nd
                                     target=config.information_target)
     gain = info
     if shape:  # the shape's information, the sensor's a little; the stop looks at all of it
-        sig = model.sensor_values(scoring.theta)[2]
-        info = np.maximum(h - expected_noise_entropy(sig, scoring.weights / scoring.weights.sum()),
-                          0.0)
+        sig = np.asarray(model.sensor_values(scoring.theta)[2], dtype=float).reshape(-1)
+        wts = scoring.weights / scoring.weights.sum()
+        info = np.maximum(h - expected_noise_entropy(sig if sig.size > 1 else sig[0], wts), 0.0)
         gain = gain + config.nuisance_weight * info
     if known_f is None:
         w = inside_moments(model, scoring.theta, scoring.weights, x, y)[0]
