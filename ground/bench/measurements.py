@@ -45,7 +45,10 @@ sigma 0.1, no footprint) runs beside the others:
   converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, median s/step at 15-25
   readings and its ratio to the point sensor's) and a third ground, ``calibrate-shape``: the
   same, its readings chosen by their information about the shape alone, the levels and noise
-  marginalized (``InquiryConfig(information_target="shape")``);
+  marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
+  ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
+  point sensor's own case, whose compute per step is the goals' baseline when it runs (else
+  the ``point`` ground's, which stops early as ``model_misfit`` on these scenes);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -78,7 +81,7 @@ import numpy as np
 from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
 from ground.mission.loop import run_mission, step_rng
 from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
-from ground.records import PATCHES, PSF_FWHM_PRIOR
+from ground.records import D_BLACK, D_WHITE, PATCHES, PSF_FWHM_PRIOR, SIGMA
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.science.models import Data, Field, Levels, make_model
@@ -101,7 +104,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "prior": STRATEGIES,
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
-    "calibrate": ("calibrate", "point", "calibrate-shape"),
+    "calibrate": ("calibrate", "point", "calibrate-shape", "paper"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -416,6 +419,15 @@ def family_scene(family: str, seed: int) -> FamilyScene:
     return FamilyScene(scene, truth)
 
 
+def paper_scene(fs: FamilyScene) -> FamilyScene:
+    """``fs``'s circle seen by the paper's sensor (a point, levels 1/0, noise sd 0.1): the
+    ``paper`` ground's scene, the point sensor's own case, whose compute per step is the
+    baseline of the calibrating ground's."""
+    t = {**fs.truth, "d_white": D_WHITE, "d_black": D_BLACK, "sigma": SIGMA, "psf_fwhm": 0.0}
+    scene = simulated_scene("circle", (t["x0"], t["y0"], t["r"]), Levels(), Field(), 0.0)
+    return FamilyScene(scene, t)
+
+
 def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
                   config: MeasurementsBenchConfig) -> MissionConfig:
     """The mission a ``ground`` of ``family`` runs on scene ``fs``: what it believes about its
@@ -424,7 +436,7 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     t = fs.truth
     truth_levels = Levels(t["d_white"], t["d_black"], t["sigma"])
     prior: dict[str, tuple[float, float]] = {}
-    if ground == "point":
+    if ground in ("point", "paper"):
         sensor = SensorModel.from_levels(Levels())
     elif ground == "known":
         sensor = SensorModel.from_levels(truth_levels, psf_fwhm=t["psf_fwhm"])
@@ -449,6 +461,8 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
                config: MeasurementsBenchConfig) -> SceneResult:
     """One ground on one scene of a family: a full mission; ``extra`` holds the stop reason,
     the calibration readings, and per inferred parameter whether the truth is within 2 sd."""
+    if ground == "paper":  # the same circle seen by the paper's sensor: point, levels 1/0, 0.1
+        fs = paper_scene(fs)
     cfg = ground_config(family, ground, fs, seed, config)
     cpu = time.process_time()
     res = run_mission(cfg, SceneSource(fs.scene, seed=seed))
@@ -542,7 +556,7 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
     ratio = ""
     if point:
         p = summarize_ground(point)
-        ratio = (f"; point sensor {p['step_s_median']:.3f} s/step median, "
+        ratio = (f"; point sensor ({point[0].strategy}) {p['step_s_median']:.3f} s/step median, "
                  f"ratio {t['step_s_median'] / p['step_s_median']:.2f}; CPU per step "
                  f"{t['cpu_s_per_step']:.3f} s vs {p['cpu_s_per_step']:.3f} s, ratio "
                  f"{t['cpu_s_per_step'] / p['cpu_s_per_step']:.2f}")
@@ -581,8 +595,9 @@ def run_family(config: MeasurementsBenchConfig) -> int:
     for ground in grounds:
         print(f"# {ground}: {spent[ground]:.1f} s", flush=True)
     table = {g: summarize_ground(rows) for g, rows in results.items()}
-    base = table.get("point", {}).get("step_s_median")
-    cpu_base = table.get("point", {}).get("cpu_s_per_step")
+    ref = table.get("paper") or table.get("point", {})  # the point sensor's own case first
+    base = ref.get("step_s_median")
+    cpu_base = ref.get("cpu_s_per_step")
     print()
     print(f"{'ground':10s} {'median':>6s} {'mean':>6s} {'p90':>6s} {'max':>5s} {'conv':>5s} "
           f"{'in2sd':>6s} {'cal':>4s} {'s/step':>7s} {'x point':>7s} {'cpu/st':>7s} "
@@ -600,7 +615,8 @@ def run_family(config: MeasurementsBenchConfig) -> int:
     for g in ("calibrate", "calibrate-shape"):
         if g in results:
             print(f"\nissue 12's goals, ground {g}:")
-            for line in calibrate_goals(results[g], results.get("point")):
+            base = results.get("paper") or results.get("point")
+            for line in calibrate_goals(results[g], base):
                 print(f"  {line}")
     print(f"total {time.perf_counter() - t_all:.1f} s")
     if config.json_path:
