@@ -126,3 +126,23 @@ def test_bench_cli_runs_a_sensor_family_beside_the_point_ground() -> None:
     p = subprocess.run([*II, "bench", "measurements", "--family", "levels", "--strategies",
                         "ours"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--strategies" in p.stderr
+
+
+def test_the_calibrate_goals_say_the_measured_figures_and_whether_each_is_met() -> None:
+    from ground.bench.measurements import SceneResult, calibrate_goals
+
+    def row(ground: str, n: int, ok: bool, step: float, cpu: float) -> SceneResult:
+        covered = {k: ok for k in ("x0", "y0", "r", "d_white", "d_black", "sigma")}
+        return SceneResult(ground, 0, [1.0, 2.0, 3.0], n, True, covered, [step] * (n + 1),
+                           {"stop_reason": "converged", "calibration_readings": 1,
+                            "cpu_s": cpu * (n + 1), "steps": n + 1})
+
+    cal = [row("calibrate", n, True, 0.5, 2.0) for n in (18, 22, 30)]
+    paper = [row("paper", 16, True, 0.25, 0.5)]
+    lines = calibrate_goals(cal, paper)
+    assert lines[0].startswith("goal median readings <= 20: 22.0 (range 18-30) NOT met")
+    assert "converged >= 0.95: 1.00 met" in lines[1]
+    assert "all within 2 sd >= 0.90: 1.00 met" in lines[2]
+    assert "0.500 NOT met" in lines[3] and "ratio 2.00" in lines[3] and "ratio 4.00" in lines[3]
+    cal[0].covered["d_black"] = False
+    assert "0.67 NOT met" in calibrate_goals(cal, None)[2]
