@@ -586,7 +586,8 @@ def run_family(config: MeasurementsBenchConfig) -> int:
             spent[ground] += time.perf_counter() - t0
             results[ground].append(r)
             if not config.quiet:
-                truth = ", ".join(f"{k}={v:.2f}" for k, v in fs.truth.items())
+                seen = paper_scene(fs) if ground == "paper" else fs
+                truth = ", ".join(f"{k}={v:.2f}" for k, v in seen.truth.items())
                 miss = "".join("y" if c else "n" for c in r.covered.values())
                 print(f"  {ground:9s} scene {i:3d} ({truth}): {r.n:4d} readings "
                       f"{r.extra['stop_reason']:16s} within2sd={miss} "
