@@ -52,7 +52,12 @@ from typing import Literal
 import numpy as np
 
 from ground.records import CALIBRATION_COST, K_HYPOTHESES, SEARCH_SPACING_CM, SPACING_CM
-from ground.science.entropy import MixtureEntropy, histogram_entropy, mixture_information
+from ground.science.entropy import (
+    MixtureEntropy,
+    expected_noise_entropy,
+    histogram_entropy,
+    mixture_information,
+)
 from ground.science.models import Data, Field, Model
 from ground.science.nested import weighted_quantile
 from ground.science.sensor import Patch
@@ -110,6 +115,7 @@ def travel_distance(x: np.ndarray, y: np.ndarray, context: CostContext) -> np.nd
 Estimator = Literal["exact", "histogram"]
 Scoring = Literal["weighted", "resampled"]
 Criterion = Literal["entropy", "variance", "hybrid"]
+InformationTarget = Literal["all", "shape"]
 
 
 @dataclass(frozen=True)
@@ -169,6 +175,14 @@ class InquiryConfig:
         so a patch is read when it is worth ``calibration_cost`` field readings.
     information_points: under a sensor model (footprint or inferred parameters), the heaviest
         weighted posterior points the mutual information is computed from (at most).
+    information_target: under a sensor model, what the mutual information is about: ``all``
+        the parameters (the default), or ``shape``: the shape and the footprint, with the
+        inferred levels and noise sd marginalized (:func:`predicted_information`), so that no
+        reading is chosen for what it tells about the nuisance alone (a calibration patch then
+        scores about 0).  The score is then that information plus ``nuisance_weight`` times
+        the information about all the parameters (which the stopping rule's ``uninformative``
+        test and the maps keep using): where the shape's information is nil everywhere the
+        sensor's decides, and a patch keeps a small value.
     """
 
     spacing_cm: float = SPACING_CM
@@ -197,8 +211,15 @@ class InquiryConfig:
     costs: tuple[CostTerm, ...] = ()
     calibration_cost: float = CALIBRATION_COST
     information_points: int = 1500
+    information_target: InformationTarget = "all"
+    nuisance_weight: float = 0.05
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.nuisance_weight) and self.nuisance_weight >= 0):
+            raise ValueError(f"inquiry: nuisance_weight must be >= 0, got {self.nuisance_weight}")
+        if self.information_target not in ("all", "shape"):
+            raise ValueError(f"inquiry: information_target must be 'all' or 'shape', got "
+                             f"{self.information_target!r}")
         if not (math.isfinite(self.calibration_cost) and self.calibration_cost > 0):
             raise ValueError(f"inquiry: calibration_cost must be > 0 readings, got "
                              f"{self.calibration_cost}")
@@ -583,7 +604,8 @@ _MI_CHUNK = 1 << 19  # hypotheses x candidates of predicted readings held at onc
 
 
 def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
-                          y: np.ndarray, known_f: np.ndarray | None = None
+                          y: np.ndarray, known_f: np.ndarray | None = None, *,
+                          target: InformationTarget = "all"
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Entropy of the predicted reading and its mutual information with the parameters (nats),
     per candidate point (m,), under ``model``'s sensor model.
@@ -594,36 +616,95 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
     :func:`ground.science.entropy.mixture_information` of it.  ``known_f`` (m,): the known white
     fraction of a calibration-patch candidate (1 or 0; NaN for a field point), where the
     prediction is ``d_W`` or ``d_B`` of each hypothesis.
+
+    ``target="shape"``: the information about the shape and the footprint only, the inferred
+    levels and noise sd marginalized, ``I(d; shape) = H[p(d)] - E_shape H[p(d | shape)]``.
+    Given a hypothesis' shape and footprint (white fraction ``f``), the reading ``d_B + (d_W -
+    d_B) f + noise`` is linear in the levels, so ``p(d | shape)`` has the variance ``E[sigma^2]
+    + (1 - f)^2 Var d_B + f^2 Var d_W + 2 f (1 - f) Cov(d_W, d_B)``, the levels' (co)variances
+    given the shape taken from the posterior points as those of a Gaussian
+    (:func:`_level_covariance`), and its entropy is taken as that of a Gaussian of this
+    variance (an upper bound, so the information is at worst understated).  Information is
+    clipped at 0 (nats).
     """
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
-    sig = model.sensor_values(theta)[2]
+    dw, db, sig, _ = model.sensor_values(theta)
+    marginal = target == "shape" and model.sensor is not None and bool(
+        {"d_white", "d_black", "sigma"} & set(model.sensor.inferred))
+    if marginal:
+        w = np.asarray(weights, dtype=float) / np.sum(weights)
+        (var_w, cov), (_, var_b) = _level_covariance(model, theta, w)
+        s2 = np.broadcast_to(np.asarray(sig, dtype=float).reshape(-1) ** 2, (len(theta),))
+        noise2 = float(w @ s2)
     h = np.empty(len(x))
     info = np.empty(len(x))
     step = max(1, _MI_CHUNK // max(len(theta), 1))
     for i in range(0, len(x), step):
         sl = slice(i, i + step)
         kf = None if known_f is None else np.asarray(known_f, dtype=float)[sl]
-        mu = model.predict(theta, x[sl], y[sl], kf)
-        h[sl], info[sl] = mixture_information(mu, sig, weights)
+        if not marginal:
+            h[sl], info[sl] = mixture_information(model.predict(theta, x[sl], y[sl], kf), sig,
+                                                   weights)
+        else:
+            f = model.white_fraction(theta, x[sl], y[sl], kf)
+            h[sl] = mixture_information(db + (dw - db) * f, sig, weights)[0]
+            v = noise2 + (1.0 - f) ** 2 * var_b + f * f * var_w + 2.0 * f * (1.0 - f) * cov
+            cond = w @ (0.5 * np.log(2.0 * math.pi * math.e * np.maximum(v, 1e-300)))
+            info[sl] = np.maximum(h[sl] - cond, 0.0)
     return h, info
+
+
+def _level_covariance(model: Model, theta: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The covariance (2, 2) of ``(d_white, d_black)`` given the other parameters except the
+    noise sd (shape, footprint), reading units^2: the weighted posterior covariance's Schur
+    complement ``S_LL - S_LS S_SS^-1 S_SL`` (the conditional covariance of a Gaussian; a
+    known level has variance 0).  ``theta`` (n, d) and weights ``w`` (n,) summing to 1."""
+    names = model.names
+    lev = [names.index(k) if k in names else -1 for k in ("d_white", "d_black")]
+    other = [i for i, k in enumerate(names) if k not in ("d_white", "d_black", "sigma")]
+    rows = [i for i in lev if i >= 0]
+    c = theta - w @ theta
+    cov = (c * w[:, None]).T @ c
+    out = np.zeros((2, 2))
+    if not rows:
+        return out
+    s_ll = cov[np.ix_(rows, rows)]
+    s_ls = cov[np.ix_(rows, other)]
+    s_ss = cov[np.ix_(other, other)]
+    cond = s_ll - s_ls @ np.linalg.lstsq(s_ss, s_ls.T, rcond=1e-12)[0]
+    cond = 0.5 * (cond + cond.T)
+    np.fill_diagonal(cond, np.maximum(np.diag(cond), 0.0))
+    keep = [j for j, i in enumerate(lev) if i >= 0]
+    out[np.ix_(keep, keep)] = cond
+    return out
 
 
 def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.ndarray,
                       config: InquiryConfig, context: CostContext, *, cost_readings: float = 1.0,
                       known_f: np.ndarray | None = None) -> Scored:
     """Score candidates by their mutual information per unit cost (:func:`predicted_information`):
-    ``information / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
-    cost in field readings, ``config.calibration_cost`` for a patch).  ``w`` is the posterior
-    probability that the point is inside the shape (0 for a patch)."""
-    h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f)
+    ``gain / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
+    cost in field readings, ``config.calibration_cost`` for a patch); ``gain`` is the
+    information about all the parameters, or with ``config.information_target="shape"`` the
+    shape's plus ``config.nuisance_weight`` times it (``information`` stays all of it).
+    ``w`` is the posterior probability that the point is inside the shape (0 for a patch)."""
+    shape = config.information_target == "shape"
+    h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f,
+                                    target=config.information_target)
+    gain = info
+    if shape:  # the shape's information, the sensor's a little; the stop looks at all of it
+        sig = np.asarray(model.sensor_values(scoring.theta)[2], dtype=float).reshape(-1)
+        wts = scoring.weights / scoring.weights.sum()
+        info = np.maximum(h - expected_noise_entropy(sig if sig.size > 1 else sig[0], wts), 0.0)
+        gain = gain + config.nuisance_weight * info
     if known_f is None:
         w = inside_moments(model, scoring.theta, scoring.weights, x, y)[0]
     else:
         w = np.zeros(len(x))
     cost = total_cost(config, x, y, context)
-    return Scored(x, y, w, h, info, info, cost, info / cost_readings - cost)
+    return Scored(x, y, w, h, info, gain, cost, gain / cost_readings - cost)
 
 
 def calibration_informs(model: Model) -> bool:
