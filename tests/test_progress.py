@@ -5,11 +5,14 @@ per-scene lines show numbers, not Python dicts."""
 
 from __future__ import annotations
 
+import fcntl
 import io
 import os
 import re
+import struct
 import subprocess
 import sys
+import termios
 from pathlib import Path
 
 import pytest
@@ -72,12 +75,13 @@ def test_ii_replay_and_report_show_each_step_and_figure_when_piped(log, tmp_path
     assert {t for _i, t, _f in figs} == {str(len(figs))} and figs[-1][2] == "convergence.png"
 
 
-def test_ii_replay_on_a_terminal_rewrites_one_line(log) -> None:
-    path, steps = log
+def _stderr_on_a_terminal(argv: list[str], columns: int = 200) -> tuple[int, str, str]:
+    """Run ``argv`` with stderr on a pseudo-terminal ``columns`` wide and stdout piped: exit
+    code, what the terminal showed, stdout."""
     master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, columns, 0, 0))
     try:
-        p = subprocess.run([*II, "replay", str(path)], stdout=subprocess.PIPE, stderr=slave,
-                           text=True, timeout=120)
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=slave, text=True)
         os.close(slave)
         out = b""
         while True:
@@ -88,13 +92,50 @@ def test_ii_replay_on_a_terminal_rewrites_one_line(log) -> None:
             if not chunk:
                 break
             out += chunk
+        stdout = proc.stdout.read() if proc.stdout else ""
+        code = proc.wait(timeout=120)
     finally:
         os.close(master)
-    assert p.returncode == 0
-    text = out.decode()
+    return code, out.decode(), stdout
+
+
+def test_ii_replay_on_a_terminal_rewrites_one_line(log) -> None:
+    path, steps = log
+    code, text, _out = _stderr_on_a_terminal([*II, "replay", str(path)])
+    assert code == 0
     assert text.count("\r\x1b[K") == steps
     assert f"replay: step {steps}/{steps} ({steps - 1} readings)" in text
     assert text.replace("\r\n", "\n").count("\n") == 1  # one line left standing
+
+
+MISSION = [*II, "mission", "--inproc", "--seed", "3", "--no-log", "--max-measurements", "6",
+           "--n-live", "60"]
+
+
+def test_ii_mission_on_a_terminal_rewrites_its_step_line_in_place() -> None:
+    code, text, out = _stderr_on_a_terminal(MISSION, columns=100)
+    assert code == 0 and "mission not converged after 6 readings" in out
+    text = text.replace("\r\n", "\n")
+    lines = text.split("\n")
+    assert lines[0].startswith("scene: circle") and lines[-1] == ""
+    # the scene line, then one line rewritten for each step and the long work, left standing
+    assert len(lines) == 3, lines
+    shown = lines[1].split("\r\x1b[K")
+    assert shown[0] == ""
+    steps = [s for s in shown if re.match(r"\[ *\d+ readings\] circle", s)]
+    assert [int(re.match(r"\[ *(\d+)", s).group(1)) for s in steps] == list(range(7))
+    assert any(s == "[  6 readings] evidence of square ..." for s in shown)
+    assert "stop: max_measurements" in shown[-1]
+    assert all(len(s) <= 100 for s in shown)  # cut to the terminal's width: no wrapped rows
+
+
+def test_ii_mission_piped_prints_one_line_per_step() -> None:
+    p = subprocess.run(MISSION, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "\r" not in p.stderr and "\x1b" not in p.stderr
+    steps = re.findall(r"^\[ *(\d+) readings\] circle .*\| (?:next|stop)", p.stderr,
+                       re.MULTILINE)
+    assert [int(n) for n in steps] == list(range(7))
 
 
 def test_the_confirming_run_and_final_evidences_say_they_start() -> None:

@@ -380,9 +380,14 @@ def run_inproc(config: MissionConfig, scene: Any, outputs: OutputConfig) -> int:
         return 2
     config = opened.config
     observers: list[Any] = [*opened.observers, recorder]
-    if outputs.progress:
-        observers.append(ProgressPrinter())
-    result = run_mission(config, SceneSource(scene, seed=config.seed), observers)
+    printer = ProgressPrinter() if outputs.progress else None
+    if printer is not None:
+        observers.append(printer)
+    try:
+        result = run_mission(config, SceneSource(scene, seed=config.seed), observers)
+    finally:  # a failure's line starts on a line of its own
+        if printer is not None:
+            printer.close()
     print_report(result)
     write_outputs(outputs, config, result, recorder.steps, scene)
     opened.close()

@@ -230,11 +230,16 @@ def _run_one(m: _Mission) -> None:
             print(scene_line(scene), file=m.err, flush=True)
         recorder = StepRecorder()
         observers: list[Any] = [*opened.observers, recorder]
-        if m.outputs.progress:
-            observers.append(ProgressPrinter(m.err))
+        printer = ProgressPrinter(m.err) if m.outputs.progress else None
+        if printer is not None:
+            observers.append(printer)
         m.source.start()
         m.source.begin_mission(note=f"ground mission on {m.instrument}")
-        result = run_mission(config, m.source, observers, prior_readings=m.prior)
+        try:
+            result = run_mission(config, m.source, observers, prior_readings=m.prior)
+        finally:  # a failure's line starts on a line of its own
+            if printer is not None:
+                printer.close()
         m.result = result
         m.source.end_mission()
         print_report(result, m.out)

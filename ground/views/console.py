@@ -7,6 +7,7 @@ information and log evidences in nats, times in seconds.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Mapping
 from typing import Any, TextIO
@@ -22,15 +23,50 @@ def _fmt_params(step: Step) -> str:
 
 
 class ProgressPrinter:
-    """Observer printing one line per step to ``stream`` (default stderr): readings, estimate
-    ± sd, the next point and its expected information (``calibration <colour> patch`` when it
-    is a reference patch) or the stop reason, compute time; a failed model check adds a line
-    saying what failed and what to change."""
+    """Observer printing where a mission is to ``stream`` (default stderr): per step, readings,
+    estimate ± sd, the next point and its expected information (``calibration <colour> patch``
+    when it is a reference patch) or the stop reason, compute time; a failed model check adds a
+    line saying what failed and what to change.
 
-    def __init__(self, stream: TextIO | None = None) -> None:
+    On a terminal (``tty``, default: whether ``stream`` is one) the step, reading and
+    long-work lines rewrite one line in place (``\\r`` + clear, cut to the terminal's width);
+    model-check lines stay, and :meth:`on_finish` (or :meth:`close`) leaves the last step line
+    standing.  Elsewhere (piped, a log file) each is one line."""
+
+    def __init__(self, stream: TextIO | None = None, *, tty: bool | None = None) -> None:
         self.stream = stream or sys.stderr
+        self.tty = _isatty(self.stream) if tty is None else tty
+        self._open = False  # an in-place line is showing
         self._patches: dict[tuple[float, float], str] = {}
         self._widened: dict[str, Any] = {}
+
+    def _status(self, line: str) -> None:
+        """A line that the next one replaces on a terminal."""
+        if self.tty:
+            width = _width(self.stream)
+            if len(line) > width:
+                line = line[:width - 1] + "…"
+            self.stream.write("\r\x1b[K" + line)
+            self._open = True
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def _keep(self, line: str) -> None:
+        """A line that stays (on a terminal: the in-place line is cleared first, and the
+        next status line comes below)."""
+        if self._open:
+            self.stream.write("\r\x1b[K")
+            self._open = False
+        self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        """Leave the in-place line standing (a newline); safe to call more than once."""
+        if self._open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._open = False
 
     def on_start(self, config: Mapping[str, Any]) -> None:
         self._patches = {(float(p["x_cm"]), float(p["y_cm"])): str(p["colour"])
@@ -50,29 +86,51 @@ class ProgressPrinter:
             if check and check.get("n"):
                 nxt += f" (model check p = {check['p_value']:.2g})"
         t = step.inference_s + step.inquiry_s
-        print(f"[{step.n:3d} readings] {step.model} {_fmt_params(step)} | {nxt} | {t:.2f} s",
-              file=self.stream, flush=True)
+        line = f"[{step.n:3d} readings] {step.model} {_fmt_params(step)} | {nxt} | {t:.2f} s"
         check = getattr(step, "model_check", None) or {}
         wide = dict(check.get("widened") or {})
+        failed = check_line(check)
+        if wide == self._widened and not failed:
+            self._status(line)
+            return
+        self._keep(line)  # the step a model-check line speaks of stays above it
         if wide != self._widened:
             box = ",".join(f"{k}={v[0]:g}:{v[1]:g}" for k, v in wide.items())
-            print(f"             model check: the posterior pressed against the prior box; "
-                  f"widened to {box} to see where the truth lies", file=self.stream, flush=True)
+            self._keep(f"             model check: the posterior pressed against the prior "
+                       f"box; widened to {box} to see where the truth lies")
             self._widened = wide
-        failed = check_line(check)
         if failed:
-            print(f"             {failed}", file=self.stream, flush=True)
+            self._keep(f"             {failed}")
 
     def on_reading(self, n: int, measurement: Any) -> None:
         extras = getattr(measurement, "extras", None) or {}
         if extras.get("calibration"):
-            print(f"[{n:3d} readings] calibration reading on the {extras.get('patch', '')} "
-                  f"patch: {measurement.value:.3f}".replace("the  patch", "a patch"),
-                  file=self.stream, flush=True)
+            self._status(f"[{n:3d} readings] calibration reading on the "
+                         f"{extras.get('patch', '')} patch: {measurement.value:.3f}"
+                         .replace("the  patch", "a patch"))
 
     def on_progress(self, n: int, text: str) -> None:
         """Long work inside a step (a confirming run, a model's evidence) is starting."""
-        print(f"[{n:3d} readings] {text} ...", file=self.stream, flush=True)
+        self._status(f"[{n:3d} readings] {text} ...")
+
+    def on_finish(self, result: MissionResult) -> None:
+        self.close()
+
+
+def _isatty(stream: Any) -> bool:
+    """Whether ``stream`` is a terminal (False for streams that cannot say)."""
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError, OSError):
+        return False
+
+
+def _width(stream: Any) -> int:
+    """The terminal width of ``stream`` in characters (80 when it cannot say)."""
+    try:
+        return max(20, os.get_terminal_size(stream.fileno()).columns)
+    except (AttributeError, ValueError, OSError):
+        return 80
 
 
 def check_line(check: Mapping[str, Any] | None) -> str:
@@ -105,7 +163,7 @@ class Progress:
         self.unit = unit
         self.total = total
         self.stream = stream or sys.stderr
-        self.tty = bool(self.stream.isatty()) if tty is None else tty
+        self.tty = _isatty(self.stream) if tty is None else tty
         self.count = 0
         self._open = False  # an in-place line is showing
 
