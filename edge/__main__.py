@@ -354,6 +354,37 @@ def main(argv: list[str] | None = None) -> int:
     # Imports that pull in zenoh and the drivers come after argument checking.
     import zenoh
 
+    try:  # before the journal and the log are made: a failed start leaves neither behind
+        session = zenoh.open(cfg)
+    except Exception as exc:  # zenoh.ZError, config errors
+        print(f"ii edge: {_session_option(args, exc)}cannot open the zenoh session: "
+              f"{zenoh_error_text(exc)}", file=sys.stderr)
+        return 1
+    try:
+        return _serve(args, session, instrument=instrument, journal_path=journal_path,
+                      scene=scene, kin=kin, nxt_settings=nxt_settings, calibration=calibration,
+                      field=((fx0, fx1), (fy0, fy1)))
+    finally:
+        session.close()
+
+
+def _session_option(args: argparse.Namespace, exc: BaseException) -> str:
+    """``--listen: `` or ``--connect: `` when the Zenoh session failed on that option's
+    endpoint (a port in use, a router that does not answer), else nothing."""
+    text = str(exc)
+    if args.listen and "listener" in text:
+        return "--listen: "
+    if args.connect and ("connect" in text.lower() or "scout" in text.lower()):
+        return "--connect: "
+    return ""
+
+
+def _serve(args: argparse.Namespace, session: Any, *, instrument: str, journal_path: Path,
+           scene: Scene, kin: Kinematics, nxt_settings: Any, calibration: Any,
+           field: tuple[tuple[float, float], tuple[float, float]]) -> int:
+    """Open the journal (recovered from the protocol logs), the protocol log and the driver,
+    then serve on the open Zenoh ``session`` until SIGTERM/SIGINT; exit code.  ``field``: the
+    reachable field ((x0, x1), (y0, y1)) in cm."""
     from edge.driver import Driver, DriverError
     from edge.journal import JournalCorruptError, JournalError
     from edge.protolog import ProtocolLog, free_path, protocol_log_paths
@@ -414,15 +445,6 @@ def main(argv: list[str] | None = None) -> int:
         close_logs()
         return 1
 
-    try:
-        session = zenoh.open(cfg)
-    except Exception as exc:  # zenoh.ZError, config errors
-        print(f"ii edge: cannot open the zenoh session: {zenoh_error_text(exc)}",
-              file=sys.stderr)
-        close_logs()
-        driver.close()
-        return 1
-
     stop = stop_on_signals(log)
 
     server = EdgeServer(
@@ -431,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         driver,
         journal,
         kinematics=kin,
-        field=((fx0, fx1), (fy0, fy1)),
+        field=field,
         patches=[(p.x, p.y, p.radius) for p in scene.patches],
         sender=f"edge/{instrument}/{secrets.token_hex(4)}",
         heartbeat=args.heartbeat,

@@ -95,6 +95,9 @@ CASES: list[tuple[list[str], str, int]] = [
     # the router, the edge and the logs
     (["router", "--listen", "tcp/127.0.0.1:{busy}"],
      r"ii router: cannot open the zenoh router: .*Address already in use \(os error 98\)$", 1),
+    (["edge", "--listen", "tcp/127.0.0.1:{busy}"],
+     r"ii edge: --listen: cannot open the zenoh session: .*Address already in use "
+     r"\(os error 98\)$", 1),
     (["edge", "--heartbeat", "0"], r"ii edge: --heartbeat must be > 0 s, got 0.0$", 2),
     (["router", "--config", "{repo}/deploy/zenoh/router.json5"],
      r"ii router: config: .*deploy/zenoh/router\.json5 is a template \(placeholders @CONNECT@, "
