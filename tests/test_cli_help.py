@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -83,3 +84,34 @@ def test_zenoh_config_names_the_config_file_unless_config_does(
     monkeypatch.setenv("ZENOH_CONFIG", str(env_file))
     assert zenoh_options(args).config_file == str(env_file)  # os.environ by default
     assert "ZENOH_CONFIG" not in launcher.child_env()
+
+
+def _readme_mission_options() -> list[str]:
+    """Every ``--option`` in the first column of the README's ``ii mission`` option table."""
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    section = text.split("## What `ii mission` does", 1)[1].split("\n## ", 1)[0]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| `")]
+    assert len(rows) > 10, "README's ii mission option table is missing"
+    return sorted({o for row in rows for o in re.findall(r"--[a-z][a-z-]*", row.split(" | ")[0])})
+
+
+def test_every_option_in_the_readme_table_is_an_option_of_ii_mission(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    mission = _help(["mission"], capsys)
+    named = _readme_mission_options()
+    top = _help([], capsys)  # the table's --version row is of `ii` itself
+    missing = [o for o in named
+               if not re.search(rf"{o}\b(?!-)", top if o == "--version" else mission)]
+    assert not missing, missing
+    for option in ("--quiet", "--log-dir", "--foxglove-host"):
+        assert option in named, option
+
+
+@pytest.mark.parametrize("argv", [["--foxglove-port", "0"], ["--foxglove-wait", "2"],
+                                  ["--foxglove-linger", "1"], ["--foxglove-host", "::1"]])
+def test_a_foxglove_option_given_without_foxglove_still_serves_the_live_view(
+        argv: list[str]) -> None:
+    given = cli_mission.output_config(build_parser().parse_args(["mission", *argv]))
+    assert given.foxglove
+    plain = cli_mission.output_config(build_parser().parse_args(["mission"]))
+    assert not plain.foxglove and (plain.foxglove_port, plain.foxglove_wait_s) == (8765, 0.0)

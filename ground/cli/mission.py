@@ -233,14 +233,15 @@ def add_log_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-log", action="store_true", help="do not write a mission log")
     g.add_argument("--foxglove", action="store_true",
                    help="serve the display channels live to Foxglove over WebSocket "
-                        "(ws://HOST:PORT)")
-    g.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                        "(ws://HOST:PORT); any --foxglove-* option below implies it")
+    g.add_argument("--foxglove-host", default=None, metavar="HOST",
                    help="address of the live view server (default 127.0.0.1: this host only)")
-    g.add_argument("--foxglove-port", type=int, default=8765, metavar="PORT",
+    g.add_argument("--foxglove-port", type=int, default=None, metavar="PORT",
                    help="port of the live view server (default 8765; 0 picks a free one)")
-    g.add_argument("--foxglove-wait", type=float, default=0.0, metavar="SECONDS",
-                   help="wait up to this long for a viewer to subscribe before starting")
-    g.add_argument("--foxglove-linger", type=float, default=0.0, metavar="SECONDS",
+    g.add_argument("--foxglove-wait", type=float, default=None, metavar="SECONDS",
+                   help="wait up to this long for a viewer to subscribe before starting "
+                        "(default 0)")
+    g.add_argument("--foxglove-linger", type=float, default=None, metavar="SECONDS",
                    help="keep serving this long after the mission (default 0)")
 
 
@@ -354,16 +355,26 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     )
 
 
+def _or(value: Any, default: Any) -> Any:
+    """``value`` unless the option was not given (None)."""
+    return default if value is None else value
+
+
 def output_config(args: argparse.Namespace) -> OutputConfig:
     """The outputs of the ``output`` and log options (ValueError naming a bad option)."""
     plot_steps = parse_plot_steps(args.plot_steps)
+    defaults = OutputConfig()
+    live = (args.foxglove_host, args.foxglove_port, args.foxglove_wait, args.foxglove_linger)
     return OutputConfig(
         summary=None if args.summary is None else Path(args.summary),
         plot_dir=None if args.plot is None else Path(args.plot),
         plot_steps=plot_steps, progress=not args.quiet, write_log=not args.no_log,
-        log_path=args.log, log_dir=args.log_dir or Path(R.LOG_DIR), foxglove=args.foxglove,
-        foxglove_host=args.foxglove_host, foxglove_port=args.foxglove_port,
-        foxglove_wait_s=args.foxglove_wait, foxglove_linger_s=args.foxglove_linger,
+        log_path=args.log, log_dir=args.log_dir or Path(R.LOG_DIR),
+        foxglove=args.foxglove or any(v is not None for v in live),
+        foxglove_host=_or(args.foxglove_host, defaults.foxglove_host),
+        foxglove_port=_or(args.foxglove_port, defaults.foxglove_port),
+        foxglove_wait_s=_or(args.foxglove_wait, defaults.foxglove_wait_s),
+        foxglove_linger_s=_or(args.foxglove_linger, defaults.foxglove_linger_s),
         strict=args.strict, plot_combined=args.plot_combined,
     )
 
