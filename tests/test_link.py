@@ -150,7 +150,8 @@ def test_one_way_delay_each_direction_jitter_and_arp() -> None:
     rev = LinkProfile(delay_s=0.15)
     n = 33
     with emulated_link(fwd, reverse=rev, seed=5) as link:  # dynamic ARP: it crosses the link
-        r = linkprobe.measure_rtt(link, "ground", "edge", count=n, interval_s=0.1)
+        r = linkprobe.measure_rtt(link, "ground", "edge",
+                                  burst=linkprobe.Burst(count=n, interval_s=0.1))
         stats = link.stats()
     assert r.seqs == list(range(n)), "no loss configured: every probe answered"
     # probe 0 waited for ARP: request out (0.08 +- jitter), reply back (0.15), then itself out;
@@ -175,7 +176,8 @@ def test_loss_fraction_is_binomial_and_seeded() -> None:
     for run, seed in enumerate((1, 1, 2)):
         with emulated_link(LinkProfile(loss=p), reverse=LinkProfile(), seed=seed,
                            static_neighbors=True) as link:
-            r = linkprobe.one_way(link, "ground", "edge", count=n, interval_s=5e-4, idle_s=0.5)
+            r = linkprobe.one_way(link, "ground", "edge", idle_s=0.5, burst=linkprobe.Burst(
+                count=n, interval_s=5e-4, port=47001))
             st = link.stats()["ground->edge"]
         lost = set(range(n)) - set(r.seqs)
         assert len(r.seqs) == len(set(r.seqs)), "no duplicates"
@@ -193,7 +195,8 @@ def test_jitter_keeps_order_unless_reorder_is_set() -> None:
     for reorder in (False, True):
         prof = LinkProfile(delay_s=0.02, jitter_s=0.01, reorder=reorder)
         with emulated_link(prof, static_neighbors=True) as link:
-            r = linkprobe.one_way(link, "ground", "edge", count=n, interval_s=1e-3, idle_s=0.3)
+            r = linkprobe.one_way(link, "ground", "edge", idle_s=0.3, burst=linkprobe.Burst(
+                count=n, interval_s=1e-3, port=47001))
         assert sorted(r.seqs) == list(range(n))
         inversions = sum(1 for a, b in zip(r.seqs, r.seqs[1:], strict=False) if b < a)
         if reorder:
@@ -211,8 +214,8 @@ def test_rate_limit_spacing_queue_drops_and_tcp_goodput() -> None:
                        static_neighbors=True) as link:
         # 1000-byte frames (958 B payload + 42 B of headers) offered at 1 MB/s, 5 x the rate:
         # they leave the bottleneck one per 1000 / rate = 5 ms
-        r = linkprobe.one_way(link, "ground", "edge", count=150, interval_s=1e-3, size=958,
-                              idle_s=0.5)
+        r = linkprobe.one_way(link, "ground", "edge", idle_s=0.5, burst=linkprobe.Burst(
+            count=150, interval_s=1e-3, size=958, port=47001))
         assert r.seqs == list(range(150))
         gaps = [b - a for a, b in zip(r.t_recv, r.t_recv[1:], strict=False)]
         assert statistics.median(gaps) == pytest.approx(1000 / rate, rel=0.03)
@@ -221,8 +224,8 @@ def test_rate_limit_spacing_queue_drops_and_tcp_goodput() -> None:
         # a 10 kB queue takes 10 frames; then 1 in 5 offered fits: ~ 10 + 150 ms x 200 B/ms
         link.set_profile("ground->edge", queue_bytes=10_000)
         before = link.stats()["ground->edge"]
-        r = linkprobe.one_way(link, "ground", "edge", count=150, interval_s=1e-3, size=958,
-                              port=47011, idle_s=0.5)
+        r = linkprobe.one_way(link, "ground", "edge", idle_s=0.5, burst=linkprobe.Burst(
+            count=150, interval_s=1e-3, size=958, port=47011))
         st = link.stats()["ground->edge"]
         drops = st.queue_drops - before.queue_drops
         assert drops + len(r.seqs) == 150

@@ -478,6 +478,20 @@ def summarize_ground(rows: Sequence[SceneResult]) -> dict[str, Any]:
     }
 
 
+def _finish(config: MeasurementsBenchConfig, table: dict[str, Any],
+            results: dict[str, list[SceneResult]], t_all: float) -> int:
+    """The end of a bench's table: its total wall time (from ``t_all``, a
+    ``time.perf_counter()`` in s) and, with ``config.json_path``, the table and every scene's
+    result as JSON; exit code 0."""
+    print(f"total {time.perf_counter() - t_all:.1f} s")
+    if config.json_path:
+        out = {"args": config.to_dict(), "table": table,
+               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
+        with open(config.json_path, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+    return 0
+
+
 def run_family(config: MeasurementsBenchConfig) -> int:
     """Run a sensor family's grounds on its scenes and print the table; exit code 0."""
     family = config.family
@@ -516,13 +530,7 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{t['converged']:5.2f} {t['within2']:6.2f} "
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
               f"{_num(ratio, 7, 2)}  {reasons}; {per}")
-    print(f"total {time.perf_counter() - t_all:.1f} s")
-    if config.json_path:
-        out = {"args": config.to_dict(), "table": table,
-               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
-        with open(config.json_path, "w") as f:
-            json.dump(out, f, indent=1, default=float)
-    return 0
+    return _finish(config, table, results, t_all)
 
 
 def run(config: MeasurementsBenchConfig) -> int:
@@ -600,10 +608,4 @@ def run(config: MeasurementsBenchConfig) -> int:
                   f"scene first): {spacing} cm, {count} readings = "
                   f"{count / table['ours']['median']:.1f}x ours' median, "
                   f"{count / table['ours']['mean']:.1f}x ours' mean")
-    print(f"total {time.perf_counter() - t_all:.1f} s")
-    if config.json_path:
-        out = {"args": config.to_dict(), "table": table,
-               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
-        with open(config.json_path, "w") as f:
-            json.dump(out, f, indent=1, default=float)
-    return 0
+    return _finish(config, table, results, t_all)

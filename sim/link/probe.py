@@ -255,30 +255,47 @@ class ProbeResult:
         return 1.0 - len(self.seqs) / self.sent if self.sent else 0.0
 
 
-def measure_rtt(
-    link: LinkEmulator,
-    src: str,
-    dst: str,
-    count: int = 20,
-    interval_s: float = 0.05,
-    size: int = 64,
-    port: int = 47000,
-    wait_s: float | None = None,
-) -> ProbeResult:
-    """Send ``count`` UDP probes of ``size`` bytes every ``interval_s`` seconds from host ``src``
-    to an echo in host ``dst`` and return the delays measured.  ``wait_s``: how long to wait for
-    late answers after the last probe (default: 4 x the configured delays + 1 s)."""
+@dataclass(frozen=True)
+class Burst:
+    """Numbered UDP datagrams from one host to another: ``count`` of them, one every
+    ``interval_s`` seconds, ``size`` bytes each, to UDP ``port``."""
+
+    count: int = 20
+    interval_s: float = 0.05
+    size: int = 64
+    port: int = 47000
+
+    def __post_init__(self) -> None:
+        if self.count < 1 or not self.interval_s >= 0 or self.size < _PROBE.size:
+            raise ValueError(f"a burst needs count >= 1, interval_s >= 0 s and size >= "
+                             f"{_PROBE.size} bytes, got {self}")
+        if not 0 < self.port < 65536:
+            raise ValueError(f"a burst's port must be 1 .. 65535, got {self.port}")
+
+    def sender(self, link: LinkEmulator, tool: str, src: str, dst: str,
+               *extra: Any) -> subprocess.Popen[str]:
+        """Start the sending ``tool`` (``probe`` or ``send``) in host ``src``, addressed to
+        host ``dst``, with this burst's options and ``extra`` ones."""
+        argv = _tool_argv(link, tool, "--to", link.addr(dst), "--port", self.port, "--count",
+                          self.count, "--interval", self.interval_s, "--size", self.size,
+                          *extra)
+        return link.popen(src, argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          env=_env())
+
+
+def measure_rtt(link: LinkEmulator, src: str, dst: str, *, burst: Burst = Burst(),
+                wait_s: float | None = None) -> ProbeResult:
+    """Send ``burst``'s probes from host ``src`` to an echo in host ``dst`` and return the
+    delays measured.  ``wait_s``: how long to wait for late answers after the last probe
+    (default: 4 x the configured delays + 1 s)."""
     if wait_s is None:
         p = link.profiles
         wait_s = 1.0 + 4 * sum(p[h].delay_s + 3 * p[h].jitter_s for h in link.hosts)
     echo = _start_server(link, dst, _tool_argv(link, "echo", "--bind", link.addr(dst),
-                                                "--port", port))
+                                                "--port", burst.port))
     try:
-        probe = link.popen(src, _tool_argv(link, "probe", "--to", link.addr(dst), "--port", port,
-                                           "--count", count, "--interval", interval_s,
-                                           "--size", size, "--wait", wait_s),
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
-        res = _finish(probe, timeout_s=count * interval_s + wait_s + 30)
+        probe = burst.sender(link, "probe", src, dst, "--wait", wait_s)
+        res = _finish(probe, timeout_s=burst.count * burst.interval_s + wait_s + 30)
     finally:
         echo.kill()
         echo.communicate()
@@ -309,31 +326,23 @@ class OneWayResult:
         return 1.0 - len(set(self.seqs)) / self.sent if self.sent else 0.0
 
 
-def one_way(
-    link: LinkEmulator,
-    src: str,
-    dst: str,
-    count: int = 100,
-    interval_s: float = 0.01,
-    size: int = 64,
-    port: int = 47001,
-    idle_s: float | None = None,
-) -> OneWayResult:
-    """Send ``count`` numbered UDP datagrams from ``src`` to ``dst`` every ``interval_s`` seconds
-    and return what arrived.  The sink stops ``idle_s`` seconds after the last arrival (default:
-    1 s + 3 x the configured delay and jitter of that direction)."""
+def one_way(link: LinkEmulator, src: str, dst: str, *,
+            burst: Burst = Burst(count=100, interval_s=0.01, port=47001),
+            idle_s: float | None = None) -> OneWayResult:
+    """Send ``burst``'s datagrams from host ``src`` to host ``dst`` and return what arrived.
+    The sink stops ``idle_s`` seconds after the last arrival (default: 1 s + 3 x the
+    configured delay and jitter of that direction)."""
     prof = link.profiles[src]
     if idle_s is None:
         idle_s = 1.0 + 3 * (prof.delay_s + 3 * prof.jitter_s)
     sink = _start_server(link, dst, _tool_argv(link, "sink", "--bind", link.addr(dst), "--port",
-                                                port, "--idle", idle_s, "--expect", count))
+                                                burst.port, "--idle", idle_s, "--expect",
+                                                burst.count))
     try:
-        sender = link.popen(src, _tool_argv(link, "send", "--to", link.addr(dst), "--port", port,
-                                            "--count", count, "--interval", interval_s,
-                                            "--size", size),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
-        sres = _finish(sender, timeout_s=count * interval_s + 30)
-        rres = _finish(sink, timeout_s=count * interval_s + idle_s + 60)
+        sender = burst.sender(link, "send", src, dst)
+        span = burst.count * burst.interval_s
+        sres = _finish(sender, timeout_s=span + 30)
+        rres = _finish(sink, timeout_s=span + idle_s + 60)
     finally:
         if sink.poll() is None:
             sink.kill()
