@@ -181,6 +181,12 @@ TOPIC_PLOT_POSTERIOR = "/plot/posterior"
 """:class:`PlotPosterior` every step."""
 TOPIC_PLOT_READING = "/plot/reading"
 """:class:`PlotReading` every reading."""
+# ``ii log export``: a JSON copy of a log (every msgpack channel as JSON with its JSON Schema)
+TOPIC_UNCONVERTED = "/export/unconverted"
+""":class:`UnconvertedRecord`: a msgpack message of the source log that is not JSON of its
+schema (not msgpack, bytes, NaN, or failing the schema), kept as it was."""
+EXPORT_ENCODING = "json"
+"""Message encoding of the converted channels (schema encoding ``jsonschema``)."""
 DISPLAY_TOPICS = (TOPIC_FIELD, TOPIC_TRUTH, TOPIC_HYPOTHESES, TOPIC_READINGS, TOPIC_NEXT,
                   TOPIC_ENTROPY, TOPIC_ENTROPY_POINTS, TOPIC_ARM, TOPIC_JOINTS,
                   TOPIC_PLOT_POSTERIOR, TOPIC_PLOT_READING)
@@ -503,6 +509,18 @@ class EventRecord(TypedDict):
     kind: str
     #: When, s since the Unix epoch.
     time: float
+
+
+class UnconvertedRecord(TypedDict):
+    """``/export/unconverted``: a source message ``ii log export`` could not write as JSON of
+    its channel's schema."""
+
+    #: The source channel's topic.
+    topic: str
+    #: Why: not msgpack, a value JSON cannot hold, or the schema error.
+    error: str
+    #: The message's bytes, base64.
+    data_base64: str
 
 
 # =============================================================================================

@@ -29,8 +29,8 @@ SYSTEM_MODULES = frozenset({
     "test_auto", "test_bad_input", "test_edge_hardening", "test_edge_log", "test_edge_storage",
     "test_edge_zenoh", "test_examples", "test_fleet", "test_fuzz_zenoh", "test_ground_disk_full",
     "test_ground_storage_error", "test_ground_trust", "test_link", "test_link_mission",
-    "test_live", "test_nxt_driver", "test_nxt_mission", "test_progress", "test_runtime",
-    "test_security",
+    "test_export", "test_live", "test_nxt_driver", "test_nxt_mission", "test_progress",
+    "test_runtime", "test_security", "test_viewers",
 })
 
 

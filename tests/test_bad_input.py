@@ -107,6 +107,12 @@ CASES: list[tuple[list[str], str, int]] = [
     (["log", "info", "magic.mcap"],
      r"ii log info: magic\.mcap: not a mission log \(8 bytes, 0 messages", 2),
     (["log", "info", "missing.mcap"], r"ii log info: .*missing\.mcap", 2),
+    (["log", "export", "missing.mcap", "out.mcap"],
+     r"ii log export: SOURCE: missing\.mcap: no such file$", 2),
+    (["log", "export", "magic.mcap", "afile"],
+     r"ii log export: TARGET: afile exists; choose another path$", 2),
+    (["log", "export", "magic.mcap", "/sys/out.mcap"],
+     r"ii log export: TARGET: cannot write in /sys", 2),
     (["bogus"], r"ii: argument COMMAND: invalid choice: 'bogus'", 2),
 ]
 

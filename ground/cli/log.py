@@ -1,4 +1,5 @@
-"""``ii log info|recover``, ``ii replay`` and ``ii report``: working with MCAP mission logs."""
+"""``ii log info|recover|export``, ``ii replay`` and ``ii report``: working with MCAP mission
+logs."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ from pathlib import Path
 from typing import Any
 
 from ground import records as R
+from ground.cli.checks import UsageError, check_output_file
 from ground.logs.info import info_dict
-from ground.logs.missionlog import load_mission, reading_point, recover
+from ground.logs.missionlog import export_json, load_mission, reading_point, recover
 from ground.logs.replay import replay
 from ground.views.console import Progress
 from ground.views.report import write_report
@@ -32,6 +34,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     rec.add_argument("broken", type=Path)
     rec.add_argument("fixed", type=Path)
     rec.set_defaults(func=_recover)
+    ex = sub.add_parser(
+        "export", help="a copy of a log whose msgpack channels are JSON with JSON Schemas",
+        description="Copy SOURCE to TARGET (a new file) with every msgpack channel (/mission/*, "
+                    "/protocol/*) as a json channel carrying its JSON Schema (encoding "
+                    "jsonschema), so that `mcap cat --json`, Foxglove and @mcap/core readers "
+                    "decode every channel; the other channels are copied as they are. A "
+                    "message that is not JSON of its schema goes to /export/unconverted. "
+                    "SOURCE is never changed; a truncated SOURCE gives its complete records.")
+    ex.add_argument("source", type=Path, help="mission or edge protocol log (.mcap)")
+    ex.add_argument("target", type=Path, help="the JSON copy (.mcap; must not exist)")
+    ex.set_defaults(func=_export)
 
     rp = subparsers.add_parser(
         "replay", help="re-run inference on a log's readings and check its decisions",
@@ -119,6 +132,23 @@ def _recover(args: argparse.Namespace) -> int:
         rep = recover(args.broken, args.fixed)
     except (OSError, ValueError) as exc:
         print(f"ii log recover: {exc}", file=sys.stderr)
+        return 2
+    print(rep.describe())
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    try:  # before any work
+        if not args.source.is_file():
+            raise UsageError(f"SOURCE: {args.source}: no such file")
+        check_output_file(args.target, "TARGET", may_exist=False)
+    except UsageError as exc:
+        print(f"ii log export: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rep = export_json(args.source, args.target)
+    except (OSError, ValueError) as exc:
+        print(f"ii log export: {exc}", file=sys.stderr)
         return 2
     print(rep.describe())
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import json
 import os
 from typing import Any
 
@@ -62,6 +63,14 @@ def pack_plain(plain_obj: Any) -> bytes:
 def unpack(data: bytes) -> Any:
     """Inverse of :func:`pack` (maps with str keys, lists, numbers, bytes)."""
     return msgpack.unpackb(data, raw=False, strict_map_key=False)
+
+
+def decode(encoding: str, data: bytes) -> Any:
+    """A record's plain data from its MCAP message bytes: ``msgpack`` (a mission log) or
+    ``json`` (its copy by ``ii log export``)."""
+    if encoding == "json":
+        return json.loads(data)
+    return unpack(data)
 
 
 IGNORED_KEYS = frozenset({"timings", "inference_s", "inquiry_s", "time", "wall_s", "elapsed_s",

@@ -26,13 +26,15 @@ stored as an MCAP metadata record ``mission`` (:class:`~ground.records.MissionMe
 
 The code is in :mod:`ground.logs.writer` (:class:`MissionLogWriter`, crash-safe, a mission
 observer; resume), :mod:`ground.logs.reader` (:func:`scan`, :func:`load_mission`, tolerant of a
-truncated file; old spellings upgraded), :mod:`ground.logs.recover` (:func:`recover`) and
+truncated file; old spellings upgraded), :mod:`ground.logs.recover` (:func:`recover`),
+:mod:`ground.logs.export` (:func:`export_json`: a copy with JSON channels) and
 :mod:`ground.logs.codec` (plain data, msgpack, :func:`compare_records`); this module gathers
 their public names.  Everything is plain data in, plain data out: msgpack maps of
 str/int/float/bool/list/bytes.
 """
 
 from ground.logs.codec import IGNORED_KEYS, compare_records, pack, plain, unpack
+from ground.logs.export import ExportReport, export_json
 from ground.logs.reader import (
     MCAP_MAGIC,
     MissionLog,
@@ -67,8 +69,8 @@ from ground.records import (
 __all__ = [
     "IGNORED_KEYS", "MCAP_MAGIC", "MISSION_TOPICS", "PROTOCOL_PREFIX", "TOPIC_CONFIG",
     "TOPIC_EVENT", "TOPIC_READING", "TOPIC_RESULT", "TOPIC_STEP", "EncodedMessage",
-    "LogChannels", "MissionLog", "MissionLogWriter", "RecordScan", "RecoveryReport",
-    "compare_records", "default_log_path", "iter_topic", "load_mission", "new_mission_id", "pack",
-    "plain", "protocol_topic", "read_readings", "reading_point", "recover", "scan",
-    "software_versions", "unpack", "upgrade_record",
+    "ExportReport", "LogChannels", "MissionLog", "MissionLogWriter", "RecordScan",
+    "RecoveryReport", "compare_records", "default_log_path", "export_json", "iter_topic",
+    "load_mission", "new_mission_id", "pack", "plain", "protocol_topic", "read_readings",
+    "reading_point", "recover", "scan", "software_versions", "unpack", "upgrade_record",
 ]

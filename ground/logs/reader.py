@@ -31,7 +31,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import StreamReader
 
-from ground.logs.codec import unpack
+from ground.logs.codec import decode
 from ground.records import (
     MISSION_TOPICS,
     OLD_EVIDENCE_KEYS,
@@ -250,7 +250,7 @@ def load_mission(path: str | os.PathLike) -> MissionLog:
         topic = ch.topic
         if topic in MISSION_TOPICS:
             try:
-                obj = unpack(m.data)
+                obj = decode(ch.message_encoding, m.data)
             except Exception as exc:
                 raise ValueError(f"mission log: {topic} message {m.sequence} does not decode "
                                  f"({exc})") from None
@@ -295,10 +295,10 @@ def read_readings(path: str | os.PathLike) -> list[ReadingRecord]:
 
 
 def iter_topic(path: str | os.PathLike, topic: str) -> Iterator[tuple[Message, Any]]:
-    """(MCAP message, decoded plain data) of every msgpack message on ``topic`` (tolerant;
-    mission records in the current spelling)."""
+    """(MCAP message, decoded plain data) of every message on ``topic`` (msgpack, or JSON in
+    a copy by ``ii log export``; tolerant; mission records in the current spelling)."""
     s = scan(path)
-    cids = {cid for cid, ch in s.channels.items() if ch.topic == topic}
+    encoding = {cid: ch.message_encoding for cid, ch in s.channels.items() if ch.topic == topic}
     for m in s.messages:
-        if m.channel_id in cids:
-            yield m, upgrade_record(topic, unpack(m.data))
+        if m.channel_id in encoding:
+            yield m, upgrade_record(topic, decode(encoding[m.channel_id], m.data))

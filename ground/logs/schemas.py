@@ -31,6 +31,7 @@ RECORDS: dict[str, tuple[str, type]] = {
     "mission.event": (R.TOPIC_EVENT, R.EventRecord),
     "plot.posterior": (R.TOPIC_PLOT_POSTERIOR, R.PlotPosterior),
     "plot.reading": (R.TOPIC_PLOT_READING, R.PlotReading),
+    "export.unconverted": (R.TOPIC_UNCONVERTED, R.UnconvertedRecord),
 }
 """Schema name -> (topic, TypedDict) of every generated schema."""
 
