@@ -50,6 +50,7 @@ def _channels(path: Path) -> dict[str, tuple[str, str, str, bytes, list[bytes]]]
     return out
 
 
+@pytest.mark.slow
 def test_the_json_copy_carries_every_record_as_json_of_its_schema(
         mission_log: Path, tmp_path: Path) -> None:
     copy = tmp_path / "m.json.mcap"
