@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import re
+import shlex
 from pathlib import Path
 
 import pytest
@@ -115,3 +116,26 @@ def test_a_foxglove_option_given_without_foxglove_still_serves_the_live_view(
     assert given.foxglove
     plain = cli_mission.output_config(build_parser().parse_args(["mission"]))
     assert not plain.foxglove and (plain.foxglove_port, plain.foxglove_wait_s) == (8765, 0.0)
+
+
+def test_every_ii_command_line_in_the_readme_parses(capsys: pytest.CaptureFixture[str]) -> None:
+    """The README's examples (``ii ...`` lines, also after ``;``, ``&&``, ``|``, ``:::`` and
+    ``--``) are accepted by the parsers as written."""
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    seen = []
+    for line in text.replace("\\\n", " ").splitlines():
+        for seg in re.split(r";|&&|:::|\|| -- ", line.split(" #")[0]):
+            m = re.match(r"^\s*(?:\$ )?(?:[A-Z_]+=\S+ )*ii (.*)$", seg.strip())
+            if not m:
+                continue
+            argv = shlex.split(m.group(1))
+            seen.append(argv)
+            try:
+                if argv[0] == "edge" and argv[1:2] != ["journal"]:
+                    edge_parser().parse_args(argv[1:])
+                else:
+                    build_parser().parse_args(argv)
+            except SystemExit as e:
+                pytest.fail(f"README: `ii {m.group(1)}` is refused ({e.code}): "
+                            f"{capsys.readouterr().err.strip()}")
+    assert len(seen) >= 15 and ["log", "export", "FILE.mcap", "COPY.mcap"] in seen
