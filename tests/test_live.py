@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import re
 import struct
 import subprocess
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import pytest
 import websockets
+from runtimeutil import live_view_url
 
 from ground import records
 from ground.logs.reader import load_mission
@@ -72,15 +72,7 @@ def test_ii_mission_foxglove_serves_readings(tmp_path: Path) -> None:
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )
     try:
-        url = None
-        assert proc.stderr is not None
-        t0 = time.monotonic()
-        while url is None and time.monotonic() - t0 < 60:
-            line = proc.stderr.readline()
-            assert line, "ii mission exited before serving"
-            m = re.search(r"ws://127\.0\.0\.1:\d+", line)
-            url = m.group(0) if m else None
-        assert url
+        url = live_view_url(proc)
         topics = [records.TOPIC_PLOT_READING, records.TOPIC_READINGS, records.TOPIC_ENTROPY]
         channels, got = asyncio.run(_subscribe_and_collect(url, topics, want_readings=1))
         out, err = proc.communicate(timeout=120)

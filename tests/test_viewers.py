@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from runtimeutil import live_view_url
 
 from ground import records
 
@@ -69,15 +68,7 @@ def test_foxglove_ws_protocol_clients_decode_every_advertised_channel_early_and_
          "--foxglove-linger", "3"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stderr is not None
-        url = None
-        t0 = time.monotonic()
-        while url is None and time.monotonic() - t0 < 60:
-            line = proc.stderr.readline()
-            assert line, "ii mission exited before serving"
-            m = re.search(r"ws://127\.0\.0\.1:\d+", line)
-            url = m.group(0) if m else None
-        assert url
+        url = live_view_url(proc)
         seen = _node("live_client.cjs", url, "3", "120", env=node_env, timeout=180)
         out, err = proc.communicate(timeout=60)
     finally:

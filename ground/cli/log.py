@@ -127,14 +127,20 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def _recover(args: argparse.Namespace) -> int:
+def _describe(prog: str, copy: Any, source: Path, target: Path) -> int:
+    """Run ``copy(source, target)`` (recover, export) and print its report's line; exit code
+    (2 and one line naming ``prog`` when it fails)."""
     try:
-        rep = recover(args.broken, args.fixed)
+        rep = copy(source, target)
     except (OSError, ValueError) as exc:
-        print(f"ii log recover: {exc}", file=sys.stderr)
+        print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     print(rep.describe())
     return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    return _describe("ii log recover", recover, args.broken, args.fixed)
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -145,13 +151,7 @@ def _export(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"ii log export: {exc}", file=sys.stderr)
         return 2
-    try:
-        rep = export_json(args.source, args.target)
-    except (OSError, ValueError) as exc:
-        print(f"ii log export: {exc}", file=sys.stderr)
-        return 2
-    print(rep.describe())
-    return 0
+    return _describe("ii log export", export_json, args.source, args.target)
 
 
 class _StepProgress:
