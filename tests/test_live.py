@@ -23,7 +23,7 @@ import websockets
 from runtimeutil import live_view_url
 
 from ground import records
-from ground.logs.reader import load_mission
+from ground.logs.reader import load_mission, scan
 from ground.views.live import LiveDisplay
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
@@ -217,3 +217,29 @@ def test_the_live_view_lingers_after_the_mission_and_needs_the_sdk_subprotocol()
 async def _connect_only(url: str, subprotocols: list[str]) -> None:
     async with websockets.connect(url, subprotocols=subprotocols):
         pass
+
+
+def test_the_mission_log_is_complete_while_the_live_view_lingers(tmp_path: Path) -> None:
+    """``--foxglove-linger``: the log is finished (footer, summary) and its path printed
+    before the view lingers, so it can be opened while a viewer still watches."""
+    log_path = tmp_path / "m.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ground", "mission", "--inproc", "--seed", "2",
+         "--max-measurements", "3", "--n-live", "60", "--confirm-n-live", "0", "--quiet",
+         "--log", str(log_path), "--foxglove-port", "0", "--foxglove-linger", "4"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        live_view_url(proc)
+        assert proc.stderr is not None
+        while "serving 4 s more" not in (line := proc.stderr.readline()):
+            assert line, "ii mission ended without lingering"
+        lingering = proc.poll() is None
+        complete = scan(log_path).complete
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert lingering and complete
+    assert f"mission log: {log_path}\n" in out

@@ -134,15 +134,16 @@ class MissionOutputs:
             self.observers.append(self.live)
 
     def close(self) -> None:
-        """Finish the log (if the mission did not) and stop the live view; print the path."""
+        """Finish the log (if the mission did not) and print its path, then stop the live view
+        (after its linger: the log is complete while the view lingers)."""
+        if self.writer is not None:
+            self.writer.close()
+            print(f"mission log: {self.writer.path}", flush=True)
         if self.live is not None:
             if not self.live.closed and self.live.linger_s > 0:
                 print(f"live view: serving {self.live.linger_s:g} s more at {self.live.url}",
                       file=sys.stderr, flush=True)
             self.live.close()
-        if self.writer is not None:
-            self.writer.close()
-            print(f"mission log: {self.writer.path}")
 
 
 def write_outputs(outputs: OutputConfig, config: MissionConfig, result: MissionResult,
