@@ -38,13 +38,19 @@ def _top_down(distance: float = 0.55) -> fl.ThreeDeeCameraState:
     cx = (R.FIELD_X[0] + R.FIELD_X[1]) / 200.0
     cy = (R.FIELD_Y[0] + R.FIELD_Y[1]) / 200.0
     return fl.ThreeDeeCameraState(distance=distance, perspective=False, phi=0.0,
-                                  target=(cx, cy, 0.0), theta_offset=0.0)
+                                  target=(cx, cy, 0.0), target_offset=(cx, cy, 0.0),
+                                  theta_offset=0.0)
+
+
+TRANSFORMS = fl.BaseRendererTransforms(label_size=0.01, axis_size=0.05)
+"""Frame labels and axes sized for a 0.2 x 0.3 m field (metres; the viewers' defaults are
+drawn many times the field's size)."""
 
 
 def _three_d(title: str, topics: dict[str, fl.BaseRendererTopicSettings]) -> fl.ThreeDeePanel:
     return fl.ThreeDeePanel(title=title, config=fl.ThreeDeeConfig(
         follow_tf=FRAME, camera_state=_top_down(), topics=topics,
-        scene=fl.BaseRendererSceneSettings(background_color="#303030")))
+        scene=fl.BaseRendererSceneSettings(background_color="#303030", transforms=TRANSFORMS)))
 
 
 def _series(topic_path: str, label: str) -> fl.PlotSeries:
