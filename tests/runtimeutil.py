@@ -228,17 +228,3 @@ def progress_lines(lines: Sequence[str]) -> list[str]:
     """Progress lines of a mission's stderr with their timing column removed."""
     rx = re.compile(r"\[\s*\d+ readings\]")
     return [re.sub(r"\| [0-9.]+ s$", "|", ln) for ln in lines if rx.match(ln)]
-
-
-def live_view_url(proc: subprocess.Popen[str], timeout_s: float = 60.0) -> str:
-    """The ``ws://127.0.0.1:PORT`` a starting ``ii mission --foxglove...`` prints on stderr
-    (read line by line from ``proc.stderr``)."""
-    assert proc.stderr is not None
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        line = proc.stderr.readline()
-        assert line, "ii mission exited before serving"
-        m = re.search(r"ws://127\.0\.0\.1:\d+", line)
-        if m:
-            return m.group(0)
-    raise AssertionError(f"no live view address within {timeout_s} s")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import struct
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import pytest
 import websockets
-from runtimeutil import live_view_url
+from runtimeutil import Proc, processes
 
 from ground import records
 from ground.logs.reader import load_mission, scan
@@ -72,7 +73,15 @@ def test_ii_mission_foxglove_serves_readings(tmp_path: Path) -> None:
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )
     try:
-        url = live_view_url(proc)
+        url = None
+        assert proc.stderr is not None
+        t0 = time.monotonic()
+        while url is None and time.monotonic() - t0 < 60:
+            line = proc.stderr.readline()
+            assert line, "ii mission exited before serving"
+            m = re.search(r"ws://127\.0\.0\.1:\d+", line)
+            url = m.group(0) if m else None
+        assert url
         topics = [records.TOPIC_PLOT_READING, records.TOPIC_READINGS, records.TOPIC_ENTROPY]
         channels, got = asyncio.run(_subscribe_and_collect(url, topics, want_readings=1))
         out, err = proc.communicate(timeout=120)
@@ -223,23 +232,15 @@ def test_the_mission_log_is_complete_while_the_live_view_lingers(tmp_path: Path)
     """``--foxglove-linger``: the log is finished (footer, summary) and its path printed
     before the view lingers, so it can be opened while a viewer still watches."""
     log_path = tmp_path / "m.mcap"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "ground", "mission", "--inproc", "--seed", "2",
-         "--max-measurements", "3", "--n-live", "60", "--confirm-n-live", "0", "--quiet",
-         "--log", str(log_path), "--foxglove-port", "0", "--foxglove-linger", "4"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        live_view_url(proc)
-        assert proc.stderr is not None
-        while "serving 4 s more" not in (line := proc.stderr.readline()):
-            assert line, "ii mission ended without lingering"
-        lingering = proc.poll() is None
+    with processes() as procs:
+        mission = Proc("ii mission", [
+            sys.executable, "-m", "ground", "mission", "--inproc", "--seed", "2",
+            "--max-measurements", "3", "--n-live", "60", "--confirm-n-live", "0", "--quiet",
+            "--log", str(log_path), "--foxglove-port", "0", "--foxglove-linger", "4"])
+        procs.append(mission)
+        mission.wait_for(r"live view: serving 4 s more", stream="err")
+        lingering = mission.alive()
         complete = scan(log_path).complete
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, err
+        assert mission.wait(60) == 0, mission.tail()
     assert lingering and complete
-    assert f"mission log: {log_path}\n" in out
+    assert f"mission log: {log_path}" in mission.out

@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from runtimeutil import live_view_url
+from runtimeutil import Proc, processes
 
 from ground import records
 
@@ -62,20 +63,16 @@ def test_foxglove_ws_protocol_clients_decode_every_advertised_channel_early_and_
     """A client that connects at once and one that connects after the third reading both get
     a message on every advertised channel, each decoding against its advertised schema, and
     the late one gets the latched field and true shape at once."""
-    proc = subprocess.Popen(
-        [*II, "mission", "--inproc", "--seed", "2", "--max-measurements", "6", "--n-live", "60",
-         "--quiet", "--no-log", "--foxglove-port", "0", "--foxglove-wait", "60",
-         "--foxglove-linger", "3"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        url = live_view_url(proc)
+    with processes() as procs:
+        mission = Proc("ii mission", [
+            *II, "mission", "--inproc", "--seed", "2", "--max-measurements", "6", "--n-live",
+            "60", "--quiet", "--no-log", "--foxglove-port", "0", "--foxglove-wait", "60",
+            "--foxglove-linger", "3"])
+        procs.append(mission)
+        url = re.search(r"ws://\S+", mission.wait_for(r"ws://127\.0\.0\.1:\d+",
+                                                      stream="err")).group(0)
         seen = _node("live_client.cjs", url, "3", "120", env=node_env, timeout=180)
-        out, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, err
+        assert mission.wait(60) == 0, mission.tail()
     assert seen["oldSubprotocol"] == "HTTP 400"  # foxglove.websocket.v1 alone is refused
     first, late = seen["first"], seen["late"]
     assert late is not None and late["startedAfterReadings"] == 3
