@@ -1,12 +1,14 @@
 """Third-party viewers and readers on what we serve and write: the ``@foxglove/ws-protocol``
-client on a live ``ii mission`` view, ``@mcap/core`` on a mission log and its ``ii log export``
-copy, and foxglove's Go ``mcap`` CLI (``mcap doctor``, ``mcap cat --json``) on the copy.
+client on a live ``ii mission`` view; ``@mcap/core`` and foxglove's Rust ``mcap`` crate on a
+mission log and its ``ii log export`` copy; foxglove's Go ``mcap`` CLI (``mcap doctor``,
+``mcap cat --json``) on the copy.
 
 Every message is decoded against the schema its channel advertises, as a viewer does:
 protobuf with the channel's FileDescriptorSet (protobufjs), JSON with its JSON Schema (ajv,
 draft 2020-12).  The npm packages are installed at test time into a temporary directory
-(nothing is committed); the tests skip, saying why, when npm or the registry (or, for the Go
-CLI, the Go module proxy) cannot be reached.  The scripts are in ``tests/viewers/``.
+(nothing is committed), the Rust reader (``tests/viewers/mcap_rs``) is built with cargo into a
+temporary directory; the tests skip, saying why, when npm, cargo or their registries (or, for
+the Go CLI, the Go module proxy) cannot be reached.  The scripts are in ``tests/viewers/``.
 """
 
 from __future__ import annotations
@@ -160,3 +162,40 @@ def test_the_go_mcap_cli_reads_every_channel_of_the_export_as_json(
         assert isinstance(row["message"], dict), row["topic"]
         topics[row["topic"]] = topics.get(row["topic"], 0) + 1
     assert records.TOPIC_STEP in topics and any(t.startswith("/protocol/") for t in topics)
+
+
+@pytest.fixture(scope="module")
+def mcap_rs(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """``tests/viewers/mcap_rs``: a reader on foxglove's Rust ``mcap`` crate, built with cargo
+    into a temporary target directory (minutes: it compiles zstd and lz4)."""
+    if shutil.which("cargo") is None:
+        pytest.skip("cargo is needed to build the Rust mcap reader")
+    target = tmp_path_factory.mktemp("cargo-target")
+    try:
+        p = subprocess.run(["cargo", "build", "--release", "--quiet", "--locked"],
+                           cwd=VIEWERS / "mcap_rs", capture_output=True, text=True,
+                           env={**os.environ, "CARGO_TARGET_DIR": str(target)}, timeout=900)
+    except subprocess.TimeoutExpired:
+        pytest.skip("cargo build of the Rust mcap reader took over 900 s")
+    if p.returncode != 0:
+        pytest.skip("cargo build of tests/viewers/mcap_rs failed (crates.io unreachable?): "
+                    + " ".join((p.stderr.strip().splitlines() or ["?"])[-2:]))
+    return str(target / "release" / "mcap-rs-check")
+
+
+@pytest.mark.slow
+def test_the_rust_mcap_crate_reads_every_json_channel_of_the_export(
+        mcap_rs: str, logs: tuple[Path, Path]) -> None:
+    log, copy = logs
+    runs = [subprocess.run([mcap_rs, str(path)], capture_output=True, text=True, timeout=120)
+            for path in (log, copy)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr
+    original, exported = (json.loads(r.stdout)["topics"] for r in runs)
+    assert set(original) == set(exported)
+    msgpack = {t for t, c in original.items() if c["encoding"] == "msgpack"}
+    assert {t.split("/")[1] for t in msgpack} == {"mission", "protocol"}
+    for topic in msgpack:
+        ch = exported[topic]
+        assert (ch["encoding"], ch["schemaEncoding"]) == ("json", "jsonschema"), topic
+        assert ch["parsed"] == ch["messages"] == original[topic]["messages"] >= 1, topic
