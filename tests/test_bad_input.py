@@ -95,6 +95,9 @@ CASES: list[tuple[list[str], str, int]] = [
     # the router, the edge and the logs
     (["router", "--listen", "tcp/127.0.0.1:{busy}"],
      r"ii router: cannot open the zenoh router: .*Address already in use \(os error 98\)$", 1),
+    (["edge", "--listen", "tcp/127.0.0.1:{busy}"],
+     r"ii edge: --listen: cannot open the zenoh session: .*Address already in use "
+     r"\(os error 98\)$", 1),
     (["edge", "--heartbeat", "0"], r"ii edge: --heartbeat must be > 0 s, got 0.0$", 2),
     (["router", "--config", "{repo}/deploy/zenoh/router.json5"],
      r"ii router: config: .*deploy/zenoh/router\.json5 is a template \(placeholders @CONNECT@, "
@@ -104,6 +107,12 @@ CASES: list[tuple[list[str], str, int]] = [
     (["log", "info", "magic.mcap"],
      r"ii log info: magic\.mcap: not a mission log \(8 bytes, 0 messages", 2),
     (["log", "info", "missing.mcap"], r"ii log info: .*missing\.mcap", 2),
+    (["log", "export", "missing.mcap", "out.mcap"],
+     r"ii log export: SOURCE: missing\.mcap: no such file$", 2),
+    (["log", "export", "magic.mcap", "afile"],
+     r"ii log export: TARGET: afile exists; choose another path$", 2),
+    (["log", "export", "magic.mcap", "/sys/out.mcap"],
+     r"ii log export: TARGET: cannot write in /sys", 2),
     (["bogus"], r"ii: argument COMMAND: invalid choice: 'bogus'", 2),
 ]
 

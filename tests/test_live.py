@@ -21,9 +21,10 @@ from pathlib import Path
 
 import pytest
 import websockets
+from runtimeutil import Proc, processes
 
 from ground import records
-from ground.logs.reader import load_mission
+from ground.logs.reader import load_mission, scan
 from ground.views.live import LiveDisplay
 
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
@@ -225,3 +226,21 @@ def test_the_live_view_lingers_after_the_mission_and_needs_the_sdk_subprotocol()
 async def _connect_only(url: str, subprotocols: list[str]) -> None:
     async with websockets.connect(url, subprotocols=subprotocols):
         pass
+
+
+def test_the_mission_log_is_complete_while_the_live_view_lingers(tmp_path: Path) -> None:
+    """``--foxglove-linger``: the log is finished (footer, summary) and its path printed
+    before the view lingers, so it can be opened while a viewer still watches."""
+    log_path = tmp_path / "m.mcap"
+    with processes() as procs:
+        mission = Proc("ii mission", [
+            sys.executable, "-m", "ground", "mission", "--inproc", "--seed", "2",
+            "--max-measurements", "3", "--n-live", "60", "--confirm-n-live", "0", "--quiet",
+            "--log", str(log_path), "--foxglove-port", "0", "--foxglove-linger", "4"])
+        procs.append(mission)
+        mission.wait_for(r"live view: serving 4 s more", stream="err")
+        lingering = mission.alive()
+        complete = scan(log_path).complete
+        assert mission.wait(60) == 0, mission.tail()
+    assert lingering and complete
+    assert f"mission log: {log_path}" in mission.out

@@ -584,6 +584,20 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
     return lines
 
 
+def _finish(config: MeasurementsBenchConfig, table: dict[str, Any],
+            results: dict[str, list[SceneResult]], t_all: float) -> int:
+    """The end of a bench's table: its total wall time (from ``t_all``, a
+    ``time.perf_counter()`` in s) and, with ``config.json_path``, the table and every scene's
+    result as JSON; exit code 0."""
+    print(f"total {time.perf_counter() - t_all:.1f} s")
+    if config.json_path:
+        out = {"args": config.to_dict(), "table": table,
+               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
+        with open(config.json_path, "w") as f:
+            json.dump(out, f, indent=1, default=float)
+    return 0
+
+
 def run_family(config: MeasurementsBenchConfig) -> int:
     """Run a sensor family's grounds on its scenes and print the table; exit code 0."""
     family = config.family
@@ -637,13 +651,7 @@ def run_family(config: MeasurementsBenchConfig) -> int:
             base = results.get("paper") or results.get("point")
             for line in calibrate_goals(results[g], base):
                 print(f"  {line}")
-    print(f"total {time.perf_counter() - t_all:.1f} s")
-    if config.json_path:
-        out = {"args": config.to_dict(), "table": table,
-               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
-        with open(config.json_path, "w") as f:
-            json.dump(out, f, indent=1, default=float)
-    return 0
+    return _finish(config, table, results, t_all)
 
 
 def run(config: MeasurementsBenchConfig) -> int:
@@ -721,10 +729,4 @@ def run(config: MeasurementsBenchConfig) -> int:
                   f"scene first): {spacing} cm, {count} readings = "
                   f"{count / table['ours']['median']:.1f}x ours' median, "
                   f"{count / table['ours']['mean']:.1f}x ours' mean")
-    print(f"total {time.perf_counter() - t_all:.1f} s")
-    if config.json_path:
-        out = {"args": config.to_dict(), "table": table,
-               "scenes": {k: [replace(r).__dict__ for r in v] for k, v in results.items()}}
-        with open(config.json_path, "w") as f:
-            json.dump(out, f, indent=1, default=float)
-    return 0
+    return _finish(config, table, results, t_all)
