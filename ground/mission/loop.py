@@ -66,7 +66,6 @@ Lengths in cm, angles in degrees, log evidences in nats, times in seconds.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -102,7 +101,7 @@ from ground.science.inquiry import (
     top_weight_points,
 )
 from ground.science.models import Data, Model
-from ground.science.sensor import Patch
+from ground.science.sensor import Patch, finite_number
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
 PURPOSE_INFER = 0
@@ -127,7 +126,25 @@ def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
 
 
 @dataclass(frozen=True)
-class Step:
+class PosteriorSummary:
+    """What a :class:`Step` and a :class:`Posterior` both say about the posterior after ``n``
+    readings: the fitted model, its parameters' names and units, and per parameter (d,) the
+    posterior mean, sd, central 95 % interval and the stopping rule's tolerance on the sd
+    (model units: cm, degrees)."""
+
+    n: int
+    model: str
+    names: list[str]
+    units: list[str]
+    mean: np.ndarray
+    sd: np.ndarray
+    lo95: np.ndarray
+    hi95: np.ndarray
+    tolerances: np.ndarray
+
+
+@dataclass(frozen=True)
+class Step(PosteriorSummary):
     """The ground's reasoning at one step (plain numpy/Python data; what logs and figures use).
 
     n: readings so far.  model, names, units: fitted model and its parameters.
@@ -151,15 +168,6 @@ class Step:
         (statistic, p-value, alarm level, prior-boundary flags, ok, advice).
     """
 
-    n: int
-    model: str
-    names: list[str]
-    units: list[str]
-    mean: np.ndarray
-    sd: np.ndarray
-    lo95: np.ndarray
-    hi95: np.ndarray
-    tolerances: np.ndarray
     models: dict[str, dict[str, float]]
     hypotheses: np.ndarray
     candidates_x: np.ndarray
@@ -356,25 +364,12 @@ class MissionObserver(Protocol):
     def on_finish(self, result: MissionResult) -> None: ...  # pragma: no cover - protocol
 
 
-def _notify(observers: Sequence[Any], method: str, *args: Any) -> None:
-    for obs in observers:
-        fn = getattr(obs, method, None)
-        if fn is not None:
-            fn(*args)
-
-
 def _finite(name: str, v: Any) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"tell: {name} must be a finite number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"tell: {name} must be a finite number, got {v!r}")
-    return f
+    return finite_number(f"tell: {name}", v)
 
 
 @dataclass(frozen=True)
-class Posterior:
+class Posterior(PosteriorSummary):
     """The posterior of one step, given its first ``n`` readings (model units: cm, degrees).
 
     n: readings it is conditioned on.  model, names, units: the fitted model and its parameters.
@@ -390,15 +385,6 @@ class Posterior:
         fitted model always; the others when the mission stops or compares them).
     """
 
-    n: int
-    model: str
-    names: list[str]
-    units: list[str]
-    mean: np.ndarray
-    sd: np.ndarray
-    lo95: np.ndarray
-    hi95: np.ndarray
-    tolerances: np.ndarray
     settled: np.ndarray
     periods: np.ndarray
     samples: np.ndarray
@@ -795,6 +781,6 @@ class StepRecorder:
 
 
 __all__ = [
-    "Mission", "MissionObserver", "MissionResult", "Posterior", "Step", "StepRecorder",
-    "model_lead", "models_decided", "run_mission", "step_rng",
+    "Mission", "MissionObserver", "MissionResult", "Posterior", "PosteriorSummary", "Step",
+    "StepRecorder", "model_lead", "models_decided", "run_mission", "step_rng",
 ]

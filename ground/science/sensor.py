@@ -41,7 +41,7 @@ from ground.records import (
 
 __all__ = [
     "FWHM_PER_SD", "Inferred", "Known", "Levels", "Patch", "SENSOR_PARAMETERS", "SENSOR_UNITS",
-    "SensorModel",
+    "SensorModel", "finite_number",
 ]
 
 SENSOR_PARAMETERS = ("d_white", "d_black", "sigma", "psf_fwhm")
@@ -73,14 +73,20 @@ class Levels:
             )
 
 
-def _number(what: str, v: Any) -> float:
+def finite_number(what: str, v: Any) -> float:
+    """``v`` as a finite float; ValueError ``"{what} must be a finite number, got {v!r}"``
+    otherwise (``what`` names the value and its owner, e.g. ``"tell: x_cm"``)."""
     try:
         f = float(v)
     except (TypeError, ValueError):
-        raise ValueError(f"sensor: {what} must be a number, got {v!r}") from None
+        raise ValueError(f"{what} must be a finite number, got {v!r}") from None
     if not math.isfinite(f):
-        raise ValueError(f"sensor: {what} must be finite, got {v!r}")
+        raise ValueError(f"{what} must be a finite number, got {v!r}")
     return f
+
+
+def _number(what: str, v: Any) -> float:
+    return finite_number(f"sensor: {what}", v)
 
 
 @dataclass(frozen=True)
