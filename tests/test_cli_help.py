@@ -83,3 +83,47 @@ def test_zenoh_config_names_the_config_file_unless_config_does(
     monkeypatch.setenv("ZENOH_CONFIG", str(env_file))
     assert zenoh_options(args).config_file == str(env_file)  # os.environ by default
     assert "ZENOH_CONFIG" not in launcher.child_env()
+
+
+@pytest.mark.parametrize("command", ["mission", "ground"])
+def test_no_patches_leaves_the_ground_no_calibration_patch_to_read(
+        command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from ground.mission.loop import Mission
+
+    assert "--no-patches" in _help([command], capsys)
+    argv = [command, "--calibrate", "--n-live", "40", "--confirm-n-live", "0",
+            "--max-measurements", "1", "--spacing", "4", "--search-spacing", "0"]
+    default = cli_mission.make_config(build_parser().parse_args(argv))
+    assert len(default.patches) == 2
+    config = cli_mission.make_config(build_parser().parse_args([*argv, "--no-patches"]))
+    assert config.patches == () and config.to_dict()["patches"] == []
+    mission = Mission(config)
+    point = mission.next_point()
+    step = mission.step
+    patch_points = {(p.x_cm, p.y_cm) for p in default.patches}
+    assert not step.calibration and point not in patch_points
+    assert not patch_points & set(zip(step.candidates_x.tolist(), step.candidates_y.tolist(),
+                                      strict=True))
+
+
+def test_a_drawn_scene_comes_from_the_prior_box_the_ground_is_given() -> None:
+    from ground.mission.sources import prior_scene
+
+    for seed in range(20):
+        boxed = cli_mission.make_scene(build_parser().parse_args(
+            ["mission", "--seed", str(seed), "--prior", "x0=-10:0,r=2:3"]))
+        x0, y0, r = boxed.shape.params
+        assert -10 <= x0 <= 0 and 0 <= y0 <= 30 and 2 <= r <= 3
+        plain = cli_mission.make_scene(build_parser().parse_args(["mission", "--seed",
+                                                                  str(seed)]))
+        assert tuple(plain.shape.params) == tuple(prior_scene("circle", seed).shape.params)
+
+
+def test_a_given_scene_is_checked_against_the_prior_box_the_ground_is_given() -> None:
+    argv = ["mission", "--scene", "circle:-1,10,5"]
+    with pytest.raises(ValueError, match="x0 = -1 cm is outside the circle prior"):
+        cli_mission.make_scene(build_parser().parse_args(argv))
+    scene = cli_mission.make_scene(build_parser().parse_args([*argv, "--prior", "x0=-10:20"]))
+    assert tuple(scene.shape.params) == (-1.0, 10.0, 5.0)
+    with pytest.raises(ValueError, match=r"x0 = -1 cm is outside the circle prior \(x0 in -0\.5"):
+        cli_mission.make_scene(build_parser().parse_args([*argv, "--prior", "x0=-0.5:20"]))

@@ -16,11 +16,11 @@ import math
 import os
 import socket
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from ground.mission.config import MissionConfig
-from ground.science.models import Field, model_class
+from ground.science.models import Field, make_model
 from ground.views.outputs import OutputConfig
 from protocol.messages import ID_PATTERN
 
@@ -83,15 +83,18 @@ def check_mission_id(mission_id: str | None) -> None:
 # --------------------------------------------------------------------------- the scene
 
 
-def check_scene(kind: str, values: Sequence[float],
-                fld: Field | None = None) -> tuple[list[float], list[str]]:
-    """Check a ``--scene`` against its shape's prior (the ranges a mission can find it in).
+def check_scene(kind: str, values: Sequence[float], fld: Field | None = None,
+                prior: Mapping[str, tuple[float, float]] | None = None
+                ) -> tuple[list[float], list[str]]:
+    """Check a ``--scene`` against its shape's prior (the ranges a mission can find it in):
+    the paper's, with the ranges of ``prior`` (``--prior``, ``{name: (lo, hi)}``, model units)
+    that the shape has.
 
     A value outside a non-periodic parameter's prior range is refused (:class:`UsageError`:
     the mission would search the prior for 200 readings and report a shape that is not
     there); a periodic one (a square's angle, period 90 degrees) is taken modulo its period.
     Returns the values to use and the warnings to print (one line each)."""
-    shape = model_class(kind)(field=fld or Field())
+    shape = make_model(kind, field=fld or Field(), prior=prior)
     out = [float(v) for v in values]
     warnings: list[str] = []
     for i, (p, period) in enumerate(zip(shape.params, shape.periods, strict=True)):
@@ -106,7 +109,7 @@ def check_scene(kind: str, values: Sequence[float],
                             f"(a {kind} repeats every {period:g} {p.unit})")
             out[i] = w
             continue
-        where = ", the field" if p.name in ("x0", "y0") else ""
+        where = ", the field" if p.name in ("x0", "y0") and p.name not in (prior or {}) else ""
         raise UsageError(f"--scene: {p.name} = {v:g} {p.unit} is outside the {kind} prior "
                          f"({p.name} in {p.low:g} .. {p.high:g} {p.unit}{where}): no mission "
                          f"could find it")

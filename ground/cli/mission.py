@@ -148,6 +148,11 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
                    help="the noise sd the ground believes (reading units)")
     g.add_argument("--assume-psf", type=float, default=None, metavar="FWHM",
                    help="the footprint FWHM the ground believes, cm (0: a point sensor)")
+    g.add_argument("--no-patches", action="store_true",
+                   help="the arm has no calibration patches: the ground never asks for a "
+                        "reading of one (default: the patches of the simulated workspace, "
+                        "white at ({}, {}) and black at ({}, {}) cm)".format(
+                            *R.PATCHES[0][:2], *R.PATCHES[1][:2]))
     g = p.add_argument_group("mission")
     g.add_argument("--seed", type=int, default=R.SEED, help=f"mission seed (default {R.SEED})")
     g.add_argument("--model", choices=(*MODELS, R.MODEL_AUTO), default=R.MODEL,
@@ -279,19 +284,33 @@ def _psf(args: argparse.Namespace) -> float:
     return float(psf)
 
 
+def make_prior(args: argparse.Namespace) -> dict[str, tuple[float, float]]:
+    """The prior box of ``--prior``, checked against ``--model`` (ValueError naming the
+    option); empty: the paper's."""
+    if not getattr(args, "prior", None):
+        return {}
+    model = R.COMPARE_MODELS[0] if args.model == R.MODEL_AUTO else args.model
+    try:
+        return check_prior(args.prior, model)
+    except ValueError as exc:
+        raise ValueError(f"--{exc}") from None
+
+
 def make_scene(args: argparse.Namespace) -> Any:
-    """The simulated scene of the arguments (``--scene`` or drawn from the paper's prior with
-    ``--seed``, whatever ``--prior`` says; levels, noise and the footprint ``--psf``)."""
+    """The simulated scene of the arguments: ``--scene`` (checked against the prior box,
+    ``--prior`` included), or drawn with ``--seed`` from the prior the ground is given (the
+    paper's, with the ranges ``--prior`` sets); levels, noise and the footprint ``--psf``."""
     levels = make_levels(args)
     psf = _psf(args)
+    prior = make_prior(args)
     if args.scene is None and args.model == R.MODEL_AUTO:  # the shape drawn too
         rng = np.random.default_rng([int(args.seed), SCENE_PURPOSE, 1])
         kind = R.COMPARE_MODELS[int(rng.integers(len(R.COMPARE_MODELS)))]
-        return prior_scene(kind, args.seed, levels, Field(), psf)
+        return prior_scene(kind, args.seed, levels, Field(), psf, prior=prior)
     if args.scene is None:
-        return prior_scene(args.model, args.seed, levels, Field(), psf)
+        return prior_scene(args.model, args.seed, levels, Field(), psf, prior=prior)
     kind, values = args.scene
-    values, warnings = check_scene(kind, values, Field())
+    values, warnings = check_scene(kind, values, Field(), prior=prior)
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     return simulated_scene(kind, values, levels, Field(), psf)
@@ -338,19 +357,15 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
                             estimator=args.estimator, scoring=args.scoring,
                             criterion=args.criterion)
     sensor = make_sensor(args)
-    prior = {}
-    if args.prior:
-        try:
-            prior = check_prior(args.prior, args.model)
-        except ValueError as exc:
-            raise ValueError(f"--{exc}") from None
+    prior = make_prior(args)
+    patches = () if args.no_patches else tuple(Patch(x, y, c) for x, y, c in R.PATCHES)
     return MissionConfig(
         model=args.model, levels=levels, tolerance_cm=args.tolerance,
         max_measurements=args.max_measurements, seed=args.seed, n_live=args.n_live,
         confirm_n_live=args.confirm_n_live, confirm_margin=args.confirm_margin,
         decide_models=args.decide_models,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
-        sensor=sensor, patches=tuple(Patch(x, y, c) for x, y, c in R.PATCHES), prior=prior,
+        sensor=sensor, patches=patches, prior=prior,
     )
 
 

@@ -136,11 +136,15 @@ def simulated_scene(model: str, theta: Sequence[float], levels: Levels | None = 
 
 
 def prior_scene(model: str, seed: int, levels: Levels | None = None,
-                fld: Field | None = None, psf_fwhm: float = 0.0) -> Any:
+                fld: Field | None = None, psf_fwhm: float = 0.0, *,
+                prior: Mapping[str, tuple[float, float]] | None = None) -> Any:
     """A scene whose shape is drawn from ``model``'s prior with ``default_rng([seed,
     SCENE_PURPOSE])`` (independent of the mission's own random choices), with a footprint of
-    FWHM ``psf_fwhm`` cm."""
-    m = make_model(model, levels, fld)
+    FWHM ``psf_fwhm`` cm; ``prior``: the prior box (``{name: (lo, hi)}``, model units; the
+    parameters ``model`` has replace the paper's ranges, as in
+    :func:`ground.science.models.make_model`).  Without a box, or with the paper's, the same
+    seed draws the same scene."""
+    m = make_model(model, levels, fld, prior=prior)
     theta = m.sample_prior(1, np.random.default_rng([int(seed), SCENE_PURPOSE]))[0]
     return simulated_scene(model, theta, levels, fld, psf_fwhm)
 
