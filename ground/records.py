@@ -200,11 +200,12 @@ version 1; the logs say ``shape``)."""
 # Records shared by several others
 
 StopReason = Literal["converged", "max_measurements", "uninformative", "model_misfit",
-                     "prior_boundary"]
+                     "prior_boundary", "inference_incomplete"]
 """Why a mission stopped (``model_misfit``, ``prior_boundary``: the model check failed,
-:mod:`ground.science.check`)."""
+:mod:`ground.science.check`; ``inference_incomplete``: a step's nested sampling ran out of its
+likelihood-call budget, :data:`SENSOR_MAX_CALLS`, twice, so its posterior cannot be trusted)."""
 STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative",
-                                        "model_misfit", "prior_boundary")
+                                        "model_misfit", "prior_boundary", "inference_incomplete")
 
 
 class FieldRecord(TypedDict):

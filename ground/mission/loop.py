@@ -112,6 +112,7 @@ PURPOSE_CONFIRM = 4
 PURPOSE_DISCRIMINATE = 5
 PURPOSE_BOUNDARY = 6
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
+PURPOSE_RETRY = 1000  # + the purpose of a run that spent its likelihood-call budget
 CHECK_POINTS = 2000
 """Heaviest weighted posterior points the model check averages over."""
 
@@ -193,8 +194,10 @@ class Step(PosteriorSummary):
 class MissionResult:
     """The outcome of a mission.
 
-    converged: every sd below tolerance; stop_reason: ``converged``, ``max_measurements`` or
-    ``uninformative``; n_measurements: readings used (prior ones included).
+    converged: every sd below tolerance; stop_reason: ``converged``, ``max_measurements``,
+    ``uninformative``, ``model_misfit``, ``prior_boundary`` (the model check failed) or
+    ``inference_incomplete`` (a step's nested sampling spent its likelihood-call budget twice:
+    :func:`_infer`); n_measurements: readings used (prior ones included).
     estimate: ``{"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
         "tolerance", "settled"}}}``; ``settled``: sd below the tolerance (a mission stopped as
         ``uninformative`` says here which parameters the readings cannot pin down, e.g. the
@@ -246,12 +249,25 @@ class MissionResult:
 
 
 def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int,
-           n_live: int | None = None) -> Any:
-    kw = {} if model.sensor is None else {"max_calls": SENSOR_MAX_CALLS * (n_live or
-                                                                          config.n_live)
-                                          // config.n_live}
-    return nested.run_nested(model, data, n_live=n_live or config.n_live,
-                             rng=step_rng(config.seed, n, purpose), **kw)
+           n_live: int | None = None, observers: Sequence[Any] = ()) -> Any:
+    """Nested sampling on ``data`` for step ``n`` (``purpose``'s stream, ``n_live`` or the
+    config's live points).  Under a sensor model a run has a likelihood-call budget
+    (:data:`~ground.records.SENSOR_MAX_CALLS`, scaled with the live points); a run that
+    spends it (``converged`` False: its posterior misses the region it had not reached yet) is
+    redone once on its own stream (``purpose + PURPOSE_RETRY``) with twice the budget, and
+    that run is returned, converged or not (the caller decides: ``inference_incomplete``)."""
+    live = n_live or config.n_live
+    if model.sensor is None:
+        return nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose))
+    budget = SENSOR_MAX_CALLS * live // config.n_live
+    res = nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose),
+                            max_calls=budget)
+    if not res.converged:
+        _notify(observers, "on_progress", n, f"nested sampling spent its budget of {budget} "
+                f"likelihood calls before converging: redone with {2 * budget}")
+        res = nested.run_nested(model, data, n_live=live, max_calls=2 * budget,
+                                rng=step_rng(config.seed, n, purpose + PURPOSE_RETRY))
+    return res
 
 
 def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
@@ -578,16 +594,21 @@ class Mission:
         # ---- inference on the readings so far
         t0 = time.perf_counter()
         while True:
-            res = _infer(model, data, config, n, PURPOSE_INFER)
+            res = _infer(model, data, config, n, PURPOSE_INFER, observers=self._observers)
             stats, tol, decision = _assess(model, res, config, n)
             confirmed = False
             near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
-            if config.confirm_n_live and (decision.converged or near):
+            if config.confirm_n_live and (decision.converged or near) and res.converged:
                 _notify(self._observers, "on_progress", n, "confirming the stop: nested "
                         f"sampling with {config.confirm_n_live} live points")
-                res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+                res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live,
+                             self._observers)
                 stats, tol, decision = _assess(model, res, config, n)
                 confirmed = True
+            if not res.converged:  # an incomplete posterior can neither stop nor check
+                decision = StopDecision(True, False, "inference_incomplete")
+                check = self._incomplete_check(res)
+                break
             check = self._check(res, stats, tol, final=decision.stop)
             if not self._widen(check):
                 break
@@ -702,6 +723,18 @@ class Mission:
             check = outside_box(check, config.make_model(), self._model, res.theta,
                                 np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
         return check
+
+    def _incomplete_check(self, res: Any) -> ModelCheck:
+        """The check of a step whose nested sampling spent its budget twice: not judged
+        (level 0, as a check turned off: the posterior misses the hypotheses the run had not
+        reached, so its p-value would be too small), the reason in ``advice``."""
+        return ModelCheck(n=self.n, statistic=0.0, p_value=1.0, level=0.0, misfit=False,
+                          final=True,
+                          advice=(f"nested sampling ran out of its likelihood-call budget "
+                                  f"twice ({res.n_calls} calls in the second run), so the "
+                                  f"posterior is incomplete: neither the stopping rule nor the "
+                                  f"model check was judged, and the estimate is not to be "
+                                  f"trusted"))
 
     def _widen(self, check: ModelCheck) -> bool:
         """Widen the prior box at the bounds ``check`` found pressed (at most

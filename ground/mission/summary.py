@@ -9,7 +9,7 @@
                         (psf_width: the true footprint's FWHM, cm)
     converged          bool
     stop_reason        "converged" | "max_measurements" | "uninformative" | "model_misfit" |
-                        "prior_boundary"
+                        "prior_boundary" | "inference_incomplete"
     n_measurements     int
     estimate           {"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
                         "tolerance", "settled"}}}: the shape's parameters, then every inferred

@@ -164,6 +164,8 @@ def print_report(result: MissionResult, stream: TextIO | None = None) -> None:
     state = "converged" if result.converged else "not converged"
     print(f"mission {state} after {result.n_measurements} readings "
           f"(stop: {result.stop_reason})", file=out)
+    if result.stop_reason == "inference_incomplete":
+        print(f"  {(result.model_check or {}).get('advice', '')}", file=out)
     for name, p in result.estimate["params"].items():
         unsettled = "" if p.get("settled", True) else (
             f"  NOT settled: sd above the tolerance {p['tolerance']:.3f}")
