@@ -126,3 +126,28 @@ def test_bench_cli_runs_a_sensor_family_beside_the_point_ground() -> None:
     p = subprocess.run([*II, "bench", "measurements", "--family", "levels", "--strategies",
                         "ours"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--strategies" in p.stderr
+
+
+def test_a_sensor_family_draws_squares_with_the_circles_centres_and_sensors() -> None:
+    from ground.bench.measurements import (
+        SQUARE_HALF,
+        MeasurementsBenchConfig,
+        _wrapped,
+        family_scene,
+        ground_config,
+    )
+
+    for s in range(40):
+        c, q = family_scene("footprint", s), family_scene("footprint", s, "square")
+        assert q.scene.describe()["shape"] == "square"
+        assert list(q.truth)[:4] == ["x0", "y0", "half", "angle"]
+        assert SQUARE_HALF[0] <= q.truth["half"] <= SQUARE_HALF[1]
+        assert 0 <= q.truth["angle"] < 90 and q.scene.psf_width == q.truth["psf_fwhm"]
+        assert (q.truth["x0"], q.truth["y0"], q.truth["psf_fwhm"]) == (
+            c.truth["x0"], c.truth["y0"], c.truth["psf_fwhm"])
+    cfg = MeasurementsBenchConfig(family="footprint", model="square", strategies=("known",))
+    mc = ground_config("footprint", "known", q, 3, cfg)
+    assert mc.model == "square" and mc.make_model().names == ["x0", "y0", "half", "angle"]
+    assert _wrapped(89.0 - 1.0, 90.0) == pytest.approx(-2.0) and _wrapped(3.0, None) == 3.0
+    with pytest.raises(ValueError, match="circles or squares"):
+        family_scene("footprint", 0, "triangle")

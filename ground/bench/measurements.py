@@ -378,13 +378,22 @@ class FamilyScene:
     truth: dict[str, float]
 
 
-def family_scene(family: str, seed: int) -> FamilyScene:
+SQUARE_HALF = (2.0, 10.0)
+"""The half-side range (cm) of a sensor family's square scenes (``--model square``)."""
+
+
+def family_scene(family: str, seed: int, model: str = "circle") -> FamilyScene:
     """Scene ``seed`` of a sensor ``family`` (see the module docstring), drawn with
-    ``default_rng([seed, 91])``."""
+    ``default_rng([seed, 91])``; ``model``: its shape, ``circle`` or ``square`` (the same
+    centre and sensor as the circle of that seed, the half-side uniform in
+    :data:`SQUARE_HALF` (``offfield``: 4-8 cm) and the angle uniform in 0-90 degrees)."""
+    if model not in ("circle", "square"):
+        raise ValueError(f"bench measurements: a sensor family's scenes are circles or "
+                         f"squares, not {model!r}")
     rng = np.random.default_rng([int(seed), _FAMILY_PURPOSE])
     fld = Field()
     x0, y0 = rng.uniform(*fld.x), rng.uniform(*fld.y)
-    r = rng.uniform(2.0, 15.0)
+    r = rng.uniform(2.0, 15.0) if model == "circle" else rng.uniform(*SQUARE_HALF)
     dw, db, sigma, psf = 1.0, 0.0, 0.1, 0.0
     if family == "footprint":
         psf = rng.uniform(1.0, 2.5)
@@ -402,9 +411,11 @@ def family_scene(family: str, seed: int) -> FamilyScene:
                   (x0, fld.y[1] + off))[side]
     elif family != "prior":
         raise ValueError(f"bench measurements: unknown family {family!r}")
-    scene = simulated_scene("circle", (x0, y0, r), Levels(dw, db, sigma), fld, psf)
-    truth = {"x0": x0, "y0": y0, "r": r, "d_white": dw, "d_black": db, "sigma": sigma,
-             "psf_fwhm": psf}
+    shape = {"x0": x0, "y0": y0, "r": r}
+    if model == "square":
+        shape = {"x0": x0, "y0": y0, "half": r, "angle": rng.uniform(0.0, 90.0)}
+    scene = simulated_scene(model, tuple(shape.values()), Levels(dw, db, sigma), fld, psf)
+    truth = {**shape, "d_white": dw, "d_black": db, "sigma": sigma, "psf_fwhm": psf}
     return FamilyScene(scene, truth)
 
 
@@ -429,10 +440,16 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
-    return MissionConfig(model="circle", levels=truth_levels, tolerance_cm=config.tolerance_cm,
+    return MissionConfig(model=config.model, levels=truth_levels,
+                         tolerance_cm=config.tolerance_cm,
                          max_measurements=config.max_measurements, seed=seed,
                          n_live=config.n_live, compare_models=("circle",), sensor=sensor,
                          patches=tuple(Patch(x, y, c) for x, y, c in PATCHES), prior=prior)
+
+
+def _wrapped(d: float, period: float | None) -> float:
+    """A difference ``d`` taken into ``[-period / 2, period / 2)`` (unchanged without one)."""
+    return (d + period / 2) % period - period / 2 if period else d
 
 
 def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
@@ -442,11 +459,11 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     cfg = ground_config(family, ground, fs, seed, config)
     res = run_mission(cfg, SceneSource(fs.scene, seed=seed))
     params = res.estimate["params"]
-    within = {k: bool(abs(p["mean"] - fs.truth[k]) <= 2.0 * p["sd"])
+    within = {k: bool(abs(_wrapped(fs.truth[k] - p["mean"], p.get("period"))) <= 2.0 * p["sd"])
               for k, p in params.items() if k in fs.truth}
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
     n_cal = sum(1 for m in res.measurements if (m.extras or {}).get("calibration"))
-    truth = [fs.truth[k] for k in ("x0", "y0", "r")]
+    truth = [fs.truth[k] for k in cfg.make_model().names if k in fs.truth]
     return SceneResult(ground, i, truth, res.n_measurements, res.converged, within, step_s,
                        {"stop_reason": res.stop_reason, "calibration_readings": n_cal,
                         "p_value": (res.model_check or {}).get("p_value"),
@@ -482,8 +499,9 @@ def run_family(config: MeasurementsBenchConfig) -> int:
     """Run a sensor family's grounds on its scenes and print the table; exit code 0."""
     family = config.family
     grounds = [g for g in FAMILIES[family] if g in config.strategies]
-    scenes = [family_scene(family, scene_seed(config.seed, i)) for i in range(config.scenes)]
-    print(f"# {config.scenes} {family} scenes (base seed {config.seed}), grounds "
+    scenes = [family_scene(family, scene_seed(config.seed, i), config.model)
+              for i in range(config.scenes)]
+    print(f"# {config.scenes} {family} scenes ({config.model}s, base seed {config.seed}), grounds "
           f"{', '.join(grounds)}; tolerance {config.tolerance_cm} cm, n_live {config.n_live}, "
           f"{os.cpu_count()} cpus")
     results: dict[str, list[SceneResult]] = {}

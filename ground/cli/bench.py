@@ -85,7 +85,9 @@ def add_measurements_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"comma-separated subset of {strategies} (default all), or of the "
                         "family's grounds")
     p.add_argument("--model", choices=("circle", "square"), default="circle",
-                   help="scene prior and fitted model (default circle)")
+                   help="scene prior and fitted model (default circle); with a sensor "
+                        "--family, the shape of its scenes (a square's half-side 2-10 cm, "
+                        "angle 0-90 degrees)")
     p.add_argument("--scene-size", default=None, metavar="LO,HI",
                    help="draw the scenes' size (circle r, square half, cm) uniformly in [LO, HI] "
                         "instead of from the prior, e.g. 1,2 for tiny circles; the fitted "
