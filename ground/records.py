@@ -106,6 +106,10 @@ K_HYPOTHESES = 150
 """K: equally weighted posterior hypotheses kept per step (figures, logs, the display)."""
 MISFIT_ALPHA = 0.05
 """False-alarm budget of the model check over a whole mission (``ground.science.check``)."""
+MISFIT_OFFSET = 10
+"""Where the model check spends its budget: step ``n`` tests at ``alpha (k + 1) / ((n + k) (n +
+k + 1))`` with ``k`` this offset, which sums to ``alpha`` over all ``n >= 1`` and puts the
+largest levels near ``n = k``, where missions stop (``ground.science.check.misfit_level``)."""
 BOUNDARY_Z = 3.0
 """The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
 posterior sds from it (``ground.science.check``)."""

@@ -16,7 +16,7 @@ from scipy import stats
 from ground.mission.config import MissionConfig
 from ground.mission.loop import StepRecorder, run_mission
 from ground.mission.sources import SceneSource, simulated_scene
-from ground.records import MISFIT_ALPHA
+from ground.records import MISFIT_ALPHA, MISFIT_OFFSET
 from ground.science import nested
 from ground.science.check import (
     boundary_test,
@@ -51,13 +51,29 @@ def test_the_p_value_of_one_hypothesis_is_the_chi_square_tail() -> None:
 
 def test_the_alarm_levels_of_a_whole_mission_sum_to_at_most_alpha() -> None:
     n = np.arange(1, 200_001)
-    early = sum(misfit_level(int(k), False) for k in n[:2000]) + float(
-        np.sum(0.5 * MISFIT_ALPHA / (n[2000:] * (n[2000:] + 1.0))))
-    assert early < 0.5 * MISFIT_ALPHA
-    assert early + misfit_level(17, True) <= MISFIT_ALPHA + 1e-15
-    assert misfit_level(0, False) == 0.0 and misfit_level(0, True) == 0.0
-    assert misfit_level(1, False) == pytest.approx(MISFIT_ALPHA / 4)
-    assert misfit_level(5, True, alpha=0.1) == pytest.approx(0.05)
+    levels = np.array([misfit_level(int(k)) for k in n])
+    tail = MISFIT_ALPHA * (MISFIT_OFFSET + 1) / (n[-1] + MISFIT_OFFSET + 1)  # the rest, exactly
+    assert float(levels.sum()) + tail == pytest.approx(MISFIT_ALPHA, rel=1e-9)
+    assert misfit_level(0) == 0.0 and misfit_level(1) == pytest.approx(
+        MISFIT_ALPHA * 11 / (11 * 12))
+    assert misfit_level(5, alpha=0.1, offset=0) == pytest.approx(0.1 / 30)
+    assert np.argmax(levels * n) + 1 >= MISFIT_OFFSET  # the largest shares where missions stop
+
+
+def test_the_alarm_levels_hold_the_family_wise_rate_on_the_truths_chi_square_walk() -> None:
+    # under the right model the standardized residuals at the truth are independent N(0, 1)
+    # whatever points the inquiry chose, so their discrepancy is a chi-square random walk and a
+    # rule's rate on it does not depend on the design or on when the mission stops
+    walks, steps = 20_000, 200
+    rng = np.random.default_rng(12)
+    d = np.cumsum(rng.standard_normal((walks, steps)) ** 2, axis=1)
+    n = np.arange(1, steps + 1)
+    q = stats.chi2.sf(d, n[None, :])
+    levels = np.array([misfit_level(int(k)) for k in n])
+    rate = float(np.mean(np.any(q < levels[None, :], axis=1)))
+    se = math.sqrt(MISFIT_ALPHA * (1 - MISFIT_ALPHA) / walks)
+    assert rate < MISFIT_ALPHA - 4 * se  # Bonferroni: at most alpha; measured 0.011
+    assert rate > 0.25 * float(np.mean(q[:, 0] < levels[0]))  # not vacuous: the first step's
 
 
 def _random_readings(seed: int, levels: Levels, *, m: int = 12) -> tuple[Data, list[float]]:
@@ -155,7 +171,7 @@ def test_a_right_model_passes_its_check_and_reports_it() -> None:
     assert res.stop_reason == "converged"
     c = res.model_check
     assert c["ok"] and c["final"] and c["n"] == res.n_measurements and c["prior_boundary"] == []
-    assert c["p_value"] >= c["level"] == pytest.approx(MISFIT_ALPHA / 2)
+    assert c["p_value"] >= c["level"] == pytest.approx(misfit_level(res.n_measurements))
     report = io.StringIO()
     print_report(res, report)
     assert "model check: ok" in report.getvalue()

@@ -24,13 +24,29 @@ Do the readings look like the model's readings?  (posterior predictive check)
     concentrated around 1/2 than a uniform one, Meng 1994), so a small one is a real signal.
 
     Multiple testing.  The check runs after every inference, so a mission makes many
-    correlated tests.  The alarm level is spent over the mission (Bonferroni, valid whatever
-    the dependence): the step that would end the mission tests at ``alpha / 2``; step ``n``
-    (readings so far) before it tests at ``alpha / 2 / (n (n + 1))``, which sums to
-    ``alpha / 2`` over all ``n >= 1``.  A mission whose model is right therefore ends as
-    ``model_misfit`` with probability at most about ``alpha`` (default 0.05, the pessimistic
-    bound; measured, well below it), while a grossly wrong model (levels off by several
-    sigma) is caught within a few readings, and a subtle one by the end.
+    correlated tests, and it stops at a step its readings chose.  The alarm level is spent
+    over the steps (Bonferroni over every step ``n >= 1``, valid whatever the dependence):
+    step ``n`` (readings so far) tests at ``alpha (k + 1) / ((n + k) (n + k + 1))``
+    (:func:`misfit_level`, ``k = MISFIT_OFFSET`` = 10), which sums to ``alpha`` over all ``n``,
+    *the step that ends the mission included*: that step is tested at its own ``n``'s level like
+    any other, so the bound holds under optional stopping.  A mission whose model is right
+    therefore ends as ``model_misfit`` with probability at most ``alpha`` (default 0.05).
+
+    Why not a larger level at the last step (before: ``alpha / 2`` there, ``alpha / 2 / (n (n +
+    1))`` before it)?  The step that ends a mission is chosen by the readings, and missions
+    whose noise happened to be extreme take longer to settle, so their p-value at the stop is
+    not uniform: measured on right-model missions (``misfit-psf`` family, ground told the
+    footprint, and ``footprint`` family, footprint inferred), the last step's alarms came from
+    missions of 29-37 readings (median 13-18) whose discrepancy at the *true* parameters had a
+    chi-square tail of 0.0045 and 0.0008.  The discrepancy at the truth is a chi-square random
+    walk (the standardized residuals are independent N(0, 1) whatever points the inquiry chose),
+    so the rule's family-wise rate on it does not depend on the design or the stopping rule:
+    over 20000 simulated walks of 200 readings, tail probabilities below these levels at some
+    step occurred in 1.1 % (k = 10; 3.3 % for k = 0, whose level at ``n = 1`` alone is
+    ``alpha / 2``), below the 5 % bound because successive steps' tests are strongly
+    correlated.  ``k = 10`` puts the largest levels (about ``alpha / (4 n)``, 1.3e-3 at ``n =
+    10``, 5.9e-4 at 20) where missions stop; a grossly wrong model (levels off by several
+    sigma) is still caught within a few readings, a subtle one as the readings add up.
 
 Does the posterior press against a bound of the prior?  (prior-boundary check)
     When the truth lies outside the prior box (a circle whose centre is off the field, under
@@ -82,6 +98,7 @@ from ground.records import (
     BOUNDARY_WIDENINGS,
     BOUNDARY_Z,
     MISFIT_ALPHA,
+    MISFIT_OFFSET,
 )
 from ground.science import nested
 from ground.science.sensor import SENSOR_PARAMETERS
@@ -116,14 +133,14 @@ def predictive_p_value(d: np.ndarray, weights: np.ndarray, m: int) -> float:
     return float(np.clip(w @ chdtrc(float(m), np.asarray(d, dtype=float)), 0.0, 1.0))
 
 
-def misfit_level(n: int, final: bool, alpha: float = MISFIT_ALPHA) -> float:
-    """Alarm level of the check at step ``n`` (readings so far): ``alpha / 2`` at the step that
-    ends the mission (``final``), ``alpha / 2 / (n (n + 1))`` before it (0 for ``n = 0``): the
-    levels of one mission sum to at most ``alpha`` (see the module docstring)."""
+def misfit_level(n: int, alpha: float = MISFIT_ALPHA, *, offset: int = MISFIT_OFFSET) -> float:
+    """Alarm level of the check at step ``n`` (readings so far), the mission's last step
+    included: ``alpha (k + 1) / ((n + k) (n + k + 1))`` with ``k = offset`` (0 for ``n = 0``);
+    the levels of all steps ``n >= 1`` sum to ``alpha`` (see the module docstring)."""
     if n <= 0:
         return 0.0
-    half = 0.5 * float(alpha)
-    return half if final else half / (n * (n + 1.0))
+    k = float(offset)
+    return float(alpha) * (k + 1.0) / ((n + k) * (n + k + 1.0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -404,7 +421,8 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
     ``model``: the fitted model; ``data``: its readings; ``theta`` (K, d), ``weights`` (K,):
     weighted posterior points; ``stats``: their :class:`ground.science.inquiry.PosteriorStats`;
     ``tolerances``: the stopping rule's (d,); ``final``: this step would end the mission
-    (the misfit is tested at ``alpha / 2``, else at the step's share, :func:`misfit_level`).
+    (the misfit is tested at the step's share of ``alpha``, :func:`misfit_level`, whether
+    final or not).
     The prior-boundary test (:func:`boundary_test`, one more nested-sampling run with
     ``n_live`` live points and ``rng``) is made at a final step, or with a misfit (a truth
     outside the box can make the readings misfit as well; the bound is then what to fix), and
@@ -421,7 +439,7 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
     d = discrepancy(mu, sig, data.value)
     stat = float(w @ d)
     p = predictive_p_value(d, w, m)
-    level = misfit_level(m, final, alpha)
+    level = misfit_level(m, alpha)
     misfit = bool(p < level)
     flags: list[BoundaryFlag] = []
     if final or misfit:
