@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,12 +118,22 @@ def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -
         MeasurementsBenchConfig(family="levels", strategies=("ours",))
 
 
-def test_bench_cli_runs_a_sensor_family_beside_the_point_ground() -> None:
+def test_bench_cli_runs_a_sensor_family_beside_the_point_ground(tmp_path: Path) -> None:
+    import json
+
+    from ground.science.check import misfit_level
+
+    out = tmp_path / "m.json"
     p = subprocess.run([*II, "bench", "measurements", "--family", "misfit-levels", "--scenes",
-                        "2", "--strategies", "point", "--quiet"], capture_output=True,
-                       text=True, timeout=300)
+                        "2", "--strategies", "point", "--quiet", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "misfit-levels scenes" in p.stdout and "model_misfit=1.00" in p.stdout
+    for scene in json.loads(out.read_text())["scenes"]["point"]:
+        checks = scene["extra"]["checks"]  # every step's [n, p, level]: the last one alarmed
+        assert [int(c[0]) for c in checks] == list(range(scene["n"] + 1))
+        assert all(c[2] == pytest.approx(misfit_level(int(c[0]))) for c in checks)
+        assert checks[-1][1] < checks[-1][2] and all(c[1] >= c[2] for c in checks[:-1])
     p = subprocess.run([*II, "bench", "measurements", "--family", "levels", "--strategies",
                         "ours"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--strategies" in p.stderr

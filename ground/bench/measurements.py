@@ -447,6 +447,21 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
                          patches=tuple(Patch(x, y, c) for x, y, c in PATCHES), prior=prior)
 
 
+class CheckTrace:
+    """An observer keeping every step's model check as ``[n, p_value, level]`` (readings, the
+    posterior predictive p-value, the alarm level it was held against): the ``checks`` of a
+    scene in the ``--json`` file, from which any other spending of the alarm level over the
+    steps can be evaluated on the same missions (a mission follows the same steps whatever the
+    levels until its first alarm)."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+
+    def on_step(self, step: Any) -> None:
+        c = step.model_check or {}
+        self.rows.append([int(step.n), float(c.get("p_value", 1.0)), float(c.get("level", 0.0))])
+
+
 def _wrapped(d: float, period: float | None) -> float:
     """A difference ``d`` taken into ``[-period / 2, period / 2)`` (unchanged without one)."""
     return (d + period / 2) % period - period / 2 if period else d
@@ -457,7 +472,8 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     """One ground on one scene of a family: a full mission; ``extra`` holds the stop reason,
     the calibration readings, and per inferred parameter whether the truth is within 2 sd."""
     cfg = ground_config(family, ground, fs, seed, config)
-    res = run_mission(cfg, SceneSource(fs.scene, seed=seed))
+    checks = CheckTrace()
+    res = run_mission(cfg, SceneSource(fs.scene, seed=seed), [checks])
     params = res.estimate["params"]
     within = {k: bool(abs(_wrapped(fs.truth[k] - p["mean"], p.get("period"))) <= 2.0 * p["sd"])
               for k, p in params.items() if k in fs.truth}
@@ -467,6 +483,7 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     return SceneResult(ground, i, truth, res.n_measurements, res.converged, within, step_s,
                        {"stop_reason": res.stop_reason, "calibration_readings": n_cal,
                         "p_value": (res.model_check or {}).get("p_value"),
+                        "checks": checks.rows,
                         "truth_sensor": {k: fs.truth[k] for k in
                                          ("d_white", "d_black", "sigma", "psf_fwhm")}})
 
