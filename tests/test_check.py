@@ -259,21 +259,25 @@ def test_the_progress_line_shows_a_calibration_reading_as_such() -> None:
     assert "calibration reading on the white patch: 0.930" in text
 
 
-def test_an_inference_that_spends_its_call_budget_twice_stops_the_mission_saying_so(
+def test_an_inference_that_spends_its_call_budget_twice_neither_stops_nor_checks_the_mission(
         monkeypatch: pytest.MonkeyPatch) -> None:
     from ground.mission import loop
     from ground.science.sensor import SensorModel
 
     monkeypatch.setattr(loop, "SENSOR_MAX_CALLS", 3000)  # a budget far too small
     scene = simulated_scene("circle", (12.0, 17.0, 5.0), Levels(), None, 1.5)
-    res, steps, printed = _mission(scene, n_live=40, confirm_n_live=0, max_measurements=6,
+    res, steps, printed = _mission(scene, n_live=40, confirm_n_live=0, max_measurements=5,
                                    sensor=SensorModel.from_levels(Levels(), psf_fwhm=1.5))
-    assert res.stop_reason == "inference_incomplete" and not res.converged
-    assert res.n_measurements < 6 and steps[-1].stop_reason == "inference_incomplete"
     assert "spent its budget of 3000 likelihood calls before converging: redone with 6000" \
         in printed
+    unjudged = [s for s in steps if "incomplete" in s.model_check["advice"]]
+    assert len(unjudged) >= 2 and all(s.model_check["level"] == 0.0 for s in unjudged)
+    assert all(not s.stop and s.chosen is not None for s in unjudged if s.n < 5)  # went on
+    assert res.n_measurements == 5  # to the cap, where the last posterior is still incomplete
+    assert res.stop_reason == "inference_incomplete" and not res.converged
     c = res.model_check
-    assert c["ok"] and not c["misfit"] and c["level"] == 0.0 and "incomplete" in c["advice"]
+    assert c["ok"] and not c["misfit"] and c["level"] == 0.0 and c["final"]
+    assert "not to be trusted" in c["advice"]
     report = io.StringIO()
     print_report(res, report)
     assert "stop: inference_incomplete" in report.getvalue()

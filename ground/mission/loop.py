@@ -196,8 +196,10 @@ class MissionResult:
 
     converged: every sd below tolerance; stop_reason: ``converged``, ``max_measurements``,
     ``uninformative``, ``model_misfit``, ``prior_boundary`` (the model check failed) or
-    ``inference_incomplete`` (a step's nested sampling spent its likelihood-call budget twice:
-    :func:`_infer`); n_measurements: readings used (prior ones included).
+    ``inference_incomplete`` (the last step's nested sampling spent its likelihood-call budget
+    twice, :func:`_infer`; such a step before the last neither stops the mission nor checks
+    it, and chooses the next reading from its incomplete posterior); n_measurements: readings
+    used (prior ones included).
     estimate: ``{"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
         "tolerance", "settled"}}}``; ``settled``: sd below the tolerance (a mission stopped as
         ``uninformative`` says here which parameters the readings cannot pin down, e.g. the
@@ -605,9 +607,12 @@ class Mission:
                              self._observers)
                 stats, tol, decision = _assess(model, res, config, n)
                 confirmed = True
-            if not res.converged:  # an incomplete posterior can neither stop nor check
-                decision = StopDecision(True, False, "inference_incomplete")
-                check = self._incomplete_check(res)
+            incomplete = not res.converged
+            if incomplete:  # an incomplete posterior can neither stop the mission nor check it
+                last_one = n >= config.max_measurements
+                decision = StopDecision(last_one, False, "inference_incomplete" if last_one
+                                        else None)
+                check = self._incomplete_check(res, final=last_one)
                 break
             check = self._check(res, stats, tol, final=decision.stop)
             if not self._widen(check):
@@ -665,7 +670,10 @@ class Mission:
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False
-        if check.ok and final != check.final:  # uninformative, or going on to decide models:
+        if incomplete and final:  # whatever ended it, the last posterior is incomplete
+            decision = StopDecision(True, False, "inference_incomplete")
+            check = self._incomplete_check(res, final=True)
+        elif check.ok and final != check.final:  # uninformative, or going on to decide models:
             check = self._check(res, stats, tol, final=final)  # judged as what it now is
             if check.stop_reason is not None:
                 decision, final = StopDecision(True, False, check.stop_reason), True
@@ -724,17 +732,18 @@ class Mission:
                                 np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
         return check
 
-    def _incomplete_check(self, res: Any) -> ModelCheck:
+    def _incomplete_check(self, res: Any, *, final: bool) -> ModelCheck:
         """The check of a step whose nested sampling spent its budget twice: not judged
         (level 0, as a check turned off: the posterior misses the hypotheses the run had not
         reached, so its p-value would be too small), the reason in ``advice``."""
+        what = ("the estimate is not to be trusted" if final else
+                "the mission goes on, the next reading chosen from this posterior")
         return ModelCheck(n=self.n, statistic=0.0, p_value=1.0, level=0.0, misfit=False,
-                          final=True,
+                          final=final,
                           advice=(f"nested sampling ran out of its likelihood-call budget "
                                   f"twice ({res.n_calls} calls in the second run), so the "
                                   f"posterior is incomplete: neither the stopping rule nor the "
-                                  f"model check was judged, and the estimate is not to be "
-                                  f"trusted"))
+                                  f"model check was judged, and {what}"))
 
     def _widen(self, check: ModelCheck) -> bool:
         """Widen the prior box at the bounds ``check`` found pressed (at most
