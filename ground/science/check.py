@@ -35,17 +35,20 @@ Do the readings look like the model's readings?  (posterior predictive check)
     Why not a larger level at the last step (before: ``alpha / 2`` there, ``alpha / 2 / (n (n +
     1))`` before it)?  The step that ends a mission is chosen by the readings, and missions
     whose noise happened to be extreme take longer to settle, so their p-value at the stop is
-    not uniform: measured on right-model missions (``misfit-psf`` family, ground told the
-    footprint, and ``footprint`` family, footprint inferred), the last step's alarms came from
-    missions of 29-37 readings (median 13-18) whose discrepancy at the *true* parameters had a
-    chi-square tail of 0.0045 and 0.0008.  The discrepancy at the truth is a chi-square random
-    walk (the standardized residuals are independent N(0, 1) whatever points the inquiry chose),
-    so the rule's family-wise rate on it does not depend on the design or the stopping rule:
-    over 20000 simulated walks of 200 readings, tail probabilities below these levels at some
-    step occurred in 1.1 % (k = 10; 3.3 % for k = 0, whose level at ``n = 1`` alone is
-    ``alpha / 2``), below the 5 % bound because successive steps' tests are strongly
-    correlated.  ``k = 10`` puts the largest levels (about ``alpha / (4 n)``, 1.3e-3 at ``n =
-    10``, 5.9e-4 at 20) where missions stop; a grossly wrong model (levels off by several
+    not uniform: measured on 85 right-model missions (46 of the ``misfit-psf`` family, ground
+    told the footprint, 39 of the ``footprint`` family, footprint inferred), 4 ended with p <
+    0.025 at their last step (4.7 %; p = 0.0043, 0.0155, 0.0105, 0.0189 at 37, 14, 29, 12
+    readings, median 12-13), and their discrepancy at the *true* parameters had chi-square tails
+    of 0.0045, 0.025, 0.0008, 0.0115: the model was right, the noise extreme.  Under the levels
+    above, 1 of the 85 alarms (at 21 readings).  The discrepancy at the truth is a chi-square
+    random walk (the standardized residuals are independent N(0, 1) whatever points the inquiry
+    chose), so a rule's family-wise rate on it does not depend on the design or the stopping
+    rule: over 20000 simulated walks of 200 readings, tail probabilities below these levels at
+    some step occurred in 1.1 % (k = 10; 3.3 % for k = 0, whose level at ``n = 1`` alone is
+    ``alpha / 2``), below the 5 % bound because successive steps' tests are strongly correlated
+    (the p-value, a posterior average, follows the truth's tail closely at the stop: see the
+    figures above).  ``k = 10`` puts the largest levels (about ``alpha / (4 n)``, 1.3e-3 at ``n
+    = 10``, 5.9e-4 at 20) where missions stop; a grossly wrong model (levels off by several
     sigma) is still caught within a few readings, a subtle one as the readings add up.
 
 Does the posterior press against a bound of the prior?  (prior-boundary check)
