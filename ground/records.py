@@ -125,6 +125,10 @@ PLAN_MIN_BRANCH = 1e-3
 """A branch the walk reaches with a smaller predicted probability gets no node."""
 LOOKAHEAD = 0
 """Candidate points the two-step lookahead compares (0: the one-step choice, the default)."""
+MISFIT_OFFSET = 10
+"""Where the model check spends its budget: step ``n`` tests at ``alpha (k + 1) / ((n + k) (n +
+k + 1))`` with ``k`` this offset, which sums to ``alpha`` over all ``n >= 1`` and puts the
+largest levels near ``n = k``, where missions stop (``ground.science.check.misfit_level``)."""
 BOUNDARY_Z = 3.0
 """The prior-boundary check looks at a bound when the posterior mean lies fewer than this many
 posterior sds from it (``ground.science.check``)."""
@@ -231,11 +235,12 @@ version 1; the logs say ``shape``)."""
 # Records shared by several others
 
 StopReason = Literal["converged", "max_measurements", "uninformative", "model_misfit",
-                     "prior_boundary"]
+                     "prior_boundary", "inference_incomplete"]
 """Why a mission stopped (``model_misfit``, ``prior_boundary``: the model check failed,
-:mod:`ground.science.check`)."""
+:mod:`ground.science.check`; ``inference_incomplete``: a step's nested sampling ran out of its
+likelihood-call budget, :data:`SENSOR_MAX_CALLS`, twice, so its posterior cannot be trusted)."""
 STOP_REASONS: tuple[StopReason, ...] = ("converged", "max_measurements", "uninformative",
-                                        "model_misfit", "prior_boundary")
+                                        "model_misfit", "prior_boundary", "inference_incomplete")
 
 
 class FieldRecord(TypedDict):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,12 +120,22 @@ def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -
         MeasurementsBenchConfig(family="levels", strategies=("ours",))
 
 
-def test_bench_cli_runs_a_sensor_family_beside_the_point_ground() -> None:
+def test_bench_cli_runs_a_sensor_family_beside_the_point_ground(tmp_path: Path) -> None:
+    import json
+
+    from ground.science.check import misfit_level
+
+    out = tmp_path / "m.json"
     p = subprocess.run([*II, "bench", "measurements", "--family", "misfit-levels", "--scenes",
-                        "2", "--strategies", "point", "--quiet"], capture_output=True,
-                       text=True, timeout=300)
+                        "2", "--strategies", "point", "--quiet", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "misfit-levels scenes" in p.stdout and "model_misfit=1.00" in p.stdout
+    for scene in json.loads(out.read_text())["scenes"]["point"]:
+        checks = scene["extra"]["checks"]  # every step's [n, p, level]: the last one alarmed
+        assert [int(c[0]) for c in checks] == list(range(scene["n"] + 1))
+        assert all(c[2] == pytest.approx(misfit_level(int(c[0]))) for c in checks)
+        assert checks[-1][1] < checks[-1][2] and all(c[1] >= c[2] for c in checks[:-1])
     p = subprocess.run([*II, "bench", "measurements", "--family", "levels", "--strategies",
                         "ours"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "--strategies" in p.stderr
@@ -148,3 +159,28 @@ def test_the_calibrate_goals_say_the_measured_figures_and_whether_each_is_met() 
     assert "0.500 NOT met" in lines[3] and "ratio 2.00" in lines[3] and "ratio 4.00" in lines[3]
     cal[0].covered["d_black"] = False
     assert "0.67 NOT met" in calibrate_goals(cal, None)[2]
+
+
+def test_a_sensor_family_draws_squares_with_the_circles_centres_and_sensors() -> None:
+    from ground.bench.measurements import (
+        SQUARE_HALF,
+        MeasurementsBenchConfig,
+        _wrapped,
+        family_scene,
+        ground_config,
+    )
+
+    for s in range(40):
+        c, q = family_scene("footprint", s), family_scene("footprint", s, "square")
+        assert q.scene.describe()["shape"] == "square"
+        assert list(q.truth)[:4] == ["x0", "y0", "half", "angle"]
+        assert SQUARE_HALF[0] <= q.truth["half"] <= SQUARE_HALF[1]
+        assert 0 <= q.truth["angle"] < 90 and q.scene.psf_width == q.truth["psf_fwhm"]
+        assert (q.truth["x0"], q.truth["y0"], q.truth["psf_fwhm"]) == (
+            c.truth["x0"], c.truth["y0"], c.truth["psf_fwhm"])
+    cfg = MeasurementsBenchConfig(family="footprint", model="square", strategies=("known",))
+    mc = ground_config("footprint", "known", q, 3, cfg)
+    assert mc.model == "square" and mc.make_model().names == ["x0", "y0", "half", "angle"]
+    assert _wrapped(89.0 - 1.0, 90.0) == pytest.approx(-2.0) and _wrapped(3.0, None) == 3.0
+    with pytest.raises(ValueError, match="circles or squares"):
+        family_scene("footprint", 0, "triangle")

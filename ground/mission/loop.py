@@ -67,7 +67,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -122,7 +121,7 @@ from ground.science.plan import (
     node_class_probabilities,
     reading_classes,
 )
-from ground.science.sensor import Patch
+from ground.science.sensor import Patch, finite_number
 from protocol.plans import next_node
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
@@ -136,6 +135,7 @@ PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
 PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
+PURPOSE_RETRY = 1000  # + the purpose of a run that spent its likelihood-call budget
 CHECK_POINTS = 2000
 """Heaviest weighted posterior points the model check averages over."""
 
@@ -150,7 +150,25 @@ def step_rng(seed: int, n: int, purpose: int) -> np.random.Generator:
 
 
 @dataclass(frozen=True)
-class Step:
+class PosteriorSummary:
+    """What a :class:`Step` and a :class:`Posterior` both say about the posterior after ``n``
+    readings: the fitted model, its parameters' names and units, and per parameter (d,) the
+    posterior mean, sd, central 95 % interval and the stopping rule's tolerance on the sd
+    (model units: cm, degrees)."""
+
+    n: int
+    model: str
+    names: list[str]
+    units: list[str]
+    mean: np.ndarray
+    sd: np.ndarray
+    lo95: np.ndarray
+    hi95: np.ndarray
+    tolerances: np.ndarray
+
+
+@dataclass(frozen=True)
+class Step(PosteriorSummary):
     """The ground's reasoning at one step (plain numpy/Python data; what logs and figures use).
 
     n: readings so far.  model, names, units: fitted model and its parameters.
@@ -183,15 +201,6 @@ class Step:
         included (s).
     """
 
-    n: int
-    model: str
-    names: list[str]
-    units: list[str]
-    mean: np.ndarray
-    sd: np.ndarray
-    lo95: np.ndarray
-    hi95: np.ndarray
-    tolerances: np.ndarray
     models: dict[str, dict[str, float]]
     hypotheses: np.ndarray
     candidates_x: np.ndarray
@@ -222,8 +231,12 @@ class Step:
 class MissionResult:
     """The outcome of a mission.
 
-    converged: every sd below tolerance; stop_reason: ``converged``, ``max_measurements`` or
-    ``uninformative``; n_measurements: readings used (prior ones included).
+    converged: every sd below tolerance; stop_reason: ``converged``, ``max_measurements``,
+    ``uninformative``, ``model_misfit``, ``prior_boundary`` (the model check failed) or
+    ``inference_incomplete`` (the last step's nested sampling spent its likelihood-call budget
+    twice, :func:`_infer`; such a step before the last neither stops the mission nor checks
+    it, and chooses the next reading from its incomplete posterior); n_measurements: readings
+    used (prior ones included).
     estimate: ``{"model": name, "params": {name: {"mean", "sd", "lo95", "hi95", "unit",
         "tolerance", "settled"}}}``; ``settled``: sd below the tolerance (a mission stopped as
         ``uninformative`` says here which parameters the readings cannot pin down, e.g. the
@@ -275,12 +288,25 @@ class MissionResult:
 
 
 def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int,
-           n_live: int | None = None) -> Any:
-    kw = {} if model.sensor is None else {"max_calls": SENSOR_MAX_CALLS * (n_live or
-                                                                          config.n_live)
-                                          // config.n_live}
-    return nested.run_nested(model, data, n_live=n_live or config.n_live,
-                             rng=step_rng(config.seed, n, purpose), **kw)
+           n_live: int | None = None, observers: Sequence[Any] = ()) -> Any:
+    """Nested sampling on ``data`` for step ``n`` (``purpose``'s stream, ``n_live`` or the
+    config's live points).  Under a sensor model a run has a likelihood-call budget
+    (:data:`~ground.records.SENSOR_MAX_CALLS`, scaled with the live points); a run that
+    spends it (``converged`` False: its posterior misses the region it had not reached yet) is
+    redone once on its own stream (``purpose + PURPOSE_RETRY``) with twice the budget, and
+    that run is returned, converged or not (the caller decides: ``inference_incomplete``)."""
+    live = n_live or config.n_live
+    if model.sensor is None:
+        return nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose))
+    budget = SENSOR_MAX_CALLS * live // config.n_live
+    res = nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose),
+                            max_calls=budget)
+    if not res.converged:
+        _notify(observers, "on_progress", n, f"nested sampling spent its budget of {budget} "
+                f"likelihood calls before converging: redone with {2 * budget}")
+        res = nested.run_nested(model, data, n_live=live, max_calls=2 * budget,
+                                rng=step_rng(config.seed, n, purpose + PURPOSE_RETRY))
+    return res
 
 
 def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
@@ -393,25 +419,12 @@ class MissionObserver(Protocol):
     def on_finish(self, result: MissionResult) -> None: ...  # pragma: no cover - protocol
 
 
-def _notify(observers: Sequence[Any], method: str, *args: Any) -> None:
-    for obs in observers:
-        fn = getattr(obs, method, None)
-        if fn is not None:
-            fn(*args)
-
-
 def _finite(name: str, v: Any) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"tell: {name} must be a finite number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"tell: {name} must be a finite number, got {v!r}")
-    return f
+    return finite_number(f"tell: {name}", v)
 
 
 @dataclass(frozen=True)
-class Posterior:
+class Posterior(PosteriorSummary):
     """The posterior of one step, given its first ``n`` readings (model units: cm, degrees).
 
     n: readings it is conditioned on.  model, names, units: the fitted model and its parameters.
@@ -427,15 +440,6 @@ class Posterior:
         fitted model always; the others when the mission stops or compares them).
     """
 
-    n: int
-    model: str
-    names: list[str]
-    units: list[str]
-    mean: np.ndarray
-    sd: np.ndarray
-    lo95: np.ndarray
-    hi95: np.ndarray
-    tolerances: np.ndarray
     settled: np.ndarray
     periods: np.ndarray
     samples: np.ndarray
@@ -864,16 +868,24 @@ class Mission:
         # ---- inference on the readings so far
         t0, c0 = time.perf_counter(), time.process_time()
         while True:
-            res = _infer(model, data, config, n, PURPOSE_INFER)
+            res = _infer(model, data, config, n, PURPOSE_INFER, observers=self._observers)
             stats, tol, decision = _assess(model, res, config, n)
             confirmed = False
             near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
-            if config.confirm_n_live and (decision.converged or near):
+            if config.confirm_n_live and (decision.converged or near) and res.converged:
                 _notify(self._observers, "on_progress", n, "confirming the stop: nested "
                         f"sampling with {config.confirm_n_live} live points")
-                res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live)
+                res = _infer(model, data, config, n, PURPOSE_CONFIRM, config.confirm_n_live,
+                             self._observers)
                 stats, tol, decision = _assess(model, res, config, n)
                 confirmed = True
+            incomplete = not res.converged
+            if incomplete:  # an incomplete posterior can neither stop the mission nor check it
+                last_one = n >= config.max_measurements
+                decision = StopDecision(last_one, False, "inference_incomplete" if last_one
+                                        else None)
+                check = self._incomplete_check(res, final=last_one)
+                break
             check = self._check(res, stats, tol, final=decision.stop)
             if not self._widen(check):
                 break
@@ -932,7 +944,10 @@ class Mission:
             if choice.max_information >= config.inquiry.min_information:
                 decision = StopDecision(False, True, None)
                 final = False
-        if check.ok and final != check.final:  # uninformative, or going on to decide models:
+        if incomplete and final:  # whatever ended it, the last posterior is incomplete
+            decision = StopDecision(True, False, "inference_incomplete")
+            check = self._incomplete_check(res, final=True)
+        elif check.ok and final != check.final:  # uninformative, or going on to decide models:
             check = self._check(res, stats, tol, final=final)  # judged as what it now is
             if check.stop_reason is not None:
                 decision, final = StopDecision(True, False, check.stop_reason), True
@@ -1012,6 +1027,19 @@ class Mission:
             check = outside_box(check, config.make_model(), self._model, res.theta,
                                 np.exp(np.asarray(res.log_w) - np.max(res.log_w)))
         return check
+
+    def _incomplete_check(self, res: Any, *, final: bool) -> ModelCheck:
+        """The check of a step whose nested sampling spent its budget twice: not judged
+        (level 0, as a check turned off: the posterior misses the hypotheses the run had not
+        reached, so its p-value would be too small), the reason in ``advice``."""
+        what = ("the estimate is not to be trusted" if final else
+                "the mission goes on, the next reading chosen from this posterior")
+        return ModelCheck(n=self.n, statistic=0.0, p_value=1.0, level=0.0, misfit=False,
+                          final=final,
+                          advice=(f"nested sampling ran out of its likelihood-call budget "
+                                  f"twice ({res.n_calls} calls in the second run), so the "
+                                  f"posterior is incomplete: neither the stopping rule nor the "
+                                  f"model check was judged, and {what}"))
 
     def _widen(self, check: ModelCheck) -> bool:
         """Widen the prior box at the bounds ``check`` found pressed (at most
@@ -1136,6 +1164,6 @@ class StepRecorder:
 
 
 __all__ = [
-    "Mission", "MissionObserver", "MissionResult", "Posterior", "Step", "StepRecorder",
-    "model_lead", "models_decided", "run_mission", "run_planned", "step_rng",
+    "Mission", "MissionObserver", "MissionResult", "Posterior", "PosteriorSummary", "Step",
+    "StepRecorder", "model_lead", "models_decided", "run_mission", "run_planned", "step_rng",
 ]
