@@ -2,7 +2,8 @@
 
 * ``system``: every test of the modules in ``SYSTEM_MODULES`` (they start processes, Zenoh
   sessions, servers or network namespaces) and every ``link`` test gets this marker, so that
-  ``pytest -m "not system and not slow"`` is the developers' fast subset (under a minute) and the
+  ``pytest -m "not system and not slow"`` is the developers' fast subset (about a minute with
+  ``-n 3``) and the
   default command still runs everything.
 * ``link``: skipped, with its reason, where root is missing.
 * ``root``: (full-disk tests mounting a small tmpfs) skipped, with its reason, where root is

@@ -67,6 +67,7 @@ def test_bench_cli_runs_a_small_family_and_refuses_bad_options() -> None:
     assert p.returncode == 2 and "--scene-size" in p.stderr
 
 
+@pytest.mark.slow
 def test_final_bits_is_the_log_volume_ratio_of_the_final_region() -> None:
     """``final_bits`` from the mission's own (nested-sampling) evidence agrees with the exact
     quadrature evidence within the sampler's error bar, and with log2(prior / region volume)
@@ -120,6 +121,7 @@ def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -
         MeasurementsBenchConfig(family="levels", strategies=("ours",))
 
 
+@pytest.mark.slow
 def test_bench_cli_runs_a_sensor_family_beside_the_point_ground(tmp_path: Path) -> None:
     import json
 

@@ -385,6 +385,7 @@ def test_a_repeated_request_id_is_checked_against_its_mission_and_motion(tmp_pat
     assert Journal(tmp_path / "j").conflicts("m.r1") == 1
 
 
+@pytest.mark.slow
 def test_rejections_that_never_moved_the_arm_are_bounded(tmp_path: Path) -> None:
     """10,000 off-field requests with new ids: the journal does not grow, the recent rejections
     kept for duplicates stay within their bound, and a recent one is still answered again."""

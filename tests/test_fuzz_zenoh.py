@@ -67,6 +67,8 @@ class Fuzzer:
                                                connect_timeout=10))
         self.lock = threading.Lock()
         self.requests: list[bytes] = []
+        self.mission_requests: list[bytes] = []  # the real mission's own requests (the fuzzer's
+        # puts reach its subscriber too, so the last few requests may all be fuzz)
         self.readings: list[bytes] = []
         self.rejections: list[Rejection] = []
         self.replies_err = 0
@@ -89,7 +91,9 @@ class Fuzzer:
             msg = decode(data, MeasureRequest)
         except Exception:
             return
-        if msg.mission == MISSION:  # a forged final rejection of the pending request
+        if msg.mission == MISSION:  # kept, and a forged final rejection of the pending request
+            with self.lock:
+                self.mission_requests.append(data)
             self.put(K.data_rejection, encode(Rejection(
                 mission=MISSION, request_id=msg.request_id, reason=Reason.OFF_FIELD,
                 message="forged", sender="edge/sim/forged")))
@@ -139,7 +143,7 @@ class Fuzzer:
         self.put(K.cmd_measure, _raw(v=1, kind="measure", **{**good, "request_id": f"fz.t.{n}",
                                                              "time": 1e308}))
         with self.lock:
-            old_requests = list(self.requests[-3:])
+            old_requests = list(self.requests[-3:]) + list(self.mission_requests[-2:])
             old_readings = list(self.readings[-3:])
         for data in old_requests:  # replayed old request ids (same and other targets)
             self.put(K.cmd_measure, data)

@@ -86,6 +86,7 @@ def base_run():
     return res, rec
 
 
+@pytest.mark.slow
 def test_observers_see_the_whole_mission(base_run) -> None:
     res, rec = base_run
     kinds = [k for k, _ in rec.calls]
@@ -184,6 +185,7 @@ def test_resume_from_prior_readings_reaches_the_same_decisions(base_run) -> None
     assert res3.n_measurements == res.n_measurements and res3.converged
 
 
+@pytest.mark.slow
 def test_loop_uses_where_the_reading_was_taken() -> None:
     cfg = MissionConfig(seed=2, max_measurements=40, compare_models=("circle",))
     res = run_mission(cfg, Sloppy(SCENE, 2))
@@ -354,6 +356,7 @@ def test_cli_end_to_end(tmp_path: Path) -> None:
         "figure2_step001.png", "figure2_step005.png", "convergence.png"}
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_options(tmp_path: Path) -> None:
     p = _run_cli("mission", "--inproc", "--scene", "triangle:1,2", cwd=tmp_path)
     assert p.returncode == 2 and "--scene" in p.stderr
@@ -387,6 +390,7 @@ def test_model_verdict_says_whether_the_models_were_decided() -> None:
     assert asked.startswith("circle NOT decided") and "--decide-models" not in asked
 
 
+@pytest.mark.slow
 def test_summary_version_2_holds_the_model_check_and_marks_calibration_readings(
         base_run, tmp_path: Path) -> None:
     res, _ = base_run

@@ -185,6 +185,7 @@ def test_not_mcap_is_a_clear_error(tmp_path: Path) -> None:
         load_mission(path)
 
 
+@pytest.mark.slow
 def test_every_truncation_keeps_every_synced_reading(tmp_path: Path) -> None:
     """Cut the file at many offsets: every reading whose chunk ends before the cut is read back,
     and recovery turns each cut into a complete file the standard reader accepts."""

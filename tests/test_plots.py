@@ -71,6 +71,7 @@ def test_figure2_saves_when_given_a_path(tmp_path: Path) -> None:
     assert (tmp_path / "one.png").read_bytes()[:8] == PNG
 
 
+@pytest.mark.slow
 def test_mission_figures_still_writes_figure2_panels_and_convergence(tmp_path: Path) -> None:
     steps = [_step(0, (10.0, 15.0)), _step(1), _step(2), _step(3, None)]
     steps[-1]["stop_reason"] = "converged"
@@ -161,6 +162,7 @@ def test_nothing_is_clipped_from_a_saved_figure(tmp_path: Path) -> None:
     assert height >= extent.height * scale and width >= extent.width * scale
 
 
+@pytest.mark.slow
 def test_captions_final_state_combined_figure_and_a_truncated_logs_title(tmp_path: Path) -> None:
     from matplotlib.figure import Figure as Fig
 

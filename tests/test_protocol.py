@@ -174,9 +174,10 @@ bad_values = st.one_of(
 def test_mutated_messages_rejected(msg: messages.Message, data: st.DataObject) -> None:
     wire = _wire(msg)
     names = [k for k in wire if k not in ("v", "kind")]
+    late = {f.name for f in dataclasses.fields(msg) if f.metadata.get("since")}
     op = data.draw(st.sampled_from(["drop", "extra", "retype", "version", "kind"]))
-    if op == "drop":
-        key = data.draw(st.sampled_from(["v", "kind", *names]))
+    if op == "drop":  # a field added later (``since``) may be absent: tests/test_plan_protocol.py
+        key = data.draw(st.sampled_from(["v", "kind", *(n for n in names if n not in late)]))
         del wire[key]
         expected: type = errors.ProtocolError
     elif op == "extra":

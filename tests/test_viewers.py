@@ -168,6 +168,9 @@ def test_the_go_mcap_cli_reads_every_channel_of_the_export_as_json(
 def mcap_rs(tmp_path_factory: pytest.TempPathFactory) -> str:
     """``tests/viewers/mcap_rs``: a reader on foxglove's Rust ``mcap`` crate, built with cargo
     into a temporary target directory (minutes: it compiles zstd and lz4)."""
+    if os.environ.get("II_TEST_RUST_MCAP") != "1":
+        pytest.skip("the Rust mcap reader compiles zstd and lz4 (85 s of the suite's wall time, "
+                    "2.5 min of CPU, measured): set II_TEST_RUST_MCAP=1 to run it")
     if shutil.which("cargo") is None:
         pytest.skip("cargo is needed to build the Rust mcap reader")
     target = tmp_path_factory.mktemp("cargo-target")
