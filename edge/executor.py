@@ -468,6 +468,17 @@ class Executor:
             rid = getattr(msg, "request_id", "")
             self._reject(rid, Reason.DRIVER_ERROR, f"internal error: {exc}", msg.mission)
 
+    def _refused_by_state(self, rid: str, mission: str) -> bool:
+        """Called with the lock held: True, after rejecting ``rid``, when a latched emergency
+        stop (``stopped``) or an abort of ``mission`` (``aborted``) refuses new work."""
+        if self._stopped():
+            self._reject(rid, Reason.STOPPED, "emergency stop latched; send reset", mission)
+            return True
+        if self._aborted(mission):
+            self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
+            return True
+        return False
+
     def _lease_refuses(self, msg: Message, rids: tuple[str, ...]) -> bool:
         """The lease hook (:mod:`edge.lease`): True, after rejecting ``rids`` with
         ``lease_held`` (the message names the holder), when another ground holds the lease."""
@@ -574,11 +585,7 @@ class Executor:
                 else:
                     self._publish(dataclasses.replace(recent.rejection, replay=True))
                 return
-            if self._stopped():
-                self._reject(rid, Reason.STOPPED, "emergency stop latched; send reset", mission)
-                return
-            if self._aborted(mission):
-                self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
+            if self._refused_by_state(rid, mission):
                 return
             problem = self._target_problem(x, y)
             if problem is not None:
@@ -633,11 +640,7 @@ class Executor:
                 else:
                     self._conflict(rid, mission, "a measure request")
                 return
-            if self._stopped():
-                self._reject(rid, Reason.STOPPED, "emergency stop latched; send reset", mission)
-                return
-            if self._aborted(mission):
-                self._reject(rid, Reason.ABORTED, f"mission {mission!r} was aborted", mission)
+            if self._refused_by_state(rid, mission):
                 return
             accepted = self.journal.plan_version(mission)
             if plan.version <= accepted:

@@ -62,23 +62,27 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     q.set_defaults(func=run_missions)
 
 
-def _open(args: argparse.Namespace, prog: str):  # noqa: ANN202 - a zenoh.Session
+def _open(args: argparse.Namespace, prog: str):  # noqa: ANN202 - a zenoh.Session or None
+    """The Zenoh session of ``args``, or None after one line on stderr saying why not."""
     import dataclasses
 
     import zenoh
 
-    from protocol.session import config_from_options
+    from protocol.session import config_from_options, zenoh_error_text
 
     z = zenoh_options(args)
     if z.connect_timeout_s is None and (z.mode or "client") == "client" and not z.config_file:
         z = dataclasses.replace(z, connect_timeout_s=-1.0)
-    return zenoh.open(config_from_options(z))
+    try:
+        return zenoh.open(config_from_options(z))
+    except Exception as exc:  # noqa: BLE001
+        print(f"{prog}: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
+        return None
 
 
 def run_submit(args: argparse.Namespace) -> int:
     """``ii submit``: exit 0 (submitted; with --wait: converged), 1, 2 (usage), 3."""
     from ground.remote.pool import FleetBook, Submission, fetch_records, submit_mission
-    from protocol.session import zenoh_error_text
 
     prog = "ii submit"
     try:  # every option, before any work
@@ -98,10 +102,8 @@ def run_submit(args: argparse.Namespace) -> int:
     except Exception as exc:  # noqa: BLE001 - ValueError, KeyExprError
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
-    try:
-        session = _open(args, prog)
-    except Exception as exc:  # noqa: BLE001
-        print(f"{prog}: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
+    session = _open(args, prog)
+    if session is None:
         return 1
     try:
         replicas = submit_mission(session, sub, wait_s=args.ack_timeout)
@@ -153,16 +155,13 @@ def run_submit(args: argparse.Namespace) -> int:
 def run_missions(args: argparse.Namespace) -> int:
     """``ii missions``: print the missions; exit 0, 1 (no session), 2 (usage)."""
     from ground.remote.pool import FleetBook, fetch_records, mission_rows
-    from protocol.session import zenoh_error_text
 
     prog = "ii missions"
     if not args.timeout > 0:
         print(f"{prog}: --timeout must be > 0 s", file=sys.stderr)
         return 2
-    try:
-        session = _open(args, prog)
-    except Exception as exc:  # noqa: BLE001
-        print(f"{prog}: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
+    session = _open(args, prog)
+    if session is None:
         return 1
     try:
         book = FleetBook()
