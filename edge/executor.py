@@ -518,7 +518,7 @@ class Executor:
                 self._queue.append(_HOME)
                 self._cv.notify_all()
             if self.lease is not None:
-                self.lease.release(msg.sender)
+                self.lease.end_mission(msg.sender, msg.mission)
             log.info("mission %r stopped", msg.mission)
             self.publish_status()
         else:

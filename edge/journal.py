@@ -57,7 +57,7 @@ MAX_RECORD = 1 << 20
 JOURNAL_VERSION = 1
 RECORD_TYPES = frozenset(
     {"header", "accepted", "started", "answer", "estop", "abort", "unabort", "conflict",
-     "new_journal", "lease", "lease_end", "lease_refused", "plan", "plan_end"}
+     "new_journal", "lease", "lease_end", "lease_refused", "plan", "plan_end", "mission_end"}
 )
 
 
@@ -284,6 +284,9 @@ class Journal:
         """Every ground that ever held the lease."""
         self.lease_refused: dict[str, str] = {}
         """Request id -> sender of the stale requests refused because another held the lease."""
+        self.ended_missions: dict[str, str] = {}
+        """Mission -> the ground whose MissionStop ended it: nobody else may command it again
+        (a cut-off former holder's late requests, or a worker whose replica missed the end)."""
         self.plans: dict[str, tuple[int, bytes]] = {}
         """Mission -> (version, encoded :class:`~protocol.messages.Plan`) of its newest
         accepted plan (kept after the plan ended, for the staleness of later ones)."""
@@ -397,6 +400,8 @@ class Journal:
                 self.lease = None
         elif t == "lease_refused":
             self.lease_refused[str(rec["rid"])] = str(rec["sender"])
+        elif t == "mission_end":
+            self.ended_missions[str(rec["mission"])] = str(rec["sender"])
         elif t == "plan":
             self.plans[rec["mission"]] = (int(rec["version"]), bytes(rec["msg"]))
         elif t == "plan_end":
@@ -590,6 +595,14 @@ class Journal:
             if self.lease is not None and self.lease["epoch"] == epoch:
                 self._append({"t": "lease_end", "epoch": int(epoch), "why": why,
                               "holder": self.lease["holder"], "time": time.time()})
+
+    def end_mission(self, mission: str, sender: str) -> None:
+        """Journal that ``sender``'s MissionStop ended ``mission`` (once per mission and
+        sender)."""
+        with self._lock:
+            if self.ended_missions.get(mission) != sender:
+                self._append({"t": "mission_end", "mission": mission, "sender": sender,
+                              "time": time.time()})
 
     def refuse_stale(self, request_id: str, sender: str, holder: str, mission: str) -> bool:
         """Journal a stale request (from a ground that no longer holds the lease), once per

@@ -19,6 +19,10 @@ one ground at a time, named by the ``sender`` of its messages:
   executed.  A refused command from a ground that held the lease before (a *stale* request:
   e.g. delivered late after a partition, when the lease has passed to another ground) is
   journaled (``lease_refused``, once per request id);
+* a mission ended by its holder's MissionStop is journaled (``mission_end``): from then on
+  commands and lease requests for it from any other ground are refused (``lease_held``, the
+  message says who ended it), so a cut-off former holder, or a worker whose replica missed the
+  end, can never take it up again;
 * grants and ends (expiry, release) are journaled (``lease``, ``lease_end``; renewals are not:
   they would cost an fsync each), so a restarted edge keeps the same holder, for one full lease
   time from its restart, and goes on counting epochs.
@@ -124,6 +128,11 @@ class LeaseKeeper:
         with self._lock:
             now = self._clock()
             self._expire(now)
+            ended = self._ended_text(sender, mission)
+            if ended:
+                self.refused += 1
+                self._journal_stale(sender, mission, request_ids)
+                return ended
             if not self._holder:
                 return self._grant(sender, mission, now)
             if sender == self._holder:
@@ -132,22 +141,44 @@ class LeaseKeeper:
                     self._mission = mission
                 return None
             self.refused += 1
-            text = self._held_text(now)
-            if sender in self.journal.lease_holders:
-                for rid in request_ids:
-                    try:
-                        if self.journal.refuse_stale(rid, sender, self._holder, mission):
-                            log.warning("stale request %s from %s (a former holder) refused "
-                                        "and journaled", rid, sender)
-                    except JournalWriteError as exc:
-                        log.error("stale request %s not journaled: %s", rid, exc)
-            return text
+            self._journal_stale(sender, mission, request_ids)
+            return self._held_text(now)
+
+    def _ended_text(self, sender: str, mission: str) -> str:
+        """Called with the lock held: the refusal of a command or lease request for a mission
+        another ground's MissionStop ended ("" if none)."""
+        by = self.journal.ended_missions.get(mission) if mission else None
+        if by is None or by == sender:
+            return ""
+        return f"mission {mission!r} ended (stopped by {by}): nobody else may command it"
+
+    def _journal_stale(self, sender: str, mission: str, request_ids: tuple[str, ...]) -> None:
+        """Called with the lock held: journal refused requests of a former holder (stale)."""
+        if sender not in self.journal.lease_holders:
+            return
+        for rid in request_ids:
+            try:
+                if self.journal.refuse_stale(rid, sender, self._holder, mission):
+                    log.warning("stale request %s from %s (a former holder) refused and "
+                                "journaled", rid, sender)
+            except JournalWriteError as exc:
+                log.error("stale request %s not journaled: %s", rid, exc)
 
     def admit_command(self, msg: Message, request_ids: tuple[str, ...] = ()) -> str | None:
         """:meth:`admit` for a decoded command (an emergency stop is always admitted)."""
         if isinstance(msg, Abort) and msg.emergency:
             return None
         return self.admit(sender=msg.sender, mission=msg.mission, request_ids=request_ids)
+
+    def end_mission(self, sender: str, mission: str) -> bool:
+        """``sender``'s MissionStop ended ``mission``: journal it (nobody else may command the
+        mission again) and release the lease; True if ``sender`` held it."""
+        with self._lock:
+            try:
+                self.journal.end_mission(mission, sender)
+            except JournalWriteError as exc:
+                log.error("end of mission %r not journaled: %s", mission, exc)
+        return self.release(sender)
 
     def release(self, sender: str) -> bool:
         """``sender`` gives the lease back (its mission ended); True if it held it."""
@@ -165,11 +196,14 @@ class LeaseKeeper:
             now = self._clock()
             self._expire(now)
             text = ""
+            ended = "" if req.release else self._ended_text(req.sender, req.mission)
             if req.release:
                 if self._holder and self._holder == req.sender:
                     log.info("lease released by %s (epoch %d)", self._holder, self._epoch)
                     self._end("released")
                     text = "released"
+            elif ended:
+                text = ended
             elif not self._holder:
                 text = self._grant(req.sender, req.mission, now) or "granted"
             elif self._holder == req.sender:
@@ -178,7 +212,8 @@ class LeaseKeeper:
                 text = "renewed"
             else:
                 text = self._held_text(now)
-            granted = bool(self._holder) and self._holder == req.sender and not req.release
+            granted = (bool(self._holder) and self._holder == req.sender and not req.release
+                       and not ended)
             return Lease(
                 mission=req.mission, request_id=req.request_id, granted=granted,
                 holder=self._holder, holder_mission=self._mission,

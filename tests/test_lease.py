@@ -171,3 +171,50 @@ def test_a_released_lease_is_free_at_once_and_an_emergency_stop_needs_none(
     finally:
         ex.stop()
         journal.close()
+
+
+def test_a_mission_its_holder_stopped_is_refused_to_every_other_ground_also_after_a_restart(
+        tmp_path: Path) -> None:
+    from protocol.messages import MissionStop
+
+    clock = Clock()
+    ex, journal, lease, out = make(tmp_path, clock)
+    try:
+        assert lease.request(LeaseRequest(request_id="m.l", mission="m", sender="ground/a")).granted
+        ex.handle("measure", measure("m.r00000", "ground/a"))
+        out.wait_answer("m.r00000")
+        ex.handle("mission", encode(MissionStop(request_id="m.stop", mission="m",
+                                                sender="ground/a")))
+        assert ex.wait_idle(5.0)
+        assert lease.holder == ""  # released by the stop
+        # a worker whose replica missed the end asks for the free lease: refused, not granted
+        b = lease.request(LeaseRequest(request_id="m.l", mission="m", sender="ground/b"))
+        assert not b.granted and b.holder == "" and "ended" in b.message
+        assert "ground/a" in b.message
+        # the cut-off former holder's late request (it held the lease before): refused,
+        # journaled as stale, never run
+        assert lease.request(LeaseRequest(request_id="n.l", mission="n", sender="ground/c")).granted
+        lease.request(LeaseRequest(request_id="n.l", mission="n", sender="ground/c",
+                                   release=True))
+        ex.handle("measure", measure("m.r00001", "ground/c"))
+        rej = out.wait_answer("m.r00001")
+        assert isinstance(rej, Rejection) and rej.reason is Reason.LEASE_HELD
+        assert "ended" in rej.message
+        assert journal.lease_refused == {"m.r00001": "ground/c"}
+        assert not journal.known("m.r00001")
+        assert lease.holder == ""  # the refusal granted nothing
+        # the ground that ended it may take it up again (a lone ground re-running its mission)
+        ex.handle("measure", measure("m.r00001", "ground/a"))
+        assert ex.wait_idle(5.0)
+        assert journal.executions("m.r00001") == 1
+    finally:
+        ex.stop()
+        journal.close()
+    journal = Journal(tmp_path / "j")  # the edge restarts: the end is journaled
+    try:
+        again = LeaseKeeper(journal, clock=clock)
+        clock.t += 10.0
+        b = again.request(LeaseRequest(request_id="m.l", mission="m", sender="ground/b"))
+        assert not b.granted and "ended" in b.message
+    finally:
+        journal.close()

@@ -165,6 +165,27 @@ def _edge_reading_times(journal: Path, mission: str) -> list[float]:
     return out
 
 
+def wait_reading_underway(journal: Path, mission: str, timeout_s: float = 120.0) -> None:
+    """Wait until the edge journaled the start of a reading of ``mission`` (its arm about to
+    move) that it has not answered yet."""
+    from edge.journal import read_records
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        accepted, started, answered = set(), [], set()
+        for rec in read_records(journal):
+            if rec.get("t") == "accepted" and rec.get("mission") == mission:
+                accepted.add(rec["rid"])
+            elif rec.get("t") == "started":
+                started.append(rec["rid"])
+            elif rec.get("t") == "answer":
+                answered.add(rec.get("rid"))
+        if started and started[-1] in accepted and started[-1] not in answered:
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"no reading of {mission} underway within {timeout_s} s")
+
+
 def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
     """The link goes down (both directions, 10 s) just after a request left the ground; the
     edge's arm moves in real time (time scale 1.5: the sensor is read about 0.8 s after the
@@ -175,6 +196,10 @@ def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
 
     def outage(link, state: dict) -> None:
         wait_progress(state["ground"], reference["n_measurements"] // 2)
+        # with plans the edge may be waiting at a plan's leaves when that line is printed (the
+        # ground still computing the extension, e.g. on a loaded machine): cut when a reading
+        # is underway, the arm moving for it (about 0.8 s at time scale 1.5)
+        wait_reading_underway(state["journal"], "link-c")
         state_box["outage_at"] = time.time()
         link.outage(outage_s)
 

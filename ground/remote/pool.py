@@ -100,6 +100,9 @@ TICK_S = 0.25
 FENCE_FRACTION = 0.8
 """A holder that renewed no lease for this fraction of the lease time stops commanding."""
 MAX_RECORD_BYTES = 1 << 20
+RESYNC_S = 10.0
+"""A worker asks the other replicas for every record this often (s): anti-entropy for records
+put while it was cut off."""
 
 
 def _check(cond: bool, text: str) -> None:
@@ -573,6 +576,11 @@ class PoolWorker:
                 # held by another: it cannot pass before its expiry (unless released, when
                 # the mission's state turns terminal or a next mission waits), so ask again then
                 wait = 2.0 if lease is None else max(self.config.tick_s, lease.ttl_s)
+                if lease is not None and not lease.holder:
+                    # free, yet refused (the mission ended, e.g. while this worker was cut
+                    # off and its replica missed the end): ask the other replicas
+                    self._refresh(keys(sub.instrument).fleet_state(mid))
+                    wait = 2.0
                 self._next_try[mid] = now + wait
                 continue
             self._eligible.pop(mid, None)
@@ -664,10 +672,23 @@ class PoolWorker:
                 self._instruments.pop(sub.instrument, None)
                 self.finished.append(mid)
 
+    def _refresh(self, selector: str = FLEET_ALL) -> None:
+        """Ask the other replicas for the records on ``selector`` (records put while this
+        worker was cut off reached no subscriber of it)."""
+        try:
+            fetch_records(self.session, self.book, timeout_s=1.0, selector=selector)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("fetching the fleet's records failed: %s", exc)
+
     def serve(self, stop: threading.Event) -> None:
-        """Look at the queue every ``tick_s`` until ``stop`` is set."""
+        """Look at the queue every ``tick_s`` until ``stop`` is set; every :data:`RESYNC_S`
+        ask the other replicas for every record."""
+        resync_at = time.monotonic() + RESYNC_S
         while not stop.wait(self.config.tick_s):
             try:
+                if time.monotonic() >= resync_at:
+                    self._refresh()
+                    resync_at = time.monotonic() + RESYNC_S
                 self.tick()
             except Exception:  # noqa: BLE001
                 log.exception("pool tick failed")
