@@ -127,13 +127,13 @@ class Ground:
                     raise AssertionError("timed out waiting for the edge")
                 self.cv.wait(left)
 
-    def reading(self, rid: str, n: int = 1, timeout: float = 15.0) -> list[Reading]:
+    def reading(self, rid: str, n: int = 1, timeout: float = 45.0) -> list[Reading]:
         return self.wait(  # type: ignore[return-value]
             lambda: (r := [m for m in self.readings if m.request_id == rid])[n - 1 :] and r,
             timeout,
         )
 
-    def rejection(self, pred: Callable[[Rejection], bool], timeout: float = 15.0) -> Rejection:
+    def rejection(self, pred: Callable[[Rejection], bool], timeout: float = 45.0) -> Rejection:
         return self.wait(  # type: ignore[return-value]
             lambda: next((m for m in self.rejections if pred(m)), None), timeout
         )

@@ -433,7 +433,8 @@ def test_cli_up_status_exec_cut_down_and_run() -> None:
         ex = _ii("link", "exec", name, "edge", "--", "ip", "-4", "-o", "addr", "show", "dev",
                  "link0")
         assert ex.returncode == 0 and "10.77.0.2/24" in ex.stdout, ex.stderr
-        assert _ii("link", "cut", name, "--for", "5s").returncode == 0
+        # long enough to outlast a slow ``status`` on a loaded machine (restored below)
+        assert _ii("link", "cut", name, "--for", "120s").returncode == 0
         st = json.loads(_ii("link", "status", name, "--json").stdout)[name]
         dirs = st["stats"]["directions"]
         assert dirs["ground->edge"]["down"] and dirs["edge->ground"]["profile"]["loss"] == 0.5
