@@ -461,8 +461,12 @@ def test_cli_up_status_exec_cut_down_and_run() -> None:
     assert run.returncode == 0, run.stderr
     res = json.loads([ln for ln in run.stdout.splitlines() if ln.startswith('{"sent"')][0])
     assert res["seqs"] == [0, 1, 2, 3, 4]
-    assert all(0.04 - 5e-4 <= d < 0.04 + 0.02 for d in res["forward_s"][1:])  # edge -> ground
-    assert all(0.02 - 5e-4 <= d < 0.02 + 0.02 for d in res["reverse_s"])
+    # never early; late by at most 0.1 s (a userspace forwarder on a loaded machine: 0.02 s
+    # held at load 3, not at load 15)
+    assert all(0.04 - 5e-4 <= d < 0.04 + 0.1 for d in res["forward_s"][1:])  # edge -> ground
+    assert all(0.02 - 5e-4 <= d < 0.02 + 0.1 for d in res["reverse_s"])
+    assert sorted(res["forward_s"][1:])[len(res["forward_s"][1:]) // 2] > sorted(
+        res["reverse_s"])[len(res["reverse_s"]) // 2]  # the two directions' delays differ
     assert "edge->ground: frames in" in run.stderr
     run_name = re.search(r"\[ii link\] link (\w+) up", run.stderr).group(1)
     assert not netns.list_netns(f"{PREFIX}-{run_name}-") and read_state(run_name) is None

@@ -160,7 +160,12 @@ def test_each_brick_fault_raises_its_typed_error_and_recovers(emulator):
         control(emulator.control_port, "stall B 1.5")
         with pytest.raises(MotorStalled, match="motor B"):
             goto(d, 15.0, 25.0)
-        assert all(w == 0.0 for w in emulator.status()["omega"])  # every motor braked
+        # every motor braked (the brake telegrams need no reply: the emulator's control port
+        # can be asked before it has read them, on a loaded machine)
+        deadline = time.monotonic() + 2.0
+        while not all(w == 0.0 for w in emulator.status()["omega"]):
+            assert time.monotonic() < deadline, emulator.status()["omega"]
+            time.sleep(0.02)
         with pytest.raises(MotorStalled, match="pausing"):
             d.recover()  # not straight back against the obstacle
         time.sleep(1.5)
