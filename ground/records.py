@@ -487,6 +487,9 @@ class StepRecord(TypedDict):
     step_cpu_s: NotRequired[float]
     #: The plan's prediction of this step's posterior (None without a plan).
     reweighted: NotRequired[ReweightedRecord | None]
+    #: A step of a takeover's fast replay: inference, stopping rule and model check computed,
+    #: no inquiry (no candidates; ``chosen`` is where its reading had been requested).
+    replayed: NotRequired[bool]
 
 
 class ReadingRecord(TypedDict):

@@ -9,6 +9,11 @@ the same stopping decision.  :func:`replay` does that and lists every divergence
 numbers exactly by default, or within a relative tolerance ``rtol`` (for a log made on another
 machine, whose floating-point library may round differently).
 
+A pool worker's log of a mission it took over holds the steps it replayed fast (``replayed``:
+no inquiry, :class:`ground.mission.loop.Mission`'s ``replay_points``): their chosen points,
+posteriors and checks are compared, their inquiry fields are not (the replay recomputes the
+inquiry, so a chosen point the original run would not have chosen is a decision divergence).
+
 A log cut short by a crash is replayed up to its last reading.  A log written before a field
 was renamed (:mod:`ground.records`) replays too: the reader upgrades the logged records, and each
 replayed record is compared in the same spelling.
@@ -32,6 +37,12 @@ DECISION_KEYS = ("chosen", "stop", "converged", "stop_reason", "model")
 """Step fields that are the ground's decisions (compared exactly, always)."""
 
 REPLAY_IGNORED = IGNORED_KEYS | {"timing", "wall_s", "argv"}
+
+INQUIRY_KEYS = frozenset({"candidates_x", "candidates_y", "entropy", "information", "n_coarse",
+                          "chosen_information", "scoring_source", "scoring_size", "criterion",
+                          "replayed"})
+"""Step fields of the inquiry, which a takeover's fast replay did not compute (a logged step
+with ``replayed: true``): the replay checks its chosen point, posterior and check only."""
 
 
 class _EndOfLog(Exception):
@@ -120,8 +131,9 @@ class _Comparer:
             if k in logged or k in rec:
                 d = compare_records(logged.get(k), rec.get(k), where=k)
                 self.report.decision_divergences.extend(f"{label}: {x}" for x in d)
-        others = {k: v for k, v in logged.items() if k not in DECISION_KEYS}
-        mine = {k: v for k, v in rec.items() if k not in DECISION_KEYS}
+        skip = set(DECISION_KEYS) | (INQUIRY_KEYS if logged.get("replayed") else set())
+        others = {k: v for k, v in logged.items() if k not in skip}
+        mine = {k: v for k, v in rec.items() if k not in skip}
         # fields added since an older log was written are not differences
         d = compare_records(others, mine, ignore=REPLAY_IGNORED, rtol=self.rtol, newer_b=True)
         self.report.number_divergences.extend(f"{label}: {x}" for x in d)

@@ -43,6 +43,7 @@ from ground.mission.loop import (
     Posterior,
     Step,
     model_lead,
+    replay_points_of,
     step_rng,
 )
 from ground.mission.loop import run_mission as run_one_model
@@ -106,10 +107,14 @@ class AutoMission:
     """The ``--model auto`` mission of ``config`` (``config.model == "auto"``); see the module
     docstring.  ``next_point()``, ``tell(...)``, ``posterior()``, :attr:`done`,
     :attr:`result`, :attr:`step`, :attr:`measurements`, :attr:`readings` as
-    :class:`ground.mission.loop.Mission`'s."""
+    :class:`ground.mission.loop.Mission`'s.  ``fast_replay``: the prior readings' steps skip
+    their inquiry (every phase's :class:`~ground.mission.loop.Mission` gets their points as
+    ``replay_points``; the evidences that decide a switch of model are still computed at every
+    step); only with ``plan_depth`` 1, else a full replay."""
 
     def __init__(self, config: MissionConfig, observers: Iterable[MissionObserver] = (),
-                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = ()) -> None:
+                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
+                 fast_replay: bool = False) -> None:
         if config.model != MODEL_AUTO:
             raise ValueError(f"auto mission: config.model is {config.model!r}, not 'auto'")
         self.config = config
@@ -121,6 +126,8 @@ class AutoMission:
             if fn is not None:
                 fn(config.to_dict())
         self._prior = [Measurement.from_any(r) for r in prior_readings]
+        self._replay_points = (replay_points_of(self._prior)
+                               if fast_replay and config.plan_depth == 1 else [])
         self._divergences: list[int] = []
         self._phases: list[dict[str, Any]] = []
         self._runs: list[tuple[Mission, _Phase]] = []
@@ -137,7 +144,8 @@ class AutoMission:
                              self.config.max_measurements)
         # the prior readings are told here, one step at a time, so that a switch of model
         # happens at the same reading as when they were taken
-        mission = Mission(cfg, [self._phase], known_readings=known)
+        mission = Mission(cfg, [self._phase], known_readings=known,
+                          replay_points=self._replay_points)
         self._runs.append((mission, self._phase))
         return mission
 
@@ -278,14 +286,15 @@ class AutoMission:
 def run_mission(config: MissionConfig, source: ReadingSource | None,
                 observers: Iterable[MissionObserver] = (),
                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
-                edge_lag: int | None = None) -> MissionResult:
+                edge_lag: int | None = None, fast_replay: bool = False) -> MissionResult:
     """Run the mission of ``config`` with ``source`` answering: an :class:`AutoMission` for
     ``model="auto"`` (one reading at a time: its phases ask and tell, whatever
-    ``plan_depth``), else :func:`ground.mission.loop.run_mission` (``edge_lag``: see there);
-    the result."""
+    ``plan_depth``), else :func:`ground.mission.loop.run_mission` (``edge_lag``,
+    ``fast_replay``: see there); the result."""
     if config.model != MODEL_AUTO:
-        return run_one_model(config, source, observers, prior_readings, edge_lag=edge_lag)
-    mission = AutoMission(config, observers, prior_readings)
+        return run_one_model(config, source, observers, prior_readings, edge_lag=edge_lag,
+                             fast_replay=fast_replay and config.plan_depth == 1)
+    mission = AutoMission(config, observers, prior_readings, fast_replay=fast_replay)
     while (point := mission.next_point()) is not None:
         if source is None:
             raise ValueError("mission: no reading source and the prior readings ran out")

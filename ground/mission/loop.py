@@ -199,6 +199,9 @@ class Step(PosteriorSummary):
         (``mean``, ``sd``); None without a plan.
     step_cpu_s: this process's CPU time of the step's inference and inquiry, the plan not
         included (s).
+    replayed: a step of a fast replay (``replay_points``: a takeover): its inference, stopping
+        rule and model check were computed, its inquiry was not (no candidates; ``chosen`` is
+        the point its reading had been requested at).
     """
 
     models: dict[str, dict[str, float]]
@@ -225,6 +228,7 @@ class Step(PosteriorSummary):
     plan_cpu_s: float = 0.0
     reweighted: dict[str, Any] | None = None
     step_cpu_s: float = 0.0
+    replayed: bool = False
 
 
 @dataclass(frozen=True)
@@ -458,6 +462,16 @@ class Mission:
     ``known_readings``: readings taken before this mission (by another model's mission on the
     same instrument, :mod:`ground.mission.auto`), kept without replaying the steps that chose
     them; the first step uses them all (``prior_readings`` follow them).
+    ``replay_points``: a *fast replay* (a pool worker taking a mission over): the points the
+    readings 0, 1, ... (counting the known ones) were requested at, (x_cm, y_cm).  A step ``n <
+    len(replay_points)`` that does not stop runs its inference, stopping rule and model check
+    (and their state, the prior box the check widened, carries over to later steps) but not
+    its inquiry: it chooses ``replay_points[n]`` (:attr:`Step.replayed`; a calibration reading
+    is recognized by its point being a configured patch's).  Every later step is computed as
+    in an uninterrupted run: a step's computation depends only on the readings, the seed, the
+    step number and the box.  What a fast replay does not check is that the inquiry would
+    still choose those points (``ii replay`` of the log does).  Only with ``plan_depth`` 1 (a
+    plan's node numbering needs every plan grown again): ValueError otherwise.
 
     * ``next_point() -> (x_cm, y_cm) | None``: runs the next step (inference on the readings
       told so far, then the choice of the next reading) and returns the point to measure, in
@@ -483,8 +497,12 @@ class Mission:
 
     def __init__(self, config: MissionConfig, observers: Iterable[MissionObserver] = (),
                  prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
-                 known_readings: Iterable[Measurement | Mapping[str, Any]] = ()) -> None:
+                 known_readings: Iterable[Measurement | Mapping[str, Any]] = (),
+                 replay_points: Sequence[tuple[float, float]] = ()) -> None:
+        if replay_points and config.plan_depth != 1:
+            raise ValueError("mission: a fast replay (replay_points) needs plan_depth 1")
         self.config = config
+        self._replay_points = [(float(x), float(y)) for x, y in replay_points]
         self._observers = list(observers)
         known = [Measurement.from_any(r) for r in known_readings]
         self._prior = [*known, *(Measurement.from_any(r) for r in prior_readings)]
@@ -902,7 +920,10 @@ class Mission:
         choice: Decision | None = None
         scoring = None
         last = self._measurements[-1].point if self._measurements else None
-        if not final and sensed:
+        replayed = not final and n < len(self._replay_points)
+        if replayed:  # a fast replay: the point this step chose is known
+            pass
+        elif not final and sensed:
             scoring = _scoring_set(model, data, res, hyp, config, n)
             choice = choose_point_information(
                 model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
@@ -958,6 +979,10 @@ class Mission:
         chosen = None if final or choice is None else choice.chosen
         chosen_info = None if choice is None else choice.best_information
         chosen_patch = None if choice is None else choice.chosen_patch
+        if replayed:
+            chosen = self._replay_points[n]
+            chosen_patch = next((p for p in config.patches if (p.x_cm, p.y_cm) == chosen),
+                                None) if sensed else None
         if choice is not None and scoring is not None:
             self._plan_ctx = (model, scoring, choice)
         if (not final and choice is not None and scoring is not None and self._depth > 1
@@ -996,7 +1021,7 @@ class Mission:
             inference_s=self._inference_s[-1], inquiry_s=self._inquiry_s[-1],
             calibration=bool(not final and chosen_patch is not None),
             model_check=check.to_dict(), plan=plan, plan_s=plan_s, plan_cpu_s=plan_cpu_s,
-            reweighted=reweighted, step_cpu_s=step_cpu_s,
+            reweighted=reweighted, step_cpu_s=step_cpu_s, replayed=replayed,
         )
         self._step = step
         self._posterior = Posterior(
@@ -1010,7 +1035,7 @@ class Mission:
         if final:
             self._finish(stats, tol, decision, models, check)
         else:
-            assert choice is not None and chosen is not None
+            assert (choice is not None or replayed) and chosen is not None
             self._pending = chosen
             self._pending_patch = chosen_patch
 
@@ -1090,8 +1115,13 @@ def run_mission(
     prior_readings: Iterable[Measurement | Mapping[str, Any]] = (),
     *,
     edge_lag: int | None = None,
+    fast_replay: bool = False,
 ) -> MissionResult:
     """Run a mission: choose points, take readings from ``source``, infer, until stopped.
+
+    ``fast_replay``: the prior readings' steps skip their inquiry (a pool worker's takeover:
+    :class:`Mission`'s ``replay_points``, from :func:`replay_points_of` the prior readings);
+    only with ``plan_depth`` 1.
 
     With ``config.plan_depth > 1`` the points are a contingent plan's, walked by the
     in-process edge emulator :func:`run_planned` (``edge_lag``: readings the edge takes per
@@ -1102,7 +1132,9 @@ def run_mission(
     only if the prior readings already end the mission.  Returns a :class:`MissionResult`;
     observers see every step and reading (see the module docstring).
     """
-    mission = Mission(config, observers, prior_readings)
+    prior = [Measurement.from_any(r) for r in prior_readings]
+    mission = Mission(config, observers, prior,
+                      replay_points=replay_points_of(prior) if fast_replay else ())
     if mission.plan_depth > 1:
         return run_planned(mission, source, edge_lag=edge_lag)
     while (point := mission.next_point()) is not None:
@@ -1153,6 +1185,17 @@ def run_planned(mission: Mission, source: ReadingSource | None, *,
     return mission.result
 
 
+def replay_points_of(readings: Sequence[Measurement]) -> list[tuple[float, float]]:
+    """The points ``readings`` were requested at (x_cm, y_cm), up to the first one that does
+    not say (:class:`Mission`'s ``replay_points``)."""
+    out: list[tuple[float, float]] = []
+    for m in readings:
+        if m.requested_x is None or m.requested_y is None:
+            break
+        out.append((float(m.requested_x), float(m.requested_y)))
+    return out
+
+
 class StepRecorder:
     """An observer that keeps every :class:`Step` (for figures)."""
 
@@ -1165,5 +1208,6 @@ class StepRecorder:
 
 __all__ = [
     "Mission", "MissionObserver", "MissionResult", "Posterior", "PosteriorSummary", "Step",
-    "StepRecorder", "model_lead", "models_decided", "run_mission", "run_planned", "step_rng",
+    "StepRecorder", "model_lead", "models_decided", "replay_points_of", "run_mission",
+    "run_planned", "step_rng",
 ]

@@ -181,6 +181,7 @@ class _Mission:
     sender: str | None = None  # the ground's name in its messages (the edge's lease holder)
     takeover: list[Any] | None = None  # readings already taken by another ground (a pool
     # worker taking over: fetched from the edge's journal), replayed before new requests
+    fast_replay: bool = False  # replay them without their steps' inquiry (a takeover)
     context: dict[str, Any] = dataclasses.field(default_factory=dict)  # added to the log's
 
     def close_outputs(self) -> None:
@@ -265,7 +266,8 @@ def _run_one(m: _Mission) -> None:
                 result = run_remote_planned(config, m.source, observers, prior_readings=m.prior,
                                             edge_lag=m.runtime.edge_lag)
             else:
-                result = run_mission(config, m.source, observers, prior_readings=m.prior)
+                result = run_mission(config, m.source, observers, prior_readings=m.prior,
+                                     fast_replay=m.fast_replay)
         finally:  # a failure's line starts on a line of its own
             if printer is not None:
                 printer.close()

@@ -633,7 +633,7 @@ class PoolWorker:
             m = _Mission(sub.instrument, config, outputs, runtime, mid,
                          _LinePrefixer(self.out, f"[{mid}] "),
                          _LinePrefixer(self.err, f"[{mid}] "), nonce=sub.nonce,
-                         sender=c.sender, takeover=prior,
+                         sender=c.sender, takeover=prior, fast_replay=True,
                          context={"pool_worker": c.worker, "takeover_at": takeover_at})
             with self._lock:
                 self._missions[mid] = m
