@@ -142,6 +142,23 @@ def test_a_killed_worker_s_missions_finish_on_another_with_nothing_lost_or_taken
     events = [e for e in load_mission(tmp_path / "logs" / (
         f"{victim['mission_id']}.{taken['worker']}.mcap")).events if e.get("kind") == "takeover"]
     assert [e["at_reading"] for e in events] == [taken["takeover_at"]]
+    # the taker's log holds the whole mission: the steps it replayed fast (no inquiry) are
+    # marked, and ii replay / ii log info / ii report work on it
+    taken_log = tmp_path / "logs" / f"{victim['mission_id']}.{taken['worker']}.mcap"
+    logged = load_mission(taken_log)
+    k = taken["takeover_at"]
+    assert [bool(s.get("replayed")) for s in logged.steps][:k + 1] == [True] * k + [False]
+    assert not any(s.get("replayed") for s in logged.steps[k:])
+    assert all(len(s["candidates_x"]) == 0 for s in logged.steps[:k])
+    rep = ii("replay", str(taken_log), timeout=300)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    info = ii("log", "info", str(taken_log))
+    assert info.returncode == 0, info.stderr
+    assert f"takeover: at reading {k} by worker {taken['worker']}" in info.stdout, info.stdout
+    figs = ii("report", str(taken_log), "--out", str(tmp_path / "figs"), "--quiet",
+              timeout=300)
+    assert figs.returncode == 0, figs.stderr
+    assert len(list((tmp_path / "figs").glob("*.png"))) >= 2
     # the lease passes within one lease time (plus a worker tick and a query); the first new
     # reading then needs the replay of the readings so far and one arm move (printed above)
     assert grant_s <= LEASE_S + 1.0

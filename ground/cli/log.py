@@ -115,6 +115,9 @@ def _info(args: argparse.Namespace) -> int:
         print("result: none (mission did not finish)")
     if d["events"]:
         print(f"events: {', '.join(str(e) for e in d['events'])}")
+    for t in d["takeovers"]:
+        print(f"takeover: at reading {t['at_reading']} by worker {t['worker']} "
+              f"({d['replayed_steps']} step(s) replayed without their inquiry)")
     print("channels:")
     for topic, ch in d["channels"].items():
         print(f"  {topic:<48} {ch['encoding']:<9} {ch['schema'] or '-':<24} {ch['messages']:>6}")

@@ -11,9 +11,10 @@ from ground.logs.missionlog import load_mission
 
 def info_dict(path: Path) -> dict[str, Any]:
     """Plain summary of the log at ``path`` (complete or truncated): mission, software, config,
-    scene, readings and steps counted, the last reading, the result, events, protocol messages
-    per topic and channels (encoding, schema, messages).  Raises ``OSError``/``ValueError`` on
-    an unreadable file."""
+    scene, readings and steps counted, the last reading, the result, events, takeovers (a pool
+    worker's: the reading it took the mission over at, its name) and the steps replayed without
+    their inquiry, protocol messages per topic and channels (encoding, schema, messages).
+    Raises ``OSError``/``ValueError`` on an unreadable file."""
     log = load_mission(path)
     cfg = log.config or {}
     protocol: dict[str, int] = {}
@@ -40,6 +41,10 @@ def info_dict(path: Path) -> dict[str, Any]:
         "last_reading": log.readings[-1] if log.readings else None,
         "result": res_summary,
         "events": [e.get("kind") for e in log.events],
+        # a pool worker's takeover: where, by whom, and the steps it replayed without inquiry
+        "takeovers": [{"at_reading": e.get("at_reading"), "worker": e.get("worker")}
+                      for e in log.events if e.get("kind") == "takeover"],
+        "replayed_steps": sum(1 for s in log.steps if s.get("replayed")),
         "protocol_messages": protocol,
         "messages": log.n_messages,
         "channels": {t: {"encoding": e, "schema": s, "messages": n}
