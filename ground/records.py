@@ -145,6 +145,10 @@ BOUNDARY_WIDENINGS = 2
 EDGE_WAIT_S = 30.0
 """Seconds a ground waits for its instrument's edge to appear before the mission ends with an
 error naming the instrument."""
+FLEET_CONNECT_TIMEOUT_S = 5.0
+"""Seconds ``ii submit`` and ``ii missions`` (client mode, no ``--config``) wait at open for a
+Zenoh router at their ``--connect`` address before they exit 1 with one line naming it
+(``--connect-timeout`` sets another bound; -1 waits forever)."""
 PLAN_MOVE_GUESS_S = 1.0
 """The arm's time per reading (s) the remote ground assumes for ``--plan-depth auto`` until
 readings say (the simulated NXT arm at time scale 1 takes about 1 s with ``home`` motion)."""

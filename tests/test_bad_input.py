@@ -92,6 +92,14 @@ CASES: list[tuple[list[str], str, int]] = [
     (["ground", "--mode", "peer", "--instrument", "nosuch", "--edge-wait", "1", "--no-log"],
      r"ii ground: nosuch: no edge of instrument 'nosuch' appeared within 1 s \(--edge-wait\)",
      1),
+    # the fleet's one-shot commands: a bounded wait for a router (default 5 s), naming it
+    (["missions", "--connect", "tcp/127.0.0.1:{busy}"],
+     r"ii missions: cannot open the zenoh session: no Zenoh router answered at "
+     r"tcp/127\.0\.0\.1:\d+ within 5 s \(--connect-timeout S waits longer\)$", 1),
+    (["submit", "--instrument", "sim", "--connect", "tcp/127.0.0.1:{busy}",
+      "--connect-timeout", "1"],
+     r"ii submit: cannot open the zenoh session: no Zenoh router answered at "
+     r"tcp/127\.0\.0\.1:\d+ within 1 s", 1),
     # the router, the edge and the logs
     (["router", "--listen", "tcp/127.0.0.1:{busy}"],
      r"ii router: cannot open the zenoh router: .*Address already in use \(os error 98\)$", 1),

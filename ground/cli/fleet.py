@@ -6,7 +6,9 @@ whole :class:`~ground.mission.config.MissionConfig`, serialized once) and prints
 as soon as a pool worker holds it; ``--wait`` then follows the mission to its end (exit 0 only
 if it converged).  ``ii missions`` lists every mission the workers know: instrument, state
 (queued, running on worker G, done, failed) and reading count.  Both take the Zenoh options of
-``ii edge`` and ``ii ground``.  Times in seconds.
+``ii edge`` and ``ii ground``; a client waits :data:`~ground.records.FLEET_CONNECT_TIMEOUT_S`
+for its router unless ``--connect-timeout`` says otherwise, then exits 1 with one line naming
+the address.  Times in seconds.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import time
 from ground.cli.checks import MISSION_RULES, check_mission_id, check_rules
 from ground.cli.mission import add_mission_arguments, make_config, make_scene
 from ground.logs.missionlog import new_mission_id
+from ground.records import FLEET_CONNECT_TIMEOUT_S
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import new_request_nonce, validate_instrument
 
@@ -71,12 +74,17 @@ def _open(args: argparse.Namespace, prog: str):  # noqa: ANN202 - a zenoh.Sessio
     from protocol.session import config_from_options, zenoh_error_text
 
     z = zenoh_options(args)
-    if z.connect_timeout_s is None and (z.mode or "client") == "client" and not z.config_file:
-        z = dataclasses.replace(z, connect_timeout_s=-1.0)
+    client = (z.mode or "client") == "client" and not z.config_file
+    if z.connect_timeout_s is None and client:
+        z = dataclasses.replace(z, connect_timeout_s=FLEET_CONNECT_TIMEOUT_S)
     try:
         return zenoh.open(config_from_options(z))
     except Exception as exc:  # noqa: BLE001
-        print(f"{prog}: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
+        text = zenoh_error_text(exc)
+        if client and z.connect and "unable to connect" in text.lower():
+            text = (f"no Zenoh router answered at {', '.join(z.connect)} within "
+                    f"{z.connect_timeout_s:g} s (--connect-timeout S waits longer)")
+        print(f"{prog}: cannot open the zenoh session: {text}", file=sys.stderr)
         return None
 
 
