@@ -19,10 +19,20 @@ stops commanding (it closes the mission's reading source) and leaves the mission
 
 Failover: when the lease expires (its holder died, or is cut off), the next worker to ask gets
 it.  It fetches every reading of the mission from the edge's journal queryable, replays them
-(the mission loop recomputes each step from the readings before it: same seed, same choices)
-and goes on with the next request id; the in-flight request of the dead worker has the same id
-and target, so the edge answers it once.  Its MCAP log holds the whole mission, with a
-``takeover`` event at the reading where it took over.
+fast (``fast_replay``: each replayed step runs its inference, stopping rule and model check,
+whose state -- the prior box the check widened -- carries over, but not its inquiry: it
+chooses the point its reading was requested at, the journal's target; see
+:class:`ground.mission.loop.Mission`'s ``replay_points``) and goes on with the next request id,
+computing every later step as an uninterrupted run would; the in-flight request of the dead
+worker has the same id and target, so the edge answers it once.  Its MCAP log holds the whole
+mission, with a ``takeover`` event at the reading where it took over and the replayed steps
+marked ``replayed`` (``ii replay`` of the log recomputes their inquiry and checks their
+points).  Missions with contingent plans (``plan_depth`` other than 1) are replayed in full.
+
+Why the lease is not renewed by liveliness: see the fleet section of README.md (a worker whose
+process is alive but stuck would keep it for ever, a lost host would keep it for Zenoh's
+transport lease more, and the holder's fence would no longer come from its own failed
+renewals).
 
 State records (:class:`MissionState`, on ``ii/<i>/fleet/state/<m>``): ``running`` (with the
 worker and the reading count, put at every reading), ``done`` or ``failed`` (terminal: never
