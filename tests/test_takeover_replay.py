@@ -2,7 +2,8 @@
 ``replay_points``): the prior readings' steps run inference, stopping rule and model check but
 no inquiry, and the mission goes on exactly as the uninterrupted one -- same readings, same
 later steps, same result -- for one model, a calibrating sensor (a patch reading known only by
-its point: the journal's readings carry no extras) and ``--model auto``."""
+its point: the journal's readings carry no extras), ``--model auto`` and a mission whose model
+check widened the prior box before the takeover (the box carries over)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,15 @@ CASES = {
         sensor=SensorModel.calibrating(), patches=tuple(Patch(*p) for p in PATCHES),
         inquiry=dataclasses.replace(QUICK, calibration_cost=1e-3)),
     "auto": MissionConfig(seed=2, n_live=60, model="auto", max_measurements=10),
+    # a centre off the field: the check widens the box at step 15 (of 20) for this seed
+    "widened": MissionConfig(seed=27, n_live=120, compare_models=("circle",)),
 }
+SCENES = {"widened": simulated_scene("circle", (-1.6, 13.7, 7.0))}
+
+
+def _takeover_at(case: str, n: int) -> int:
+    """Readings already taken when the mission is taken over."""
+    return {"calibrating": n - 1, "widened": n - 3}.get(case, n // 2)
 
 
 def _journal_copy(m: Measurement) -> Measurement:
@@ -39,18 +48,22 @@ def _journal_copy(m: Measurement) -> Measurement:
                        requested_y=m.requested_y)
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c == "widened"
+                                  else c for c in sorted(CASES)])
 def test_a_fast_replay_goes_on_exactly_as_the_uninterrupted_mission(case: str) -> None:
     config = CASES[case]
+    scene = SCENES.get(case, SCENE)
     rec = StepRecorder()
-    whole = run_mission(config, SceneSource(SCENE, seed=config.seed), [rec])
+    whole = run_mission(config, SceneSource(scene, seed=config.seed), [rec])
     n = whole.n_measurements
     assert n >= 3, whole.stop_reason
+    k = _takeover_at(case, n)
     if case == "calibrating":
-        assert any(m.extras.get("calibration") for m in whole.measurements[:n - 1])
-    k = n - 1 if case == "calibrating" else n // 2
+        assert any(m.extras.get("calibration") for m in whole.measurements[:k])
+    if case == "widened":  # widened before the takeover
+        assert rec.steps[k - 1].model_check.get("widened"), [s.model_check for s in rec.steps]
     prior = [_journal_copy(m) for m in whole.measurements[:k]]
-    source = SceneSource(SCENE, seed=config.seed)
+    source = SceneSource(scene, seed=config.seed)
     source.sensor.index = k  # the edge goes on with its noise sequence
     rec2 = StepRecorder()
     again = run_mission(config, source, [rec2], prior, fast_replay=True)
