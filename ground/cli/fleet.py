@@ -35,7 +35,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "submit", help="submit a mission to the pool of grounds (ii ground --pool)",
         description="Submit a mission for --instrument to the pool of ground workers; prints "
-                    "the mission id once a worker holds the submission. Lengths cm, times s.")
+                    "the mission id once a worker holds the submission. A client waits up to "
+                    f"{FLEET_CONNECT_TIMEOUT_S:g} s for its router (--connect-timeout). Lengths "
+                    "cm, times s.")
     add_mission_arguments(p, ground=True)
     add_zenoh_arguments(p, default_mode="client")
     r = p.add_argument_group("submission")
@@ -57,7 +59,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     q = subparsers.add_parser(
         "missions", help="list the pool's missions (state, worker, readings)",
         description="List every mission the pool workers know: instrument, state (queued, "
-                    "running on worker G, done, failed) and reading count.")
+                    "running on worker G, done, failed) and reading count. A client waits up to "
+                    f"{FLEET_CONNECT_TIMEOUT_S:g} s for its router (--connect-timeout).")
     add_zenoh_arguments(q, default_mode="client")
     q.add_argument("--json", action="store_true", help="one JSON list instead of a table")
     q.add_argument("--timeout", type=float, default=3.0, metavar="S",
