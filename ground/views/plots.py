@@ -375,7 +375,10 @@ def _draw_entropy(ax: Axes, step: Any, fld: FieldRanges, r: np.ndarray,
     ci = _get(step, "chosen_information", None)
     crit = str(_get(step, "criterion", "") or "entropy")
     what, how = CRITERIA.get(crit, (f"{crit} map", f"by {crit}"))
-    if chosen is not None and ci is not None:
+    if _get(step, "replayed", False):  # a takeover's fast replay: no inquiry at this step
+        ax.set_title("replayed at a takeover: no inquiry\n(chosen: where its reading was "
+                     "requested)")
+    elif chosen is not None and ci is not None:
         ax.set_title(f"{what} (chosen: {ci:.2f} nats,\n{how})")
     elif chosen is None:
         ax.set_title(f"{what}\n(stopped: {_get(step, 'stop_reason', None) or 'no choice'})")
