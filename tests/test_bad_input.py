@@ -100,6 +100,8 @@ CASES: list[tuple[list[str], str, int]] = [
       "--connect-timeout", "1"],
      r"ii submit: cannot open the zenoh session: no Zenoh router answered at "
      r"tcp/127\.0\.0\.1:\d+ within 1 s", 1),
+    (["bench", "fleet", "--replay-cost", "-1"],
+     r"ii bench fleet: --replay-cost must be within 1\.\.200, --n-live and --tolerance > 0$", 2),
     # the router, the edge and the logs
     (["router", "--listen", "tcp/127.0.0.1:{busy}"],
      r"ii router: cannot open the zenoh router: .*Address already in use \(os error 98\)$", 1),

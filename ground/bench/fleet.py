@@ -257,6 +257,43 @@ def router_fanout(*, messages: int = 20000, subscribers: int = 3, size: int = 20
             "client_cpu_s": cpu}
 
 
+def replay_cost(*, missions: int = 3, seed: int = 1, n_live: int = 120,
+                tolerance_cm: float = 0.5) -> dict[str, Any]:
+    """CPU of a takeover's replay in this process, full against fast (``replay_points``), for
+    the bench's first ``missions`` missions (:func:`scenes`, seed ``seed + i``), each taken
+    over at its last reading: every reading but the last replayed, then the next step computed
+    in full (both ways must choose the same point).  Per mission: readings, CPU full and fast
+    (s, ``time.process_time``), their ratio; and the ratio of the sums."""
+    from ground.mission.config import MissionConfig
+    from ground.mission.loop import Mission, run_mission
+    from ground.mission.sources import Measurement, SceneSource, simulated_scene
+    from ground.science.models import parse_scene
+
+    rows = []
+    for i, spec in enumerate(scenes(missions)):
+        kind, theta = parse_scene(spec)
+        scene = simulated_scene(kind, theta)
+        config = MissionConfig(seed=seed + i, n_live=n_live, tolerance_cm=tolerance_cm)
+        whole = run_mission(config, SceneSource(scene, seed=seed + i))
+        k = whole.n_measurements - 1
+        prior = [Measurement(value=m.value, x=m.x, y=m.y, requested_x=m.requested_x,
+                             requested_y=m.requested_y) for m in whole.measurements[:k]]
+        cpu = {}
+        want = (whole.measurements[k].requested_x, whole.measurements[k].requested_y)
+        fast = [(m.requested_x, m.requested_y) for m in prior]
+        for mode, points in (("full", []), ("fast", fast)):
+            c0 = time.process_time()
+            point = Mission(config, prior_readings=prior, replay_points=points).next_point()
+            cpu[mode] = time.process_time() - c0
+            if point != want:
+                raise RuntimeError(f"mission {i}: the {mode} replay chose {point}, not {want}")
+        rows.append({"scene": spec, "seed": seed + i, "readings": k + 1,
+                     "full_cpu_s": cpu["full"], "fast_cpu_s": cpu["fast"],
+                     "ratio": cpu["fast"] / cpu["full"]})
+    return {"missions": rows, "ratio": sum(r["fast_cpu_s"] for r in rows)
+            / sum(r["full_cpu_s"] for r in rows)}
+
+
 def format_figures(f: dict[str, Any]) -> str:
     """The figures as lines for the terminal."""
     lines = [
@@ -299,5 +336,5 @@ def run(config: FleetBenchConfig) -> int:
     return 0 if ok else 1
 
 
-__all__ = ["FleetBenchConfig", "format_figures", "router_fanout", "run", "run_fleet",
-           "scenes"]
+__all__ = ["FleetBenchConfig", "format_figures", "replay_cost", "router_fanout", "run",
+           "run_fleet", "scenes"]

@@ -9,6 +9,7 @@ Each bench's options are turned into its typed config here
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from collections.abc import Callable
@@ -282,11 +283,31 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router-fanout", type=int, default=0, metavar="MESSAGES",
                    help="instead: push MESSAGES 200-byte puts through one router to "
                         "--workers subscribers; deliveries/s and router CPU per delivery")
+    p.add_argument("--replay-cost", type=int, default=0, metavar="MISSIONS",
+                   help="instead: CPU of a takeover's replay in one process, full against "
+                        "fast, for the first MISSIONS missions, each taken over at its last "
+                        "reading")
     p.add_argument("--json", metavar="PATH", default=None, help="also write the figures here")
 
 
 def run_fleet(args: argparse.Namespace) -> int:
     """``ii bench fleet`` (exit code 2 on bad options)."""
+    if args.replay_cost:
+        if not 1 <= args.replay_cost <= 200 or not args.n_live > 0 or not args.tolerance > 0:
+            print("ii bench fleet: --replay-cost must be within 1..200, --n-live and "
+                  "--tolerance > 0", file=sys.stderr)
+            return 2
+        r = fleet.replay_cost(missions=args.replay_cost, seed=args.seed, n_live=args.n_live,
+                              tolerance_cm=args.tolerance)
+        for row in r["missions"]:
+            print(f"replay of {row['scene']} seed {row['seed']} taken over at reading "
+                  f"{row['readings'] - 1}: CPU full {row['full_cpu_s']:.2f} s, fast "
+                  f"{row['fast_cpu_s']:.2f} s, ratio {row['ratio']:.3f}")
+        print(f"replay cost: fast / full CPU = {r['ratio']:.3f} over {len(r['missions'])} "
+              f"mission(s) (--n-live {args.n_live})")
+        if args.json:
+            Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
+        return 0
     if args.router_fanout:
         if not 1 <= args.router_fanout <= 10_000_000 or not 1 <= args.workers <= 64:
             print("ii bench fleet: --router-fanout must be within 1..1e7 and --workers within "
