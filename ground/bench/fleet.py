@@ -7,7 +7,9 @@ seconds), waits until every mission is done or failed, and prints: missions conv
 time, missions per hour per worker, and the workers' CPU per reading (user + system CPU of the
 worker processes from ``/proc``, divided by the readings they took, replays not counted).  Then
 each mission is run alone (``ii mission --inproc``, same seed and scene) and its readings
-compared: the fleet adds, loses and changes no reading.  Times in seconds.
+compared: the fleet adds, loses and changes no reading.  ``--router-fanout`` measures one
+router's deliveries per second instead; ``--replay-cost`` (:func:`replay_cost`) the CPU of a
+takeover's replay in one process, full against fast.  Times in seconds.
 """
 
 from __future__ import annotations
