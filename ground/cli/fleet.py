@@ -6,7 +6,9 @@ whole :class:`~ground.mission.config.MissionConfig`, serialized once) and prints
 as soon as a pool worker holds it; ``--wait`` then follows the mission to its end (exit 0 only
 if it converged).  ``ii missions`` lists every mission the workers know: instrument, state
 (queued, running on worker G, done, failed) and reading count.  Both take the Zenoh options of
-``ii edge`` and ``ii ground``.  Times in seconds.
+``ii edge`` and ``ii ground``; a client waits :data:`~ground.records.FLEET_CONNECT_TIMEOUT_S`
+for its router unless ``--connect-timeout`` says otherwise, then exits 1 with one line naming
+the address.  Times in seconds.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import time
 from ground.cli.checks import MISSION_RULES, check_mission_id, check_rules
 from ground.cli.mission import add_mission_arguments, make_config, make_scene
 from ground.logs.missionlog import new_mission_id
+from ground.records import FLEET_CONNECT_TIMEOUT_S
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import new_request_nonce, validate_instrument
 
@@ -32,7 +35,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "submit", help="submit a mission to the pool of grounds (ii ground --pool)",
         description="Submit a mission for --instrument to the pool of ground workers; prints "
-                    "the mission id once a worker holds the submission. Lengths cm, times s.")
+                    "the mission id once a worker holds the submission. A client waits up to "
+                    f"{FLEET_CONNECT_TIMEOUT_S:g} s for its router (--connect-timeout). Lengths "
+                    "cm, times s.")
     add_mission_arguments(p, ground=True)
     add_zenoh_arguments(p, default_mode="client")
     r = p.add_argument_group("submission")
@@ -54,7 +59,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     q = subparsers.add_parser(
         "missions", help="list the pool's missions (state, worker, readings)",
         description="List every mission the pool workers know: instrument, state (queued, "
-                    "running on worker G, done, failed) and reading count.")
+                    "running on worker G, done, failed) and reading count. A client waits up to "
+                    f"{FLEET_CONNECT_TIMEOUT_S:g} s for its router (--connect-timeout).")
     add_zenoh_arguments(q, default_mode="client")
     q.add_argument("--json", action="store_true", help="one JSON list instead of a table")
     q.add_argument("--timeout", type=float, default=3.0, metavar="S",
@@ -71,12 +77,17 @@ def _open(args: argparse.Namespace, prog: str):  # noqa: ANN202 - a zenoh.Sessio
     from protocol.session import config_from_options, zenoh_error_text
 
     z = zenoh_options(args)
-    if z.connect_timeout_s is None and (z.mode or "client") == "client" and not z.config_file:
-        z = dataclasses.replace(z, connect_timeout_s=-1.0)
+    client = (z.mode or "client") == "client" and not z.config_file
+    if z.connect_timeout_s is None and client:
+        z = dataclasses.replace(z, connect_timeout_s=FLEET_CONNECT_TIMEOUT_S)
     try:
         return zenoh.open(config_from_options(z))
     except Exception as exc:  # noqa: BLE001
-        print(f"{prog}: cannot open the zenoh session: {zenoh_error_text(exc)}", file=sys.stderr)
+        text = zenoh_error_text(exc)
+        if client and z.connect and "unable to connect" in text.lower():
+            text = (f"no Zenoh router answered at {', '.join(z.connect)} within "
+                    f"{z.connect_timeout_s:g} s (--connect-timeout S waits longer)")
+        print(f"{prog}: cannot open the zenoh session: {text}", file=sys.stderr)
         return None
 
 
