@@ -111,8 +111,16 @@ PLAN_DEPTH = 1
 behaviour before issue 13)."""
 PLAN_DEPTH_AUTO = "auto"
 """``--plan-depth auto``: the depth from the measured round trip, move and compute times."""
-PLAN_MAX_DEPTH = 6
-"""Deepest plan the mission makes (a binary tree of 63 nodes at most)."""
+PLAN_MAX_DEPTH = 12
+"""Deepest plan the mission makes (1 + 11 readings: a round trip of 10 s at the arm's 1 s per
+reading).  Down to ``PLAN_FULL_DEPTH`` levels every branch is planned; deeper plans within
+``PLAN_MAX_NODES`` nodes, the likeliest branches first."""
+PLAN_FULL_DEPTH = 6
+"""Plans up to this deep hold every probable branch (a binary tree of 63 nodes at most)."""
+PLAN_MAX_NODES = 63
+"""Nodes of a plan deeper than ``PLAN_FULL_DEPTH`` (what a full tree of that depth holds): it is
+grown best first, the node the walk most probably reaches first (``ground.science.plan.grow``'s
+``max_nodes``)."""
 PLAN_KEEP = 0.85
 """The next planned node is kept (its subtree extended rather than replaced) when its expected
 information under the full posterior is at least this fraction of the best candidate's (the
@@ -342,6 +350,8 @@ class MissionConfigRecord(TypedDict):
     plan_depth: NotRequired[int | str]
     #: Candidates the two-step lookahead compares (0: one-step; configs before have none).
     lookahead: NotRequired[int]
+    #: Plans go through the predicted stop (written only when true: ``--edge-lag``).
+    plan_past_stop: NotRequired[bool]
 
 
 # =============================================================================================

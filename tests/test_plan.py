@@ -140,6 +140,44 @@ def test_a_branch_whose_reweighted_posterior_meets_the_stop_gets_no_child() -> N
     assert len(nodes) == 1
 
 
+def test_a_plan_past_the_stop_goes_on_where_the_reweighted_posterior_meets_it() -> None:
+    """With ``past_stop`` the branches that the stopping rule would end go on (the edge walks on
+    while the ground confirms the stop); only the reading cap ends them."""
+    model = make_model("circle")
+    sc = _posterior(model)
+    pts = np.array([(x, y) for x in range(1, 20, 3) for y in range(1, 30, 3)], float)
+    root = [Skeleton(None, 10.0, 15.0, -1, 0, None)]
+    kw = dict(depth=3, choose=_grid_chooser(pts), tolerances=np.full(3, 100.0), n=0)
+    assert len(grow(model, sc, Data.empty(), root, max_measurements=200, **kw)) == 1
+    assert len(grow(model, sc, Data.empty(), root, max_measurements=200, past_stop=True,
+                    **kw)) == 7
+    assert len(grow(model, sc, Data.empty(), root, max_measurements=2, past_stop=True,
+                    **kw)) == 3  # the root and its children: the second reading is the last
+
+
+def test_a_plan_with_a_node_budget_is_grown_best_first_along_the_likely_paths() -> None:
+    """``max_nodes``: the tree holds at most that many nodes, parents before children, and every
+    node expanded was at least as probable as every open node left unexpanded (best first), so
+    a deep plan goes deeper than the full tree of the same size along its likely branches."""
+    model = make_model("circle")
+    sc = _posterior(model)
+    pts = np.array([(x, y) for x in range(1, 20, 3) for y in range(1, 30, 3)], float)
+    nodes = grow(model, sc, Data.empty(), [Skeleton(None, 3.0, 3.0, -1, 0, None)], depth=12,
+                 choose=_grid_chooser(pts), tolerances=np.full(3, 0.25), n=0,
+                 max_measurements=200, max_nodes=15)
+    assert len(nodes) == 15
+    assert all(n.parent < i for i, n in enumerate(nodes))
+    parents = {n.parent for n in nodes}
+    expanded = [n.reach for i, n in enumerate(nodes) if i in parents]
+    leaves = [n.reach for i, n in enumerate(nodes) if i not in parents]
+    assert min(expanded) >= max(leaves) * (1 - 1e-12) or max(n.depth for n in nodes) == 11
+    assert max(n.depth for n in nodes) > 3  # a full tree of 15 nodes is 4 levels deep
+    with pytest.raises(ValueError, match="max_nodes"):
+        grow(model, sc, Data.empty(), [Skeleton(None, 3.0, 3.0, -1, 0, None)], depth=3,
+             choose=_grid_chooser(pts), tolerances=np.full(3, 0.25), n=0,
+             max_measurements=200, max_nodes=0)
+
+
 def test_a_kept_subtree_keeps_its_points_keys_and_bounds_and_gains_a_level() -> None:
     model = make_model("circle")
     sc = _posterior(model)

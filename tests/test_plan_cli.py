@@ -30,8 +30,8 @@ def test_ii_bench_plan_prints_the_extension_figures_and_refuses_a_bad_depth(tmp_
 
 
 def test_a_bad_plan_depth_or_edge_lag_is_one_line_and_exit_code_2(tmp_path) -> None:
-    for args, says in ((["--plan-depth", "0"], "--plan-depth must be 1 to 6 or auto, got '0'"),
-                       (["--plan-depth", "x"], "--plan-depth must be 1 to 6 or auto, got 'x'"),
+    for args, says in ((["--plan-depth", "0"], "--plan-depth must be 1 to 12 or auto, got '0'"),
+                       (["--plan-depth", "x"], "--plan-depth must be 1 to 12 or auto, got 'x'"),
                        (["--plan-depth", "2", "--edge-lag", "0"],
                         "--edge-lag must be >= 1 reading, got 0")):
         p = subprocess.run([*II, "mission", "--inproc", "--no-log",

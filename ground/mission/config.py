@@ -120,6 +120,12 @@ class MissionConfig:
         k best candidates by two-step lookahead (the expected information of the reading and of
         the best follow-up for each of its outcomes, :func:`ground.science.plan.
         lookahead_choice`; the point sensor with known levels only).
+    plan_past_stop: with ``plan_depth`` > 1, plan through the predicted stop (a branch is not
+        ended where the posterior reweighted on it meets, or nearly meets, the stopping rule:
+        :func:`ground.science.plan.grow`'s ``past_stop``).  For an edge that walks on while the
+        ground thinks (``--edge-lag``, which sets it): it then never waits a round trip when
+        the full inference does not confirm a predicted stop; the readings it took past a
+        confirmed stop go unused.  False (the default) is not written by :meth:`to_dict`.
     """
 
     model: str = MODEL
@@ -147,12 +153,16 @@ class MissionConfig:
     prior: dict[str, tuple[float, float]] = dfield(default_factory=dict)
     plan_depth: int | str = PLAN_DEPTH
     lookahead: int = LOOKAHEAD
+    plan_past_stop: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.lookahead, bool) or not (isinstance(self.lookahead, int)
                                                     and 0 <= self.lookahead <= 50):
             raise ValueError(f"mission: lookahead must be 0 to 50 candidates, got "
                              f"{self.lookahead!r}")
+        if not isinstance(self.plan_past_stop, bool):
+            raise ValueError(f"mission: plan_past_stop must be true or false, got "
+                             f"{self.plan_past_stop!r}")
         if self.plan_depth != PLAN_DEPTH_AUTO and not (
                 isinstance(self.plan_depth, int) and not isinstance(self.plan_depth, bool)
                 and 1 <= self.plan_depth <= PLAN_MAX_DEPTH):
@@ -236,6 +246,7 @@ class MissionConfig:
             "prior": {k: [float(lo), float(hi)] for k, (lo, hi) in self.prior.items()},
             "plan_depth": self.plan_depth,
             "lookahead": int(self.lookahead),
+            **({"plan_past_stop": True} if self.plan_past_stop else {}),
         }
 
     @classmethod

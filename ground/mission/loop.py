@@ -78,8 +78,10 @@ from ground.mission.config import MissionConfig
 from ground.mission.sources import Measurement, ReadingSource
 from ground.records import (
     PLAN_DEPTH_AUTO,
+    PLAN_FULL_DEPTH,
     PLAN_KEEP,
     PLAN_MAX_DEPTH,
+    PLAN_MAX_NODES,
     PLAN_MIN_BRANCH,
     PLAN_STOP_MARGIN,
     SENSOR_MAX_CALLS,
@@ -966,7 +968,9 @@ class Mission:
             nodes = grow(model, scoring, data if sensed else fdata, kept, depth=self._depth,
                          choose=self._chooser(model, tol, sensed), tolerances=tol, n=n,
                          max_measurements=config.max_measurements,
-                         stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH)
+                         stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH,
+                         past_stop=config.plan_past_stop,
+                         max_nodes=None if self._depth <= PLAN_FULL_DEPTH else PLAN_MAX_NODES)
             plan = self._issue(nodes)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]
@@ -1095,13 +1099,17 @@ def run_mission(
 
     With ``config.plan_depth > 1`` the points are a contingent plan's, walked by the
     in-process edge emulator :func:`run_planned` (``edge_lag``: readings the edge takes per
-    ground update; None: the whole path the plan holds, the outage case).
+    ground update, the plans then going through the predicted stop, ``config.plan_past_stop``,
+    as the remote runtime's with ``--edge-lag``; None: the whole path the plan holds, the
+    outage case).
 
     The :class:`Mission` stepper, each point it asks for answered by ``source.measure(x_cm,
     y_cm)`` (a Measurement, or a map :meth:`Measurement.from_any` reads).  ``source`` may be None
     only if the prior readings already end the mission.  Returns a :class:`MissionResult`;
     observers see every step and reading (see the module docstring).
     """
+    if edge_lag is not None and config.plan_depth != 1 and not config.plan_past_stop:
+        config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     mission = Mission(config, observers, prior_readings)
     if mission.plan_depth > 1:
         return run_planned(mission, source, edge_lag=edge_lag)

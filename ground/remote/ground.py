@@ -312,8 +312,12 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     ``plan_depth="auto"``: the first plan's depth is :func:`choose_depth` of the catch-up
     query's round trip and :data:`~ground.records.PLAN_MOVE_GUESS_S`; after each batch, of the
     smoothed round trip (s), the median move time of the readings so far (s) and the last
-    step's compute time (s).
+    step's compute time (s).  With ``edge_lag`` the plans go through the predicted stop
+    (``MissionConfig.plan_past_stop``, as :func:`ground.mission.loop.run_mission`'s with an edge
+    lag): the edge walking on never waits for the ground's confirmation of a stop.
     """
+    if edge_lag is not None and not config.plan_past_stop:
+        config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     mission = Mission(config, observers, prior_readings)
     moves: list[float] = []
     if config.plan_depth == PLAN_DEPTH_AUTO and source.srtt:  # the catch-up query's round trip

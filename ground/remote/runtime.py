@@ -646,6 +646,10 @@ class ZenohReadingSource:
         walk has left the tree (the edge waits there) -- or, with ``tell_after``, as soon as
         that many are in (the edge walks on meanwhile; the caller plans again from them).
 
+        Readings of nodes of earlier plans that arrive meanwhile (the edge took them before it
+        accepted the plan replacing theirs) come first, in the order the edge took them: each
+        reading the edge took for a node this ground issued reaches the mission exactly once.
+
         Raises :class:`ReadingRejected` when the edge refuses the plan or a node for good,
         :class:`ReadingTimeout` when no new reading comes within ``timeout_s``.
         """
@@ -668,6 +672,7 @@ class ZenohReadingSource:
                 self._plan_sent_at.setdefault(pn.request_id, now)
             self._plan_failure = None
             self._plan_walking = {pn.request_id for pn in nodes}
+            walking = frozenset(self._plan_walking)
         t0 = now
         last_news = now
         interval = self._first_interval()
@@ -681,24 +686,26 @@ class ZenohReadingSource:
                 path = walk(nodes, values)
                 read = [i for i in path if nodes[i].request_id in values
                         and nodes[i].request_id not in self._plan_told]
+                orphans = self._orphans(walking)
                 left_tree = next_node(nodes, values) is None
                 failure = self._plan_failure
                 resend, self._plan_resend = self._plan_resend, False
                 kick, self._kick = self._kick, False
                 closed = self._closed
-                ready = bool(read) and (left_tree or (tell_after is not None
-                                                      and len(read) >= tell_after))
+                count = len(read) + len(orphans)
+                ready = count > 0 and (left_tree or (tell_after is not None
+                                                     and count >= tell_after))
                 if ready and sent_version == tree.version + self._plan_offset:
                     break  # (a new version is sent first: the edge walks on with it)
-                if len(read) > self._seen_read:
+                if count > self._seen_read:
                     last_news = time.monotonic()
-                self._seen_read = len(read)
+                self._seen_read = count
             if failure is not None:
                 raise ReadingRejected(failure)
             if closed:
                 raise LinkError(f"{self.instrument}: source closed while walking plan "
                                 f"{tree.version}")
-            if left_tree and not read:  # nothing to read: the tree's nodes are all told
+            if left_tree and not count:  # nothing to read: the tree's nodes are all told
                 return []
             if self.timeout_s is not None and time.monotonic() - last_news > self.timeout_s:
                 raise ReadingTimeout(f"{self.instrument}: no reading of plan {tree.version} "
@@ -732,8 +739,7 @@ class ZenohReadingSource:
         out: list[tuple[int, Measurement]] = []
         t_now = time.monotonic()
         with self._cv:
-            for i in read:
-                rid = nodes[i].request_id
+            for rid in [*self._orphans(walking), *(nodes[i].request_id for i in read)]:
                 answer = self._plan_got.pop(rid)
                 self._plan_told.add(rid)
                 self._told_values[rid] = answer.value
@@ -750,6 +756,16 @@ class ZenohReadingSource:
             if n_sent and self.srtt is None:
                 self.srtt = min(t_now - t0, self.max_retry_s)
         return out
+
+    def _orphans(self, walking: frozenset[str]) -> list[str]:
+        """Called with the lock held: ids of readings of nodes this ground issued in an earlier
+        plan, not in the plan being walked (``walking``), and not told yet -- the edge took them
+        before it accepted the plan that replaced theirs.  A reading is a reading: each is
+        handed to the mission once, like the walk's, in the order the edge took them (its
+        ``seq``)."""
+        ids = [rid for rid in self._plan_got
+               if rid in self._plan_ids and rid not in walking and rid not in self._plan_told]
+        return sorted(ids, key=lambda rid: self._plan_got[rid].seq)
 
     def _first_interval(self) -> float:
         base = self.retry_s

@@ -28,6 +28,7 @@ Lengths in cm, readings in sensor units, probabilities in [0, 1].
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -230,7 +231,8 @@ class Skeleton:
 
 def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton], *,
          depth: int, choose: Chooser, tolerances: np.ndarray, n: int, max_measurements: int,
-         stop_margin: float = 1.0, min_branch: float = 1e-3) -> list[PlanNode]:
+         stop_margin: float = 1.0, min_branch: float = 1e-3, past_stop: bool = False,
+         max_nodes: int | None = None) -> list[PlanNode]:
     """The plan ``depth`` levels deep below ``kept[0]`` (the root: the next point to measure).
 
     ``scoring``: weighted posterior samples after ``n`` readings ``data``; ``kept``: nodes of
@@ -241,6 +243,15 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
     (sd < tolerance, or ``n + readings >= max_measurements``) or has every sd below
     ``stop_margin`` times its tolerance, or ``choose`` finds nothing informative.  A kept node
     below such a branch is dropped with its subtree.
+
+    ``past_stop``: plan through the predicted stop -- a branch is not ended by the stopping
+    rule or ``stop_margin`` of its reweighted posterior (only by ``max_measurements``): an edge
+    that walks on while the ground confirms the stop then never waits for a round trip when
+    the full inference does not confirm it (its readings past a confirmed stop go unused).
+    ``max_nodes``: a budget of nodes: nodes are then expanded best first, the most probable
+    (largest ``reach``) first, until the tree holds ``max_nodes`` (kept nodes count), so that a
+    deep plan follows the likely paths (None: every node above the last level is expanded,
+    level by level).
 
     Returns the nodes (new ones with ``key`` None), parents before children.  Cost: one
     ``choose`` per new node, on the samples whose reweighted weight is not negligible.
@@ -279,12 +290,12 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
     root = kept[0]
     add(root, -1, 0, idx0, w0[idx0] / w0[idx0].sum(), data, 1.0, root.key, root.bounds)
     src_of = {0: 0}  # output index -> kept index
-    i = 0
-    while i < len(out):
+    if max_nodes is not None and max_nodes < 1:
+        raise ValueError(f"plan: max_nodes must be >= 1, got {max_nodes}")
+
+    def expand(i: int) -> None:
+        """Add the children of node ``i`` (one per class that passes the rules above)."""
         node = out[i]
-        if node.depth >= depth - 1:
-            i += 1
-            continue
         idx, w, path = state[i]
         th = theta_all[idx]
         prob = node_class_probabilities(model, th, node)
@@ -296,12 +307,18 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
             reach = node.reach * pc
             if reach < min_branch or pc <= 0:
                 continue
+            if max_nodes is not None and len(out) >= max_nodes:
+                return
             keep = wc > PRUNE_WEIGHT * pc
             cidx, cw = idx[keep], wc[keep] / wc[keep].sum()
-            st = posterior_stats(model, theta_all[cidx], cw, intervals=False)
-            if (stop_rule(st.sd, tol, reads, max_measurements).stop
-                    or bool(np.all(st.sd < stop_margin * tol))):
-                continue
+            if past_stop:
+                if reads >= max_measurements:
+                    continue
+            else:
+                st = posterior_stats(model, theta_all[cidx], cw, intervals=False)
+                if (stop_rule(st.sd, tol, reads, max_measurements).stop
+                        or bool(np.all(st.sd < stop_margin * tol))):
+                    continue
             if c in kept_kids:
                 s = kept[kept_kids[c]]
                 j = add(s, i, c, cidx, cw, path, reach, s.key, s.bounds)
@@ -311,7 +328,23 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
             if picked is None:
                 continue
             add(picked, i, c, cidx, cw, path, reach, None, None)
-        i += 1
+
+    if max_nodes is None:  # level by level: every node above the last level
+        i = 0
+        while i < len(out):
+            if out[i].depth < depth - 1:
+                expand(i)
+            i += 1
+        return out
+    # best first: the open node the walk most probably reaches (ties: the older)
+    heap = [(-out[0].reach, 0)]
+    while heap and len(out) < max_nodes:
+        _, i = heapq.heappop(heap)
+        before = len(out)
+        expand(i)
+        for j in range(before, len(out)):
+            if out[j].depth < depth - 1:
+                heapq.heappush(heap, (-out[j].reach, j))
     return out
 
 
