@@ -153,6 +153,10 @@ BOUNDARY_WIDENINGS = 2
 EDGE_WAIT_S = 30.0
 """Seconds a ground waits for its instrument's edge to appear before the mission ends with an
 error naming the instrument."""
+PLAN_RIDE_OUT_S = 10.0
+"""A cut of the link (s) that ``--plan-depth auto`` plans to read through: the depth covers the
+round trip, the compute and this many seconds of readings (``choose_depth``'s ``outage_s``;
+a plan deeper than ``PLAN_FULL_DEPTH`` costs no more nodes)."""
 PLAN_MOVE_GUESS_S = 1.0
 """The arm's time per reading (s) the remote ground assumes for ``--plan-depth auto`` until
 readings say (the simulated NXT arm at time scale 1 takes about 1 s with ``home`` motion)."""

@@ -23,7 +23,7 @@ from runtimeutil import (
     processes,
     router_argv,
 )
-from test_runtime import InprocEdge, router  # noqa: F401 - fixture
+from test_runtime import InprocEdge, _wait, router  # noqa: F401 - fixture
 
 from ground.remote.runtime import ZenohReadingSource
 from ground.science.plan import PlanNode, PlanTree
@@ -70,6 +70,36 @@ def test_walk_plan_returns_the_walk_in_path_order_and_a_stale_version_is_moved_a
         assert src.stats.stale_plans >= 1
         assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, 4))
         assert edge.journal.executions(src.plan_request_id(1)) == 0  # off the walk
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
+def test_readings_of_a_replaced_plan_reach_the_mission_once_before_the_new_walk(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    """The edge walks on while the ground thinks (``tell_after``); a plan that replaces the
+    walked one leaves the edge's readings of the old nodes behind: the next walk_plan hands them
+    over (in the order taken, each once), then the new plan's own."""
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "po", edge_wait_s=10, nonce=new_request_nonce())
+    try:
+        src.start()
+        tree = PlanTree((_node(0, 11.0, 16.0), _node(1, 18.0, 2.0, 0, 0, ()),
+                         _node(2, 3.0, 5.0, 0, 1), _node(3, 4.0, 6.0, 2, 0, ())), 1, 0)
+        first = src.walk_plan(tree, tell_after=1)
+        assert first[0][0] == 0
+        assert _wait(lambda: edge.driver.reads == 3)  # the edge walked on to the leaf
+        tree2 = PlanTree((_node(5, 6.0, 8.0, bounds=()),), 2, 1)  # a fresh root replaces it
+        second = src.walk_plan(tree2)
+        keys = [k for k, _ in first] + [k for k, _ in second]
+        assert keys == [0, 2, 3, 5]
+        seqs = [m.extras["edge_seq"] for _, m in first + second]
+        assert seqs == sorted(seqs)
+        assert src.stats.plan_readings == 4 and edge.driver.reads == 4
+        assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, 5))
+        assert src.walk_plan(tree2) == []  # nothing left: told once
     finally:
         src.close()
         session.close()

@@ -48,6 +48,7 @@ from ground.records import (
     PLAN_DEPTH_AUTO,
     PLAN_MAX_DEPTH,
     PLAN_MOVE_GUESS_S,
+    PLAN_RIDE_OUT_S,
 )
 from ground.remote.runtime import LinkError, ZenohReadingSource
 from ground.science.plan import choose_depth
@@ -312,7 +313,9 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     ``plan_depth="auto"``: the first plan's depth is :func:`choose_depth` of the catch-up
     query's round trip and :data:`~ground.records.PLAN_MOVE_GUESS_S`; after each batch, of the
     smoothed round trip (s), the median move time of the readings so far (s) and the last
-    step's compute time (s).  With ``edge_lag`` the plans go through the predicted stop
+    step's compute time (s), with :data:`~ground.records.PLAN_RIDE_OUT_S` of outage to read
+    through (the first plan, made before any reading, covers the round trip alone: it goes
+    out sooner).  With ``edge_lag`` the plans go through the predicted stop
     (``MissionConfig.plan_past_stop``, as :func:`ground.mission.loop.run_mission`'s with an edge
     lag): the edge walking on never waits for the ground's confirmation of a stop.
     """
@@ -321,13 +324,13 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     mission = Mission(config, observers, prior_readings)
     moves: list[float] = []
     if config.plan_depth == PLAN_DEPTH_AUTO and source.srtt:  # the catch-up query's round trip
+        # (the first plan goes out fast: shallow; the next ones read through outages too)
         mission.set_plan_depth(choose_depth(rtt_s=float(source.srtt), move_s=PLAN_MOVE_GUESS_S,
                                             compute_s=0.0, max_depth=PLAN_MAX_DEPTH))
     while (tree := mission.plan()) is not None:
         batch = source.walk_plan(tree, tell_after=edge_lag)
         if not batch:  # every node of this tree was told: plan again from the readings
             continue
-        mission.tell_planned(batch, plan_version=tree.version)
         if config.plan_depth == PLAN_DEPTH_AUTO:
             moves += [float(m.extras.get("move_time", 0.0)) for _, m in batch]
             step = mission.step
@@ -335,7 +338,18 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
             rtt = float(source.srtt or 0.0)
             mission.set_plan_depth(choose_depth(
                 rtt_s=rtt, move_s=sorted(moves)[len(moves) // 2], compute_s=compute,
-                max_depth=PLAN_MAX_DEPTH))
+                max_depth=PLAN_MAX_DEPTH, outage_s=PLAN_RIDE_OUT_S))
+        # With an edge lag the mission is told ``edge_lag`` readings per step, however many
+        # came at once (after an outage, a stall): it stops at the reading it would stop at
+        # had they come one by one, as ``run_mission``'s emulator with that lag, and the
+        # readings the edge took past that stop go unused.  A later chunk is told under the
+        # plan version then current (``ii replay`` tells the same readings per step).
+        size = len(batch) if edge_lag is None else edge_lag
+        for k in range(0, len(batch), size):
+            if k and mission.plan() is None:  # the step of the readings told so far
+                break
+            mission.tell_planned(batch[k:k + size], plan_version=tree.version if k == 0
+                                 else None)
     assert mission.result is not None
     return mission.result
 

@@ -379,17 +379,20 @@ def lookahead_choice(model: Model, scoring: ScoringSet, data: Data,
     return int(np.argmax(totals)), totals
 
 
-def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: int) -> int:
+def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: int,
+                 outage_s: float = 0.0) -> int:
     """Plan depth that keeps the edge busy while a reading goes to the ground, is thought about
-    and its plan comes back: ``1 + ceil((rtt_s + compute_s) / move_s)`` readings ahead (rtt_s:
-    round trip, move_s: the arm's time per reading, compute_s: the ground's per step; seconds),
-    capped at ``max_depth``.  1 when the link and the compute cost nothing."""
-    for name, v in (("rtt_s", rtt_s), ("move_s", move_s), ("compute_s", compute_s)):
+    and its plan comes back: ``1 + ceil((rtt_s + compute_s + outage_s) / move_s)`` readings
+    ahead (rtt_s: round trip, move_s: the arm's time per reading, compute_s: the ground's per
+    step, outage_s: a cut of the link the edge should read through; seconds), capped at
+    ``max_depth``.  1 when the link and the compute cost nothing."""
+    for name, v in (("rtt_s", rtt_s), ("move_s", move_s), ("compute_s", compute_s),
+                    ("outage_s", outage_s)):
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"plan depth: {name} must be a finite time >= 0 s, got {v}")
     if max_depth < 1:
         raise ValueError(f"plan depth: max_depth must be >= 1, got {max_depth}")
-    wait = rtt_s + compute_s
+    wait = rtt_s + compute_s + outage_s
     if wait <= 0:
         return 1
     if move_s <= 0:
