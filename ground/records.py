@@ -157,6 +157,11 @@ PLAN_RIDE_OUT_S = 10.0
 """A cut of the link (s) that ``--plan-depth auto`` plans to read through: the depth covers the
 round trip, the compute and this many seconds of readings (``choose_depth``'s ``outage_s``;
 a plan deeper than ``PLAN_FULL_DEPTH`` costs no more nodes)."""
+PLAN_COMPUTE_GUESS_S = 2.0
+"""The ground's compute time per step (s) the remote ground assumes for the first plan of
+``--plan-depth auto`` (made before any step was timed: its depth covers the round trip and this
+much thinking before the next plan reaches the edge; about a step with a 63-node plan on the
+loaded 2-core machine)."""
 PLAN_MOVE_GUESS_S = 1.0
 """The arm's time per reading (s) the remote ground assumes for ``--plan-depth auto`` until
 readings say (the simulated NXT arm at time scale 1 takes about 1 s with ``home`` motion)."""

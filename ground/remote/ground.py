@@ -45,6 +45,7 @@ from ground.mission.loop import Mission, MissionResult, StepRecorder
 from ground.records import (
     EDGE_WAIT_S,
     MODEL_AUTO,
+    PLAN_COMPUTE_GUESS_S,
     PLAN_DEPTH_AUTO,
     PLAN_MAX_DEPTH,
     PLAN_MOVE_GUESS_S,
@@ -311,7 +312,8 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     :func:`ground.mission.loop.run_planned`, the edge being the real one).
 
     ``plan_depth="auto"``: the first plan's depth is :func:`choose_depth` of the catch-up
-    query's round trip and :data:`~ground.records.PLAN_MOVE_GUESS_S`; after each batch, of the
+    query's round trip, :data:`~ground.records.PLAN_MOVE_GUESS_S` and
+    :data:`~ground.records.PLAN_COMPUTE_GUESS_S`; after each batch, of the
     smoothed round trip (s), the median move time of the readings so far (s) and the last
     step's compute time (s), with :data:`~ground.records.PLAN_RIDE_OUT_S` of outage to read
     through (the first plan, made before any reading, covers the round trip alone: it goes
@@ -326,7 +328,8 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     if config.plan_depth == PLAN_DEPTH_AUTO and source.srtt:  # the catch-up query's round trip
         # (the first plan goes out fast: shallow; the next ones read through outages too)
         mission.set_plan_depth(choose_depth(rtt_s=float(source.srtt), move_s=PLAN_MOVE_GUESS_S,
-                                            compute_s=0.0, max_depth=PLAN_MAX_DEPTH))
+                                            compute_s=PLAN_COMPUTE_GUESS_S,
+                                            max_depth=PLAN_MAX_DEPTH))
     while (tree := mission.plan()) is not None:
         batch = source.walk_plan(tree, tell_after=edge_lag)
         if not batch:  # every node of this tree was told: plan again from the readings

@@ -135,6 +135,12 @@ ids of the mission (a resumed ground gets the one it was waiting for); so at mos
 MAX_PLAN_READINGS = 4096
 """Most plan-node readings kept by one source (those of nodes not issued yet included: a resumed
 ground receives the edge's readings of the plan it re-issues)."""
+PLAN_GAP_RTT = 0.5
+"""A new plan version goes out at least this many smoothed round trips after the last one
+(sooner when the edge's walk has left the tree sent, or the edge asks): on a long link a plan
+per reading (7 KB at 63 nodes) outruns a young TCP window and queues in front of the readings;
+the edge walks the plan it has meanwhile, and a walk handed over with its version unsent
+leaves that version to the next plan."""
 WARN_EVERY = 1000
 """Repeated warnings of one kind (dropped messages) are logged at the 1st, 2nd, ... 10th, then
 every this-many-th occurrence."""
@@ -326,6 +332,8 @@ class ZenohReadingSource:
         self._told_values: dict[str, float] = {}  # values of plan nodes told to the mission
         self._seen_read = 0
         self._plan_walking: set[str] = set()  # ids of the plan being walked and its nodes
+        self._plan_due = 0.0  # monotonic s before which a new plan version waits (PLAN_GAP_RTT)
+        self._plan_last: tuple[Any, ...] | None = None  # nodes of the plan last sent
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -675,7 +683,7 @@ class ZenohReadingSource:
             walking = frozenset(self._plan_walking)
         t0 = now
         last_news = now
-        interval = self._first_interval()
+        interval = self._plan_interval()
         next_send = now
         sent_version = -1
         n_sent = 0
@@ -711,7 +719,15 @@ class ZenohReadingSource:
                 raise ReadingTimeout(f"{self.instrument}: no reading of plan {tree.version} "
                                      f"after {self.timeout_s:.0f} s ({n_sent} sends)")
             version = tree.version + self._plan_offset
-            if version != sent_version or resend or kick or time.monotonic() >= next_send:
+            now = time.monotonic()
+            with self._cv:  # the edge (as far as the ground knows) still walks the last sent
+                walks_on = (self._plan_last is not None
+                            and next_node(self._plan_last, values) is not None)
+            defer = (version != sent_version and not (resend or kick) and now < self._plan_due
+                     and walks_on)
+            if defer and not ready:  # a plan went out less than half a round trip ago
+                next_send = self._plan_due
+            elif version != sent_version or resend or kick or now >= next_send:
                 if version == sent_version and not resend:
                     self.stats.retries += 1
                     nxt = next_node(nodes, values)
@@ -728,11 +744,13 @@ class ZenohReadingSource:
                 self.stats.plans_sent += 1
                 n_sent += 1
                 if version != sent_version:
-                    interval = self._first_interval()
+                    interval = self._plan_interval()
+                    self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
+                    self._plan_last = nodes
                 sent_version = version
                 next_send = time.monotonic() + interval
-                interval = min(self.max_retry_s, interval * self.backoff)
-            if ready:  # this version is sent: hand the readings over
+                interval = min(self._plan_interval(cap=True), interval * self.backoff)
+            if ready:  # this version is sent (or deferred): hand the readings over
                 break
             with self._cv:
                 self._cv.wait(max(0.0, min(0.5, next_send - time.monotonic())))
@@ -766,6 +784,14 @@ class ZenohReadingSource:
         ids = [rid for rid in self._plan_got
                if rid in self._plan_ids and rid not in walking and rid not in self._plan_told]
         return sorted(ids, key=lambda rid: self._plan_got[rid].seq)
+
+    def _plan_interval(self, *, cap: bool = False) -> float:
+        """Seconds before a plan is sent again (``cap``: the most, after backing off): as a
+        request's, but never below two smoothed round trips -- on a long link (5 s one way) a
+        re-send before the first could be answered only queues bytes in front of the
+        readings and keep-alives."""
+        floor = 0.0 if self.srtt is None else 2.0 * self.srtt
+        return max(floor, self.max_retry_s if cap else self._first_interval())
 
     def _first_interval(self) -> float:
         base = self.retry_s
