@@ -153,10 +153,13 @@ BOUNDARY_WIDENINGS = 2
 EDGE_WAIT_S = 30.0
 """Seconds a ground waits for its instrument's edge to appear before the mission ends with an
 error naming the instrument."""
-PLAN_RIDE_OUT_S = 10.0
+PLAN_RIDE_OUT_S = 0.0
 """A cut of the link (s) that ``--plan-depth auto`` plans to read through: the depth covers the
-round trip, the compute and this many seconds of readings (``choose_depth``'s ``outage_s``;
-a plan deeper than ``PLAN_FULL_DEPTH`` costs no more nodes)."""
+round trip, the compute and this many seconds of readings (``choose_depth``'s ``outage_s``; a
+plan deeper than ``PLAN_FULL_DEPTH`` costs no more nodes).  0: measured with 10 s (``ii bench
+link``, one scene), the edge took 9 readings through a 10 s cut, but the readings of a
+63-node plan 7-9 levels deep, chosen on ever fewer reweighted samples, left the mission
+needing 15 readings instead of 12-13, and its wall time went up (1.84 x loopback, 1.51 on main)."""
 PLAN_COMPUTE_GUESS_S = 2.0
 """The ground's compute time per step (s) the remote ground assumes for the first plan of
 ``--plan-depth auto`` (made before any step was timed: its depth covers the round trip and this
