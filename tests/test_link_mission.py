@@ -165,16 +165,19 @@ def _edge_reading_times(journal: Path, mission: str) -> list[float]:
     return out
 
 
-def wait_reading_underway(journal: Path, mission: str, timeout_s: float = 120.0) -> None:
+def wait_reading_underway(journal: Path, mission: str, timeout_s: float = 120.0, *,
+                          min_plan_version: int = 0) -> None:
     """Wait until the edge journaled the start of a reading of ``mission`` (its arm about to
-    move) that it has not answered yet."""
+    move) that it has not answered yet (of a plan node of version ``min_plan_version`` or
+    later, if > 0)."""
     from edge.journal import read_records
 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         accepted, started, answered = set(), [], set()
         for rec in read_records(journal):
-            if rec.get("t") == "accepted" and rec.get("mission") == mission:
+            if (rec.get("t") == "accepted" and rec.get("mission") == mission
+                    and int(rec.get("plan_version") or 0) >= min_plan_version):
                 accepted.add(rec["rid"])
             elif rec.get("t") == "started":
                 started.append(rec["rid"])
@@ -224,6 +227,9 @@ def test_f_a_long_outage_the_edge_walks_its_plan_alone(tmp_path: Path, reference
 
     def outage(link, state: dict) -> None:
         wait_progress(state["ground"], 1)
+        # the edge walking the plan that followed the first readings (not waiting at the first
+        # plan's leaves for it: on a loaded machine the cut could catch that plan in the link)
+        wait_reading_underway(state["journal"], "link-f", min_plan_version=2)
         box["at"] = time.time()
         link.outage(outage_s)
 
