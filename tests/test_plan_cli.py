@@ -26,7 +26,7 @@ def test_ii_bench_plan_prints_the_extension_figures_and_refuses_a_bad_depth(tmp_
         assert "extensions of 4 leaves" in p.stdout
     p = subprocess.run([*II, "bench", "plan", "--depth", "1"], capture_output=True, text=True,
                        timeout=60)
-    assert p.returncode == 2 and p.stderr.strip() == "ii bench plan: --depth must be 2 to 6, got 1"
+    assert p.returncode == 2 and p.stderr.strip() == "ii bench plan: --depth must be 2 to 12, got 1"
 
 
 def test_a_bad_plan_depth_or_edge_lag_is_one_line_and_exit_code_2(tmp_path) -> None:
