@@ -136,11 +136,12 @@ MAX_PLAN_READINGS = 4096
 """Most plan-node readings kept by one source (those of nodes not issued yet included: a resumed
 ground receives the edge's readings of the plan it re-issues)."""
 PLAN_GAP_RTT = 0.5
-"""A new plan version goes out no sooner than this many smoothed round trips after the last one
-(at once when the edge's walk has left the tree sent, as far as the ground knows, or the edge
-asks): on a long link a plan per reading (7 KB at 63 nodes) outruns a young TCP window and
-queues in front of the readings; the edge walks the plan it has meanwhile, and a walk handed
-over while its version is held back leaves that version to the next plan."""
+"""A new plan version waits for this many smoothed round trips after the last one went out, or
+for the next reading, whichever comes first (at once when the edge's walk has left the tree
+sent, as far as the ground knows, or the edge asks): on a long link a plan per reading (7 KB at
+63 nodes) outruns a young TCP window and queues in front of the readings; the edge walks the
+plan it has meanwhile.  (Measured as such; holding the version back also when readings are
+ready, a stricter throttle, was not tried.)"""
 WARN_EVERY = 1000
 """Repeated warnings of one kind (dropped messages) are logged at the 1st, 2nd, ... 10th, then
 every this-many-th occurrence."""
@@ -725,8 +726,8 @@ class ZenohReadingSource:
                             and next_node(self._plan_last, values) is not None)
             defer = (version != sent_version and not (resend or kick) and now < self._plan_due
                      and walks_on)
-            if defer:  # a plan went out less than half a round trip ago: this version waits
-                next_send = self._plan_due  # (a walk ready now is handed over without it)
+            if defer and not ready:  # a plan went out less than half a round trip ago: wait
+                next_send = self._plan_due  # for the due time or the next reading
             elif version != sent_version or resend or kick or now >= next_send:
                 if version == sent_version and not resend:
                     self.stats.retries += 1
@@ -750,7 +751,7 @@ class ZenohReadingSource:
                 sent_version = version
                 next_send = time.monotonic() + interval
                 interval = min(self._plan_interval(cap=True), interval * self.backoff)
-            if ready:  # this version is sent, or held back: hand the readings over
+            if ready:  # this version is sent: hand the readings over
                 break
             with self._cv:
                 self._cv.wait(max(0.0, min(0.5, next_send - time.monotonic())))
