@@ -111,8 +111,16 @@ PLAN_DEPTH = 1
 behaviour before issue 13)."""
 PLAN_DEPTH_AUTO = "auto"
 """``--plan-depth auto``: the depth from the measured round trip, move and compute times."""
-PLAN_MAX_DEPTH = 6
-"""Deepest plan the mission makes (a binary tree of 63 nodes at most)."""
+PLAN_MAX_DEPTH = 12
+"""Deepest plan the mission makes (1 + 11 readings: a round trip of 10 s at the arm's 1 s per
+reading).  Down to ``PLAN_FULL_DEPTH`` levels every branch is planned; deeper plans within
+``PLAN_MAX_NODES`` nodes, the likeliest branches first."""
+PLAN_FULL_DEPTH = 6
+"""Plans up to this deep hold every probable branch (a binary tree of 63 nodes at most)."""
+PLAN_MAX_NODES = 63
+"""Nodes of a plan deeper than ``PLAN_FULL_DEPTH`` (what a full tree of that depth holds): it is
+grown best first, the node the walk most probably reaches first (``ground.science.plan.grow``'s
+``max_nodes``)."""
 PLAN_KEEP = 0.85
 """The next planned node is kept (its subtree extended rather than replaced) when its expected
 information under the full posterior is at least this fraction of the best candidate's (the
@@ -149,6 +157,18 @@ FLEET_CONNECT_TIMEOUT_S = 5.0
 """Seconds ``ii submit`` and ``ii missions`` (client mode, no ``--config``) wait at open for a
 Zenoh router at their ``--connect`` address before they exit 1 with one line naming it
 (``--connect-timeout`` sets another bound; -1 waits forever)."""
+PLAN_RIDE_OUT_S = 0.0
+"""A cut of the link (s) that ``--plan-depth auto`` plans to read through: the depth covers the
+round trip, the compute and this many seconds of readings (``choose_depth``'s ``outage_s``; a
+plan deeper than ``PLAN_FULL_DEPTH`` costs no more nodes).  0: measured with 10 s (``ii bench
+link``, one scene), the edge took 9 readings through a 10 s cut, but the readings of a
+63-node plan 7-9 levels deep, chosen on ever fewer reweighted samples, left the mission
+needing 15 readings instead of 12-13, and its wall time went up (1.84 x loopback, 1.51 on main)."""
+PLAN_COMPUTE_GUESS_S = 2.0
+"""The ground's compute time per step (s) the remote ground assumes for the first plan of
+``--plan-depth auto`` (made before any step was timed: its depth covers the round trip and this
+much thinking before the next plan reaches the edge; about a step with a 63-node plan on the
+loaded 2-core machine)."""
 PLAN_MOVE_GUESS_S = 1.0
 """The arm's time per reading (s) the remote ground assumes for ``--plan-depth auto`` until
 readings say (the simulated NXT arm at time scale 1 takes about 1 s with ``home`` motion)."""
@@ -346,6 +366,8 @@ class MissionConfigRecord(TypedDict):
     plan_depth: NotRequired[int | str]
     #: Candidates the two-step lookahead compares (0: one-step; configs before have none).
     lookahead: NotRequired[int]
+    #: Plans go through the predicted stop (written only when true: ``--edge-lag``).
+    plan_past_stop: NotRequired[bool]
 
 
 # =============================================================================================

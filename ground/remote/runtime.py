@@ -135,6 +135,13 @@ ids of the mission (a resumed ground gets the one it was waiting for); so at mos
 MAX_PLAN_READINGS = 4096
 """Most plan-node readings kept by one source (those of nodes not issued yet included: a resumed
 ground receives the edge's readings of the plan it re-issues)."""
+PLAN_GAP_RTT = 0.5
+"""A new plan version waits for this many smoothed round trips after the last one went out, or
+for the next reading, whichever comes first (at once when the edge's walk has left the tree
+sent, as far as the ground knows, or the edge asks): on a long link a plan per reading (7 KB at
+63 nodes) outruns a young TCP window and queues in front of the readings; the edge walks the
+plan it has meanwhile.  (Measured as such; holding the version back also when readings are
+ready, a stricter throttle, was not tried.)"""
 WARN_EVERY = 1000
 """Repeated warnings of one kind (dropped messages) are logged at the 1st, 2nd, ... 10th, then
 every this-many-th occurrence."""
@@ -326,6 +333,8 @@ class ZenohReadingSource:
         self._told_values: dict[str, float] = {}  # values of plan nodes told to the mission
         self._seen_read = 0
         self._plan_walking: set[str] = set()  # ids of the plan being walked and its nodes
+        self._plan_due = 0.0  # monotonic s before which a new plan version waits (PLAN_GAP_RTT)
+        self._plan_last: tuple[Any, ...] | None = None  # nodes of the plan last sent
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -646,6 +655,10 @@ class ZenohReadingSource:
         walk has left the tree (the edge waits there) -- or, with ``tell_after``, as soon as
         that many are in (the edge walks on meanwhile; the caller plans again from them).
 
+        Readings of nodes of earlier plans that arrive meanwhile (the edge took them before it
+        accepted the plan replacing theirs) come first, in the order the edge took them: each
+        reading the edge took for a node this ground issued reaches the mission exactly once.
+
         Raises :class:`ReadingRejected` when the edge refuses the plan or a node for good,
         :class:`ReadingTimeout` when no new reading comes within ``timeout_s``.
         """
@@ -668,9 +681,10 @@ class ZenohReadingSource:
                 self._plan_sent_at.setdefault(pn.request_id, now)
             self._plan_failure = None
             self._plan_walking = {pn.request_id for pn in nodes}
+            walking = frozenset(self._plan_walking)
         t0 = now
         last_news = now
-        interval = self._first_interval()
+        interval = self._plan_interval()
         next_send = now
         sent_version = -1
         n_sent = 0
@@ -681,30 +695,40 @@ class ZenohReadingSource:
                 path = walk(nodes, values)
                 read = [i for i in path if nodes[i].request_id in values
                         and nodes[i].request_id not in self._plan_told]
+                orphans = self._orphans(walking)
                 left_tree = next_node(nodes, values) is None
                 failure = self._plan_failure
                 resend, self._plan_resend = self._plan_resend, False
                 kick, self._kick = self._kick, False
                 closed = self._closed
-                ready = bool(read) and (left_tree or (tell_after is not None
-                                                      and len(read) >= tell_after))
+                count = len(read) + len(orphans)
+                ready = count > 0 and (left_tree or (tell_after is not None
+                                                     and count >= tell_after))
                 if ready and sent_version == tree.version + self._plan_offset:
                     break  # (a new version is sent first: the edge walks on with it)
-                if len(read) > self._seen_read:
+                if count > self._seen_read:
                     last_news = time.monotonic()
-                self._seen_read = len(read)
+                self._seen_read = count
             if failure is not None:
                 raise ReadingRejected(failure)
             if closed:
                 raise LinkError(f"{self.instrument}: source closed while walking plan "
                                 f"{tree.version}")
-            if left_tree and not read:  # nothing to read: the tree's nodes are all told
+            if left_tree and not count:  # nothing to read: the tree's nodes are all told
                 return []
             if self.timeout_s is not None and time.monotonic() - last_news > self.timeout_s:
                 raise ReadingTimeout(f"{self.instrument}: no reading of plan {tree.version} "
                                      f"after {self.timeout_s:.0f} s ({n_sent} sends)")
             version = tree.version + self._plan_offset
-            if version != sent_version or resend or kick or time.monotonic() >= next_send:
+            now = time.monotonic()
+            with self._cv:  # the edge (as far as the ground knows) still walks the last sent
+                walks_on = (self._plan_last is not None
+                            and next_node(self._plan_last, values) is not None)
+            defer = (version != sent_version and not (resend or kick) and now < self._plan_due
+                     and walks_on)
+            if defer and not ready:  # a plan went out less than half a round trip ago: wait
+                next_send = self._plan_due  # for the due time or the next reading
+            elif version != sent_version or resend or kick or now >= next_send:
                 if version == sent_version and not resend:
                     self.stats.retries += 1
                     nxt = next_node(nodes, values)
@@ -721,10 +745,12 @@ class ZenohReadingSource:
                 self.stats.plans_sent += 1
                 n_sent += 1
                 if version != sent_version:
-                    interval = self._first_interval()
+                    interval = self._plan_interval()
+                    self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
+                    self._plan_last = nodes
                 sent_version = version
                 next_send = time.monotonic() + interval
-                interval = min(self.max_retry_s, interval * self.backoff)
+                interval = min(self._plan_interval(cap=True), interval * self.backoff)
             if ready:  # this version is sent: hand the readings over
                 break
             with self._cv:
@@ -732,8 +758,7 @@ class ZenohReadingSource:
         out: list[tuple[int, Measurement]] = []
         t_now = time.monotonic()
         with self._cv:
-            for i in read:
-                rid = nodes[i].request_id
+            for rid in [*self._orphans(walking), *(nodes[i].request_id for i in read)]:
                 answer = self._plan_got.pop(rid)
                 self._plan_told.add(rid)
                 self._told_values[rid] = answer.value
@@ -750,6 +775,24 @@ class ZenohReadingSource:
             if n_sent and self.srtt is None:
                 self.srtt = min(t_now - t0, self.max_retry_s)
         return out
+
+    def _orphans(self, walking: frozenset[str]) -> list[str]:
+        """Called with the lock held: ids of readings of nodes this ground issued in an earlier
+        plan, not in the plan being walked (``walking``), and not told yet -- the edge took them
+        before it accepted the plan that replaced theirs.  A reading is a reading: each is
+        handed to the mission once, like the walk's, in the order the edge took them (its
+        ``seq``)."""
+        ids = [rid for rid in self._plan_got
+               if rid in self._plan_ids and rid not in walking and rid not in self._plan_told]
+        return sorted(ids, key=lambda rid: self._plan_got[rid].seq)
+
+    def _plan_interval(self, *, cap: bool = False) -> float:
+        """Seconds before a plan is sent again (``cap``: the most, after backing off): as a
+        request's, but never below two smoothed round trips -- on a long link (5 s one way) a
+        re-send before the first could be answered only queues bytes in front of the
+        readings and keep-alives."""
+        floor = 0.0 if self.srtt is None else 2.0 * self.srtt
+        return max(floor, self.max_retry_s if cap else self._first_interval())
 
     def _first_interval(self) -> float:
         base = self.retry_s
