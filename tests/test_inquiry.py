@@ -444,3 +444,109 @@ def test_shape_information_is_the_grouped_mutual_information_when_the_levels_are
     assert np.all(both[1].gain <= both[0].gain + 1e-9) and both[1].gain.max() > 0.3
     with pytest.raises(ValueError, match="information_target"):
         InquiryConfig(information_target="sensor")
+
+
+def _calibrating_posterior(n: int, seed: int) -> tuple[object, np.ndarray, np.ndarray]:
+    """A calibrating circle model and ``n`` weighted hypotheses around (10, 15, 4) cm with their
+    levels, noise sd and footprint spread as after a few readings."""
+    from ground.science.models import make_model
+    from ground.science.sensor import SensorModel
+
+    model = make_model("circle", sensor=SensorModel.calibrating())
+    rng = np.random.default_rng(seed)
+    theta = np.column_stack([rng.normal(10, 0.8, n), rng.normal(15, 0.8, n),
+                             rng.normal(4, 0.5, n), rng.uniform(0.6, 0.9, n),
+                             rng.uniform(0.05, 0.3, n), rng.uniform(0.04, 0.1, n),
+                             rng.uniform(0.5, 2.0, n)])
+    return model, theta, rng.dirichlet(np.ones(n))
+
+
+def test_the_sensor_variance_gain_is_the_law_of_total_variance_by_brute_force_quadrature(
+) -> None:
+    """Without the stop's shortcut, a reading's expected decrease of ``sum_k Var_k / tol_k^2``
+    over the shape's parameters is ``sum_k Var_d(E[theta_k | d]) / tol_k^2``; adaptive
+    quadrature of that over the predictive (scipy) matches the trapezoid nodes, the levels,
+    noise and footprint playing no part in the sum; a patch tells the shape only through its
+    correlation with the levels, and a point far off the shape almost nothing."""
+    import math
+
+    from scipy import integrate
+
+    from ground.science.inquiry import parameter_tolerances, sensor_variance_gain
+
+    model, theta, w = _calibrating_posterior(80, 4)
+    theta[:, 3] += 0.1 * (theta[:, 2] - 4.0)  # d_white correlated with r: a patch tells r
+    tol = parameter_tolerances(model, w @ theta, 0.25)
+    x, y = np.array([14.0, 10.0, 10.0, 1.0]), np.array([15.0, 19.2, 15.0, 1.0])
+    gain = sensor_variance_gain(model, theta, w, x, y, tol, stop_aware=False, nodes=400)
+    mu = model.predict(theta, x, y)
+    sig = model.sensor_values(theta)[2].ravel()
+    c = theta[:, :3] - w @ theta[:, :3]
+    exact = []
+    for j in range(len(x)):
+        def integrand(d: float, j: int = j) -> float:
+            dens = np.exp(-0.5 * ((d - mu[:, j]) / sig) ** 2) / (sig * math.sqrt(2 * math.pi))
+            return float(np.sum(((w * dens) @ c) ** 2 / (w @ dens) / tol[:3] ** 2))
+        exact.append(integrate.quad(integrand, mu[:, j].min() - 1.0, mu[:, j].max() + 1.0,
+                                    limit=400)[0])
+    np.testing.assert_allclose(gain, exact, rtol=1e-4, atol=1e-6)
+    assert gain[0] > 3 and gain[1] > 3  # the edges
+    assert gain[3] < 0.05 * gain[0]  # far off: black, telling the shape through d_black alone
+    default = sensor_variance_gain(model, theta, w, x, y, tol, stop_aware=False)
+    np.testing.assert_allclose(default, exact, rtol=0.02, atol=1e-6)
+    patch = sensor_variance_gain(model, theta, w, np.array([5.0]), np.array([-10.0]), tol,
+                                 known_f=np.array([1.0]), stop_aware=False)
+    assert 0 < patch[0] < 0.2 * gain[0]
+
+
+def test_an_outcome_that_settles_the_shape_counts_as_no_variance_left() -> None:
+    """``stop_aware``: with tolerances larger than any sd the reading may leave, every outcome
+    ends the mission, so the gain is all of today's scaled variance."""
+    from ground.science.inquiry import parameter_tolerances, sensor_variance_gain
+
+    model, theta, w = _calibrating_posterior(60, 5)
+    tol = parameter_tolerances(model, w @ theta, 5.0)
+    c = theta[:, :3] - w @ theta[:, :3]
+    now = float(np.sum((w @ c**2) / tol[:3] ** 2))
+    gain = sensor_variance_gain(model, theta, w, np.array([14.0]), np.array([15.0]), tol)
+    assert gain[0] == pytest.approx(now, rel=1e-9)
+    plain = sensor_variance_gain(model, theta, w, np.array([14.0]), np.array([15.0]), tol,
+                                 stop_aware=False)
+    assert plain[0] < 0.9 * now
+
+
+def test_a_calibrating_ground_chooses_by_the_shapes_variance_once_the_shape_is_found() -> None:
+    """``sensor_criterion="auto"``: a calibrating sensor model, the shape found (a reading
+    inside it), chooses by variance among the best-informing candidates; while searching, and
+    with known levels, by information; ``information`` keeps the information throughout."""
+    from ground.science.inquiry import choose_point_information, parameter_tolerances
+    from ground.science.models import Data, make_model
+    from ground.science.sensor import Known, SensorModel
+
+    model, theta, w = _calibrating_posterior(400, 6)
+    scoring = ScoringSet(theta, w, "dead points")
+    tol = parameter_tolerances(model, w @ theta, 0.25)
+    cfg = InquiryConfig(spacing_cm=2.0, refine_levels=1)
+    inside = Data(np.array([10.0]), np.array([15.0]), np.array([0.8]))
+    outside = Data(np.array([1.0]), np.array([1.0]), np.array([0.1]))
+
+    def choose(m, config, data):
+        return choose_point_information(m, scoring, np.random.default_rng(1), config,
+                                        data=data, scale=tol)
+
+    found = choose(model, cfg, inside)
+    assert found.criterion == "variance"
+    best = found.score.max()
+    assert found.score[found.index] >= cfg.entropy_floor * best
+    assert choose(model, cfg, outside).criterion == "information"
+    told = make_model("circle", sensor=SensorModel(Known(0.8), Known(0.1), Known(0.08),
+                                                   Known(1.5)))
+    known = ScoringSet(theta[:, :3], w, "dead points")
+    d = choose_point_information(told, known, np.random.default_rng(1), cfg, data=inside,
+                                 scale=tol[:3])
+    assert d.criterion == "information"
+    plain = choose(model, InquiryConfig(spacing_cm=2.0, refine_levels=1,
+                                        sensor_criterion="information"), inside)
+    assert plain.criterion == "information" and plain.index == int(np.argmax(plain.score))
+    with pytest.raises(ValueError, match="sensor_criterion"):
+        InquiryConfig(sensor_criterion="variance")

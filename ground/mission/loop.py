@@ -759,7 +759,8 @@ class Mission:
                               else None, n=n)
             if sensed:
                 d = choose_point_information(model, scoring, rng, iq, reachable=config.reachable,
-                                             context=ctx, data=data, patches=config.patches)
+                                             context=ctx, data=data, patches=config.patches,
+                                             scale=tol)
             else:
                 d = choose_point(model, scoring, rng, iq, reachable=config.reachable,
                                  context=ctx, scale=tol, data=data)
@@ -907,7 +908,7 @@ class Mission:
             choice = choose_point_information(
                 model, scoring, step_rng(config.seed, n, PURPOSE_INQUIRE), config.inquiry,
                 reachable=config.reachable, context=CostContext(position=last, n=n),
-                data=data, patches=config.patches,
+                data=data, patches=config.patches, scale=tol,
             )
             if choice.max_information < config.inquiry.min_information:
                 decision = StopDecision(True, False, "uninformative")

@@ -116,6 +116,7 @@ Estimator = Literal["exact", "histogram"]
 Scoring = Literal["weighted", "resampled"]
 Criterion = Literal["entropy", "variance", "hybrid"]
 InformationTarget = Literal["all", "shape"]
+SensorCriterion = Literal["auto", "information", "hybrid"]
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,18 @@ class InquiryConfig:
         the information about all the parameters (which the stopping rule's ``uninformative``
         test and the maps keep using): where the shape's information is nil everywhere the
         sensor's decides, and a patch keeps a small value.
+    sensor_criterion: under a sensor model, ``information`` (every step the candidate of most
+        mutual information per unit cost) or ``hybrid``: so while the shape is searched for;
+        once it is found (posterior probability > ``found_probability`` that a field reading
+        so far is inside it), among the candidates whose information is at least
+        ``entropy_floor`` times the best's, the one of largest expected reduction of the
+        shape's tolerance-scaled variances (:func:`sensor_variance_gain`, the stopping rule's
+        own target; the levels, noise and footprint marginalized exactly).  ``auto`` (the
+        default): ``hybrid`` when the sensor model infers a level or the noise (the
+        self-calibrating ground, ``--calibrate``), else ``information`` (a known or inferred
+        footprint with known levels, unchanged).
+    variance_nodes: reading-quadrature nodes per candidate of :func:`sensor_variance_gain`
+        (at most; fewer when the predicted readings span fewer noise sds).
     """
 
     spacing_cm: float = SPACING_CM
@@ -213,10 +226,17 @@ class InquiryConfig:
     information_points: int = 1500
     information_target: InformationTarget = "all"
     nuisance_weight: float = 0.05
+    sensor_criterion: SensorCriterion = "auto"
+    variance_nodes: int = 96
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.nuisance_weight) and self.nuisance_weight >= 0):
             raise ValueError(f"inquiry: nuisance_weight must be >= 0, got {self.nuisance_weight}")
+        if self.sensor_criterion not in ("auto", "information", "hybrid"):
+            raise ValueError(f"inquiry: sensor_criterion must be 'auto', 'information' or "
+                             f"'hybrid', got {self.sensor_criterion!r}")
+        if self.variance_nodes < 8:
+            raise ValueError(f"inquiry: variance_nodes must be >= 8, got {self.variance_nodes}")
         if self.information_target not in ("all", "shape"):
             raise ValueError(f"inquiry: information_target must be 'all' or 'shape', got "
                              f"{self.information_target!r}")
@@ -707,6 +727,74 @@ def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.nd
     return Scored(x, y, w, h, info, gain, cost, gain / cost_readings - cost)
 
 
+_VG_CHUNK = 1 << 22  # hypotheses x candidates x reading nodes held at once
+
+
+def sensor_variance_gain(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
+                         y: np.ndarray, scale: np.ndarray, *, known_f: np.ndarray | None = None,
+                         nodes: int = 96, stop_aware: bool = True) -> np.ndarray:
+    """Expected decrease of ``J = sum_k Var_k / scale_k^2`` over the shape's parameters k (the
+    model's own, not its sensor's) from one reading at each candidate (m,), under ``model``'s
+    sensor model (dimensionless: variances in units of their tolerances squared).
+
+    Each weighted hypothesis ``theta`` (n, d) predicts ``N(d; mu_ij, sigma_i)`` at candidate j
+    (:meth:`~ground.science.models.Model.predict`: its own levels, noise sd and footprint, so
+    these are marginalized exactly).  After a reading d the hypotheses' weights become
+    ``w_i N(d; mu_ij, sigma_i) / p_j(d)``; ``J(d)`` is computed from those weights' first and
+    second moments of the centred shape parameters, and its expectation over the predictive
+    ``p_j(d)`` by the trapezoid rule on ``nodes`` readings from 5 of the largest sds below the
+    smallest mean to 5 above the largest (a step of at most ~1.5 of the smallest sd is
+    spectrally accurate for sums of Gaussians; the nodes' mass renormalizes it).
+    ``stop_aware``: an outcome after which every shape sd is below its ``scale`` counts
+    ``J = 0`` (the mission stops there), as :func:`variance_gain`.  ``known_f``: a calibration
+    patch's known white fraction per candidate (NaN for a field point).  ``scale`` (d,): the
+    stopping rule's tolerance per parameter (model units).  Returns the gain (m,), >= 0 up to
+    quadrature error for ``stop_aware=False`` (law of total variance).
+    """
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    nuisance = {p.name for p in model.sensor_params}
+    shape = [i for i, k in enumerate(model.names) if k not in nuisance]
+    st = posterior_stats(model, theta, w, intervals=False)
+    u = st.unwrap(theta)[:, shape]
+    c = u - w @ u
+    s2 = np.asarray(scale, dtype=float)[shape] ** 2
+    j_now = float(np.sum((w @ (c * c)) / s2))
+    sig = np.asarray(model.sensor_values(theta)[2], dtype=float).reshape(-1)
+    inv = 1.0 / np.broadcast_to(sig if sig.size > 1 else sig[0], (len(theta),))
+    sig_max = 1.0 / float(inv.min())
+    # rows: the predictive's density, then each shape parameter's first and second moment
+    a = np.concatenate([w[None, :], (w[:, None] * c).T, (w[:, None] * c * c).T])
+    k = len(shape)
+    gain = np.empty(len(x))
+    per = max(1, _VG_CHUNK // max(len(theta) * nodes, 1))
+    for i0 in range(0, len(x), per):
+        sl = slice(i0, i0 + per)
+        kf = None if known_f is None else np.asarray(known_f, dtype=float)[sl]
+        mu = model.predict(theta, x[sl], y[sl], kf)  # (n, mc)
+        mc = mu.shape[1]
+        lo = mu.min(axis=0) - 5.0 * sig_max
+        hi = mu.max(axis=0) + 5.0 * sig_max
+        g = np.linspace(0.0, 1.0, nodes)
+        d = lo[:, None] + (hi - lo)[:, None] * g[None, :]  # (mc, G)
+        z = (d[None, :, :] - mu[:, :, None]) * inv[:, None, None]
+        dens = np.exp(-0.5 * z * z) * (inv / math.sqrt(2.0 * math.pi))[:, None, None]
+        mom = (a @ dens.reshape(len(theta), -1)).reshape(1 + 2 * k, mc, nodes)
+        p = np.maximum(mom[0], 1e-300)
+        m1 = mom[1: 1 + k] / p
+        var = np.maximum(mom[1 + k:] / p - m1 * m1, 0.0)  # (k, mc, G)
+        j_d = np.sum(var / s2[:, None, None], axis=0)
+        if stop_aware:
+            j_d = np.where(np.all(var < s2[:, None, None], axis=0), 0.0, j_d)
+        mass = p * ((hi - lo) / (nodes - 1))[:, None]
+        mass[:, [0, -1]] *= 0.5
+        gain[sl] = j_now - np.sum(mass * j_d, axis=1) / np.sum(mass, axis=1)
+    return gain
+
+
 def calibration_informs(model: Model) -> bool:
     """Can a calibration-patch reading inform ``model``: does its sensor model infer a level or
     the noise?"""
@@ -724,9 +812,14 @@ def choose_point_information(
     context: CostContext | None = None,
     data: Data | None = None,
     patches: Sequence[Patch] = (),
+    scale: np.ndarray | None = None,
 ) -> Decision:
     """The next reading under a sensor model (footprint or inferred sensor parameters): the
-    candidate of most mutual information per unit cost (:func:`score_information`).
+    candidate of most mutual information per unit cost (:func:`score_information`), or with
+    the ``hybrid`` sensor criterion (``config.sensor_criterion``) once the shape is found, of
+    the candidates within ``config.entropy_floor`` of the best score the one of most expected
+    reduction of the shape's variances scaled by ``scale`` (the stopping rule's tolerances,
+    (d,), model units; :func:`sensor_variance_gain`) per unit cost (criterion ``variance``).
 
     Field candidates as :func:`choose_point` makes them (jittered coarse grid, the finer search
     grid while the shape is searched for, refined around the best), then every calibration
@@ -761,9 +854,42 @@ def choose_point_information(
         parts.append(score_information(model, scoring, px, py, config, context,
                                        cost_readings=config.calibration_cost, known_f=kf))
     cat = _joined(parts)
-    return Decision(**cat, n_coarse=len(coarse.x), index=int(np.argmax(cat["score"])),
+    index, criterion = int(np.argmax(cat["score"])), "information"
+    mode = config.sensor_criterion
+    if mode == "auto":
+        mode = "hybrid" if calibration_informs(model) else "information"
+    if mode == "hybrid" and not searching and scale is not None:
+        index = _variance_choice(model, scoring, cat, used, config, scale)
+        criterion = "variance"
+    return Decision(**cat, n_coarse=len(coarse.x), index=index,
                     scoring_source=scoring.source, scoring_size=len(scoring.weights),
-                    criterion="information", patches=used)
+                    criterion=criterion, patches=used)
+
+
+_VARIANCE_CANDIDATES = 64  # at most this many of the best-scoring candidates get the variance
+
+
+def _variance_choice(model: Model, scoring: ScoringSet, cat: dict[str, np.ndarray],
+                     patches: Sequence[Patch], config: InquiryConfig, scale: np.ndarray) -> int:
+    """The index in ``cat`` of the candidate of most expected variance reduction
+    (:func:`sensor_variance_gain`) per unit cost (a patch costs ``config.calibration_cost``
+    readings) among those whose score is at least ``config.entropy_floor`` times the best (at
+    most :data:`_VARIANCE_CANDIDATES` of the best)."""
+    score = cat["score"]
+    best = float(np.max(score))
+    order = np.argsort(-score, kind="stable")[:_VARIANCE_CANDIDATES]
+    keep = order[score[order] >= config.entropy_floor * best] if best > 0 else order[:1]
+    n_field = len(score) - len(patches)
+    kf = np.full(len(keep), np.nan)
+    cost = np.ones(len(keep))
+    for j, i in enumerate(keep):
+        if i >= n_field:
+            kf[j] = patches[i - n_field].white_fraction
+            cost[j] = config.calibration_cost
+    gain = sensor_variance_gain(model, scoring.theta, scoring.weights, cat["x"][keep],
+                                cat["y"][keep], scale, known_f=kf, nodes=config.variance_nodes,
+                                stop_aware=config.stop_aware)
+    return int(keep[int(np.argmax(gain / cost))])
 
 
 def total_cost(config: InquiryConfig, x: np.ndarray, y: np.ndarray, context: CostContext
@@ -1115,6 +1241,7 @@ __all__ = [
     "predicted_information", "score_information",
     "inside_fraction", "model_information", "parameter_periods", "parameter_tolerances",
     "posterior_stats",
-    "posterior_box", "rejection_posterior", "score_candidates", "stop_rule", "top_weight_points",
+    "posterior_box", "rejection_posterior", "score_candidates", "sensor_variance_gain",
+    "stop_rule", "top_weight_points",
     "total_cost", "travel_distance",
 ]
