@@ -117,6 +117,10 @@ def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -
     assert ground_config("levels", "calibrate", fs, 3, cfg).sensor.inferred == (
         "d_white", "d_black", "sigma", "psf_fwhm")
     assert ground_config("offfield", "wide", fs, 3, cfg).prior == WIDE_PRIOR
+    cal = MeasurementsBenchConfig(family="calibrate", strategies=("calibrate",))
+    assert ground_config("calibrate", "calibrate", fs, 3, cal).inquiry.sensor_criterion == "auto"
+    assert ground_config("calibrate", "calibrate-info", fs, 3,
+                         cal).inquiry.sensor_criterion == "information"
     with pytest.raises(ValueError, match="grounds of levels"):
         MeasurementsBenchConfig(family="levels", strategies=("ours",))
 
