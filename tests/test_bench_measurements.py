@@ -161,10 +161,15 @@ def test_the_calibrate_goals_say_the_measured_figures_and_whether_each_is_met() 
     lines = calibrate_goals(cal, paper)
     assert lines[0].startswith("goal median readings <= 20: 22.0 (range 18-30) NOT met")
     assert "converged >= 0.95: 1.00 met" in lines[1]
-    assert "all within 2 sd >= 0.90: 1.00 met" in lines[2]
+    assert "within 2 sd in >= 0.90 of the scenes: worst 1.00 (x0) met" in lines[2]
     assert "0.500 NOT met" in lines[3] and "ratio 2.00" in lines[3] and "ratio 4.00" in lines[3]
     cal[0].covered["d_black"] = False
-    assert "0.67 NOT met" in calibrate_goals(cal, None)[2]
+    line = calibrate_goals(cal, None)[2]
+    assert "worst 0.67 (d_black) NOT met" in line and "all five at once 0.67" in line
+    cal = [row("calibrate", 18, True, 0.5, 2.0) for _ in range(10)]
+    cal[0].covered["d_black"] = cal[1].covered["x0"] = False  # each 0.90, all five 0.80
+    line = calibrate_goals(cal, None)[2]
+    assert "worst 0.90 (x0) met" in line and "all five at once 0.80" in line
 
 
 def test_a_sensor_family_draws_squares_with_the_circles_centres_and_sensors() -> None:

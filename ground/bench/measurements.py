@@ -580,7 +580,9 @@ def _near_median(rows: Sequence[SceneResult]) -> float:
 CALIBRATE_GOALS = {"median_readings": 20.0, "converged": 0.95, "within2": 0.90,
                    "step_s": 0.3}
 """Issue 12's goals for the self-calibrating ground: median readings at most 20, converged in
-at least 95 % of the scenes, ``x0, y0, r, d_white, d_black`` within 2 sd in at least 90 %, and
+at least 95 % of the scenes, each of ``x0, y0, r, d_white, d_black`` within 2 sd in at least
+90 % of them (the issue: "each of x0, y0, r within 2 sd of the truth in >= 90 % of scenes, and
+the same for d_white and d_black"; the fraction with all five at once is printed beside), and
 a median compute per step of at most 0.3 s at about 20 readings."""
 CALIBRATE_WITHIN = ("x0", "y0", "r", "d_white", "d_black")
 """The parameters the goal's ``within 2 sd`` asks for."""
@@ -595,6 +597,9 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
     within = float(np.mean([all(r.covered.get(k, False) for k in CALIBRATE_WITHIN)
                             for r in rows]))
     near = t["step_s_median_near"]
+    by = {k: float(np.mean([r.covered.get(k, False) for r in rows])) for k in CALIBRATE_WITHIN}
+    worst_name = min(CALIBRATE_WITHIN, key=lambda k: by[k])
+    worst = by[worst_name]
 
     def verdict(ok: bool) -> str:
         return "met" if ok else "NOT met"
@@ -605,10 +610,11 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
         f"{verdict(t['median'] <= g['median_readings'])}",
         f"goal converged >= {g['converged']:.2f}: {t['converged']:.2f} "
         f"{verdict(t['converged'] >= g['converged'])}",
-        f"goal {', '.join(CALIBRATE_WITHIN)} all within 2 sd >= {g['within2']:.2f}: "
-        f"{within:.2f} {verdict(within >= g['within2'])} (per parameter: "
-        + " ".join(f"{k}={t['within2_by'].get(k, float('nan')):.2f}" for k in CALIBRATE_WITHIN)
-        + ")",
+        f"goal each of {', '.join(CALIBRATE_WITHIN)} within 2 sd in >= {g['within2']:.2f} of "
+        f"the scenes: worst {worst:.2f} ({worst_name}) {verdict(worst >= g['within2'])} (per "
+        "parameter: "
+        + " ".join(f"{k}={by[k]:.2f}" for k in CALIBRATE_WITHIN)
+        + f"; all five at once {within:.2f})",
     ]
     ratio = ""
     if point:
