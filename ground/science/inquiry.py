@@ -727,7 +727,7 @@ def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.nd
     return Scored(x, y, w, h, info, gain, cost, gain / cost_readings - cost)
 
 
-_VG_CHUNK = 1 << 22  # hypotheses x candidates x reading nodes held at once
+_VG_CANDIDATES = 8  # candidates whose hypotheses x reading nodes are held at once
 
 
 def sensor_variance_gain(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
@@ -770,26 +770,33 @@ def sensor_variance_gain(model: Model, theta: np.ndarray, weights: np.ndarray, x
     a = np.concatenate([w[None, :], (w[:, None] * c).T, (w[:, None] * c * c).T])
     k = len(shape)
     gain = np.empty(len(x))
-    per = max(1, _VG_CHUNK // max(len(theta) * nodes, 1))
-    for i0 in range(0, len(x), per):
-        sl = slice(i0, i0 + per)
+    norm = (inv / math.sqrt(2.0 * math.pi))[:, None, None]
+    for i0 in range(0, len(x), _VG_CANDIDATES):
+        sl = slice(i0, i0 + _VG_CANDIDATES)
         kf = None if known_f is None else np.asarray(known_f, dtype=float)[sl]
         mu = model.predict(theta, x[sl], y[sl], kf)  # (n, mc)
         mc = mu.shape[1]
         lo = mu.min(axis=0) - 5.0 * sig_max
         hi = mu.max(axis=0) + 5.0 * sig_max
-        g = np.linspace(0.0, 1.0, nodes)
+        # a step of at most 0.75 of the smallest sd (the trapezoid rule's error on a Gaussian
+        # is ~exp(-2 pi^2 sd^2 / step^2)), at most ``nodes``
+        g_n = int(min(nodes, max(16, math.ceil(float(np.max(hi - lo)) * inv.max() / 0.75) + 1)))
+        g = np.linspace(0.0, 1.0, g_n)
         d = lo[:, None] + (hi - lo)[:, None] * g[None, :]  # (mc, G)
-        z = (d[None, :, :] - mu[:, :, None]) * inv[:, None, None]
-        dens = np.exp(-0.5 * z * z) * (inv / math.sqrt(2.0 * math.pi))[:, None, None]
-        mom = (a @ dens.reshape(len(theta), -1)).reshape(1 + 2 * k, mc, nodes)
+        dens = d[None, :, :] - mu[:, :, None]
+        dens *= inv[:, None, None]
+        np.square(dens, out=dens)
+        dens *= -0.5
+        np.exp(dens, out=dens)
+        dens *= norm
+        mom = (a @ dens.reshape(len(theta), -1)).reshape(1 + 2 * k, mc, g_n)
         p = np.maximum(mom[0], 1e-300)
         m1 = mom[1: 1 + k] / p
         var = np.maximum(mom[1 + k:] / p - m1 * m1, 0.0)  # (k, mc, G)
         j_d = np.sum(var / s2[:, None, None], axis=0)
         if stop_aware:
             j_d = np.where(np.all(var < s2[:, None, None], axis=0), 0.0, j_d)
-        mass = p * ((hi - lo) / (nodes - 1))[:, None]
+        mass = p * ((hi - lo) / (g_n - 1))[:, None]
         mass[:, [0, -1]] *= 0.5
         gain[sl] = j_now - np.sum(mass * j_d, axis=1) / np.sum(mass, axis=1)
     return gain
