@@ -118,9 +118,10 @@ def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -
         "d_white", "d_black", "sigma", "psf_fwhm")
     assert ground_config("offfield", "wide", fs, 3, cfg).prior == WIDE_PRIOR
     cal = MeasurementsBenchConfig(family="calibrate", strategies=("calibrate",))
-    assert ground_config("calibrate", "calibrate", fs, 3, cal).inquiry.sensor_criterion == "auto"
-    assert ground_config("calibrate", "calibrate-info", fs, 3,
+    assert ground_config("calibrate", "calibrate", fs, 3,
                          cal).inquiry.sensor_criterion == "information"
+    assert ground_config("calibrate", "calibrate-var", fs, 3,
+                         cal).inquiry.sensor_criterion == "hybrid"
     with pytest.raises(ValueError, match="grounds of levels"):
         MeasurementsBenchConfig(family="levels", strategies=("ours",))
 

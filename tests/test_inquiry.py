@@ -515,38 +515,30 @@ def test_an_outcome_that_settles_the_shape_counts_as_no_variance_left() -> None:
     assert plain[0] < 0.9 * now
 
 
-def test_a_calibrating_ground_chooses_by_the_shapes_variance_once_the_shape_is_found() -> None:
-    """``sensor_criterion="auto"``: a calibrating sensor model, the shape found (a reading
-    inside it), chooses by variance among the best-informing candidates; while searching, and
-    with known levels, by information; ``information`` keeps the information throughout."""
+def test_the_hybrid_sensor_criterion_chooses_by_the_shapes_variance_once_the_shape_is_found(
+) -> None:
+    """``sensor_criterion="hybrid"``: with the shape found (a reading inside it) the choice is
+    by variance among the best-informing candidates, and is not the information's argmax here;
+    while searching by information; the default ``information`` keeps the information."""
     from ground.science.inquiry import choose_point_information, parameter_tolerances
-    from ground.science.models import Data, make_model
-    from ground.science.sensor import Known, SensorModel
 
     model, theta, w = _calibrating_posterior(400, 6)
     scoring = ScoringSet(theta, w, "dead points")
     tol = parameter_tolerances(model, w @ theta, 0.25)
-    cfg = InquiryConfig(spacing_cm=2.0, refine_levels=1)
+    hybrid = InquiryConfig(spacing_cm=2.0, refine_levels=1, sensor_criterion="hybrid")
     inside = Data(np.array([10.0]), np.array([15.0]), np.array([0.8]))
     outside = Data(np.array([1.0]), np.array([1.0]), np.array([0.1]))
 
-    def choose(m, config, data):
-        return choose_point_information(m, scoring, np.random.default_rng(1), config,
+    def choose(config: InquiryConfig, data: Data):
+        return choose_point_information(model, scoring, np.random.default_rng(1), config,
                                         data=data, scale=tol)
 
-    found = choose(model, cfg, inside)
+    found = choose(hybrid, inside)
     assert found.criterion == "variance"
-    best = found.score.max()
-    assert found.score[found.index] >= cfg.entropy_floor * best
-    assert choose(model, cfg, outside).criterion == "information"
-    told = make_model("circle", sensor=SensorModel(Known(0.8), Known(0.1), Known(0.08),
-                                                   Known(1.5)))
-    known = ScoringSet(theta[:, :3], w, "dead points")
-    d = choose_point_information(told, known, np.random.default_rng(1), cfg, data=inside,
-                                 scale=tol[:3])
-    assert d.criterion == "information"
-    plain = choose(model, InquiryConfig(spacing_cm=2.0, refine_levels=1,
-                                        sensor_criterion="information"), inside)
+    assert found.score[found.index] >= hybrid.entropy_floor * found.score.max()
+    plain = choose(InquiryConfig(spacing_cm=2.0, refine_levels=1), inside)
     assert plain.criterion == "information" and plain.index == int(np.argmax(plain.score))
+    assert np.array_equal(plain.x, found.x) and found.index != plain.index
+    assert choose(hybrid, outside).criterion == "information"
     with pytest.raises(ValueError, match="sensor_criterion"):
         InquiryConfig(sensor_criterion="variance")

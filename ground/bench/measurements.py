@@ -55,10 +55,9 @@ sigma 0.1, no footprint) runs beside the others:
   marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
   ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
   point sensor's own case, whose compute per step is the goals' baseline when it runs (else
-  the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); the
-  calibrating grounds choose by the shape's variance once it is found
-  (``InquiryConfig.sensor_criterion="auto"``), and ``calibrate-info`` is ``calibrate`` choosing
-  by information throughout (``sensor_criterion="information"``, the criterion before);
+  the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); and
+  ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the expected
+  reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -123,7 +122,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "prior": STRATEGIES,
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
-    "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-info"),
+    "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -475,15 +474,15 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     elif ground == "inferred":
         sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
                                      psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    elif ground in ("calibrate", "calibrate-shape", "calibrate-info"):
+    elif ground in ("calibrate", "calibrate-shape", "calibrate-var"):
         sensor = SensorModel.calibrating()
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
     inquiry = InquiryConfig(information_target="shape" if ground == "calibrate-shape" else "all",
-                            sensor_criterion="information" if ground == "calibrate-info"
-                            else "auto")
+                            sensor_criterion="hybrid" if ground == "calibrate-var"
+                            else "information")
     return MissionConfig(model=config.model, levels=truth_levels,
                          tolerance_cm=config.tolerance_cm,
                          max_measurements=config.max_measurements, seed=seed,
@@ -691,7 +690,7 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
               f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)}  "
               f"{reasons}; {per}")
-    for g in ("calibrate", "calibrate-shape", "calibrate-info"):
+    for g in ("calibrate", "calibrate-shape", "calibrate-var"):
         if g in results:
             print(f"\nissue 12's goals, ground {g}:")
             base = results.get("paper") or results.get("point")

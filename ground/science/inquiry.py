@@ -116,7 +116,7 @@ Estimator = Literal["exact", "histogram"]
 Scoring = Literal["weighted", "resampled"]
 Criterion = Literal["entropy", "variance", "hybrid"]
 InformationTarget = Literal["all", "shape"]
-SensorCriterion = Literal["auto", "information", "hybrid"]
+SensorCriterion = Literal["information", "hybrid"]
 
 
 @dataclass(frozen=True)
@@ -190,10 +190,10 @@ class InquiryConfig:
         so far is inside it), among the candidates whose information is at least
         ``entropy_floor`` times the best's, the one of largest expected reduction of the
         shape's tolerance-scaled variances (:func:`sensor_variance_gain`, the stopping rule's
-        own target; the levels, noise and footprint marginalized exactly).  ``auto`` (the
-        default): ``hybrid`` when the sensor model infers a level or the noise (the
-        self-calibrating ground, ``--calibrate``), else ``information`` (a known or inferred
-        footprint with known levels, unchanged).
+        own target; the levels, noise and footprint marginalized exactly).  Default
+        ``information``: on the 6 ``calibrate`` scenes of seed 0 ``hybrid`` took 13 16 32 31
+        41 16 readings against 12 15 30 31 50 16 (bench grounds ``calibrate-var`` and
+        ``calibrate``), no better at the median.
     variance_nodes: reading-quadrature nodes per candidate of :func:`sensor_variance_gain`
         (at most; fewer when the predicted readings span fewer noise sds).
     """
@@ -226,15 +226,15 @@ class InquiryConfig:
     information_points: int = 1500
     information_target: InformationTarget = "all"
     nuisance_weight: float = 0.05
-    sensor_criterion: SensorCriterion = "auto"
+    sensor_criterion: SensorCriterion = "information"
     variance_nodes: int = 96
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.nuisance_weight) and self.nuisance_weight >= 0):
             raise ValueError(f"inquiry: nuisance_weight must be >= 0, got {self.nuisance_weight}")
-        if self.sensor_criterion not in ("auto", "information", "hybrid"):
-            raise ValueError(f"inquiry: sensor_criterion must be 'auto', 'information' or "
-                             f"'hybrid', got {self.sensor_criterion!r}")
+        if self.sensor_criterion not in ("information", "hybrid"):
+            raise ValueError(f"inquiry: sensor_criterion must be 'information' or 'hybrid', "
+                             f"got {self.sensor_criterion!r}")
         if self.variance_nodes < 8:
             raise ValueError(f"inquiry: variance_nodes must be >= 8, got {self.variance_nodes}")
         if self.information_target not in ("all", "shape"):
@@ -862,10 +862,7 @@ def choose_point_information(
                                        cost_readings=config.calibration_cost, known_f=kf))
     cat = _joined(parts)
     index, criterion = int(np.argmax(cat["score"])), "information"
-    mode = config.sensor_criterion
-    if mode == "auto":
-        mode = "hybrid" if calibration_informs(model) else "information"
-    if mode == "hybrid" and not searching and scale is not None:
+    if config.sensor_criterion == "hybrid" and not searching and scale is not None:
         index = _variance_choice(model, scoring, cat, used, config, scale)
         criterion = "variance"
     return Decision(**cat, n_coarse=len(coarse.x), index=index,
