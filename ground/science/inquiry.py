@@ -193,7 +193,8 @@ class InquiryConfig:
         own target; the levels, noise and footprint marginalized exactly).  Default
         ``information``: on the 6 ``calibrate`` scenes of seed 0 ``hybrid`` took 13 16 32 31
         41 16 readings against 12 15 30 31 50 16 (bench grounds ``calibrate-var`` and
-        ``calibrate``), no better at the median.
+        ``calibrate``), no better at the median, and on seed 1's first 3 16 35 136 against
+        17 34 51 (the 136: a quarter circle in the field's corner).
     variance_nodes: reading-quadrature nodes per candidate of :func:`sensor_variance_gain`
         (at most; fewer when the predicted readings span fewer noise sds).
     """
