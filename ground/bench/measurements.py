@@ -55,7 +55,9 @@ sigma 0.1, no footprint) runs beside the others:
   marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
   ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
   point sensor's own case, whose compute per step is the goals' baseline when it runs (else
-  the ``point`` ground's, which stops early as ``model_misfit`` on these scenes);
+  the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); and
+  ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the expected
+  reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -120,7 +122,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "prior": STRATEGIES,
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
-    "calibrate": ("calibrate", "point", "calibrate-shape", "paper"),
+    "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -472,13 +474,15 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     elif ground == "inferred":
         sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
                                      psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    elif ground in ("calibrate", "calibrate-shape"):
+    elif ground in ("calibrate", "calibrate-shape", "calibrate-var"):
         sensor = SensorModel.calibrating()
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
-    inquiry = InquiryConfig(information_target="shape" if ground == "calibrate-shape" else "all")
+    inquiry = InquiryConfig(information_target="shape" if ground == "calibrate-shape" else "all",
+                            sensor_criterion="hybrid" if ground == "calibrate-var"
+                            else "information")
     return MissionConfig(model=config.model, levels=truth_levels,
                          tolerance_cm=config.tolerance_cm,
                          max_measurements=config.max_measurements, seed=seed,
@@ -575,7 +579,9 @@ def _near_median(rows: Sequence[SceneResult]) -> float:
 CALIBRATE_GOALS = {"median_readings": 20.0, "converged": 0.95, "within2": 0.90,
                    "step_s": 0.3}
 """Issue 12's goals for the self-calibrating ground: median readings at most 20, converged in
-at least 95 % of the scenes, ``x0, y0, r, d_white, d_black`` within 2 sd in at least 90 %, and
+at least 95 % of the scenes, each of ``x0, y0, r, d_white, d_black`` within 2 sd in at least
+90 % of them (the issue: "each of x0, y0, r within 2 sd of the truth in >= 90 % of scenes, and
+the same for d_white and d_black"; the fraction with all five at once is printed beside), and
 a median compute per step of at most 0.3 s at about 20 readings."""
 CALIBRATE_WITHIN = ("x0", "y0", "r", "d_white", "d_black")
 """The parameters the goal's ``within 2 sd`` asks for."""
@@ -590,6 +596,9 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
     within = float(np.mean([all(r.covered.get(k, False) for k in CALIBRATE_WITHIN)
                             for r in rows]))
     near = t["step_s_median_near"]
+    by = {k: float(np.mean([r.covered.get(k, False) for r in rows])) for k in CALIBRATE_WITHIN}
+    worst_name = min(CALIBRATE_WITHIN, key=lambda k: by[k])
+    worst = by[worst_name]
 
     def verdict(ok: bool) -> str:
         return "met" if ok else "NOT met"
@@ -600,10 +609,11 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
         f"{verdict(t['median'] <= g['median_readings'])}",
         f"goal converged >= {g['converged']:.2f}: {t['converged']:.2f} "
         f"{verdict(t['converged'] >= g['converged'])}",
-        f"goal {', '.join(CALIBRATE_WITHIN)} all within 2 sd >= {g['within2']:.2f}: "
-        f"{within:.2f} {verdict(within >= g['within2'])} (per parameter: "
-        + " ".join(f"{k}={t['within2_by'].get(k, float('nan')):.2f}" for k in CALIBRATE_WITHIN)
-        + ")",
+        f"goal each of {', '.join(CALIBRATE_WITHIN)} within 2 sd in >= {g['within2']:.2f} of "
+        f"the scenes: worst {worst:.2f} ({worst_name}) {verdict(worst >= g['within2'])} (per "
+        "parameter: "
+        + " ".join(f"{k}={by[k]:.2f}" for k in CALIBRATE_WITHIN)
+        + f"; all five at once {within:.2f})",
     ]
     ratio = ""
     if point:
@@ -680,7 +690,7 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
               f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)}  "
               f"{reasons}; {per}")
-    for g in ("calibrate", "calibrate-shape"):
+    for g in ("calibrate", "calibrate-shape", "calibrate-var"):
         if g in results:
             print(f"\nissue 12's goals, ground {g}:")
             base = results.get("paper") or results.get("point")
