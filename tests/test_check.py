@@ -263,6 +263,7 @@ def test_the_progress_line_shows_a_calibration_reading_as_such() -> None:
     assert "calibration reading on the white patch: 0.930" in text
 
 
+@pytest.mark.slow  # two budget-spending nested runs per step
 def test_an_inference_that_spends_its_call_budget_twice_neither_stops_nor_checks_the_mission(
         monkeypatch: pytest.MonkeyPatch) -> None:
     from ground.mission import loop

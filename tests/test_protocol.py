@@ -120,6 +120,7 @@ def message_strategy(cls: type) -> st.SearchStrategy:
 any_message = st.one_of(*(message_strategy(c) for c in MESSAGE_TYPES))
 
 
+@pytest.mark.slow  # hundreds of fuzzed messages: the full suite runs it
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(any_message)
 def test_round_trip_every_message(msg: messages.Message) -> None:
@@ -169,6 +170,7 @@ bad_values = st.one_of(
 )
 
 
+@pytest.mark.slow  # hundreds of fuzzed messages: the full suite runs it
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(any_message, st.data())
 def test_mutated_messages_rejected(msg: messages.Message, data: st.DataObject) -> None:
@@ -206,6 +208,7 @@ def test_mutated_messages_rejected(msg: messages.Message, data: st.DataObject) -
         decode(raw)
 
 
+@pytest.mark.slow  # hundreds of fuzzed messages: the full suite runs it
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(any_message, st.data())
 def test_byte_flips_never_crash(msg: messages.Message, data: st.DataObject) -> None:
@@ -429,6 +432,7 @@ def _pack_pairs(pairs: list[tuple[object, object]]) -> bytes:
     return p.pack_map_header(len(pairs)) + b"".join(p.pack(k) + p.pack(v) for k, v in pairs)
 
 
+@pytest.mark.slow  # hundreds of fuzzed messages: the full suite runs it
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(any_message, st.data())
 def test_a_duplicate_map_key_is_malformed(msg: messages.Message, data: st.DataObject) -> None:
