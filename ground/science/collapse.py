@@ -133,10 +133,10 @@ class Collapsed:
 class LevelCollapsed(Collapsed):
     """The white (or black) level integrated out: a truncated Gaussian integral (module doc)."""
 
-    def _linear(self, theta: np.ndarray, data: Data) -> tuple[np.ndarray, np.ndarray]:
+    def _linear(self, full: np.ndarray, data: Data) -> tuple[np.ndarray, np.ndarray]:
         """(e, g), each (n, m): readings minus the part not multiplied by the level, and the
-        level's coefficient per reading."""
-        full = self.full(theta, 0.0)
+        level's coefficient per reading; ``full``: the model's parameters (n, ndim + 1), the
+        level's own column ignored."""
         f = self.model.white_fraction(full, data.x, data.y, data.known_f)
         dw, db, _, _ = self.model.sensor_values(full)
         if self.name == "d_white":
@@ -148,11 +148,15 @@ class LevelCollapsed(Collapsed):
 
     def screen_stats(self, theta: np.ndarray, data: Data) -> np.ndarray:
         """``(sum g^2, sum e g, sum e^2)`` per hypothesis, (n, 3)."""
-        theta = np.atleast_2d(np.asarray(theta, dtype=float))
-        out = np.empty((len(theta), 3))
+        return self.stats_of_full(self.full(theta, 0.0), data)
+
+    def stats_of_full(self, full: np.ndarray, data: Data) -> np.ndarray:
+        """:meth:`screen_stats` of the model's parameter vectors ``full`` (n, ndim + 1), the
+        level's column ignored (so that a caller holding them skips a copy)."""
+        out = np.empty((len(full), 3))
         step = max(1, _CHUNK // max(len(data), 1))
-        for i in range(0, len(theta), step):
-            e, g = self._linear(theta[i : i + step], data)
+        for i in range(0, len(full), step):
+            e, g = self._linear(full[i : i + step], data)
             out[i : i + step, 0] = np.einsum("ij,ij->i", g, g)
             out[i : i + step, 1] = np.einsum("ij,ij->i", e, g)
             out[i : i + step, 2] = np.einsum("ij,ij->i", e, e)
@@ -337,6 +341,9 @@ class LevelNoiseCollapsed(Collapsed):
         self.sigma_index = model.names.index("sigma")
         self.a, self.b = self.noise.lo, self.noise.hi
         self.keep = [i for i in range(model.ndim) if i not in (self.index, self.sigma_index)]
+        self._uniform = None  # (low, width) of the other parameters under the uniform prior
+        if type(model).from_unit is Model.from_unit:
+            self._uniform = (model.low[self.keep], (model.high - model.low)[self.keep])
 
     @property
     def ndim(self) -> int:
@@ -348,6 +355,9 @@ class LevelNoiseCollapsed(Collapsed):
 
     def from_unit(self, u: np.ndarray) -> np.ndarray:
         u = np.atleast_2d(np.asarray(u, dtype=float))
+        if self._uniform is not None:  # Model.from_unit's own arithmetic, on these columns
+            low, width = self._uniform
+            return low + u * width
         full = np.full((len(u), self.model.ndim), 0.5)
         full[:, self.keep] = u
         return self.model.from_unit(full)[:, self.keep]
@@ -362,16 +372,12 @@ class LevelNoiseCollapsed(Collapsed):
         full[:, self.sigma_index] = sigma
         return full
 
-    def _other(self, theta: np.ndarray) -> np.ndarray:
-        """``theta`` as the level's collapsed likelihood sees it (noise sd 1 inserted)."""
-        return np.delete(self.full2(theta, 0.0, 1.0), self.index, axis=1)
-
     def residuals2(self, theta: np.ndarray, data: Data) -> np.ndarray:
         return self.model.residuals2(self.full2(theta, 0.5 * (self.lo + self.hi), 1.0), data)
 
     def screen_stats(self, theta: np.ndarray, data: Data) -> np.ndarray:
         """``(sum g^2, sum e g, sum e^2)`` per hypothesis, (n, 3) (see :class:`LevelCollapsed`)."""
-        return self.level.screen_stats(self._other(theta), data)
+        return self.level.stats_of_full(self.full2(theta, 0.0, 1.0), data)
 
     def _shape(self, stats: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(sum g^2 with flat rows set to 1, mean of the level, S_min) and flat rows."""

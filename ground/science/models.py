@@ -28,6 +28,7 @@ Lengths are in cm, angles in degrees.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -239,12 +240,13 @@ class Model:
         return tuple(Parameter(n, SENSOR_UNITS[n], getattr(s, n).low, getattr(s, n).high)
                      for n in s.inferred)
 
-    @property
+    @functools.cached_property
     def params(self) -> tuple[Parameter, ...]:
-        """Every parameter: the shape's, then the inferred sensor parameters."""
+        """Every parameter: the shape's, then the inferred sensor parameters (built once per
+        model: nested sampling asks for them at every likelihood batch)."""
         return self.shape_params + self.sensor_params
 
-    @property
+    @functools.cached_property
     def shape_ndim(self) -> int:
         return len(self.shape_params)
 
