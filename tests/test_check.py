@@ -268,11 +268,11 @@ def test_an_inference_that_spends_its_call_budget_twice_neither_stops_nor_checks
     from ground.mission import loop
     from ground.science.sensor import SensorModel
 
-    monkeypatch.setattr(loop, "SENSOR_MAX_CALLS", 3000)  # a budget far too small
+    monkeypatch.setattr(loop, "SENSOR_MAX_CALLS", 500)  # a budget far too small
     scene = simulated_scene("circle", (12.0, 17.0, 5.0), Levels(), None, 1.5)
     res, steps, printed = _mission(scene, n_live=40, confirm_n_live=0, max_measurements=5,
                                    sensor=SensorModel.from_levels(Levels(), psf_fwhm=1.5))
-    assert "spent its budget of 3000 likelihood calls before converging: redone with 6000" \
+    assert "spent its budget of 500 likelihood calls before converging: redone with 1000" \
         in printed
     unjudged = [s for s in steps if "incomplete" in s.model_check["advice"]]
     assert len(unjudged) >= 2 and all(s.model_check["level"] == 0.0 for s in unjudged)

@@ -82,7 +82,10 @@ from ground.records import (
     PLAN_MAX_DEPTH,
     PLAN_MIN_BRANCH,
     PLAN_STOP_MARGIN,
+    SENSOR_DLOGZ,
+    SENSOR_LIVE_FRACTION,
     SENSOR_MAX_CALLS,
+    SENSOR_MIN_LIVE,
 )
 from ground.science import nested
 from ground.science.check import (
@@ -290,22 +293,28 @@ class MissionResult:
 def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int,
            n_live: int | None = None, observers: Sequence[Any] = ()) -> Any:
     """Nested sampling on ``data`` for step ``n`` (``purpose``'s stream, ``n_live`` or the
-    config's live points).  Under a sensor model a run has a likelihood-call budget
+    config's live points).  Under a sensor model the default is
+    :data:`~ground.records.SENSOR_LIVE_FRACTION` of the config's live points (at least
+    :data:`~ground.records.SENSOR_MIN_LIVE`, or all of them if fewer),
+    the run stops at :data:`~ground.records.SENSOR_DLOGZ`, and it has a likelihood-call budget
     (:data:`~ground.records.SENSOR_MAX_CALLS`, scaled with the live points); a run that
     spends it (``converged`` False: its posterior misses the region it had not reached yet) is
     redone once on its own stream (``purpose + PURPOSE_RETRY``) with twice the budget, and
     that run is returned, converged or not (the caller decides: ``inference_incomplete``)."""
-    live = n_live or config.n_live
     if model.sensor is None:
+        live = n_live or config.n_live
         return nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose))
+    live = n_live or max(min(SENSOR_MIN_LIVE, config.n_live),
+                         round(SENSOR_LIVE_FRACTION * config.n_live))
     budget = SENSOR_MAX_CALLS * live // config.n_live
     res = nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose),
-                            max_calls=budget)
+                            max_calls=budget, dlogz=SENSOR_DLOGZ)
     if not res.converged:
         _notify(observers, "on_progress", n, f"nested sampling spent its budget of {budget} "
                 f"likelihood calls before converging: redone with {2 * budget}")
         res = nested.run_nested(model, data, n_live=live, max_calls=2 * budget,
-                                rng=step_rng(config.seed, n, purpose + PURPOSE_RETRY))
+                                rng=step_rng(config.seed, n, purpose + PURPOSE_RETRY),
+                                dlogz=SENSOR_DLOGZ)
     return res
 
 
@@ -868,7 +877,9 @@ class Mission:
         # ---- inference on the readings so far
         t0, c0 = time.perf_counter(), time.process_time()
         while True:
-            res = _infer(model, data, config, n, PURPOSE_INFER, observers=self._observers)
+            # the last reading allowed: this posterior is the mission's, with all live points
+            last_live = config.n_live if n >= config.max_measurements else None
+            res = _infer(model, data, config, n, PURPOSE_INFER, last_live, self._observers)
             stats, tol, decision = _assess(model, res, config, n)
             confirmed = False
             near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
@@ -934,7 +945,7 @@ class Mission:
                 other = dataclasses.replace(config, prior=self._box).make_model(name)
                 _notify(self._observers, "on_progress", n, f"evidence of {name}")
                 r = _infer(other, data, config, n, PURPOSE_EVIDENCE + idx,
-                           config.confirm_n_live if confirmed else None)
+                           config.confirm_n_live if confirmed else config.n_live)
                 models[name] = _evidence(r)
                 runs[name] = (other, r)
         t3 = time.perf_counter()
