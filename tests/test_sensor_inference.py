@@ -18,6 +18,7 @@ import pytest
 from scipy.stats import chi2
 
 from ground.mission.sources import simulated_scene
+from ground.records import SENSOR_DLOGZ
 from ground.science.collapse import collapsed
 from ground.science.models import Data, Levels, make_model
 from ground.science.nested import run_nested, weighted_quantile
@@ -100,9 +101,23 @@ def _case(name: str):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(CASES))
 def test_evidence_with_a_sensor_model_is_calibrated_against_the_oracle(name: str) -> None:
+    _assert_calibrated(name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["footprint", "levels-and-noise"])
+def test_stopping_at_the_sensor_missions_dlogz_keeps_the_evidence_calibrated(name: str) -> None:
+    # a sensor mission's steps stop nested sampling at SENSOR_DLOGZ (0.5 nats) instead of 0.01:
+    # the live points left are counted as dead points, so ln Z and the posterior stay exact
+    _assert_calibrated(name, dlogz=SENSOR_DLOGZ)
+
+
+def _assert_calibrated(name: str, **kw: float) -> None:
+    """z-scores of ``N_RUNS`` runs (``kw`` to :func:`run_nested`) against the oracle: mean 0,
+    sd 1; the posterior means pooled over the runs within 0.15 oracle sds."""
     model, data, o = _case(name)
     assert o.log_z_err < 0.07 and o.outside_fraction < 1e-2
-    runs = [run_nested(model, data, n_live=N_LIVE, seed=1000 + s) for s in range(N_RUNS)]
+    runs = [run_nested(model, data, n_live=N_LIVE, seed=1000 + s, **kw) for s in range(N_RUNS)]
     err = np.array([r.log_z_err for r in runs])
     z = (np.array([r.log_z for r in runs]) - o.log_z) / err
     mean_tol, sd_lo, sd_hi = _z_bounds(N_RUNS)
