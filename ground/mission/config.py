@@ -69,7 +69,9 @@ class MissionConfig:
         name.
     max_measurements: stop after this many readings.
     seed: mission seed (non-negative int); step n uses ``default_rng([seed, n, purpose])``.
-    n_live: nested-sampling live points per inference.
+    n_live: nested-sampling live points per inference (under a sensor model a step's own
+        inference takes :data:`ground.records.SENSOR_LIVE_FRACTION` of them; its confirming
+        run, last step and compared models' evidences all of them).
     confirm_n_live: when a step's inference meets the stopping rule, it is redone with this many
         live points (its own random stream) and the mission stops only if that finer posterior
         meets the rule too; the finer posterior is the one reported, and the final evidences
