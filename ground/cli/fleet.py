@@ -93,7 +93,13 @@ def _open(args: argparse.Namespace, prog: str):  # noqa: ANN202 - a zenoh.Sessio
 
 def run_submit(args: argparse.Namespace) -> int:
     """``ii submit``: exit 0 (submitted; with --wait: converged), 1, 2 (usage), 3."""
-    from ground.remote.pool import FleetBook, Submission, fetch_records, submit_mission
+    from ground.remote.pool import (
+        TERMINAL,
+        FleetBook,
+        Submission,
+        fetch_records,
+        submit_mission,
+    )
 
     prog = "ii submit"
     try:  # every option, before any work
@@ -133,7 +139,7 @@ def run_submit(args: argparse.Namespace) -> int:
 
         def on_state(sample) -> None:  # noqa: ANN001
             book.on_sample(sample)
-            if book.state_of(mission_id) in ("done", "failed"):
+            if book.state_of(mission_id) in TERMINAL:
                 done.set()
 
         sub_state = session.declare_subscriber(keys(args.instrument).fleet_state(mission_id),
@@ -143,7 +149,7 @@ def run_submit(args: argparse.Namespace) -> int:
             while not done.wait(2.0):  # the subscriber, and now and then the replicas
                 fetch_records(session, book, timeout_s=1.0,
                               selector=keys(args.instrument).fleet_state(mission_id))
-                if book.state_of(mission_id) in ("done", "failed"):
+                if book.state_of(mission_id) in TERMINAL:
                     break
                 if time.monotonic() > deadline:
                     print(f"{prog}: {mission_id} still {book.state_of(mission_id)} after "

@@ -66,7 +66,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, ClassVar, Self, TextIO
 
 import zenoh
 
@@ -120,11 +120,31 @@ def _check(cond: bool, text: str) -> None:
         raise ValueError(f"fleet record: {text}")
 
 
+class _Record:
+    """A fleet record's JSON form: ``v``, ``kind`` (:attr:`KIND`) and the dataclass's fields,
+    every one required on reading."""
+
+    KIND: ClassVar[str]
+
+    def to_bytes(self) -> bytes:
+        return json.dumps({"v": RECORD_VERSION, "kind": self.KIND,
+                           **dataclasses.asdict(self)}).encode()  # type: ignore[call-overload]
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Self:
+        """Strict: ValueError naming the problem."""
+        d = _load(data, cls.KIND)
+        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        _check(set(d) == names, f"{cls.KIND} fields {sorted(d)} are not {sorted(names)}")
+        return cls(**d)
+
+
 @dataclass(frozen=True, kw_only=True)
-class Submission:
+class Submission(_Record):
     """A submitted mission: id, instrument, config (``MissionConfig.to_dict``), request nonce
     (32 hex digits), submission time (Unix s), arm motion and the submitter's name."""
 
+    KIND: ClassVar[str] = "submission"
     mission_id: str
     instrument: str
     config: dict[str, Any]
@@ -146,25 +166,15 @@ class Submission:
         """The mission's config (ValueError naming what cannot be rebuilt)."""
         return MissionConfig.from_dict({**self.config, "mission_id": self.mission_id})
 
-    def to_bytes(self) -> bytes:
-        return json.dumps({"v": RECORD_VERSION, "kind": "submission",
-                           **dataclasses.asdict(self)}).encode()
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> Submission:
-        """Strict: ValueError naming the problem."""
-        d = _load(data, "submission")
-        names = {f.name for f in dataclasses.fields(cls)}
-        _check(set(d) == names, f"submission fields {sorted(d)} are not {sorted(names)}")
-        return cls(**d)
 
 
 @dataclass(frozen=True, kw_only=True)
-class MissionState:
+class MissionState(_Record):
     """A mission's state: ``running`` (on ``worker``), ``done`` or ``failed``; ``readings``
     so far; ``updated`` (Unix s); ``converged`` (terminal states); ``takeover_at``: the
     reading count where ``worker`` took the mission over (None: it started it)."""
 
+    KIND: ClassVar[str] = "state"
     mission_id: str
     instrument: str
     state: str
@@ -179,17 +189,6 @@ class MissionState:
         _check(self.state in STATES[1:], f"state {self.state!r}")
         _check(isinstance(self.readings, int) and self.readings >= 0, "readings")
         validate_instrument(self.instrument)
-
-    def to_bytes(self) -> bytes:
-        return json.dumps({"v": RECORD_VERSION, "kind": "state",
-                           **dataclasses.asdict(self)}).encode()
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> MissionState:
-        d = _load(data, "state")
-        names = {f.name for f in dataclasses.fields(cls)}
-        _check(set(d) == names, f"state fields {sorted(d)} are not {sorted(names)}")
-        return cls(**d)
 
     def newer_than(self, other: MissionState | None) -> bool:
         """Replaces ``other``: a terminal state is never replaced by a non-terminal one."""
@@ -534,10 +533,7 @@ class PoolWorker:
         s = self.session
         self._entities = [s.declare_subscriber(FLEET_ALL, self.book.on_sample),
                           s.declare_queryable(FLEET_ALL, self.book.on_query)]
-        try:
-            fetch_records(s, self.book)
-        except Exception as exc:  # noqa: BLE001
-            log.warning("fetching the fleet's records failed: %s", exc)
+        self._refresh(timeout_s=3.0)
         self.say(f"pool worker ready ({len(self.book.missions)} mission(s) known)")
 
     def close(self) -> None:
@@ -682,11 +678,12 @@ class PoolWorker:
                 self._instruments.pop(sub.instrument, None)
                 self.finished.append(mid)
 
-    def _refresh(self, selector: str = FLEET_ALL) -> None:
-        """Ask the other replicas for the records on ``selector`` (records put while this
-        worker was cut off reached no subscriber of it)."""
+    def _refresh(self, selector: str = FLEET_ALL, *, timeout_s: float = 1.0) -> None:
+        """Ask the other replicas for the records on ``selector`` (at start, and for records
+        put while this worker was cut off, which reached no subscriber of it), waiting at most
+        ``timeout_s`` s."""
         try:
-            fetch_records(self.session, self.book, timeout_s=1.0, selector=selector)
+            fetch_records(self.session, self.book, timeout_s=timeout_s, selector=selector)
         except Exception as exc:  # noqa: BLE001
             log.warning("fetching the fleet's records failed: %s", exc)
 
