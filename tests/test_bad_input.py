@@ -85,6 +85,8 @@ CASES: list[tuple[list[str], str, int]] = [
     (["ground", "--inproc"], r"ii ground: unrecognized arguments: --inproc", 2),
     (["ground", "--edge-wait", "-1"], r"ii ground: --edge-wait must be >= 0 s, got -1$", 2),
     (["ground", "--retry", "0"], r"ii ground: --retry must be > 0 s, got 0$", 2),
+    (["ground", "--pool", "--stall", "0"], r"ii ground --pool: --stall must be > 0 s, got 0$",
+     2),
     (["ground", "--mission-id", "a b"], r"ii ground: --mission-id: 'a b' is not an id", 2),
     (["ground", "--stats", "."], r"ii ground: --stats: \. is a directory", 2),
     (["ground", "--log", "afile"],

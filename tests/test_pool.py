@@ -184,3 +184,94 @@ def test_submit_wait_follows_the_mission_and_no_worker_means_exit_1(tmp_path: Pa
         assert got.returncode == 0, got.stderr
         assert "mw done on solo" in got.stderr
         assert missions(endpoint)["mw"]["state"] == "done"
+
+
+def test_a_worker_whose_mission_stalls_releases_its_lease_and_another_finishes_it(
+        tmp_path: Path) -> None:
+    """The lease thread of a worker renews for as long as its process lives; a mission thread
+    that hangs (here: an observer of an embedding program that blocks at the 3rd reading)
+    would hold its instrument for ever.  After ``stall_s`` without a step, a reading or a wait
+    on the edge, the worker releases the lease; another worker takes the mission over from the
+    edge's journal and finishes it, every reading taken once; the stalled thread, let go, ends
+    without touching the mission's state."""
+    import io
+    import threading
+
+    import zenoh
+
+    from ground.remote.pool import PoolConfig, PoolWorker
+    from protocol.session import ZenohOptions, config_from_options
+
+    scene, seed = FLEET["alpha"]
+    ref = alone(tmp_path, scene, seed)
+    stall_s = 4.0
+    hang, hung = threading.Event(), threading.Event()
+
+    class Blocks:
+        def on_reading(self, n: int, measurement: object) -> None:
+            if n == 3:
+                hung.set()
+                hang.wait(300)
+
+    endpoint = free_endpoint()
+    with processes() as procs:
+        r = Proc("router", router_argv(endpoint))
+        procs.append(r)
+        r.wait_for("router ready")
+        e = Proc("edge-alpha", edge_argv(endpoint, tmp_path / "alpha.journal", instrument="alpha",
+                                         scene=scene, seed=seed,
+                                         extra=["--time-scale", "0.3", "--lease", str(LEASE_S)]))
+        procs.append(e)
+        e.wait_for("edge ready")
+        session = zenoh.open(config_from_options(ZenohOptions(
+            mode="client", connect=(endpoint,), connect_timeout_s=10.0)))
+        err = io.StringIO()
+        w1 = PoolWorker(session, PoolConfig(worker="w1", log_dir=tmp_path / "logs",
+                                            summary_dir=tmp_path / "sums", stall_s=stall_s),
+                        err=err, out=io.StringIO(), observers=[lambda sub: Blocks()])
+        stop = threading.Event()
+        serving = threading.Thread(target=w1.serve, args=(stop,), daemon=True)
+        try:
+            w1.start()
+            serving.start()
+            got = ii("submit", "--connect", endpoint, "--instrument", "alpha", "--mission-id",
+                     "m-alpha", "--seed", str(seed), "--scene", scene, *FAST, *TOL)
+            assert got.returncode == 0, got.stderr
+            assert hung.wait(120), err.getvalue()
+            t_hung = time.monotonic()
+            w2 = worker(endpoint, tmp_path, "w2")  # only now: w1 alone could take the mission
+            procs.append(w2)
+            w2.wait_for("pool worker ready", stream="err")
+            w2.wait_for("m-alpha: taking over at reading 3", timeout_s=60, stream="err")
+            took_s = time.monotonic() - t_hung
+            assert "stalled" in err.getvalue() and "lease released" in err.getvalue(), \
+                err.getvalue()
+            deadline = time.monotonic() + 300
+            while missions(endpoint).get("m-alpha", {}).get("state") not in ("done", "failed"):
+                assert time.monotonic() < deadline
+                time.sleep(1.0)
+            hang.set()  # the stalled thread goes on: it finds its source closed and leaves
+            deadline = time.monotonic() + 60
+            while w1.running:
+                assert time.monotonic() < deadline, "the stalled mission thread did not end"
+                time.sleep(0.2)
+            time.sleep(1.0)
+            row = missions(endpoint)["m-alpha"]
+        finally:
+            hang.set()
+            stop.set()
+            serving.join(10)
+            w1.close()
+            session.close()
+    print(f"\nstall: hung at reading 3 -> taken over by w2 after {took_s:.2f} s "
+          f"(stall {stall_s:g} s, lease {LEASE_S:g} s)")
+    assert row["state"] == "done" and row["converged"] and row["worker"] == "w2", row
+    assert row["takeover_at"] == 3, row
+    got = json.loads((tmp_path / "sums" / "m-alpha.json").read_text())
+    assert [m["value"] for m in got["measurements"]] == pytest.approx(
+        [m["value"] for m in ref["measurements"]], abs=1e-9)
+    exactly_once(tmp_path / "alpha.journal", tmp_path / "logs" / "m-alpha.w2.mcap", "m-alpha",
+                 expected=ref["n_measurements"])
+    # the lease went at the first renewal after stall_s (a third of the lease later at most),
+    # then w2's next look at the queue and its lease query
+    assert took_s <= stall_s + LEASE_S + 5.0

@@ -29,6 +29,7 @@ from ground.cli.mission import add_mission_arguments, make_config, make_scene, o
 from ground.mission.config import MissionConfig
 from ground.records import EDGE_WAIT_S
 from ground.remote.ground import MOTIONS, GroundRuntimeConfig, per_instrument, run_ground
+from ground.remote.pool import SPREAD_S, STALL_S
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
 
@@ -93,9 +94,13 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
                         "(reloaded on restart)")
     q.add_argument("--max-missions", type=int, default=8, metavar="N",
                    help="with --pool: missions run at once (default 8)")
-    q.add_argument("--spread", type=float, default=1.0, metavar="S",
+    q.add_argument("--spread", type=float, default=SPREAD_S, metavar="S",
                    help="with --pool: a worker running k missions waits k x S before taking "
-                        "another (default 1)")
+                        f"another (default {SPREAD_S:g})")
+    q.add_argument("--stall", type=float, default=STALL_S, metavar="S",
+                   help="with --pool: a mission that shows no sign of work for S seconds (no "
+                        "step, reading or wait on its edge) is stalled: release its lease so "
+                        f"another worker takes it over (default {STALL_S:g})")
 
 
 def instruments(args: argparse.Namespace) -> tuple[str, ...]:
@@ -146,6 +151,7 @@ def run_pool_worker(args: argparse.Namespace) -> int:
         config = PoolConfig(
             log_dir=None if args.no_log else Path(args.log_dir), summary_dir=args.summary_dir,
             state_dir=args.state_dir, max_missions=args.max_missions, spread_s=args.spread,
+            stall_s=args.stall,
             retry_s=runtime.retry_s, reading_timeout_s=runtime.reading_timeout_s,
             edge_wait_s=runtime.edge_wait_s, zenoh=runtime.zenoh, prog=prog, **kw)
         for d in (config.summary_dir, config.log_dir, config.state_dir):

@@ -64,6 +64,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Self, TextIO
@@ -113,6 +114,10 @@ MAX_RECORD_BYTES = 1 << 20
 RESYNC_S = 10.0
 """A worker asks the other replicas for every record this often (s): anti-entropy for records
 put while it was cut off."""
+STALL_S = 300.0
+"""Default (s): a mission whose thread showed no sign of work for this long (no step, reading
+or long-work notice, and no wait on the edge) is stalled; its worker releases the lease and
+leaves the mission to another worker, since its lease thread would otherwise renew it for ever."""
 
 
 def _check(cond: bool, text: str) -> None:
@@ -346,14 +351,19 @@ def request_lease(session: zenoh.Session, instrument: str, mission: str, sender:
 
 class LeaseHolder:
     """Renews a held lease every third of its time; calls ``on_lost`` once when the edge gives
-    it to another ground or when no renewal succeeded for :data:`FENCE_FRACTION` of it."""
+    it to another ground, when no renewal succeeded for :data:`FENCE_FRACTION` of it, or when
+    ``progress_at()`` (monotonic s of the mission's last sign of work) is more than ``stall_s``
+    s old: then it releases the lease first, so another worker takes the mission at once."""
 
     def __init__(self, session: zenoh.Session, sub: Submission, sender: str, lease: Lease,
-                 on_lost: Any, *, asked_at: float | None = None) -> None:
+                 on_lost: Any, *, asked_at: float | None = None,
+                 progress_at: Callable[[], float] | None = None,
+                 stall_s: float = STALL_S) -> None:
         self.session, self.sub, self.sender = session, sub, sender
         self.lease_s = max(0.3, lease.lease_s)
         self.on_lost = on_lost
         self.lost = False
+        self.progress_at, self.stall_s = progress_at, stall_s
         # when the request that got the lease was sent (monotonic s): the edge's lease runs
         # from its arrival, later, so fencing from here stops this worker first
         self._last_ok = time.monotonic() if asked_at is None else asked_at
@@ -384,6 +394,13 @@ class LeaseHolder:
             sent = time.monotonic()
             if sent >= fence_at:
                 self._lose(f"no lease renewal for {sent - self._last_ok:.1f} s")
+                return
+            idle = 0.0 if self.progress_at is None else sent - self.progress_at()
+            if idle > self.stall_s:
+                request_lease(self.session, self.sub.instrument, self.sub.mission_id,
+                              self.sender, release=True, sequencer=self._seq)
+                self._lose(f"the mission showed no sign of work for {idle:.1f} s (stalled; "
+                           f"--stall {self.stall_s:g}): lease released")
                 return
             lease = request_lease(self.session, self.sub.instrument, self.sub.mission_id,
                                   self.sender, timeout_s=max(0.05, min(period, fence_at - sent)),
@@ -437,7 +454,8 @@ class PoolConfig:
     worker: its name (``ground/pool/<worker>`` is its sender, the edge's lease holder).
     log_dir: MCAP logs, ``<mission>.<worker>.mcap`` (None: no log).  summary_dir: summaries,
     ``<mission>.json`` (None: none).  state_dir: the replica of the fleet's records on disk.
-    max_missions: missions at once.  spread_s, tick_s: see :data:`SPREAD_S`, :data:`TICK_S`.
+    max_missions: missions at once.  spread_s, tick_s, stall_s: see :data:`SPREAD_S`,
+    :data:`TICK_S`, :data:`STALL_S`.
     retry_s, reading_timeout_s, edge_wait_s: as for ``ii ground``.  zenoh: session options.
     """
 
@@ -449,6 +467,7 @@ class PoolConfig:
     max_missions: int = 8
     spread_s: float = SPREAD_S
     tick_s: float = TICK_S
+    stall_s: float = STALL_S
     retry_s: float = 2.0
     reading_timeout_s: float = 600.0
     edge_wait_s: float = EDGE_WAIT_S
@@ -460,9 +479,10 @@ class PoolConfig:
             raise ValueError(f"--worker: {self.worker[:80]!r} is not a valid name")
         if self.max_missions < 1:
             raise ValueError(f"--max-missions must be >= 1, got {self.max_missions}")
-        for name in ("spread_s", "tick_s", "retry_s", "reading_timeout_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be > 0 s, got {getattr(self, name)}")
+        for name in ("spread_s", "tick_s", "stall_s", "retry_s", "reading_timeout_s"):
+            if not getattr(self, name) > 0:  # named as the option of ii ground --pool
+                raise ValueError(f"--{name[:-2].replace('_', '-')} must be > 0 s, got "
+                                 f"{getattr(self, name):g}")
 
     @property
     def sender(self) -> str:
@@ -471,15 +491,30 @@ class PoolConfig:
 
 class _StateObserver:
     """Puts the mission's ``running`` state (reading count) at every reading; prints the first
-    new reading after a takeover."""
+    new reading after a takeover; keeps the time of the mission's last sign of work
+    (:meth:`progress_at`, monotonic s: a step, a reading, a long-work notice, or its reading
+    source waiting on the edge)."""
 
     def __init__(self, worker: PoolWorker, sub: Submission, takeover_at: int | None,
                  t_granted: float) -> None:
         self.worker, self.sub, self.takeover_at = worker, sub, takeover_at
         self.t_granted = t_granted
         self.n = 0
+        self.beat = t_granted
+        self.mission: _Mission | None = None
+
+    def progress_at(self) -> float:
+        src = None if self.mission is None else self.mission.source
+        return max(self.beat, 0.0 if src is None else src.busy_at)
+
+    def on_step(self, step: Any) -> None:
+        self.beat = time.monotonic()
+
+    def on_progress(self, n: int, text: str) -> None:
+        self.beat = time.monotonic()
 
     def on_reading(self, n: int, measurement: Any) -> None:
+        self.beat = time.monotonic()
         self.n = n
         if self.takeover_at is not None and n == self.takeover_at + 1:
             self.worker.say(f"{self.sub.mission_id}: first new reading after the takeover "
@@ -489,12 +524,19 @@ class _StateObserver:
 
 
 class PoolWorker:
-    """One pool worker on an open Zenoh ``session`` (see the module docstring)."""
+    """One pool worker on an open Zenoh ``session`` (see the module docstring).
+
+    ``observers``: for an embedding program, callables that make one more observer
+    (:class:`ground.mission.loop.MissionObserver`) for each mission this worker runs, given its
+    :class:`Submission` (called in the mission's thread; an observer that blocks stalls the
+    mission, which the worker then leaves to another after ``stall_s``)."""
 
     def __init__(self, session: zenoh.Session, config: PoolConfig, *,
-                 err: TextIO | None = None, out: TextIO | None = None) -> None:
+                 err: TextIO | None = None, out: TextIO | None = None,
+                 observers: Sequence[Callable[[Submission], Any]] = ()) -> None:
         self.session = session
         self.config = config
+        self.observers = tuple(observers)
         self.err = err or sys.stderr
         self.out = out or sys.stdout
         self.book = FleetBook(config.state_dir)
@@ -613,13 +655,16 @@ class PoolWorker:
                 if m is not None and m.source is not None:
                     m.source.close()
 
+            state = _StateObserver(self, sub, None, t_granted)
             holder = LeaseHolder(self.session, sub, self.config.sender, lease, lost,
-                                 asked_at=asked_at)
+                                 asked_at=asked_at, progress_at=state.progress_at,
+                                 stall_s=self.config.stall_s)
             config = sub.mission_config()
             prior = [dataclasses.replace(reading_measurement(r), requested_x=r.target_x,
                                          requested_y=r.target_y)
                      for r in journal_readings(self.session, sub)]
             takeover_at = len(prior) if prior else None
+            state.takeover_at = takeover_at
             if takeover_at is not None:
                 self.say(f"{mid}: taking over at reading {takeover_at} (from the edge's "
                          f"journal, {time.monotonic() - t_granted:.2f} s after the grant)")
@@ -641,6 +686,7 @@ class PoolWorker:
                          _LinePrefixer(self.err, f"[{mid}] "), nonce=sub.nonce,
                          sender=c.sender, takeover=prior, fast_replay=True,
                          context={"pool_worker": c.worker, "takeover_at": takeover_at})
+            state.mission = m
             with self._lock:
                 self._missions[mid] = m
             _prepare(m, self.session)
@@ -648,7 +694,8 @@ class PoolWorker:
             if m.writer is not None and takeover_at is not None:
                 m.writer.log_event("takeover", at_reading=takeover_at, worker=c.worker,
                                    instrument=sub.instrument)
-            m.opened.observers.append(_StateObserver(self, sub, takeover_at, t_granted))
+            m.opened.observers.append(state)
+            m.opened.observers.extend(make(sub) for make in self.observers)
             _run_one(m)
             if holder.lost or self.closing:
                 return  # another worker holds (or will hold) the mission: not ours to end

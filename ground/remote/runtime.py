@@ -302,6 +302,9 @@ class ZenohReadingSource:
         or the catch-up query's round trip, s (None until measured)."""
         self.edge_alive = False
         self.last_status: Status | None = None
+        self.busy_at = time.monotonic()
+        """When this source last waited on the edge for its caller (monotonic s): a mission
+        thread blocked here is waiting, not stalled (:data:`ground.remote.pool.STALL_S`)."""
         self._cv = threading.Condition()
         self._pending: tuple[str, float, float] | None = None
         self._answer: Reading | Rejection | None = None
@@ -452,7 +455,8 @@ class ZenohReadingSource:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                self._cv.wait(left)
+                self._cv.wait(min(left, 0.5))
+                self.busy_at = time.monotonic()
             pub = self._pubs.get(self.keys.cmd_measure)
             querier = self._querier
         while pub is not None and not self._closed:
@@ -525,6 +529,7 @@ class ZenohReadingSource:
                         if left <= 0:
                             break
                         self._cv.wait(min(left, 0.5))
+                        self.busy_at = time.monotonic()
                     answer = self._answer
                     closed = self._closed
                     confirm, self._confirm = self._confirm, False
@@ -755,6 +760,7 @@ class ZenohReadingSource:
                 break
             with self._cv:
                 self._cv.wait(max(0.0, min(0.5, next_send - time.monotonic())))
+            self.busy_at = time.monotonic()
         out: list[tuple[int, Measurement]] = []
         t_now = time.monotonic()
         with self._cv:
