@@ -69,3 +69,39 @@ def test_the_queue_offers_the_oldest_unfinished_mission_of_each_instrument(tmp_p
     assert set(again.missions) == {"m1", "m2", "m3"} and again.state_of("m1") == "done"
     rows = {r["mission_id"]: r for r in mission_rows(again)}
     assert rows["m2"]["state"] == "queued" and rows["m1"]["readings"] == 9
+
+
+def test_a_standby_asks_for_a_held_lease_only_once_its_holder_has_gone_quiet(
+        tmp_path: Path) -> None:
+    """A worker that learned the edge's lease time (from a refusal) does not ask for the lease
+    of a mission whose holder put a new ``running`` state less than 2/3 of it ago; its own
+    states, terminal ones and those reloaded from disk are no sign of a live holder."""
+    import time
+
+    from ground.remote.pool import HEARD_FRACTION, PoolConfig, PoolWorker
+
+    w = PoolWorker(None, PoolConfig(worker="w2", state_dir=tmp_path))  # type: ignore[arg-type]
+    k = keys("a").fleet_state("m1")
+    w.book.add(keys("a").fleet_mission("m1"), sub("m1").to_bytes())
+    w.book.add(k, state("m1", "running", 3, 101.0).to_bytes())
+    assert not w.holder_heard("m1", time.monotonic())  # the lease time is not known yet
+    lease_s = 0.3
+    w._lease_s["m1"] = lease_s
+    assert w.holder_heard("m1", time.monotonic())
+    assert not w.holder_heard("m1", time.monotonic() + HEARD_FRACTION * lease_s + 0.01)
+    time.sleep(HEARD_FRACTION * lease_s + 0.05)
+    assert not w.holder_heard("m1", time.monotonic())
+    w.book.add(k, state("m1", "running", 3, 101.0).to_bytes())  # the same record: no news
+    assert not w.holder_heard("m1", time.monotonic())
+    w.book.add(k, state("m1", "running", 4, 102.0).to_bytes())
+    assert w.holder_heard("m1", time.monotonic())
+    # reloaded from the state directory: old news
+    again = PoolWorker(None, PoolConfig(worker="w3", state_dir=tmp_path))  # type: ignore[arg-type]
+    again._lease_s["m1"] = lease_s
+    assert again.book.state_of("m1") == "running" and not again.holder_heard("m1", time.monotonic())
+    own = MissionState(mission_id="m1", instrument="a", state="running", worker="w2",
+                       readings=5, updated=103.0)
+    w.book.add(k, own.to_bytes())
+    assert not w.holder_heard("m1", time.monotonic())
+    w.book.add(k, state("m1", "done", 9, 104.0).to_bytes())
+    assert not w.holder_heard("m1", time.monotonic())

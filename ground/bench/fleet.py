@@ -168,6 +168,7 @@ def run_fleet(config: FleetBenchConfig, run_dir: Path) -> dict[str, Any]:
         "worker_cpu_s": cpu,
         "cpu_per_reading_s": sum(cpu.values()) / max(1, readings),
         "missions_per_worker": per_worker,
+        "lease_queries": lease_queries(run_dir, names, {m: r["worker"] for m, r in rows.items()}),
     }
     if config.compare:
         same = 0
@@ -187,6 +188,34 @@ def run_fleet(config: FleetBenchConfig, run_dir: Path) -> dict[str, Any]:
         out["missions_equal_to_alone"] = same
         out["missions_differing"] = differ
     return out
+
+
+def lease_queries(run_dir: Path, names: list[str], holders: dict[str, str]) -> dict[str, int]:
+    """Lease requests the edges received (their protocol logs ``<i>.journal.mcap``): ``total``,
+    and ``standby``: those for a mission from a worker other than the one that ran it
+    (``holders``: mission id -> worker name; a mission taken over counts both as holders)."""
+    from mcap.reader import make_reader
+
+    from protocol.messages import LeaseRequest, decode
+
+    total = standby = 0
+    for name in names:
+        path = run_dir / f"{name}.journal.mcap"
+        if not path.exists():
+            continue
+        with path.open("rb") as f:
+            for _schema, channel, message in make_reader(f).iter_messages():
+                if not channel.topic.endswith("/query/lease") or "/received/" not in channel.topic:
+                    continue
+                try:
+                    req = decode(message.data, LeaseRequest)
+                except Exception:  # noqa: BLE001 - a refused request is not a lease query
+                    continue
+                total += 1
+                holder = holders.get(req.mission or "")
+                if holder is not None and req.sender != f"ground/pool/{holder}":
+                    standby += 1
+    return {"total": total, "standby": standby}
 
 
 def _points(summary: dict[str, Any]) -> list[tuple[float, float, float]]:
@@ -311,6 +340,9 @@ def format_figures(f: dict[str, Any]) -> str:
         f"  CPU per reading      {1000 * f['cpu_per_reading_s']:.0f} ms (workers' user+system "
         "CPU / readings)",
         f"  missions per worker  {f['missions_per_worker']}",
+        f"  lease queries        {f['lease_queries']['total']} at the edges, "
+        f"{f['lease_queries']['standby']} of them by workers not running the mission "
+        f"({f['lease_queries']['standby'] / max(1, f['readings']):.2f} per reading)",
     ]
     if "missions_equal_to_alone" in f:
         lines.append(f"  equal to --inproc    {f['missions_equal_to_alone']}/{f['instruments']}"

@@ -110,6 +110,11 @@ TICK_S = 0.25
 """Default seconds between a worker's looks at the queue."""
 FENCE_FRACTION = 0.8
 """A holder that renewed no lease for this fraction of the lease time stops commanding."""
+HEARD_FRACTION = 2 / 3
+"""A standby worker does not ask for a held lease within this fraction of the lease time after
+a new ``running`` state of its holder came: a live holder renews every third of the lease time
+(and its commands renew it), so the lease cannot have expired before then; the query would only
+be refused.  This removes the standbys' W-fold lease queries while missions run."""
 MAX_RECORD_BYTES = 1 << 20
 RESYNC_S = 10.0
 """A worker asks the other replicas for every record this often (s): anti-entropy for records
@@ -227,6 +232,7 @@ class FleetBook:
         self._lock = threading.Lock()
         self.missions: dict[str, Submission] = {}
         self.states: dict[str, MissionState] = {}
+        self.heard: dict[str, float] = {}  # mission -> when its newest running state came (s)
         self.rejected = 0
         if state_dir is not None:
             state_dir.mkdir(parents=True, exist_ok=True)
@@ -255,6 +261,8 @@ class FleetBook:
                 if not st.newer_than(self.states.get(mission)):
                     return False
                 self.states[mission] = st
+                if st.state == "running" and persist:
+                    self.heard[mission] = time.monotonic()
         if persist and self.state_dir is not None:
             tmp = self.state_dir / (key.replace("/", "~") + ".tmp")
             tmp.write_bytes(payload)
@@ -544,6 +552,7 @@ class PoolWorker:
         self._instruments: dict[str, str] = {}  # instrument -> mission run here
         self._eligible: dict[str, float] = {}
         self._next_try: dict[str, float] = {}
+        self._lease_s: dict[str, float] = {}  # mission -> its edge's lease time (a refusal's)
         self._lock = threading.Lock()
         self._entities: list[Any] = []
         self._missions: dict[str, _Mission] = {}
@@ -618,12 +627,16 @@ class PoolWorker:
                 continue
             if now < self._next_try.get(mid, 0.0):
                 continue
+            if self.holder_heard(mid, now):
+                continue
             asked_at = time.monotonic()
             lease = request_lease(self.session, sub.instrument, mid, self.config.sender)
             if lease is None or not lease.granted:
                 # held by another: it cannot pass before its expiry (unless released, when
                 # the mission's state turns terminal or a next mission waits), so ask again then
                 wait = 2.0 if lease is None else max(self.config.tick_s, lease.ttl_s)
+                if lease is not None:
+                    self._lease_s[mid] = lease.lease_s
                 if lease is not None and not lease.holder:
                     # free, yet refused (the mission ended, e.g. while this worker was cut
                     # off and its replica missed the end): ask the other replicas
@@ -635,6 +648,16 @@ class PoolWorker:
             self._launch(sub, lease, asked_at)
             load += 1
             busy.add(sub.instrument)
+
+    def holder_heard(self, mission: str, now: float) -> bool:
+        """True while another worker's ``running`` state of ``mission`` came less than
+        :data:`HEARD_FRACTION` of the edge's lease time ago (known from a refusal)."""
+        lease_s = self._lease_s.get(mission)
+        with self.book._lock:
+            st, heard = self.book.states.get(mission), self.book.heard.get(mission)
+        return (lease_s is not None and st is not None and heard is not None
+                and st.state == "running" and st.worker != self.config.worker
+                and now - heard < HEARD_FRACTION * lease_s)
 
     def _launch(self, sub: Submission, lease: Lease, asked_at: float) -> None:
         t = threading.Thread(target=self._run, args=(sub, lease, asked_at), daemon=True,
