@@ -37,6 +37,22 @@ def _ii(link, host: str, *argv: str) -> subprocess.CompletedProcess:  # noqa: AN
     return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
+def _lease_requests(protocol_log: Path) -> list[tuple[str, float, float]]:
+    """(sender, sent, received) of every lease request the edge's protocol log holds (Unix s:
+    the request's own time stamp and the log time of its arrival)."""
+    from mcap.reader import make_reader
+
+    from protocol.messages import LeaseRequest, decode
+
+    out = []
+    with protocol_log.open("rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if "/received/" in channel.topic and channel.topic.endswith("/query/lease"):
+                req = decode(message.data, LeaseRequest)
+                out.append((req.sender, req.time, message.log_time / 1e9))
+    return out
+
+
 def test_a_cut_off_worker_keeps_no_lease_and_its_late_requests_take_no_reading(
         tmp_path: Path) -> None:
     from edge.journal import read_records
@@ -67,8 +83,10 @@ def test_a_cut_off_worker_keeps_no_lease_and_its_late_requests_take_no_reading(
         far.wait_for("part: .*lease", timeout_s=30, stream="err")  # it fenced itself
         fenced_s = time.monotonic() - t_cut
         near.wait_for("part: taking over at reading", timeout_s=60, stream="err")
-        time.sleep(2 * LEASE_S)
-        link.restore()  # the far worker's late requests, if any, reach the edge now
+        # restore within Zenoh's transport lease (10 s), so the far worker's session survives
+        # and TCP delivers what it sent into the cut: late requests, after near's grant
+        link.restore()
+        t_restore = time.time()
         near.wait_for("part: done after", timeout_s=240, stream="err")
         time.sleep(1.0)
         records = read_records(journal)
@@ -85,7 +103,17 @@ def test_a_cut_off_worker_keeps_no_lease_and_its_late_requests_take_no_reading(
     assert all(g["holder"] != "ground/pool/far" for g in grants[1:])
     refused = [r for r in records if r["t"] == "lease_refused"]
     assert all(r["sender"] == "ground/pool/far" for r in refused)
-    print(f"late requests of the cut-off worker refused and journaled: {len(refused)}")
+    # the far worker's lease requests sent into the cut (before the link came back) that the
+    # edge received only after it had granted the lease to near: late, and refused
+    near_granted = grants[1]["time"]
+    late = [(sent, got) for sender, sent, got in _lease_requests(journal.with_name(
+        journal.name + ".mcap")) if sender == "ground/pool/far" and sent < t_restore
+        and got > near_granted]
+    worst = max((g - s for s, g in late), default=0.0)
+    print(f"late requests of the cut-off worker: {len(late)} lease request(s) sent into the "
+          f"cut reached the edge after near's grant (up to {worst:.1f} s late), refused; "
+          f"{len(refused)} command(s) refused and journaled")
+    assert late or refused, "no late request of the cut-off worker reached the edge"
     ids = exactly_once(journal, tmp_path / "logs" / "part.near.mcap", "part")
     summary = json.loads((tmp_path / "sums" / "part.json").read_text())
     assert summary["converged"] and summary["n_measurements"] == len(ids)
