@@ -93,22 +93,26 @@ inferred sensor parameters): a posterior whose mass lies on a thin curved shell 
 a few white readings, seen with a sharp footprint) can cost ellipsoid bounds 1e-5 acceptance;
 the run then stops early (``NestedResult.converged`` False) instead of taking minutes."""
 SENSOR_LIVE_FRACTION = 0.25
-"""Under a sensor model (a footprint or inferred sensor parameters) a step's inference runs
+"""Under a sensor model that infers sensor parameters (levels, noise or footprint) a step's
+inference runs
 nested sampling with this fraction of ``n_live`` live points (at least
 :data:`SENSOR_MIN_LIVE`, or ``n_live`` if that is fewer): its posterior only
 chooses the next reading, and a step that may stop is decided by the confirming run
 (:data:`CONFIRM_N_LIVE`); the last step allowed (``max_measurements``) and the compared models'
-evidences keep ``n_live``.  The point sensor with known levels (the plateau path) is not
-affected."""
+evidences keep ``n_live``.  A known sensor (the point sensor with known levels, the plateau
+path, and a known footprint) is not affected: on 20 known-footprint scenes (``ii bench
+measurements --family footprint --strategies known --scenes 20``) a quarter of the live points
+took a median of 12.5 readings against 11, and covered the truth in 19 of 20 against 20."""
 SENSOR_MIN_LIVE = 50
 """The fewest live points :data:`SENSOR_LIVE_FRACTION` leaves a step's inference (the sampler's
 cluster bounds need ``2 ndim + 2`` points per cluster: 12 for the calibrating circle's 5)."""
 SENSOR_DLOGZ = 0.5
-"""Nested sampling under a sensor model stops when the live points could add at most this many
-nats to ``ln Z`` (Skilling's rule; the plateau path keeps ``run_nested``'s 0.01).  The live points
-left at the stop are then counted as dead points, so ``ln Z`` and the posterior keep them; on
-recorded 20-reading calibrating data sets (scenes 0 and 2, seeds 1-3) ``ln Z`` moved by at most
-0.002 nats against 0.01 and the likelihood calls fell 9-20 %."""
+"""Nested sampling under a sensor model that infers sensor parameters stops when the live points
+could add at most this many nats to ``ln Z`` (Skilling's rule; a known sensor and the plateau
+path keep ``run_nested``'s 0.01).  The live points left at the stop are then counted as dead
+points, so ``ln Z`` and the posterior keep them; on recorded 20-reading calibrating data sets
+(scenes 0 and 2, seeds 1-3) ``ln Z`` moved by at most 0.002 nats against 0.01 and the likelihood
+calls fell 9-20 %."""
 CONFIRM_N_LIVE = 4 * N_LIVE
 """Live points of the finer run that confirms a stop (0: no confirmation)."""
 CONFIRM_MARGIN = 1.1

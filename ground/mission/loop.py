@@ -299,10 +299,12 @@ class MissionResult:
 def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int,
            n_live: int | None = None, observers: Sequence[Any] = ()) -> Any:
     """Nested sampling on ``data`` for step ``n`` (``purpose``'s stream, ``n_live`` or the
-    config's live points).  Under a sensor model the default is
+    config's live points).  Under a sensor model that infers sensor parameters the default is
     :data:`~ground.records.SENSOR_LIVE_FRACTION` of the config's live points (at least
-    :data:`~ground.records.SENSOR_MIN_LIVE`, or all of them if fewer),
-    the run stops at :data:`~ground.records.SENSOR_DLOGZ`, and it has a likelihood-call budget
+    :data:`~ground.records.SENSOR_MIN_LIVE`, or all of them if fewer) and the run stops at
+    :data:`~ground.records.SENSOR_DLOGZ` (a known sensor keeps them: with fewer, the
+    known-footprint missions took more readings).  Under any sensor model a run has a
+    likelihood-call budget
     (:data:`~ground.records.SENSOR_MAX_CALLS`, scaled with the live points); a run that
     spends it (``converged`` False: its posterior misses the region it had not reached yet) is
     redone once on its own stream (``purpose + PURPOSE_RETRY``) with twice the budget, and
@@ -310,17 +312,20 @@ def _infer(model: Model, data: Data, config: MissionConfig, n: int, purpose: int
     if model.sensor is None:
         live = n_live or config.n_live
         return nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose))
-    live = n_live or max(min(SENSOR_MIN_LIVE, config.n_live),
-                         round(SENSOR_LIVE_FRACTION * config.n_live))
+    if model.sensor.inferred:
+        live = n_live or max(min(SENSOR_MIN_LIVE, config.n_live),
+                             round(SENSOR_LIVE_FRACTION * config.n_live))
+        stop = {"dlogz": SENSOR_DLOGZ}
+    else:
+        live, stop = n_live or config.n_live, {}
     budget = SENSOR_MAX_CALLS * live // config.n_live
     res = nested.run_nested(model, data, n_live=live, rng=step_rng(config.seed, n, purpose),
-                            max_calls=budget, dlogz=SENSOR_DLOGZ)
+                            max_calls=budget, **stop)
     if not res.converged:
         _notify(observers, "on_progress", n, f"nested sampling spent its budget of {budget} "
                 f"likelihood calls before converging: redone with {2 * budget}")
         res = nested.run_nested(model, data, n_live=live, max_calls=2 * budget,
-                                rng=step_rng(config.seed, n, purpose + PURPOSE_RETRY),
-                                dlogz=SENSOR_DLOGZ)
+                                rng=step_rng(config.seed, n, purpose + PURPOSE_RETRY), **stop)
     return res
 
 
