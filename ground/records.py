@@ -513,7 +513,8 @@ class StepRecord(TypedDict):
     scoring_source: str
     scoring_size: int
     #: Inquiry criterion used (``entropy``, ``variance``, ``discriminate`` or ``information``:
-    #: mutual information under a sensor model with a footprint or inferred parameters).
+    #: mutual information under a sensor model with a footprint or inferred parameters;
+    #: ``calibrate-first``: a calibration patch read before the field).
     criterion: str
     #: The chosen point is a calibration patch (logs before issue 12 have no such field).
     calibration: NotRequired[bool]

@@ -542,3 +542,43 @@ def test_the_hybrid_sensor_criterion_chooses_by_the_shapes_variance_once_the_sha
     assert choose(hybrid, outside).criterion == "information"
     with pytest.raises(ValueError, match="sensor_criterion"):
         InquiryConfig(sensor_criterion="variance")
+
+
+def test_calibrate_first_reads_each_patch_once_before_the_field_then_lets_the_score_choose(
+) -> None:
+    """``calibrate_first``: with no reading yet the white patch is chosen although a field point
+    scores more, then the black one; once both are read (or a field reading is taken) the
+    choice is the best score again, and a model that infers no level is never sent to a
+    patch."""
+    from ground.science.inquiry import choose_point_information
+    from ground.science.models import make_model
+    from ground.science.sensor import Patch, SensorModel
+
+    model, theta, w = _calibrating_posterior(400, 6)
+    scoring = ScoringSet(theta, w, "dead points")
+    patches = (Patch(5.0, -10.0, "white"), Patch(15.0, -10.0, "black"))
+    first = InquiryConfig(spacing_cm=2.0, refine_levels=1, calibrate_first=True)
+
+    def choose(config: InquiryConfig, data: Data, m=model):
+        return choose_point_information(m, scoring, np.random.default_rng(1), config,
+                                        data=data, patches=patches)
+
+    d0 = choose(first, Data.empty())
+    assert d0.chosen_patch == patches[0] and d0.criterion == "calibrate-first"
+    assert d0.score[d0.index] < d0.score.max()  # the greedy score would read the field
+    white = Data(np.array([5.0]), np.array([-10.0]), np.array([0.8]), np.array([1.0]))
+    assert choose(first, white).chosen_patch == patches[1]
+    both = Data(np.array([5.0, 15.0]), np.array([-10.0, -10.0]), np.array([0.8, 0.2]),
+                np.array([1.0, 0.0]))
+    field = Data(np.array([10.0]), np.array([15.0]), np.array([0.8]))
+    for data in (both, field):
+        d = choose(first, data)
+        plain = choose(InquiryConfig(spacing_cm=2.0, refine_levels=1), data)
+        assert d.index == plain.index == int(np.argmax(d.score))
+        assert d.criterion == "information"
+    known = make_model("circle", sensor=SensorModel.from_levels(model.levels, psf_fwhm=1.0))
+    kt = theta[:, :3]
+    d = choose_point_information(known, ScoringSet(kt, w, "dead points"),
+                                 np.random.default_rng(1), first, data=Data.empty(),
+                                 patches=patches)
+    assert d.chosen_patch is None

@@ -57,7 +57,9 @@ sigma 0.1, no footprint) runs beside the others:
   point sensor's own case, whose compute per step is the goals' baseline when it runs (else
   the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); and
   ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the expected
-  reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``);
+  reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``); and
+  ``calibrate-first``: ``calibrate`` reading each calibration patch once before the field
+  (``InquiryConfig(calibrate_first=True)``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -122,7 +124,8 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "prior": STRATEGIES,
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
-    "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var"),
+    "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var",
+                  "calibrate-first"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -474,7 +477,7 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     elif ground == "inferred":
         sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
                                      psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    elif ground in ("calibrate", "calibrate-shape", "calibrate-var"):
+    elif ground in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first"):
         sensor = SensorModel.calibrating()
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
@@ -482,7 +485,7 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
     inquiry = InquiryConfig(information_target="shape" if ground == "calibrate-shape" else "all",
                             sensor_criterion="hybrid" if ground == "calibrate-var"
-                            else "information")
+                            else "information", calibrate_first=ground == "calibrate-first")
     return MissionConfig(model=config.model, levels=truth_levels,
                          tolerance_cm=config.tolerance_cm,
                          max_measurements=config.max_measurements, seed=seed,
@@ -690,7 +693,7 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
               f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)}  "
               f"{reasons}; {per}")
-    for g in ("calibrate", "calibrate-shape", "calibrate-var"):
+    for g in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first"):
         if g in results:
             print(f"\nissue 12's goals, ground {g}:")
             base = results.get("paper") or results.get("point")

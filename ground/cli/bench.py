@@ -81,7 +81,8 @@ def add_measurements_arguments(p: argparse.ArgumentParser) -> None:
                         "and noise: footprint (FWHM 1-2.5 cm; grounds known, inferred, point), "
                         "levels (unknown levels, noise and footprint; calibrate, point), "
                         "calibrate (the levels scenes with issue 12's goals checked; "
-                        "calibrate, point, calibrate-shape, paper, calibrate-var), "
+                        "calibrate, point, calibrate-shape, paper, calibrate-var, "
+                        "calibrate-first), "
                         "misfit-psf (FWHM 2.5-3.5 cm; point, known), misfit-levels (levels "
                         "0.7/0.25; point, known), offfield (the centre off the field; point, "
                         "wide)")

@@ -197,6 +197,11 @@ class InquiryConfig:
         17 34 51 (the 136: a quarter circle in the field's corner).
     variance_nodes: reading-quadrature nodes per candidate of :func:`sensor_variance_gain`
         (at most; fewer when the predicted readings span fewer noise sds).
+    calibrate_first: under a sensor model whose levels or noise are inferred, read every
+        calibration patch once before the first field reading (in the order given), whatever
+        its score: the readings of the search are then interpreted with the levels known to
+        about one noise sd, which the greedy criterion, scoring a patch by its own information
+        alone, does not value.  Default False.
     """
 
     spacing_cm: float = SPACING_CM
@@ -229,6 +234,7 @@ class InquiryConfig:
     nuisance_weight: float = 0.05
     sensor_criterion: SensorCriterion = "information"
     variance_nodes: int = 96
+    calibrate_first: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.nuisance_weight) and self.nuisance_weight >= 0):
@@ -863,12 +869,27 @@ def choose_point_information(
                                        cost_readings=config.calibration_cost, known_f=kf))
     cat = _joined(parts)
     index, criterion = int(np.argmax(cat["score"])), "information"
-    if config.sensor_criterion == "hybrid" and not searching and scale is not None:
+    unread = _unread_patch(used, data) if config.calibrate_first else None
+    if unread is not None:
+        index, criterion = len(cat["score"]) - len(used) + unread, "calibrate-first"
+    elif config.sensor_criterion == "hybrid" and not searching and scale is not None:
         index = _variance_choice(model, scoring, cat, used, config, scale)
         criterion = "variance"
     return Decision(**cat, n_coarse=len(coarse.x), index=index,
                     scoring_source=scoring.source, scoring_size=len(scoring.weights),
                     criterion=criterion, patches=used)
+
+
+def _unread_patch(patches: Sequence[Patch], data: Data | None) -> int | None:
+    """Index in ``patches`` of the first one whose colour has no reading in ``data`` while no
+    field reading has been taken yet (None otherwise: every patch read, or the field begun)."""
+    if not patches:
+        return None
+    on = np.zeros(0, bool) if data is None else data.on_patch
+    if (~on).any():
+        return None
+    read = set() if data is None or data.known_f is None else set(data.known_f[on].tolist())
+    return next((i for i, p in enumerate(patches) if p.white_fraction not in read), None)
 
 
 _VARIANCE_CANDIDATES = 64  # at most this many of the best-scoring candidates get the variance
