@@ -201,7 +201,10 @@ class InquiryConfig:
         calibration patch once before the first field reading (in the order given), whatever
         its score: the readings of the search are then interpreted with the levels known to
         about one noise sd, which the greedy criterion, scoring a patch by its own information
-        alone, does not value.  Default False.
+        alone, does not value.  Default False: on the ``calibrate`` bench scenes 0-5 of seeds
+        0 and 2 it took 29 15 34 38 28 16 and 21 37 31 49 46 28 readings against 42 17 28 28
+        60 15 and 20 38 25 48 39 27 (372 against 387, every one covered), shorter on 4 scenes
+        and longer on 8, the median worse on both seeds (bench ground ``calibrate-first``).
     """
 
     spacing_cm: float = SPACING_CM
