@@ -122,6 +122,8 @@ def test_sensor_families_draw_their_truths_and_grounds_believe_what_they_say() -
                          cal).inquiry.sensor_criterion == "information"
     assert ground_config("calibrate", "calibrate-var", fs, 3,
                          cal).inquiry.sensor_criterion == "hybrid"
+    assert ground_config("calibrate", "calibrate-first", fs, 3, cal).inquiry.calibrate_first
+    assert not ground_config("calibrate", "calibrate", fs, 3, cal).inquiry.calibrate_first
     with pytest.raises(ValueError, match="grounds of levels"):
         MeasurementsBenchConfig(family="levels", strategies=("ours",))
 
