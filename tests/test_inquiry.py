@@ -542,3 +542,31 @@ def test_the_hybrid_sensor_criterion_chooses_by_the_shapes_variance_once_the_sha
     assert choose(hybrid, outside).criterion == "information"
     with pytest.raises(ValueError, match="sensor_criterion"):
         InquiryConfig(sensor_criterion="variance")
+
+
+@pytest.mark.slow
+def test_bounding_the_information_scores_the_best_candidates_as_scoring_all_of_them() -> None:
+    """``score_information(..., exact_top=k)`` scores exactly only the candidates whose Gaussian
+    entropy bound could reach the k best: over several posteriors and jittered 600-point grids,
+    the k best candidates and their scores are those of scoring every candidate exactly (within
+    the mixture entropy's own numerical error, 1e-4 nats), every bound is above its exact value,
+    and fewer than all candidates are scored exactly on at least one of them."""
+    from ground.science.inquiry import bounded_information, score_information
+
+    pruned = 0
+    for seed in range(3):
+        model, theta, w = _calibrating_posterior(500, seed)
+        rng = np.random.default_rng(100 + seed)
+        x, y = rng.uniform(0.0, 20.0, 600), rng.uniform(0.0, 30.0, 600)
+        scoring = ScoringSet(theta, w, "dead points")
+        full = score_information(model, scoring, x, y, InquiryConfig(), CostContext())
+        for k in (1, 6):
+            part = score_information(model, scoring, x, y, InquiryConfig(), CostContext(),
+                                     exact_top=k)
+            top = np.argsort(full.score)[::-1][:k]
+            assert set(np.argsort(part.score)[::-1][:k]) == set(top)
+            np.testing.assert_allclose(part.score[top], full.score[top], atol=1e-4)
+            assert np.all(part.information >= full.information - 1e-4)
+        _, _, exact = bounded_information(model, theta, w, x, y, lambda i: i, 6)
+        pruned += int(exact.sum() < len(x))
+    assert pruned >= 1

@@ -702,18 +702,72 @@ def _level_covariance(model: Model, theta: np.ndarray, w: np.ndarray) -> np.ndar
     return out
 
 
+_BOUND_BATCH = 48  # candidates scored exactly per round of :func:`bounded_information`
+_BOUND_SLACK = 1e-3  # nats added to the Gaussian bound: the mixture entropy's numerical error
+
+
+def bounded_information(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
+                        y: np.ndarray, bound_score: Callable[[np.ndarray], np.ndarray],
+                        exact_top: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`predicted_information` (target ``all``) computed exactly only where it can
+    matter: (entropy, information, exact), each (m,), nats (``exact``: bool).
+
+    The predicted reading at candidate j has the variance ``V_j = Var_i(mu_ij) + E_i[sigma_i^2]``
+    (law of total variance) and no density of that variance has more entropy than the
+    Gaussian's, so ``H_j <= 0.5 ln(2 pi e V_j)`` (Cover & Thomas, thm 8.6.5), plus
+    ``_BOUND_SLACK`` (1e-3 nats) for the mixture entropy's own numerical error.  Candidates are
+    scored exactly (:func:`ground.science.entropy.mixture_information`) in batches of
+    ``_BOUND_BATCH``, highest bound first, until the ``exact_top``-th best exact score
+    ``bound_score(information)`` is at least the bound of every candidate left: then the
+    ``exact_top`` best candidates, and so the best one, are those of scoring all of them (up to
+    ties within the slack).  The others keep the bound as their entropy and information (an
+    upper bound, below the best exact scores).  ``bound_score`` maps information (m,) to score
+    (m,) and must be increasing in it (information per unit cost minus the cost)."""
+    theta = np.atleast_2d(np.asarray(theta, dtype=float))
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    sig = np.asarray(model.sensor_values(theta)[2], dtype=float).reshape(-1)
+    sig = np.broadcast_to(sig if sig.size > 1 else sig[0], (len(theta),))
+    mu = model.predict(theta, np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    mean = w @ mu
+    var = w @ (mu - mean) ** 2 + float(w @ (sig * sig))
+    noise = expected_noise_entropy(sig, w)
+    h = 0.5 * np.log(2.0 * math.pi * math.e * np.maximum(var, 1e-300)) + _BOUND_SLACK
+    ub = bound_score(h - noise)
+    order = np.argsort(-ub, kind="stable")
+    exact = np.zeros(len(h), dtype=bool)
+    done = 0
+    while done < len(order):
+        take = order[done : done + _BOUND_BATCH]
+        h[take] = mixture_information(mu[:, take], sig, w)[0]
+        exact[take] = True
+        done += len(take)
+        sc = np.sort(bound_score(h - noise)[exact])
+        if done < len(order) and len(sc) >= exact_top and sc[-exact_top] >= ub[order[done]]:
+            break
+    return h, h - noise, exact
+
+
 def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.ndarray,
                       config: InquiryConfig, context: CostContext, *, cost_readings: float = 1.0,
-                      known_f: np.ndarray | None = None) -> Scored:
+                      known_f: np.ndarray | None = None, exact_top: int = 0) -> Scored:
     """Score candidates by their mutual information per unit cost (:func:`predicted_information`):
     ``gain / cost_readings - sum_k lambda_k cost_k`` (``cost_readings``: the reading's
     cost in field readings, ``config.calibration_cost`` for a patch); ``gain`` is the
     information about all the parameters, or with ``config.information_target="shape"`` the
     shape's plus ``config.nuisance_weight`` times it (``information`` stays all of it).
-    ``w`` is the posterior probability that the point is inside the shape (0 for a patch)."""
+    ``w`` is the posterior probability that the point is inside the shape (0 for a patch).
+    ``exact_top`` > 0 (field candidates, target ``all``): only the candidates that can be among
+    the ``exact_top`` best are scored exactly, the others get an upper bound
+    (:func:`bounded_information`); 0: every one exactly."""
     shape = config.information_target == "shape"
-    h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f,
-                                    target=config.information_target)
+    cost = total_cost(config, x, y, context)
+    if exact_top > 0 and not shape and known_f is None and len(x) > _BOUND_BATCH:
+        h, info, _ = bounded_information(model, scoring.theta, scoring.weights, x, y,
+                                         lambda i: i / cost_readings - cost, exact_top)
+    else:
+        h, info = predicted_information(model, scoring.theta, scoring.weights, x, y, known_f,
+                                        target=config.information_target)
     gain = info
     if shape:  # the shape's information, the sensor's a little; the stop looks at all of it
         sig = np.asarray(model.sensor_values(scoring.theta)[2], dtype=float).reshape(-1)
@@ -724,7 +778,6 @@ def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.nd
         w = inside_moments(model, scoring.theta, scoring.weights, x, y)[0]
     else:
         w = np.zeros(len(x))
-    cost = total_cost(config, x, y, context)
     return Scored(x, y, w, h, info, gain, cost, gain / cost_readings - cost)
 
 
@@ -843,7 +896,10 @@ def choose_point_information(
     fld = model.field
 
     def score(fx: np.ndarray, fy: np.ndarray) -> Scored:
-        return score_information(model, scoring, fx, fy, config, context)
+        # the refinement needs the refine_top best exactly; the hybrid criterion all those
+        # near the best, so it scores every candidate exactly
+        top = config.refine_top if config.sensor_criterion != "hybrid" else 0
+        return score_information(model, scoring, fx, fy, config, context, exact_top=top)
 
     coarse = score(*_coarse_grid(fld, config.spacing_cm, rng, reachable))
     if (searching and config.search_spacing_cm is not None
