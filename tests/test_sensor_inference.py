@@ -130,3 +130,34 @@ def _assert_calibrated(name: str, **kw: float) -> None:
     assert np.all(np.abs(mean[grid] - o.mean[grid]) < 0.15 * o.sd[grid] + 1e-9)
     assert all(r.names == tuple(model.names) for r in runs)
     assert math.isfinite(float(np.mean(err)))
+
+
+@pytest.mark.slow
+def test_a_posterior_reweighted_by_new_readings_keeps_the_evidence_calibrated() -> None:
+    # a sensor mission's steps may reuse the last step's nested run, reweighted by the new
+    # readings' likelihood (ground.science.reuse): over 30 runs on the readings without two of
+    # them, brought to all of them, the z-scores against the oracle of all the readings have
+    # mean 0 and sd 1 and the pooled posterior means lie within 0.15 oracle sds
+    from ground.science.reuse import reweighted
+
+    model, data, o = _case("levels-and-noise")
+    keep = np.ones(len(data), dtype=bool)
+    keep[[0, 5]] = False
+    fewer = Data(data.x[keep], data.y[keep], data.value[keep], data.known_f[keep])
+    runs = []
+    for s in range(N_RUNS):
+        first = run_nested(model, fewer, n_live=N_LIVE, seed=2000 + s, dlogz=SENSOR_DLOGZ)
+        r = reweighted(model, first, data, np.random.default_rng(s), min_ess=1.0)
+        assert r is not None and r.ess < first.ess
+        runs.append(r)
+    err = np.array([r.log_z_err for r in runs])
+    z = (np.array([r.log_z for r in runs]) - o.log_z) / err
+    mean_tol, sd_lo, sd_hi = _z_bounds(N_RUNS)
+    mean_tol += o.log_z_err / float(np.median(err))
+    assert abs(z.mean()) < mean_tol, f"mean z {z.mean():.2f} (tolerance {mean_tol:.2f})"
+    assert sd_lo < z.std(ddof=1) < sd_hi, f"sd of z {z.std(ddof=1):.2f}"
+    mean = np.mean([r.mean() for r in runs], axis=0)
+    grid = np.isfinite(o.mean)
+    assert np.all(np.abs(mean[grid] - o.mean[grid]) < 0.15 * o.sd[grid] + 1e-9)
+    # below the effective-size threshold there is no reweighted posterior
+    assert reweighted(model, first, data, np.random.default_rng(0), min_ess=1e9) is None
