@@ -103,6 +103,13 @@ affected."""
 SENSOR_MIN_LIVE = 50
 """The fewest live points :data:`SENSOR_LIVE_FRACTION` leaves a step's inference (the sampler's
 cluster bounds need ``2 ndim + 2`` points per cluster: 12 for the calibrating circle's 5)."""
+SENSOR_REUSE_ESS = 0.25
+"""Under a sensor model a step may, instead of running nested sampling, reweight the last step's
+posterior by the new readings' likelihood (:func:`ground.science.reuse.reweighted`: exact
+importance weights, the evidence times their mean), as long as the weights' effective sample
+size stays at least this fraction of the nested run's they came from; never at a possible stop
+(the stopping rule's or the confirming margin's), after a model-check alarm or a pressed prior
+bound, nor at the last reading allowed: those see a nested run."""
 SENSOR_DLOGZ = 0.5
 """Nested sampling under a sensor model stops when the live points could add at most this many
 nats to ``ln Z`` (Skilling's rule; the plateau path keeps ``run_nested``'s 0.01).  The live points

@@ -162,3 +162,39 @@ def test_a_sensor_told_its_levels_never_reads_a_patch() -> None:
     step = mission.step
     assert step.criterion == "information" and not step.calibration
     assert 5.0 not in step.candidates_x.tolist() or -4.0 not in step.candidates_y.tolist()
+
+
+class _Progress:
+    """Keeps every step's progress lines and stop decision, by readings count."""
+
+    def __init__(self) -> None:
+        self.lines: dict[int, list[str]] = {}
+        self.steps: dict[int, bool] = {}
+
+    def on_progress(self, n: int, text: str) -> None:
+        self.lines.setdefault(n, []).append(text)
+
+    def on_step(self, step) -> None:
+        self.steps[int(step.n)] = bool(step.stop)
+
+
+@pytest.mark.slow
+def test_a_calibrating_mission_reweights_between_nested_runs_but_stops_on_a_nested_run() -> None:
+    from ground.mission.loop import run_mission
+    from ground.mission.sources import SceneSource, simulated_scene
+
+    scene = simulated_scene("circle", (10.0, 15.0, 6.0), Levels(0.8, 0.2, 0.06), psf_fwhm=1.0)
+    config = _calibrating(1.0, max_measurements=14, tolerance_cm=1.5)
+    runs = []
+    for _ in range(2):
+        seen = _Progress()
+        res = run_mission(config, SceneSource(scene, seed=3), [seen])
+        runs.append((res, seen))
+    (res, seen), (again, _) = runs
+    reused = [n for n, lines in seen.lines.items()
+              if any(t.startswith("posterior reweighted") for t in lines)]
+    assert reused, "no step reused the last step's posterior"
+    last = max(seen.steps)
+    assert seen.steps[last] and last not in reused  # the stop was judged on a nested run
+    assert [m.point for m in res.measurements] == [m.point for m in again.measurements]
+    assert res.estimate == again.estimate

@@ -88,8 +88,9 @@ from ground.records import (
     SENSOR_LIVE_FRACTION,
     SENSOR_MAX_CALLS,
     SENSOR_MIN_LIVE,
+    SENSOR_REUSE_ESS,
 )
-from ground.science import nested
+from ground.science import nested, reuse
 from ground.science.check import (
     MAX_WIDENINGS,
     ModelCheck,
@@ -140,6 +141,7 @@ PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
 PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
+PURPOSE_REWEIGHT = 40  # the levels and noise drawn again for a reweighted posterior
 PURPOSE_RETRY = 1000  # + the purpose of a run that spent its likelihood-call budget
 CHECK_POINTS = 2000
 """Heaviest weighted posterior points the model check averages over."""
@@ -546,6 +548,9 @@ class Mission:
         self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
         self._plan_basis: tuple[Model, ScoringSet] | None = None  # the samples of the plan
         self._told: list[tuple[PlanNode, float]] = []  # plan nodes read since the last step
+        # the last step's posterior under a sensor model, its model and the effective sample
+        # size of the nested run it came from: the next step may reweight it (_reused)
+        self._reuse: tuple[Model, Any, float] | None = None
 
     # ---- state
 
@@ -885,11 +890,16 @@ class Mission:
         self._pending_patch = None
         _notify(self._observers, "on_reading", self.n, meas)
 
-    def _run_step(self) -> None:
-        """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``."""
+    def _run_step(self, full_only: bool = False,
+                  plan_posterior: tuple[dict[str, Any] | None] | None = None) -> None:
+        """Step n = readings so far: inference, stopping rule, inquiry; notifies ``on_step``.
+
+        ``full_only``: the inference is a nested run, not the last step's posterior reweighted
+        (a step that stops on a reweighted posterior is redone so, ``plan_posterior`` then
+        holding its :meth:`_reweighted`)."""
         config, model, data = self.config, self._model, self._data
         sensed = model.sensor is not None
-        reweighted = self._reweighted()
+        reweighted = self._reweighted() if plan_posterior is None else plan_posterior[0]
         # readings of a calibration patch inform only inferred sensor parameters; the two-level
         # inquiry looks at the field's readings (nested sampling adds the patches' constant)
         fdata = data if sensed else data.field_only()
@@ -897,11 +907,20 @@ class Mission:
         other_models = self._other_models
         # ---- inference on the readings so far
         t0, c0 = time.perf_counter(), time.process_time()
+        may_reuse = sensed and n < config.max_measurements and not full_only
         while True:
             # the last reading allowed: this posterior is the mission's, with all live points
             last_live = config.n_live if n >= config.max_measurements else None
-            res = _infer(model, data, config, n, PURPOSE_INFER, last_live, self._observers)
-            stats, tol, decision = _assess(model, res, config, n)
+            res = self._reused(model, data, n) if may_reuse else None
+            if res is not None:
+                stats, tol, decision = _assess(model, res, config, n)
+                near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
+                if decision.stop or near:
+                    res = None  # a possible stop: the stopping rule sees a nested run
+            reused = res is not None
+            if not reused:
+                res = _infer(model, data, config, n, PURPOSE_INFER, last_live, self._observers)
+                stats, tol, decision = _assess(model, res, config, n)
             confirmed = False
             near = not decision.stop and bool(np.all(stats.sd < config.confirm_margin * tol))
             if config.confirm_n_live and (decision.converged or near) and res.converged:
@@ -919,9 +938,16 @@ class Mission:
                 check = self._incomplete_check(res, final=last_one)
                 break
             check = self._check(res, stats, tol, final=decision.stop)
+            if reused and not check.ok:
+                may_reuse = False  # an alarm or a pressed bound is judged on a nested run
+                continue
             if not self._widen(check):
                 break
             model = self._model  # the box squeezed the posterior: infer again in a wider one
+        if sensed:
+            keep = res.converged and not confirmed
+            self._reuse = (None if not keep else (model, res, self._reuse[2]) if reused
+                           else (model, res, res.ess))
         hyp = np.asarray(res.posterior_samples(config.inquiry.k_hypotheses,
                                                step_rng(config.seed, n, PURPOSE_HYPOTHESES)))
         models = {config.model: _evidence(res)}
@@ -944,6 +970,9 @@ class Mission:
                 reachable=config.reachable, context=CostContext(position=last, n=n),
                 data=data, patches=config.patches, scale=tol,
             )
+            if choice.max_information < config.inquiry.min_information and reused:
+                self._reuse = None  # a stop: judged again on a nested run
+                return self._run_step(full_only=True, plan_posterior=(reweighted,))
             if choice.max_information < config.inquiry.min_information:
                 decision = StopDecision(True, False, "uninformative")
                 final = True
@@ -1054,6 +1083,21 @@ class Mission:
             assert (choice is not None or replayed) and chosen is not None
             self._pending = chosen
             self._pending_patch = chosen_patch
+
+    def _reused(self, model: Model, data: Data, n: int) -> Any:
+        """The last step's posterior brought to this step's readings by importance weights
+        (:func:`ground.science.reuse.reweighted`), or None: no such posterior for this
+        ``model``, or the new weights' effective sample size below
+        :data:`~ground.records.SENSOR_REUSE_ESS` of the nested run's it came from."""
+        if self._reuse is None or self._reuse[0] is not model:
+            return None
+        _, prev, ess = self._reuse
+        res = reuse.reweighted(model, prev, data, step_rng(self.config.seed, n, PURPOSE_REWEIGHT),
+                         min_ess=max(1.0, SENSOR_REUSE_ESS * ess))
+        if res is not None:
+            _notify(self._observers, "on_progress", n, f"posterior reweighted by the new "
+                    f"readings (effective size {res.ess:.0f} of the nested run's {ess:.0f})")
+        return res
 
     def _check(self, res: Any, stats: PosteriorStats, tol: np.ndarray, *, final: bool
                ) -> ModelCheck:
