@@ -702,7 +702,7 @@ def _level_covariance(model: Model, theta: np.ndarray, w: np.ndarray) -> np.ndar
     return out
 
 
-_BOUND_BATCH = 48  # candidates scored exactly per round of :func:`bounded_information`
+_BOUND_BATCH = 16  # candidates scored exactly per round of :func:`bounded_information`
 _BOUND_SLACK = 1e-3  # nats added to the Gaussian bound: the mixture entropy's numerical error
 
 
@@ -895,10 +895,15 @@ def choose_point_information(
     searching = found <= config.found_probability
     fld = model.field
 
+    level = [0]  # 0 while scoring the coarse grid, then the refinement level
+
     def score(fx: np.ndarray, fy: np.ndarray) -> Scored:
-        # the refinement needs the refine_top best exactly; the hybrid criterion all those
-        # near the best, so it scores every candidate exactly
-        top = config.refine_top if config.sensor_criterion != "hybrid" else 0
+        # the refinement needs the refine_top best exactly, the last level only its best; the
+        # hybrid criterion all those near the best, so it scores every candidate exactly
+        top = config.refine_top if level[0] < config.refine_levels else 1
+        if level[0]:
+            level[0] += 1
+        top = top if config.sensor_criterion != "hybrid" else 0
         return score_information(model, scoring, fx, fy, config, context, exact_top=top)
 
     coarse = score(*_coarse_grid(fld, config.spacing_cm, rng, reachable))
@@ -909,6 +914,7 @@ def choose_point_information(
             config = replace(config, spacing_cm=config.search_spacing_cm,
                              refine_top=config.search_refine_top)
             coarse = score(fx, fy)
+    level[0] = 1
     parts = _refined(coarse, score, fld, config, rng, reachable)
     used = tuple(patches) if calibration_informs(model) else ()
     if used:
