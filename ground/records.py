@@ -189,6 +189,11 @@ loaded 2-core machine)."""
 PLAN_MOVE_GUESS_S = 1.0
 """The arm's time per reading (s) the remote ground assumes for ``--plan-depth auto`` until
 readings say (the simulated NXT arm at time scale 1 takes about 1 s with ``home`` motion)."""
+PLAN_RTT_WAIT_S = 30.0
+"""Seconds a planned remote mission waits at its start for a measured round trip to the edge
+(its ``MissionStart`` answered by the edge's status, or an answered catch-up query) before the
+first plan, whose depth (``--plan-depth auto``) and re-send timing depend on it; without one
+within this time it goes on with the round trip unknown (the first plan 1 deep)."""
 
 LOG_DIR = "missions"
 """Directory of a mission log whose path is not given."""

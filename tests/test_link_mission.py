@@ -143,7 +143,10 @@ def run_link_mission(tmp: Path, reference: dict, mission: str, link_kwargs: dict
 
 
 def test_a_250ms_delay(tmp_path: Path, reference: dict) -> None:
-    run_link_mission(tmp_path, reference, "link-a", {"delay_s": 0.25})
+    f = run_link_mission(tmp_path, reference, "link-a", {"delay_s": 0.25})
+    # the start's round trip (MissionStart answered by the edge's status) crossed the link
+    # twice; a catch-up that got no reply seeds nothing (it returned in 1 ms at 5 s one way)
+    assert f["ping_s"] is not None and f["ping_s"] >= 0.5
 
 
 def test_b_1s_delay_and_10pc_loss(tmp_path: Path, reference: dict) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -70,6 +71,28 @@ def test_walk_plan_returns_the_walk_in_path_order_and_a_stale_version_is_moved_a
         assert src.stats.stale_plans >= 1
         assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, 4))
         assert edge.journal.executions(src.plan_request_id(1)) == 0  # off the walk
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
+def test_only_an_answered_round_trip_seeds_the_estimate_not_a_catch_up_without_replies(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "rt", edge_wait_s=10)
+    try:
+        src.start()  # a new mission: the catch-up gets no reply, which proves no round trip
+        assert src.stats.catch_ups == 1
+        assert src.stats.ping_s is None and src.srtt is None
+        assert src.wait_round_trip(0.2) is None  # (no MissionStart sent yet)
+        t0 = time.monotonic()
+        src.begin_mission()
+        rtt = src.wait_round_trip(10.0)  # the edge's status naming the mission answers it
+        assert rtt is not None and 0 < rtt <= time.monotonic() - t0
+        assert src.stats.ping_s == rtt and src.srtt == rtt
+        assert src.stats.round_trips_per_reading() == 0  # the catch-up is not a retry
     finally:
         src.close()
         session.close()

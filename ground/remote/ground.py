@@ -50,6 +50,7 @@ from ground.records import (
     PLAN_MAX_DEPTH,
     PLAN_MOVE_GUESS_S,
     PLAN_RIDE_OUT_S,
+    PLAN_RTT_WAIT_S,
 )
 from ground.remote.runtime import LinkError, ZenohReadingSource
 from ground.science.plan import choose_depth
@@ -313,9 +314,12 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     come back to :meth:`~ground.mission.loop.Mission.tell_planned` (the loop of
     :func:`ground.mission.loop.run_planned`, the edge being the real one).
 
-    ``plan_depth="auto"``: the first plan's depth is :func:`choose_depth` of the catch-up
-    query's round trip, :data:`~ground.records.PLAN_MOVE_GUESS_S` and
-    :data:`~ground.records.PLAN_COMPUTE_GUESS_S`; after each batch, of the
+    The mission waits first (up to :data:`~ground.records.PLAN_RTT_WAIT_S`) for a measured round
+    trip (:meth:`~ground.remote.runtime.ZenohReadingSource.wait_round_trip`: the edge's status
+    answering ``begin_mission``, or an answered catch-up query).
+    ``plan_depth="auto"``: the first plan's depth is :func:`choose_depth` of that round trip,
+    :data:`~ground.records.PLAN_MOVE_GUESS_S` and :data:`~ground.records.PLAN_COMPUTE_GUESS_S`;
+    after each batch, of the
     smoothed round trip (s), the median move time of the readings so far (s) and the last
     step's compute time (s), with :data:`~ground.records.PLAN_RIDE_OUT_S` of outage to read
     through (the first plan, made before any reading, covers the round trip alone: it goes
@@ -325,9 +329,12 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     """
     if edge_lag is not None and not config.plan_past_stop:
         config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
+    # a real round trip first (the MissionStart answered by the edge's status): the depth and
+    # the re-send timing of the plans depend on it
+    source.wait_round_trip(PLAN_RTT_WAIT_S)
     mission = Mission(config, observers, prior_readings)
     moves: list[float] = []
-    if config.plan_depth == PLAN_DEPTH_AUTO and source.srtt:  # the catch-up query's round trip
+    if config.plan_depth == PLAN_DEPTH_AUTO and source.srtt:  # the start's round trip
         # (the first plan goes out fast: shallow; the next ones read through outages too)
         mission.set_plan_depth(choose_depth(rtt_s=float(source.srtt), move_s=PLAN_MOVE_GUESS_S,
                                             compute_s=PLAN_COMPUTE_GUESS_S,

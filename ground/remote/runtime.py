@@ -196,6 +196,7 @@ class LinkStats:
     requests_sent: int = 0  # MeasureRequest publications, retries included
     retries: int = 0  # re-publications of a request already sent
     journal_queries: int = 0
+    catch_ups: int = 0  # of them, the catch-up queries at start
     early: int = 0  # readings used without a request (received before they were asked for)
     via_query: int = 0  # readings accepted from a journal-query reply
     duplicates: int = 0  # copies of readings already accepted (replays, recovery, replies)
@@ -209,7 +210,7 @@ class LinkStats:
     target_mismatch: int = 0  # journaled readings used although taken for another target
     edge_online: int = 0  # edge liveliness token appeared
     edge_offline: int = 0  # edge liveliness token disappeared
-    ping_s: float | None = None  # journal-query round trip at start, s
+    ping_s: float | None = None  # round trip at start (answered catch-up, or MissionStart), s
     plans_sent: int = 0  # Plan publications, re-sends included
     plan_readings: int = 0  # readings of plan nodes accepted
     plan_batches: int = 0  # walks handed to the mission (one per plan version told)
@@ -221,7 +222,7 @@ class LinkStats:
     def round_trips_per_reading(self) -> float:
         """Request publications plus retry journal queries per reading (1.0 on a perfect
         link; the catch-up query at start is not counted)."""
-        extra = self.journal_queries - (1 if self.ping_s is not None else 0)
+        extra = self.journal_queries - self.catch_ups
         return (self.requests_sent + self.plans_sent + max(0, extra)) / max(1, self.readings)
 
     def to_dict(self) -> dict[str, Any]:
@@ -335,6 +336,7 @@ class ZenohReadingSource:
         self._plan_walking: set[str] = set()  # ids of the plan being walked and its nodes
         self._plan_due = 0.0  # monotonic s before which a new plan version waits (PLAN_GAP_RTT)
         self._plan_last: tuple[Any, ...] | None = None  # nodes of the plan last sent
+        self._start_sent: float | None = None  # monotonic s of the timed MissionStart
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -410,13 +412,37 @@ class ZenohReadingSource:
             return n
         rtt = time.monotonic() - t0
         self.stats.journal_queries += 1
-        if rtt < timeout_s * 0.9:
-            self.stats.ping_s = rtt
-            with self._cv:
-                if self.srtt is None:
-                    self.srtt = rtt
+        self.stats.catch_ups += 1
+        # Only an answered query timed a round trip: one that returned no reply may never have
+        # reached the edge (at 5 s one way it returned in 1 ms: the router did not know the
+        # edge's queryable yet), and its time would seed the estimate of a link without delay.
+        if n and rtt < timeout_s * 0.9:
+            self._seed_round_trip(rtt)
         log.info("%s: journal catch-up: %d answer(s) in %.3f s", self.instrument, n, rtt)
         return n
+
+    def _seed_round_trip(self, rtt_s: float) -> None:
+        """A real round trip ground -> edge -> ground (s) measured at the start: kept in
+        :attr:`LinkStats.ping_s` and seeding :attr:`srtt` (if not measured yet)."""
+        with self._cv:
+            if self.stats.ping_s is None:
+                self.stats.ping_s = rtt_s
+            if self.srtt is None:
+                self.srtt = rtt_s
+            self._cv.notify_all()
+
+    def wait_round_trip(self, timeout_s: float) -> float | None:
+        """Wait up to ``timeout_s`` seconds until a round trip to the edge has been measured
+        (an answered catch-up query, or :meth:`begin_mission`'s ``MissionStart`` answered by
+        the edge's status naming this mission); return :attr:`srtt` (s), None if none was."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while self.srtt is None and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cv.wait(left)
+            return self.srtt
 
     def close(self) -> None:
         """Undeclare every entity this source declared (idempotent; the session stays open)."""
@@ -471,7 +497,15 @@ class ZenohReadingSource:
     # ------------------------------------------------------------------ mission commands
 
     def begin_mission(self, note: str = "") -> None:
-        """Tell the edge a mission starts (``MissionStart``; harmless when repeated)."""
+        """Tell the edge a mission starts (``MissionStart``; harmless when repeated).  The
+        first one is timed: the edge's first status naming this mission after it (the edge
+        publishes one on a ``MissionStart``) is a round trip, which seeds :attr:`srtt` when no
+        answered catch-up did (:meth:`wait_round_trip`)."""
+        with self._cv:
+            last = self.last_status
+            if (self._start_sent is None and self.srtt is None
+                    and (last is None or last.mission != self.mission_id)):
+                self._start_sent = time.monotonic()
         self._send(self.keys.cmd_mission, MissionStart(
             mission=self.mission_id, request_id=f"{self.mission_id}.start", note=note[:2000]))
 
@@ -1081,6 +1115,21 @@ class ZenohReadingSource:
             log.exception("%s: status handling failed", self.instrument)
             return
         self.last_status = msg  # type: ignore[assignment]
+        info = sample.source_info
+        source = None if info is None else str(info.source_id.zid)
+        with self._cv:
+            sent, edge = self._start_sent, self._edge_zid()
+            # (a plain put carries no source info: a status naming another session is not
+            # the edge's; this times the link only, it decides nothing about data)
+            timed = (sent is not None and msg.mission == self.mission_id  # type: ignore[attr-defined]
+                     and (source is None or source == edge))
+            if timed:
+                self._start_sent = None
+        if timed:
+            rtt = time.monotonic() - sent  # type: ignore[operator]
+            self._seed_round_trip(rtt)
+            log.info("%s: MissionStart answered by the edge's status in %.3f s",
+                     self.instrument, rtt)
 
     def _on_miss(self, miss: Any) -> None:
         self.stats.misses += int(getattr(miss, "nb", 1))
