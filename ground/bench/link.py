@@ -175,11 +175,20 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
     ``router_host``), server authentication only (no access control, no passwords: the bench
     measures the transport, ``deploy/`` secures it).  Every transport: the session handshake's
     open/accept timeouts raised above Zenoh's 10 s default to 10 s + 8 one-way delays (the
-    handshake takes a few round trips: at 5 s one way it never completes within 10 s).
+    handshake takes a few round trips: at 5 s one way it never completes within 10 s); the
+    lease (Zenoh's 10 s: a session that hears nothing for that long is closed) raised to 10 s + 4
+    one-way delays and a blocked send's wait before the link is closed (5 s) to 5 s + 4 one-way
+    delays: at 5 s one way with the defaults the edge's session was closed (both sides saw the
+    other go offline) after the first step and not back within 3 min.
     """
     handshake_ms = int(1000 * (10.0 + 8.0 * delay_s))
     common: dict[str, Any] = {"unicast": {"open_timeout": handshake_ms,
-                                          "accept_timeout": handshake_ms}}
+                                          "accept_timeout": handshake_ms},
+                              "link": {"tx": {
+                                  "lease": int(1000 * (10.0 + 4.0 * delay_s)),
+                                  "queue": {"congestion_control": {"block": {
+                                      "wait_before_close": int(1e6 * (5.0 + 4.0 * delay_s))}}},
+                              }}}
     router: dict[str, Any] = {"transport": dict(common)}
     client: dict[str, Any] = {"transport": dict(common)}
     if transport in ("tls", "quic"):
@@ -188,11 +197,12 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
                                "sim"], capture_output=True, text=True, timeout=120, check=False)
         if done.returncode != 0:
             raise RuntimeError(f"make-certs.sh failed: {done.stderr[-500:]}")
-        router["transport"]["link"] = {"tls": {
+        router["transport"]["link"] = {**common["link"], "tls": {
             "root_ca_certificate": str(pki / "ca.pem"),
             "listen_certificate": str(pki / "router.pem"),
             "listen_private_key": str(pki / "router-key.pem")}}
-        client["transport"]["link"] = {"tls": {"root_ca_certificate": str(pki / "ca.pem")}}
+        client["transport"]["link"] = {**common["link"],
+                                       "tls": {"root_ca_certificate": str(pki / "ca.pem")}}
     paths = run_dir / "router-zenoh.json5", run_dir / "client-zenoh.json5"
     for path, cfg in zip(paths, (router, client), strict=True):
         path.write_text(json.dumps(cfg))
