@@ -77,6 +77,9 @@ class LinkBenchConfig:
     time_scale: the simulated arm's wall seconds per second of NXT motion (1: real time).
     transport: Zenoh transport of the link (``tcp``, ``tls``, ``quic``, ``udp``).
     skip_d1: run the profiles at the chosen D only (the loopback D = 1 baseline still runs).
+    tcp_thin: set ``net.ipv4.tcp_thin_linear_timeouts=1`` in both host namespaces (Linux: the
+        retransmission timeout of a TCP stream with fewer than 4 packets in flight is not
+        doubled for its first 6 retransmissions; a host setting a deployment can make too).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -93,6 +96,7 @@ class LinkBenchConfig:
     time_scale: float = 1.0
     transport: str = "tcp"
     skip_d1: bool = False
+    tcp_thin: bool = False
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -230,6 +234,10 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             from sim.link.emulator import LinkEmulator
 
             link = LinkEmulator(static_neighbors=True, seed=config.seed, **link_kw).start()
+            if config.tcp_thin:
+                for h in ("ground", "edge"):
+                    link.run(h, ["sysctl", "-qw", "net.ipv4.tcp_thin_linear_timeouts=1"],
+                             check=True)
             endpoint = f"{config.transport}/{link.addr('ground')}:7447"
 
             def argv_on(h: str, argv: list[str]) -> list[str]:
@@ -378,7 +386,8 @@ def run(config: LinkBenchConfig) -> int:
             shutil.rmtree(base, ignore_errors=True)
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
-          f"{config.transport}, edge lag {config.edge_lag}; to loop = wall / the loopback D = 1 "
+          f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}, edge lag "
+          f"{config.edge_lag}; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")
     print(format_rows(rows))

@@ -188,6 +188,10 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip-d1", action="store_true",
                    help="run the profiles at the chosen depth only (the loopback D = 1 baseline "
                         "still runs)")
+    p.add_argument("--tcp-thin", action="store_true",
+                   help="set net.ipv4.tcp_thin_linear_timeouts=1 on both emulated hosts (TCP's "
+                        "retransmission timeout does not back off for a stream with few packets "
+                        "in flight)")
 
 
 def _plan_depth(text: str) -> int | str:
@@ -225,7 +229,8 @@ def run_link(args: argparse.Namespace) -> int:
         json_path=None if args.json is None else Path(args.json),
         keep_dir=None if args.keep is None else Path(args.keep),
         plan_depth=depth, edge_lag=lag,
-        time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1))
+        time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1,
+        tcp_thin=args.tcp_thin))
 
 
 # --------------------------------------------------------------------------- models
