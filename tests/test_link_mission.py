@@ -297,3 +297,24 @@ def test_bench_link_smoke(tmp_path: Path) -> None:
         else:
             assert r["tree_depth"] == 3  # plans were sent
     assert "to loop" in p.stdout and "lan-5ms" in p.stdout
+
+
+def test_bench_link_configs_scale_the_lease_and_the_blocked_send_wait_with_the_delay(
+        tmp_path: Path) -> None:
+    """At 5 s one way with Zenoh's 10 s lease and 5 s blocked-send wait, the edge's session was
+    closed after the first step and was not back within 3 min: the bench's configs scale both
+    with the one-way delay, and Zenoh reads them back."""
+    import zenoh
+
+    from ground.bench.link import _zenoh_configs
+
+    for delay, lease_ms in ((0.0, 10_000), (5.0, 30_000)):
+        run_dir = tmp_path / f"d{delay:g}"
+        run_dir.mkdir()
+        for path in _zenoh_configs(run_dir, "tcp", "10.77.0.1", delay):
+            cfg = zenoh.Config.from_file(str(path))
+            assert json.loads(cfg.get_json("transport/link/tx/lease")) == lease_ms
+            block = json.loads(cfg.get_json("transport/link/tx/queue/congestion_control/block"))
+            assert block["wait_before_close"] == int(1e6 * (5.0 + 4.0 * delay))
+            assert json.loads(cfg.get_json("transport/unicast/open_timeout")) == int(
+                1000 * (10.0 + 8.0 * delay))
