@@ -77,6 +77,39 @@ def test_walk_plan_returns_the_walk_in_path_order_and_a_stale_version_is_moved_a
         edge.close()
 
 
+def test_an_offered_plan_is_walked_by_a_waiting_edge_and_not_sent_again(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    expected = Sensor(Scene(parse_shape(SCENE)), seed=1)
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "po", edge_wait_s=10)
+    try:
+        src.start()
+        tree = PlanTree((_node(0, 11.0, 16.0), _node(1, 18.0, 2.0, 0, 0, ()),
+                         _node(2, 3.0, 5.0, 0, 1), _node(3, 4.0, 6.0, 2, 0, ())), 1, 0)
+        assert [k for k, _ in src.walk_plan(tree)] == [0, 2, 3]  # the edge left the tree
+        # the next plan, made while the mission still works through those readings: its root
+        # is the node read last, its children are new to the edge
+        tree2 = PlanTree((_node(3, 4.0, 6.0), _node(5, 5.0, 7.0, 0, 0, ()),
+                          _node(6, 6.0, 8.0, 0, 1, ())), 2, 3)
+        assert src.offer_plan(tree2)
+        assert _wait(lambda: edge.driver.reads == 4)  # walked without walk_plan
+        sent = src.stats.plans_sent
+        ((key, m),) = src.walk_plan(tree2)
+        assert src.stats.plans_sent == sent  # the offered version is not sent again
+        values = [expected.read(x, y) for x, y in ((11.0, 16.0), (3.0, 5.0), (4.0, 6.0))]
+        assert key in (5, 6) and m.value == expected.read(*{5: (5.0, 7.0), 6: (6.0, 8.0)}[key])
+        assert values[2] < 0.5 and key == 5  # (4, 6) reads black: class 0 -> key 5
+        assert m.extras["edge_plan_version"] == 2
+        assert not src.offer_plan(tree2)  # nothing in it is new to the edge any more
+        assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, key))
+        assert edge.driver.reads == 4
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
 def test_only_an_answered_round_trip_seeds_the_estimate_not_a_catch_up_without_replies(
         router: str, tmp_path: Path) -> None:  # noqa: F811
     edge = InprocEdge(router, tmp_path / "edge.journal")

@@ -358,8 +358,12 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
         # plan version then current (``ii replay`` tells the same readings per step).
         size = len(batch) if edge_lag is None else edge_lag
         for k in range(0, len(batch), size):
-            if k and mission.plan() is None:  # the step of the readings told so far
-                break
+            if k:  # the step of the readings told so far
+                if (later := mission.plan()) is None:
+                    break
+                # the edge walks on with it meanwhile if it waits (its nodes below the
+                # readings of this batch are new to it): after an outage it took them all
+                source.offer_plan(later)
             mission.tell_planned(batch[k:k + size], plan_version=tree.version if k == 0
                                  else None)
     assert mission.result is not None

@@ -337,6 +337,7 @@ class ZenohReadingSource:
         self._plan_due = 0.0  # monotonic s before which a new plan version waits (PLAN_GAP_RTT)
         self._plan_last: tuple[Any, ...] | None = None  # nodes of the plan last sent
         self._start_sent: float | None = None  # monotonic s of the timed MissionStart
+        self._plan_offered: tuple[int, str] | None = None  # (version, digest) offer_plan sent
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -700,28 +701,26 @@ class ZenohReadingSource:
             self.start()
         if tell_after is not None and tell_after < 1:
             raise ValueError(f"tell_after: must be >= 1 reading or None, got {tell_after}")
-        nodes = tree.protocol_nodes(self.plan_request_id)
-        digest = hashlib.sha256(repr(nodes).encode()).hexdigest()[:8]
+        nodes, digest = self._issue_plan(tree)
         now = time.monotonic()
         with self._cv:
-            self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
-            for pn, node in zip(nodes, tree.nodes, strict=True):
-                self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
-                self._plan_points[pn.request_id] = (pn.x, pn.y)
-                early = self._plan_got.get(pn.request_id)
-                if early is not None and not self._matches(early, pn.x, pn.y):
-                    del self._plan_got[pn.request_id]  # kept before its node was issued
-                    self._reject_data(early, "target differs from the plan node's point")
-                self._plan_sent_at.setdefault(pn.request_id, now)
             self._plan_failure = None
             self._plan_walking = {pn.request_id for pn in nodes}
             walking = frozenset(self._plan_walking)
+            offered = self._plan_offered
+            self._plan_offered = None
         t0 = now
         last_news = now
         interval = self._plan_interval()
         next_send = now
         sent_version = -1
         n_sent = 0
+        if offered is not None and offered == (tree.version + self._plan_offset, digest):
+            sent_version = offered[0]  # sent by offer_plan: the edge has it (or will)
+            n_sent = 1
+            next_send = now + interval
+            with self._cv:
+                self._plan_walking.add(f"{self.mission_id}.plan{sent_version}.{digest}")
         while True:
             with self._cv:
                 values = {rid: r.value for rid, r in self._plan_got.items()}
@@ -768,20 +767,10 @@ class ZenohReadingSource:
                     nxt = next_node(nodes, values)
                     if nxt is not None:  # the catch-up path: ask the journal for it
                         self._query_journal(nodes[nxt].request_id)
-                # the id names the content too: a resumed ground's different tree under a
-                # version the edge accepted already is stale, not a duplicate
-                plan_rid = f"{self.mission_id}.plan{version}.{digest}"
-                msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
-                           nodes=nodes, motion=self.motion)
-                with self._cv:
-                    self._plan_walking.add(plan_rid)
-                self._send(self.keys.cmd_measure, msg)
-                self.stats.plans_sent += 1
+                self._send_plan(version, nodes, digest, new=version != sent_version)
                 n_sent += 1
                 if version != sent_version:
                     interval = self._plan_interval()
-                    self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
-                    self._plan_last = nodes
                 sent_version = version
                 next_send = time.monotonic() + interval
                 interval = min(self._plan_interval(cap=True), interval * self.backoff)
@@ -809,6 +798,64 @@ class ZenohReadingSource:
             if n_sent and self.srtt is None:
                 self.srtt = min(t_now - t0, self.max_retry_s)
         return out
+
+    def offer_plan(self, tree: PlanTree) -> bool:
+        """Send ``tree`` to the edge now, without waiting for readings: a plan the mission made
+        while it works through readings that arrived together (after an outage, a stall),
+        which the edge may walk on with meanwhile -- its nodes below the readings already taken
+        are new to the edge.  Sent only when the edge, as far as the ground knows, has left the
+        tree it was last sent (else it still has work and a plan per reading would queue in
+        front of the readings; see :data:`PLAN_GAP_RTT`).  :meth:`walk_plan` of the same tree
+        does not send it again.  True if it was sent."""
+        if not self._started:
+            self.start()
+        nodes, digest = self._issue_plan(tree)
+        with self._cv:
+            values = {rid: r.value for rid, r in self._plan_got.items()}
+            values.update(self._told_values)
+            idle = self._plan_last is None or next_node(self._plan_last, values) is None
+            news = next_node(nodes, values) is not None
+        if not (idle and news):
+            return False
+        version = tree.version + self._plan_offset
+        self._send_plan(version, nodes, digest, new=True)
+        with self._cv:
+            self._plan_offered = (version, digest)
+        return True
+
+    def _issue_plan(self, tree: PlanTree) -> tuple[tuple[Any, ...], str]:
+        """Register ``tree``'s nodes (ids, points, first-sent times); (protocol nodes, digest of
+        their content)."""
+        nodes = tree.protocol_nodes(self.plan_request_id)
+        digest = hashlib.sha256(repr(nodes).encode()).hexdigest()[:8]
+        now = time.monotonic()
+        with self._cv:
+            self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
+            for pn, node in zip(nodes, tree.nodes, strict=True):
+                self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
+                self._plan_points[pn.request_id] = (pn.x, pn.y)
+                early = self._plan_got.get(pn.request_id)
+                if early is not None and not self._matches(early, pn.x, pn.y):
+                    del self._plan_got[pn.request_id]  # kept before its node was issued
+                    self._reject_data(early, "target differs from the plan node's point")
+                self._plan_sent_at.setdefault(pn.request_id, now)
+        return tuple(nodes), digest
+
+    def _send_plan(self, version: int, nodes: tuple[Any, ...], digest: str, *,
+                   new: bool) -> None:
+        """Publish plan ``version`` (``new``: not sent before: it becomes the plan last sent)."""
+        # the id names the content too: a resumed ground's different tree under a version the
+        # edge accepted already is stale, not a duplicate
+        plan_rid = f"{self.mission_id}.plan{version}.{digest}"
+        msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
+                   nodes=nodes, motion=self.motion)
+        with self._cv:
+            self._plan_walking.add(plan_rid)
+        self._send(self.keys.cmd_measure, msg)
+        self.stats.plans_sent += 1
+        if new:
+            self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
+            self._plan_last = nodes
 
     def _orphans(self, walking: frozenset[str]) -> list[str]:
         """Called with the lock held: ids of readings of nodes this ground issued in an earlier
