@@ -17,7 +17,8 @@ same bench, as the baseline.  Printed per run:
 * ratio = wall / ideal (1.0 would be a link that costs nothing beyond its propagation delay);
 * round trips per reading: measure requests sent (retries included) plus retry journal queries,
   per reading (1.0 on a perfect link); retries; duplicates the ground ignored;
-* ping: the ground's catch-up journal query round trip at start (s); lost frames (both
+* ping: the round trip at start (s): the mission's ``MissionStart`` answered by the edge's
+  status (or an answered catch-up journal query); lost frames (both
   directions, counted by the emulator); latency request -> reading, median and max (s; for a
   plan node: from the first plan holding it being sent to its reading's arrival);
 * readings the edge journaled for the mission that the mission did not use (``unused``: a plan

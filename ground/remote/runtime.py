@@ -39,6 +39,9 @@ once).  A plan is re-sent with the same version until its readings come (the edg
 duplicate of its accepted plan); a ``stale_plan`` answer (a resumed ground whose versions
 restart below the edge's) moves this ground's versions above the edge's accepted one.  Each
 node's reading is accepted once, for its node's point; copies are counted as duplicates.
+:meth:`ZenohReadingSource.offer_plan` sends a plan without waiting for its readings (one the
+mission made while working through readings that came together), when the edge has left the
+tree it was last sent.
 
 Presence: the ground declares the liveliness token ``ii/<i>/alive/ground`` and follows
 ``ii/<i>/alive/edge`` (history on), so it sees the edge come and go (events go to the log).
