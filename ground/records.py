@@ -193,7 +193,8 @@ PLAN_RTT_WAIT_S = 30.0
 """Seconds a planned remote mission waits at its start for a measured round trip to the edge
 (its ``MissionStart`` answered by the edge's status, or an answered catch-up query) before the
 first plan, whose depth (``--plan-depth auto``) and re-send timing depend on it; without one
-within this time it goes on with the round trip unknown (the first plan 1 deep)."""
+within this time, or when nothing is being timed (a resumed ground whose edge's status named the
+mission already), it goes on with the round trip unknown (the first plan 1 deep)."""
 
 LOG_DIR = "missions"
 """Directory of a mission log whose path is not given."""

@@ -126,6 +126,17 @@ def test_only_an_answered_round_trip_seeds_the_estimate_not_a_catch_up_without_r
         assert rtt is not None and 0 < rtt <= time.monotonic() - t0
         assert src.stats.ping_s == rtt and src.srtt == rtt
         assert src.stats.round_trips_per_reading() == 0  # the catch-up is not a retry
+        src.close()
+
+        # a resumed ground whose edge's status names the mission already times nothing (a
+        # status in flight would seem an instant answer) and does not wait
+        src = ZenohReadingSource(session, "sim", "rt", edge_wait_s=10)
+        src.start()
+        assert _wait(lambda: src.last_status is not None and src.last_status.mission == "rt")
+        src.begin_mission()
+        t0 = time.monotonic()
+        assert src.wait_round_trip(10.0) is None and time.monotonic() - t0 < 1.0
+        assert src.stats.ping_s is None
     finally:
         src.close()
         session.close()

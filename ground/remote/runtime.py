@@ -438,10 +438,12 @@ class ZenohReadingSource:
     def wait_round_trip(self, timeout_s: float) -> float | None:
         """Wait up to ``timeout_s`` seconds until a round trip to the edge has been measured
         (an answered catch-up query, or :meth:`begin_mission`'s ``MissionStart`` answered by
-        the edge's status naming this mission); return :attr:`srtt` (s), None if none was."""
+        the edge's status naming this mission); return :attr:`srtt` (s), None if none was.
+        Returns at once when nothing is being timed (no ``MissionStart`` sent, or the edge's
+        status named this mission already: a resumed ground)."""
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            while self.srtt is None and not self._closed:
+            while self.srtt is None and self._start_sent is not None and not self._closed:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
