@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -70,6 +71,72 @@ def test_walk_plan_returns_the_walk_in_path_order_and_a_stale_version_is_moved_a
         assert src.stats.stale_plans >= 1
         assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, 4))
         assert edge.journal.executions(src.plan_request_id(1)) == 0  # off the walk
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
+def test_an_offered_plan_is_walked_by_a_waiting_edge_and_not_sent_again(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    expected = Sensor(Scene(parse_shape(SCENE)), seed=1)
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "po", edge_wait_s=10)
+    try:
+        src.start()
+        tree = PlanTree((_node(0, 11.0, 16.0), _node(1, 18.0, 2.0, 0, 0, ()),
+                         _node(2, 3.0, 5.0, 0, 1), _node(3, 4.0, 6.0, 2, 0, ())), 1, 0)
+        assert [k for k, _ in src.walk_plan(tree)] == [0, 2, 3]  # the edge left the tree
+        # the next plan, made while the mission still works through those readings: its root
+        # is the node read last, its children are new to the edge
+        tree2 = PlanTree((_node(3, 4.0, 6.0), _node(5, 5.0, 7.0, 0, 0, ()),
+                          _node(6, 6.0, 8.0, 0, 1, ())), 2, 3)
+        assert src.offer_plan(tree2)
+        assert _wait(lambda: edge.driver.reads == 4)  # walked without walk_plan
+        sent = src.stats.plans_sent
+        ((key, m),) = src.walk_plan(tree2)
+        assert src.stats.plans_sent == sent  # the offered version is not sent again
+        values = [expected.read(x, y) for x, y in ((11.0, 16.0), (3.0, 5.0), (4.0, 6.0))]
+        assert key in (5, 6) and m.value == expected.read(*{5: (5.0, 7.0), 6: (6.0, 8.0)}[key])
+        assert values[2] < 0.5 and key == 5  # (4, 6) reads black: class 0 -> key 5
+        assert m.extras["edge_plan_version"] == 2
+        assert not src.offer_plan(tree2)  # nothing in it is new to the edge any more
+        assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, key))
+        assert edge.driver.reads == 4
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
+def test_only_an_answered_round_trip_seeds_the_estimate_not_a_catch_up_without_replies(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "rt", edge_wait_s=10)
+    try:
+        src.start()  # a new mission: the catch-up gets no reply, which proves no round trip
+        assert src.stats.catch_ups == 1
+        assert src.stats.ping_s is None and src.srtt is None
+        assert src.wait_round_trip(0.2) is None  # (no MissionStart sent yet)
+        t0 = time.monotonic()
+        src.begin_mission()
+        rtt = src.wait_round_trip(10.0)  # the edge's status naming the mission answers it
+        assert rtt is not None and 0 < rtt <= time.monotonic() - t0
+        assert src.stats.ping_s == rtt and src.srtt == rtt
+        assert src.stats.round_trips_per_reading() == 0  # the catch-up is not a retry
+        src.close()
+
+        # a resumed ground whose edge's status names the mission already times nothing (a
+        # status in flight would seem an instant answer) and does not wait
+        src = ZenohReadingSource(session, "sim", "rt", edge_wait_s=10)
+        src.start()
+        assert _wait(lambda: src.last_status is not None and src.last_status.mission == "rt")
+        src.begin_mission()
+        t0 = time.monotonic()
+        assert src.wait_round_trip(10.0) is None and time.monotonic() - t0 < 1.0
+        assert src.stats.ping_s is None
     finally:
         src.close()
         session.close()

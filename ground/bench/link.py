@@ -17,7 +17,8 @@ same bench, as the baseline.  Printed per run:
 * ratio = wall / ideal (1.0 would be a link that costs nothing beyond its propagation delay);
 * round trips per reading: measure requests sent (retries included) plus retry journal queries,
   per reading (1.0 on a perfect link); retries; duplicates the ground ignored;
-* ping: the ground's catch-up journal query round trip at start (s); lost frames (both
+* ping: the round trip at start (s): the mission's ``MissionStart`` answered by the edge's
+  status (or an answered catch-up journal query); lost frames (both
   directions, counted by the emulator); latency request -> reading, median and max (s; for a
   plan node: from the first plan holding it being sent to its reading's arrival);
 * readings the edge journaled for the mission that the mission did not use (``unused``: a plan
@@ -77,6 +78,9 @@ class LinkBenchConfig:
     time_scale: the simulated arm's wall seconds per second of NXT motion (1: real time).
     transport: Zenoh transport of the link (``tcp``, ``tls``, ``quic``, ``udp``).
     skip_d1: run the profiles at the chosen D only (the loopback D = 1 baseline still runs).
+    tcp_thin: set ``net.ipv4.tcp_thin_linear_timeouts=1`` in both host namespaces (Linux: the
+        retransmission timeout of a TCP stream with fewer than 4 packets in flight is not
+        doubled for its first 6 retransmissions; a host setting a deployment can make too).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -93,6 +97,7 @@ class LinkBenchConfig:
     time_scale: float = 1.0
     transport: str = "tcp"
     skip_d1: bool = False
+    tcp_thin: bool = False
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -175,11 +180,20 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
     ``router_host``), server authentication only (no access control, no passwords: the bench
     measures the transport, ``deploy/`` secures it).  Every transport: the session handshake's
     open/accept timeouts raised above Zenoh's 10 s default to 10 s + 8 one-way delays (the
-    handshake takes a few round trips: at 5 s one way it never completes within 10 s).
+    handshake takes a few round trips: at 5 s one way it never completes within 10 s); the
+    lease (Zenoh's 10 s: a session that hears nothing for that long is closed) raised to 10 s + 4
+    one-way delays and a blocked send's wait before the link is closed (5 s) to 5 s + 4 one-way
+    delays: at 5 s one way with the defaults the edge's session was closed (both sides saw the
+    other go offline) after the first step and not back within 3 min.
     """
     handshake_ms = int(1000 * (10.0 + 8.0 * delay_s))
     common: dict[str, Any] = {"unicast": {"open_timeout": handshake_ms,
-                                          "accept_timeout": handshake_ms}}
+                                          "accept_timeout": handshake_ms},
+                              "link": {"tx": {
+                                  "lease": int(1000 * (10.0 + 4.0 * delay_s)),
+                                  "queue": {"congestion_control": {"block": {
+                                      "wait_before_close": int(1e6 * (5.0 + 4.0 * delay_s))}}},
+                              }}}
     router: dict[str, Any] = {"transport": dict(common)}
     client: dict[str, Any] = {"transport": dict(common)}
     if transport in ("tls", "quic"):
@@ -188,11 +202,12 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
                                "sim"], capture_output=True, text=True, timeout=120, check=False)
         if done.returncode != 0:
             raise RuntimeError(f"make-certs.sh failed: {done.stderr[-500:]}")
-        router["transport"]["link"] = {"tls": {
+        router["transport"]["link"] = {**common["link"], "tls": {
             "root_ca_certificate": str(pki / "ca.pem"),
             "listen_certificate": str(pki / "router.pem"),
             "listen_private_key": str(pki / "router-key.pem")}}
-        client["transport"]["link"] = {"tls": {"root_ca_certificate": str(pki / "ca.pem")}}
+        client["transport"]["link"] = {**common["link"],
+                                       "tls": {"root_ca_certificate": str(pki / "ca.pem")}}
     paths = run_dir / "router-zenoh.json5", run_dir / "client-zenoh.json5"
     for path, cfg in zip(paths, (router, client), strict=True):
         path.write_text(json.dumps(cfg))
@@ -220,6 +235,10 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             from sim.link.emulator import LinkEmulator
 
             link = LinkEmulator(static_neighbors=True, seed=config.seed, **link_kw).start()
+            if config.tcp_thin:
+                for h in ("ground", "edge"):
+                    link.run(h, ["sysctl", "-qw", "net.ipv4.tcp_thin_linear_timeouts=1"],
+                             check=True)
             endpoint = f"{config.transport}/{link.addr('ground')}:7447"
 
             def argv_on(h: str, argv: list[str]) -> list[str]:
@@ -368,7 +387,8 @@ def run(config: LinkBenchConfig) -> int:
             shutil.rmtree(base, ignore_errors=True)
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
-          f"{config.transport}, edge lag {config.edge_lag}; to loop = wall / the loopback D = 1 "
+          f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}, edge lag "
+          f"{config.edge_lag}; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")
     print(format_rows(rows))

@@ -39,6 +39,9 @@ once).  A plan is re-sent with the same version until its readings come (the edg
 duplicate of its accepted plan); a ``stale_plan`` answer (a resumed ground whose versions
 restart below the edge's) moves this ground's versions above the edge's accepted one.  Each
 node's reading is accepted once, for its node's point; copies are counted as duplicates.
+:meth:`ZenohReadingSource.offer_plan` sends a plan without waiting for its readings (one the
+mission made while working through readings that came together), when the edge has left the
+tree it was last sent.
 
 Presence: the ground declares the liveliness token ``ii/<i>/alive/ground`` and follows
 ``ii/<i>/alive/edge`` (history on), so it sees the edge come and go (events go to the log).
@@ -196,6 +199,7 @@ class LinkStats:
     requests_sent: int = 0  # MeasureRequest publications, retries included
     retries: int = 0  # re-publications of a request already sent
     journal_queries: int = 0
+    catch_ups: int = 0  # of them, the catch-up queries at start
     early: int = 0  # readings used without a request (received before they were asked for)
     via_query: int = 0  # readings accepted from a journal-query reply
     duplicates: int = 0  # copies of readings already accepted (replays, recovery, replies)
@@ -209,7 +213,7 @@ class LinkStats:
     target_mismatch: int = 0  # journaled readings used although taken for another target
     edge_online: int = 0  # edge liveliness token appeared
     edge_offline: int = 0  # edge liveliness token disappeared
-    ping_s: float | None = None  # journal-query round trip at start, s
+    ping_s: float | None = None  # round trip at start (answered catch-up, or MissionStart), s
     plans_sent: int = 0  # Plan publications, re-sends included
     plan_readings: int = 0  # readings of plan nodes accepted
     plan_batches: int = 0  # walks handed to the mission (one per plan version told)
@@ -221,7 +225,7 @@ class LinkStats:
     def round_trips_per_reading(self) -> float:
         """Request publications plus retry journal queries per reading (1.0 on a perfect
         link; the catch-up query at start is not counted)."""
-        extra = self.journal_queries - (1 if self.ping_s is not None else 0)
+        extra = self.journal_queries - self.catch_ups
         return (self.requests_sent + self.plans_sent + max(0, extra)) / max(1, self.readings)
 
     def to_dict(self) -> dict[str, Any]:
@@ -338,6 +342,8 @@ class ZenohReadingSource:
         self._plan_walking: set[str] = set()  # ids of the plan being walked and its nodes
         self._plan_due = 0.0  # monotonic s before which a new plan version waits (PLAN_GAP_RTT)
         self._plan_last: tuple[Any, ...] | None = None  # nodes of the plan last sent
+        self._start_sent: float | None = None  # monotonic s of the timed MissionStart
+        self._plan_offered: tuple[int, str] | None = None  # (version, digest) offer_plan sent
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -413,13 +419,39 @@ class ZenohReadingSource:
             return n
         rtt = time.monotonic() - t0
         self.stats.journal_queries += 1
-        if rtt < timeout_s * 0.9:
-            self.stats.ping_s = rtt
-            with self._cv:
-                if self.srtt is None:
-                    self.srtt = rtt
+        self.stats.catch_ups += 1
+        # Only an answered query timed a round trip: one that returned no reply may never have
+        # reached the edge (at 5 s one way it returned in 1 ms: the router did not know the
+        # edge's queryable yet), and its time would seed the estimate of a link without delay.
+        if n and rtt < timeout_s * 0.9:
+            self._seed_round_trip(rtt)
         log.info("%s: journal catch-up: %d answer(s) in %.3f s", self.instrument, n, rtt)
         return n
+
+    def _seed_round_trip(self, rtt_s: float) -> None:
+        """A real round trip ground -> edge -> ground (s) measured at the start: kept in
+        :attr:`LinkStats.ping_s` and seeding :attr:`srtt` (if not measured yet)."""
+        with self._cv:
+            if self.stats.ping_s is None:
+                self.stats.ping_s = rtt_s
+            if self.srtt is None:
+                self.srtt = rtt_s
+            self._cv.notify_all()
+
+    def wait_round_trip(self, timeout_s: float) -> float | None:
+        """Wait up to ``timeout_s`` seconds until a round trip to the edge has been measured
+        (an answered catch-up query, or :meth:`begin_mission`'s ``MissionStart`` answered by
+        the edge's status naming this mission); return :attr:`srtt` (s), None if none was.
+        Returns at once when nothing is being timed (no ``MissionStart`` sent, or the edge's
+        status named this mission already: a resumed ground)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while self.srtt is None and self._start_sent is not None and not self._closed:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cv.wait(left)
+            return self.srtt
 
     def close(self) -> None:
         """Undeclare every entity this source declared (idempotent; the session stays open)."""
@@ -475,7 +507,15 @@ class ZenohReadingSource:
     # ------------------------------------------------------------------ mission commands
 
     def begin_mission(self, note: str = "") -> None:
-        """Tell the edge a mission starts (``MissionStart``; harmless when repeated)."""
+        """Tell the edge a mission starts (``MissionStart``; harmless when repeated).  The
+        first one is timed: the edge's first status naming this mission after it (the edge
+        publishes one on a ``MissionStart``) is a round trip, which seeds :attr:`srtt` when no
+        answered catch-up did (:meth:`wait_round_trip`)."""
+        with self._cv:
+            last = self.last_status
+            if (self._start_sent is None and self.srtt is None
+                    and (last is None or last.mission != self.mission_id)):
+                self._start_sent = time.monotonic()
         self._send(self.keys.cmd_mission, MissionStart(
             mission=self.mission_id, request_id=f"{self.mission_id}.start", note=note[:2000]))
 
@@ -671,28 +711,26 @@ class ZenohReadingSource:
             self.start()
         if tell_after is not None and tell_after < 1:
             raise ValueError(f"tell_after: must be >= 1 reading or None, got {tell_after}")
-        nodes = tree.protocol_nodes(self.plan_request_id)
-        digest = hashlib.sha256(repr(nodes).encode()).hexdigest()[:8]
+        nodes, digest = self._issue_plan(tree)
         now = time.monotonic()
         with self._cv:
-            self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
-            for pn, node in zip(nodes, tree.nodes, strict=True):
-                self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
-                self._plan_points[pn.request_id] = (pn.x, pn.y)
-                early = self._plan_got.get(pn.request_id)
-                if early is not None and not self._matches(early, pn.x, pn.y):
-                    del self._plan_got[pn.request_id]  # kept before its node was issued
-                    self._reject_data(early, "target differs from the plan node's point")
-                self._plan_sent_at.setdefault(pn.request_id, now)
             self._plan_failure = None
             self._plan_walking = {pn.request_id for pn in nodes}
             walking = frozenset(self._plan_walking)
+            offered = self._plan_offered
+            self._plan_offered = None
         t0 = now
         last_news = now
         interval = self._plan_interval()
         next_send = now
         sent_version = -1
         n_sent = 0
+        if offered is not None and offered == (tree.version + self._plan_offset, digest):
+            sent_version = offered[0]  # sent by offer_plan: the edge has it (or will)
+            n_sent = 1
+            next_send = now + interval
+            with self._cv:
+                self._plan_walking.add(f"{self.mission_id}.plan{sent_version}.{digest}")
         while True:
             with self._cv:
                 values = {rid: r.value for rid, r in self._plan_got.items()}
@@ -739,20 +777,10 @@ class ZenohReadingSource:
                     nxt = next_node(nodes, values)
                     if nxt is not None:  # the catch-up path: ask the journal for it
                         self._query_journal(nodes[nxt].request_id)
-                # the id names the content too: a resumed ground's different tree under a
-                # version the edge accepted already is stale, not a duplicate
-                plan_rid = f"{self.mission_id}.plan{version}.{digest}"
-                msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
-                           nodes=nodes, motion=self.motion)
-                with self._cv:
-                    self._plan_walking.add(plan_rid)
-                self._send(self.keys.cmd_measure, msg)
-                self.stats.plans_sent += 1
+                self._send_plan(version, nodes, digest, new=version != sent_version)
                 n_sent += 1
                 if version != sent_version:
                     interval = self._plan_interval()
-                    self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
-                    self._plan_last = nodes
                 sent_version = version
                 next_send = time.monotonic() + interval
                 interval = min(self._plan_interval(cap=True), interval * self.backoff)
@@ -781,6 +809,64 @@ class ZenohReadingSource:
             if n_sent and self.srtt is None:
                 self.srtt = min(t_now - t0, self.max_retry_s)
         return out
+
+    def offer_plan(self, tree: PlanTree) -> bool:
+        """Send ``tree`` to the edge now, without waiting for readings: a plan the mission made
+        while it works through readings that arrived together (after an outage, a stall),
+        which the edge may walk on with meanwhile -- its nodes below the readings already taken
+        are new to the edge.  Sent only when the edge, as far as the ground knows, has left the
+        tree it was last sent (else it still has work and a plan per reading would queue in
+        front of the readings; see :data:`PLAN_GAP_RTT`).  :meth:`walk_plan` of the same tree
+        does not send it again.  True if it was sent."""
+        if not self._started:
+            self.start()
+        nodes, digest = self._issue_plan(tree)
+        with self._cv:
+            values = {rid: r.value for rid, r in self._plan_got.items()}
+            values.update(self._told_values)
+            idle = self._plan_last is None or next_node(self._plan_last, values) is None
+            news = next_node(nodes, values) is not None
+        if not (idle and news):
+            return False
+        version = tree.version + self._plan_offset
+        self._send_plan(version, nodes, digest, new=True)
+        with self._cv:
+            self._plan_offered = (version, digest)
+        return True
+
+    def _issue_plan(self, tree: PlanTree) -> tuple[tuple[Any, ...], str]:
+        """Register ``tree``'s nodes (ids, points, first-sent times); (protocol nodes, digest of
+        their content)."""
+        nodes = tree.protocol_nodes(self.plan_request_id)
+        digest = hashlib.sha256(repr(nodes).encode()).hexdigest()[:8]
+        now = time.monotonic()
+        with self._cv:
+            self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
+            for pn, node in zip(nodes, tree.nodes, strict=True):
+                self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
+                self._plan_points[pn.request_id] = (pn.x, pn.y)
+                early = self._plan_got.get(pn.request_id)
+                if early is not None and not self._matches(early, pn.x, pn.y):
+                    del self._plan_got[pn.request_id]  # kept before its node was issued
+                    self._reject_data(early, "target differs from the plan node's point")
+                self._plan_sent_at.setdefault(pn.request_id, now)
+        return tuple(nodes), digest
+
+    def _send_plan(self, version: int, nodes: tuple[Any, ...], digest: str, *,
+                   new: bool) -> None:
+        """Publish plan ``version`` (``new``: not sent before: it becomes the plan last sent)."""
+        # the id names the content too: a resumed ground's different tree under a version the
+        # edge accepted already is stale, not a duplicate
+        plan_rid = f"{self.mission_id}.plan{version}.{digest}"
+        msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
+                   nodes=nodes, motion=self.motion)
+        with self._cv:
+            self._plan_walking.add(plan_rid)
+        self._send(self.keys.cmd_measure, msg)
+        self.stats.plans_sent += 1
+        if new:
+            self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
+            self._plan_last = nodes
 
     def _orphans(self, walking: frozenset[str]) -> list[str]:
         """Called with the lock held: ids of readings of nodes this ground issued in an earlier
@@ -1087,6 +1173,21 @@ class ZenohReadingSource:
             log.exception("%s: status handling failed", self.instrument)
             return
         self.last_status = msg  # type: ignore[assignment]
+        info = sample.source_info
+        source = None if info is None else str(info.source_id.zid)
+        with self._cv:
+            sent, edge = self._start_sent, self._edge_zid()
+            # (a plain put carries no source info: a status naming another session is not
+            # the edge's; this times the link only, it decides nothing about data)
+            timed = (sent is not None and msg.mission == self.mission_id  # type: ignore[attr-defined]
+                     and (source is None or source == edge))
+            if timed:
+                self._start_sent = None
+        if timed:
+            rtt = time.monotonic() - sent  # type: ignore[operator]
+            self._seed_round_trip(rtt)
+            log.info("%s: MissionStart answered by the edge's status in %.3f s",
+                     self.instrument, rtt)
 
     def _on_miss(self, miss: Any) -> None:
         self.stats.misses += int(getattr(miss, "nb", 1))
