@@ -151,12 +151,14 @@ class CircleShape:
 
     def coverage(self, x: np.ndarray, y: np.ndarray, s: float) -> np.ndarray:
         """Mass (m,) of an isotropic Gaussian footprint of sd ``s`` cm over the disc."""
-        from scipy.stats import ncx2  # imported here: scipy.stats costs ~1 s at process start
+        # the non-central chi-square cdf with 2 degrees of freedom; scipy.special's, not
+        # scipy.stats.ncx2 (the same values: importing scipy.stats costs 1.3 s of CPU)
+        from scipy.special import chndtr
 
         dx = np.asarray(x, dtype=float) - self.x0
         dy = np.asarray(y, dtype=float) - self.y0
         nc = (dx * dx + dy * dy) / (s * s)
-        return np.clip(ncx2.cdf((self.r / s) ** 2, 2, nc), 0.0, 1.0)
+        return np.clip(chndtr((self.r / s) ** 2, 2, nc), 0.0, 1.0)
 
 
 @register_shape
