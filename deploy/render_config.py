@@ -18,6 +18,10 @@ placeholders that are replaced as follows:
   ``edge-NAME.pem`` and its Zenoh user ``edge-NAME``;
 - ``@MESH_USER@`` (router): the Zenoh user ``router`` when the router meshes (``--connect``),
   nothing otherwise;
+- ``@UNICAST@``, ``@LINK_TX@`` (every role): with ``--one-way-delay S`` (a link of S seconds
+  one way: a satellite hop), the session handshake's timeouts, the lease and a blocked send's
+  wait scaled with it (``protocol.session.long_link_transport``: at 5 s one way Zenoh's defaults
+  closed the session after the first step); without it, nothing (Zenoh's defaults);
 - ``"@EDGE_RULES@"``, ``"@EDGE_SUBJECTS@"``, ``"@EDGE_POLICIES@"`` (router): for each
   ``--instrument NAME`` (at least one), the access control of that instrument's edge: the subject
   CN=ii-edge-NAME and user edge-NAME may produce ``ii/NAME/data/**``, ``ii/NAME/status``,
@@ -116,8 +120,11 @@ def render(
     instruments: list[str] | None = None,
     listen: list[str] | None = None,
     connect: list[str] | None = None,
+    one_way_delay_s: float = 0.0,
 ) -> str:
     """Return the text of ``deploy/zenoh/<role>.json5`` with its placeholders filled in.
+
+    ``one_way_delay_s``: the link's one-way delay, s (0: Zenoh's transport defaults).
 
     ``instruments``: the router's (at least one; each gets its edge's access control) or the
     edge's (exactly one); none for the ground.  ``listen`` applies to the router only (default
@@ -149,6 +156,15 @@ def render(
         if role == "ground" and names:
             raise ValueError("--instrument: the ground's configuration serves every instrument "
                              "(name them to ii ground, not here)")
+    if not (one_way_delay_s >= 0.0 and one_way_delay_s < 3600.0):
+        raise ValueError(f"--one-way-delay: must be within [0, 3600) s, got {one_way_delay_s}")
+    long_link = {}
+    if one_way_delay_s > 0.0:
+        from protocol.session import long_link_transport  # the project's own rule
+
+        t = long_link_transport(one_way_delay_s)
+        long_link = {"@UNICAST@": f"unicast: {json.dumps(t['unicast'])},",
+                     "@LINK_TX@": f"tx: {json.dumps(t['link']['tx'])},"}
     acl = [edge_acl(n) for n in names] if role == "router" else []
     values = {
         '"@LISTEN@"': _endpoint_list(listen or []),
@@ -171,6 +187,10 @@ def render(
                     continue
                 # the password is given at start (ii router --password-file); "" here
                 line = f'{indent}user: "router", password: "",\n'
+            elif stripped in ("@UNICAST@", "@LINK_TX@"):
+                if stripped not in long_link:
+                    continue
+                line = f"{indent}{long_link[stripped]}\n"
             elif stripped in blocks:
                 line = indent + _objects(blocks[stripped], indent) + ",\n"
             for placeholder, value in values.items():
@@ -212,6 +232,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connect", action="append", default=[], metavar="EP",
                         help="ground/edge: the router's endpoint tls/HOST:PORT (required); router: "
                              "another router to mesh with; repeatable")
+    parser.add_argument("--one-way-delay", type=float, default=0.0, metavar="S",
+                        help="the link's one-way delay in seconds (a satellite hop): scale the "
+                             "session handshake's timeouts, the lease and a blocked send's wait "
+                             "with it (default 0: Zenoh's defaults)")
     parser.add_argument("-o", "--output", type=Path,
                         help="write here (mode 0640) instead of standard output")
     args = parser.parse_args(argv)
@@ -222,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
             instruments=args.instrument,
             listen=args.listen,
             connect=args.connect,
+            one_way_delay_s=args.one_way_delay,
         )
         _validate_with_zenoh(text)
     except ValueError as exc:

@@ -256,6 +256,26 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def long_link_transport(one_way_s: float) -> dict[str, Any]:
+    """Zenoh ``transport`` settings for a link of ``one_way_s`` seconds one way (a satellite
+    hop, a congested uplink): the session handshake's open/accept timeouts (Zenoh's 10 s) raised
+    to 10 s + 8 one-way delays (the handshake takes a few round trips: at 5 s one way it never
+    completes within 10 s), the lease (10 s: a session that hears nothing for that long is
+    closed) to 10 s + 4 one-way delays, and a blocked send's wait before the link is closed
+    (5 s) to 5 s + 4 one-way delays.  With Zenoh's defaults at 5 s one way the edge's session was
+    closed after the first step and not back within 3 min (``ii bench link``).  Returns the
+    ``transport`` map (times in Zenoh's units: ms, and us for ``wait_before_close``); ValueError
+    for a negative or non-finite delay."""
+    d = float(one_way_s)
+    if not (d >= 0.0 and d < 3600.0):
+        raise ValueError(f"one-way delay must be within [0, 3600) s, got {one_way_s}")
+    handshake_ms = int(1000 * (10.0 + 8.0 * d))
+    return {"unicast": {"open_timeout": handshake_ms, "accept_timeout": handshake_ms},
+            "link": {"tx": {"lease": int(1000 * (10.0 + 4.0 * d)),
+                            "queue": {"congestion_control": {"block": {
+                                "wait_before_close": int(1e6 * (5.0 + 4.0 * d))}}}}}}
+
+
 __all__ = ["CONFIG_LOG_TARGET", "MODES", "ZenohOptions", "check_not_template",
-           "config_from_options", "free_port", "read_password", "stop_on_signals",
-           "zenoh_config", "zenoh_error_text"]
+           "config_from_options", "free_port", "long_link_transport", "read_password",
+           "stop_on_signals", "zenoh_config", "zenoh_error_text"]

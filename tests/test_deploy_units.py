@@ -102,3 +102,36 @@ def test_unit_credentials_are_what_its_rendered_config_names(unit: str, role: st
     if role != "router":  # the router's own password only when it meshes (ii-router-mesh.conf)
         assert len(password) == 1 and f"%d/{password.pop()}" in " ".join(
             _settings(unit)["ExecStart"])
+
+
+@pytest.mark.parametrize("role", ["router", "ground", "edge"])
+def test_a_config_rendered_for_a_long_link_scales_zenoh_s_timeouts_with_its_delay(
+        role: str, tmp_path: Path) -> None:
+    """``render_config.py --one-way-delay S`` (a satellite hop) puts the handshake timeouts,
+    the lease and a blocked send's wait of :func:`protocol.session.long_link_transport` in the
+    config, which Zenoh reads back; without it the config keeps Zenoh's defaults."""
+    import json
+
+    import zenoh
+
+    where = {"router": ["--instrument", "lab1"],
+             "ground": ["--connect", "tls/g.example.org:7447"],
+             "edge": ["--instrument", "lab1", "--connect", "tls/g.example.org:7447"]}[role]
+    got = {}
+    for delay in ("0", "5"):
+        out = tmp_path / f"{role}-{delay}.json5"
+        done = subprocess.run([sys.executable, str(RENDER), role, *where, "--one-way-delay",
+                               delay, "-o", str(out)], capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 0, done.stderr
+        cfg = zenoh.Config.from_file(str(out))
+        got[delay] = (json.loads(cfg.get_json("transport/link/tx/lease")),
+                      json.loads(cfg.get_json(
+                          "transport/link/tx/queue/congestion_control/block"))["wait_before_close"],
+                      json.loads(cfg.get_json("transport/unicast/open_timeout")))
+    assert got["5"] == (30_000, 25_000_000, 50_000)
+    assert got["0"] == (10_000, 5_000_000, 10_000)  # Zenoh's own defaults
+    bad = subprocess.run([sys.executable, str(RENDER), role, *where, "--one-way-delay", "nan"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip().startswith(
+        "render_config.py: --one-way-delay: must be within [0, 3600) s"), bad.stderr

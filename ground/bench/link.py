@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from ground.remote.launcher import Child, router_argv
-from protocol.session import free_port
+from protocol.session import free_port, long_link_transport
 
 PROFILES: dict[str, dict[str, Any]] = {
     "loopback": {"link": None},
@@ -178,22 +178,12 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
 
     ``tls/`` and ``quic/``: certificates of ``deploy/make-certs.sh`` (the router's naming
     ``router_host``), server authentication only (no access control, no passwords: the bench
-    measures the transport, ``deploy/`` secures it).  Every transport: the session handshake's
-    open/accept timeouts raised above Zenoh's 10 s default to 10 s + 8 one-way delays (the
-    handshake takes a few round trips: at 5 s one way it never completes within 10 s); the
-    lease (Zenoh's 10 s: a session that hears nothing for that long is closed) raised to 10 s + 4
-    one-way delays and a blocked send's wait before the link is closed (5 s) to 5 s + 4 one-way
-    delays: at 5 s one way with the defaults the edge's session was closed (both sides saw the
-    other go offline) after the first step and not back within 3 min.
+    measures the transport, ``deploy/`` secures it).  Every transport: the handshake timeouts,
+    the lease and a blocked send's wait scaled with the one-way delay
+    (:func:`protocol.session.long_link_transport`, as ``deploy/render_config.py
+    --one-way-delay`` renders them).
     """
-    handshake_ms = int(1000 * (10.0 + 8.0 * delay_s))
-    common: dict[str, Any] = {"unicast": {"open_timeout": handshake_ms,
-                                          "accept_timeout": handshake_ms},
-                              "link": {"tx": {
-                                  "lease": int(1000 * (10.0 + 4.0 * delay_s)),
-                                  "queue": {"congestion_control": {"block": {
-                                      "wait_before_close": int(1e6 * (5.0 + 4.0 * delay_s))}}},
-                              }}}
+    common = long_link_transport(delay_s)
     router: dict[str, Any] = {"transport": dict(common)}
     client: dict[str, Any] = {"transport": dict(common)}
     if transport in ("tls", "quic"):
