@@ -163,7 +163,6 @@ class EdgeServer:
             publisher_detection=True,
         )
         self._pub_status = self.session.declare_publisher(k.status)
-        self._token = self.session.liveliness().declare_token(k.alive_edge)
         self._queryable = self.session.declare_queryable(k.query_journal, self._on_query)
         self._lease_queryable = self.session.declare_queryable(k.query_lease,
                                                                self._on_lease_query)
@@ -175,7 +174,6 @@ class EdgeServer:
             self._pub_reading,
             self._pub_rejection,
             self._pub_status,
-            self._token,
             self._queryable,
             self._lease_queryable,
             self._ground_presence,
@@ -186,6 +184,11 @@ class EdgeServer:
             t.start()
             self._threads.append(t)
         self._subscriber = self.session.declare_subscriber(k.cmd_all, self._on_command)
+        # the liveliness token last: a ground that sees the edge alive can command it (the
+        # router has the subscriber's declaration before the token's, on the same session);
+        # before, a command sent at the first sight of the token could reach no subscriber
+        self._token = self.session.liveliness().declare_token(k.alive_edge)
+        self._entities.append(self._token)
         log.info("edge serving %s (journal %s)", k.base, self.executor.journal.path)
 
     def close(self) -> None:

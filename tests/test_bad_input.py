@@ -113,7 +113,7 @@ CASES: list[tuple[list[str], str, int]] = [
     (["edge", "--heartbeat", "0"], r"ii edge: --heartbeat must be > 0 s, got 0.0$", 2),
     (["router", "--config", "{repo}/deploy/zenoh/router.json5"],
      r"ii router: config: .*deploy/zenoh/router\.json5 is a template \(placeholders @CONNECT@, "
-     r".*@LISTEN@.*@TLS_DIR@\); render it first with deploy/render_config\.py", 2),
+     r".*@LISTEN@.*@TLS_DIR@, @UNICAST@\); render it first with deploy/render_config\.py", 2),
     (["edge", "--config", "{repo}/deploy/zenoh/edge.json5", "--journal", "e.journal"],
      r"ii edge: config: .*edge\.json5 is a template .* deploy/render_config\.py", 2),
     (["log", "info", "magic.mcap"],
