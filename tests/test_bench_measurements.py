@@ -157,7 +157,8 @@ def test_the_calibrate_goals_say_the_measured_figures_and_whether_each_is_met() 
         covered = {k: ok for k in ("x0", "y0", "r", "d_white", "d_black", "sigma")}
         return SceneResult(ground, 0, [1.0, 2.0, 3.0], n, True, covered, [step] * (n + 1),
                            {"stop_reason": "converged", "calibration_readings": 1,
-                            "cpu_s": cpu * (n + 1), "steps": n + 1})
+                            "cpu_s": cpu * (n + 1), "steps": n + 1,
+                            "step_cpu_s": [cpu / 4] * (n + 1)})
 
     cal = [row("calibrate", n, True, 0.5, 2.0) for n in (18, 22, 30)]
     paper = [row("paper", 16, True, 0.25, 0.5)]
@@ -165,7 +166,13 @@ def test_the_calibrate_goals_say_the_measured_figures_and_whether_each_is_met() 
     assert lines[0].startswith("goal median readings <= 20: 22.0 (range 18-30) NOT met")
     assert "converged >= 0.95: 1.00 met" in lines[1]
     assert "within 2 sd in >= 0.90 of the scenes: worst 1.00 (x0) met" in lines[2]
-    assert "0.500 NOT met" in lines[3] and "ratio 2.00" in lines[3] and "ratio 4.00" in lines[3]
+    # the goal is on the steps' CPU median (0.5 s here; paper's 0.125 s: ratio 4), the mean
+    # CPU per step and the wall median beside it
+    assert lines[3].startswith("goal median CPU s/step <= 0.3 at 15-25 readings: 0.500 NOT met")
+    assert "median CPU 0.125 s/step, ratio 4.00" in lines[3]
+    assert "median wall s/step 0.500" in lines[3] and "ratio 2.00" in lines[3]
+    fast = [row("calibrate", n, True, 0.5, 1.0) for n in (18, 22, 30)]
+    assert "0.250 met" in calibrate_goals(fast, paper)[3]
     cal[0].covered["d_black"] = False
     line = calibrate_goals(cal, None)[2]
     assert "worst 0.67 (d_black) NOT met" in line and "all five at once 0.67" in line

@@ -49,8 +49,9 @@ sigma 0.1, no footprint) runs beside the others:
   ``calibrate`` (``--calibrate``: everything inferred, the calibration patches on offer) and
   ``point``; ``calibrate`` is the same family (the same scenes) with issue 12's goals for the
   self-calibrating ground printed after the table (:func:`calibrate_goals`: median readings,
-  converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, median s/step at 15-25
-  readings and its ratio to the point sensor's) and a third ground, ``calibrate-shape``: the
+  converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, the median of the steps'
+  CPU, ``step_cpu_s``, at 15-25 readings and over all steps with its ratio to the point
+  sensor's, beside the mean CPU per step and the median wall s/step) and a third ground, ``calibrate-shape``: the
   same, its readings chosen by their information about the shape alone, the levels and noise
   marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
   ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
@@ -509,6 +510,18 @@ class CheckTrace:
         self.rows.append([int(step.n), float(c.get("p_value", 1.0)), float(c.get("level", 0.0))])
 
 
+class StepCpuTrace:
+    """An observer that keeps every step's ``step_cpu_s`` (s: this process's CPU for the step's
+    inference and inquiry, :class:`ground.mission.loop.Step`), for the bench's CPU median per
+    step (the wall times are the mission's ``timing``)."""
+
+    def __init__(self) -> None:
+        self.cpu_s: list[float] = []
+
+    def on_step(self, step: Any) -> None:
+        self.cpu_s.append(float(step.step_cpu_s))
+
+
 def _wrapped(d: float, period: float | None) -> float:
     """A difference ``d`` taken into ``[-period / 2, period / 2)`` (unchanged without one)."""
     return (d + period / 2) % period - period / 2 if period else d
@@ -522,8 +535,9 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
         fs = paper_scene(fs)
     cfg = ground_config(family, ground, fs, seed, config)
     checks = CheckTrace()
+    step_cpu = StepCpuTrace()
     cpu = time.process_time()
-    res = run_mission(cfg, SceneSource(fs.scene, seed=seed), [checks])
+    res = run_mission(cfg, SceneSource(fs.scene, seed=seed), [checks, step_cpu])
     cpu = time.process_time() - cpu
     params = res.estimate["params"]
     within = {k: bool(abs(_wrapped(fs.truth[k] - p["mean"], p.get("period"))) <= 2.0 * p["sd"])
@@ -534,7 +548,7 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     return SceneResult(ground, i, truth, res.n_measurements, res.converged, within, step_s,
                        {"stop_reason": res.stop_reason, "calibration_readings": n_cal,
                         "p_value": (res.model_check or {}).get("p_value"),
-                        "cpu_s": cpu, "steps": len(step_s),
+                        "cpu_s": cpu, "steps": len(step_s), "step_cpu_s": step_cpu.cpu_s,
                         "checks": checks.rows,
                         "truth_sensor": {k: fs.truth[k] for k in
                                          ("d_white", "d_black", "sigma", "psf_fwhm")}})
@@ -562,6 +576,8 @@ def summarize_ground(rows: Sequence[SceneResult]) -> dict[str, Any]:
             [r.extra["calibration_readings"] for r in rows])),
         "step_s_median": float(np.median(steps)) if steps else float("nan"),
         "step_s_median_near": _near_median(rows),
+        "step_cpu_s_median": _cpu_median(rows),
+        "step_cpu_s_median_near": _cpu_median(rows, NEAR_READINGS),
         "cpu_s_per_step": (float(sum(r.extra["cpu_s"] for r in rows)
                                  / max(sum(r.extra["steps"] for r in rows), 1))),
     }
@@ -579,13 +595,24 @@ def _near_median(rows: Sequence[SceneResult]) -> float:
     return float(np.median(steps)) if steps else float("nan")
 
 
+def _cpu_median(rows: Sequence[SceneResult], near: tuple[int, int] | None = None) -> float:
+    """Median of the steps' CPU (s, ``extra["step_cpu_s"]``: this process's CPU for each step's
+    inference and inquiry), over every step or, with ``near = (lo, hi)``, those taken with lo-hi
+    readings (step n of a mission has n readings); nan if none."""
+    lo, hi = near if near is not None else (0, None)
+    steps = [t for r in rows for t in r.extra.get("step_cpu_s", [])[lo : None if hi is None
+                                                                     else hi + 1]]
+    return float(np.median(steps)) if steps else float("nan")
+
+
 CALIBRATE_GOALS = {"median_readings": 20.0, "converged": 0.95, "within2": 0.90,
                    "step_s": 0.3}
 """Issue 12's goals for the self-calibrating ground: median readings at most 20, converged in
 at least 95 % of the scenes, each of ``x0, y0, r, d_white, d_black`` within 2 sd in at least
 90 % of them (the issue: "each of x0, y0, r within 2 sd of the truth in >= 90 % of scenes, and
 the same for d_white and d_black"; the fraction with all five at once is printed beside), and
-a median compute per step of at most 0.3 s at about 20 readings."""
+a median compute per step of at most 0.3 s at about 20 readings (the steps' CPU, ``step_cpu_s``:
+the machine is shared, so wall times depend on the others' load)."""
 CALIBRATE_WITHIN = ("x0", "y0", "r", "d_white", "d_black")
 """The parameters the goal's ``within 2 sd`` asks for."""
 
@@ -618,16 +645,21 @@ def calibrate_goals(rows: Sequence[SceneResult], point: Sequence[SceneResult] | 
         + " ".join(f"{k}={by[k]:.2f}" for k in CALIBRATE_WITHIN)
         + f"; all five at once {within:.2f})",
     ]
+    cpu_near = t["step_cpu_s_median_near"]
     ratio = ""
     if point:
         p = summarize_ground(point)
-        ratio = (f"; point sensor ({point[0].strategy}) {p['step_s_median']:.3f} s/step median, "
-                 f"ratio {t['step_s_median'] / p['step_s_median']:.2f}; CPU per step "
-                 f"{t['cpu_s_per_step']:.3f} s vs {p['cpu_s_per_step']:.3f} s, ratio "
-                 f"{t['cpu_s_per_step'] / p['cpu_s_per_step']:.2f}")
-    lines.append(f"goal median s/step <= {g['step_s']} at {NEAR_READINGS[0]}-{NEAR_READINGS[1]} "
-                 f"readings: {_num(near, 0, 3)} {verdict(near <= g['step_s'])} (all steps "
-                 f"{t['step_s_median']:.3f}{ratio})")
+        ratio = (f"; point sensor ({point[0].strategy}) median CPU {p['step_cpu_s_median']:.3f} "
+                 f"s/step, ratio {t['step_cpu_s_median'] / p['step_cpu_s_median']:.2f}; mean CPU "
+                 f"per step {t['cpu_s_per_step']:.3f} s vs {p['cpu_s_per_step']:.3f} s, ratio "
+                 f"{t['cpu_s_per_step'] / p['cpu_s_per_step']:.2f}; median wall "
+                 f"{t['step_s_median']:.3f} s/step vs {p['step_s_median']:.3f} s, ratio "
+                 f"{t['step_s_median'] / p['step_s_median']:.2f}")
+    lines.append(f"goal median CPU s/step <= {g['step_s']} at {NEAR_READINGS[0]}-"
+                 f"{NEAR_READINGS[1]} readings: {_num(cpu_near, 0, 3)} "
+                 f"{verdict(cpu_near <= g['step_s'])} (all steps {t['step_cpu_s_median']:.3f}; "
+                 f"median wall s/step {_num(near, 0, 3)} at {NEAR_READINGS[0]}-{NEAR_READINGS[1]} "
+                 f"readings{ratio})")
     return lines
 
 
@@ -682,17 +714,19 @@ def run_family(config: MeasurementsBenchConfig) -> int:
     print()
     print(f"{'ground':10s} {'median':>6s} {'mean':>6s} {'p90':>6s} {'max':>5s} {'conv':>5s} "
           f"{'in2sd':>6s} {'cal':>4s} {'s/step':>7s} {'x point':>7s} {'cpu/st':>7s} "
-          f"{'x point':>7s}  stop reasons; per-parameter within 2 sd")
+          f"{'x point':>7s} {'cpu med':>7s} {'x point':>7s}  stop reasons; per-parameter within 2 sd")
     for g, t in table.items():
         reasons = " ".join(f"{k}={v:.2f}" for k, v in t["stop_reasons"].items())
         per = " ".join(f"{k}={v:.2f}" for k, v in t["within2_by"].items())
         ratio = t["step_s_median"] / base if base else float("nan")
         cpu_ratio = t["cpu_s_per_step"] / cpu_base if cpu_base else float("nan")
+        med_base = ref.get("step_cpu_s_median")
+        med_ratio = t["step_cpu_s_median"] / med_base if med_base else float("nan")
         print(f"{g:10s} {t['median']:6.1f} {t['mean']:6.1f} {t['p90']:6.1f} {t['max']:5.0f} "
               f"{t['converged']:5.2f} {t['within2']:6.2f} "
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
-              f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)}  "
-              f"{reasons}; {per}")
+              f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)} "
+              f"{_num(t['step_cpu_s_median'], 7, 3)} {_num(med_ratio, 7, 2)}  {reasons}; {per}")
     for g in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first"):
         if g in results:
             print(f"\nissue 12's goals, ground {g}:")
