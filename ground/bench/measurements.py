@@ -51,8 +51,8 @@ sigma 0.1, no footprint) runs beside the others:
   self-calibrating ground printed after the table (:func:`calibrate_goals`: median readings,
   converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, the median of the steps'
   CPU, ``step_cpu_s``, at 15-25 readings and over all steps with its ratio to the point
-  sensor's, beside the mean CPU per step and the median wall s/step) and a third ground, ``calibrate-shape``: the
-  same, its readings chosen by their information about the shape alone, the levels and noise
+  sensor's, beside the mean CPU per step and the median wall s/step) and a third ground,
+  ``calibrate-shape``: the same, its readings chosen by their information about the shape alone, the levels and noise
   marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
   ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
   point sensor's own case, whose compute per step is the goals' baseline when it runs (else
@@ -714,7 +714,8 @@ def run_family(config: MeasurementsBenchConfig) -> int:
     print()
     print(f"{'ground':10s} {'median':>6s} {'mean':>6s} {'p90':>6s} {'max':>5s} {'conv':>5s} "
           f"{'in2sd':>6s} {'cal':>4s} {'s/step':>7s} {'x point':>7s} {'cpu/st':>7s} "
-          f"{'x point':>7s} {'cpu med':>7s} {'x point':>7s}  stop reasons; per-parameter within 2 sd")
+          f"{'x point':>7s} {'cpu med':>7s} {'x point':>7s}  stop reasons; per-parameter within "
+          "2 sd")
     for g, t in table.items():
         reasons = " ".join(f"{k}={v:.2f}" for k, v in t["stop_reasons"].items())
         per = " ".join(f"{k}={v:.2f}" for k, v in t["within2_by"].items())
