@@ -52,8 +52,8 @@ sigma 0.1, no footprint) runs beside the others:
   converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, the median of the steps'
   CPU, ``step_cpu_s``, at 15-25 readings and over all steps with its ratio to the point
   sensor's, beside the mean CPU per step and the median wall s/step) and a third ground,
-  ``calibrate-shape``: the same, its readings chosen by their information about the shape alone, the levels and noise
-  marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
+  ``calibrate-shape``: the same, its readings chosen by their information about the shape
+  alone, the levels and noise marginalized (``InquiryConfig(information_target="shape")``), and ``paper``: the point
   ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
   point sensor's own case, whose compute per step is the goals' baseline when it runs (else
   the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); and
