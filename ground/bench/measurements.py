@@ -54,8 +54,8 @@ sigma 0.1, no footprint) runs beside the others:
   sensor's, beside the mean CPU per step and the median wall s/step) and a third ground,
   ``calibrate-shape``: the same, its readings chosen by their information about the shape
   alone, the levels and noise marginalized (``InquiryConfig(information_target="shape")``),
-  and ``paper``: the point ground on the same circle seen by the paper's sensor (a point, levels 1/0, sigma 0.1), the
-  point sensor's own case, whose compute per step is the goals' baseline when it runs (else
+  and ``paper``: the point ground on the same circle seen by the paper's sensor (a point,
+  levels 1/0, sigma 0.1), the point sensor's own case, whose compute per step is the goals' baseline when it runs (else
   the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); and
   ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the expected
   reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``); and
