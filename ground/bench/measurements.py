@@ -49,17 +49,17 @@ sigma 0.1, no footprint) runs beside the others:
   ``calibrate`` (``--calibrate``: everything inferred, the calibration patches on offer) and
   ``point``; ``calibrate`` is the same family (the same scenes) with issue 12's goals for the
   self-calibrating ground printed after the table (:func:`calibrate_goals`: median readings,
-  converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, the median of the steps'
-  CPU, ``step_cpu_s``, at 15-25 readings and over all steps with its ratio to the point
-  sensor's, beside the mean CPU per step and the median wall s/step) and a third ground,
-  ``calibrate-shape``: the same, its readings chosen by their information about the shape
-  alone, the levels and noise marginalized (``InquiryConfig(information_target="shape")``),
-  and ``paper``: the point ground on the same circle seen by the paper's sensor (a point,
-  levels 1/0, sigma 0.1), the point sensor's own case, whose compute per step is the goals' baseline when it runs (else
-  the ``point`` ground's, which stops early as ``model_misfit`` on these scenes); and
-  ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the expected
-  reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``); and
-  ``calibrate-first``: ``calibrate`` reading each calibration patch once before the field
+  converged fraction, ``x0, y0, r, d_white, d_black`` within 2 sd, the median of the steps' CPU,
+  ``step_cpu_s``, at 15-25 readings and over all steps with its ratio to the point sensor's,
+  beside the mean CPU per step and the median wall s/step) and a third ground,
+  ``calibrate-shape``: the same, its readings chosen by their information about the shape alone,
+  the levels and noise marginalized (``InquiryConfig(information_target="shape")``), and
+  ``paper``: the point ground on the same circle seen by the paper's sensor (a point, levels
+  1/0, sigma 0.1), the point sensor's own case, whose compute per step is the goals' baseline
+  when it runs (else the ``point`` ground's, which stops early as ``model_misfit`` on these
+  scenes); and ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the
+  expected reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``);
+  and ``calibrate-first``: ``calibrate`` reading each calibration patch once before the field
   (``InquiryConfig(calibrate_first=True)``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
