@@ -410,7 +410,8 @@ def mixture_information(mu: np.ndarray, sigma: np.ndarray | float, weights: np.n
         mc = cols.stop - cols.start
         spec = np.zeros((mc, size0 // 2 + 1), complex)
         for dg, size, k_g, kernel, slots in groups:
-            hist = np.zeros(mc * k_g * size)
+            # every slot's three TSC nodes in one bincount (one pass over the histogram)
+            index, mass = [], []
             for rows, loc, share in slots:
                 g = (mu[rows, cols] - lo) * (1.0 / dg) + 0.5
                 j = g.astype(np.intp)  # nearest node (>= 2 by the margin)
@@ -420,8 +421,10 @@ def mixture_information(mu: np.ndarray, sigma: np.ndarray | float, weights: np.n
                 base = (np.arange(mc)[None, :] * k_g + loc[:, None]) * size + j
                 for off, frac in ((-1, 0.5 * (e2 - e + 0.25)), (0, 0.75 - e2),
                                   (1, 0.5 * (e2 + e + 0.25))):
-                    hist += np.bincount((base + off).ravel(), weights=(share * frac).ravel(),
-                                        minlength=len(hist))
+                    index.append((base + off).ravel())
+                    mass.append((share * frac).ravel())
+            hist = np.bincount(np.concatenate(index), weights=np.concatenate(mass),
+                               minlength=mc * k_g * size) if index else np.zeros(mc * k_g * size)
             # 3. each node convolved with its noise kernel, the octave's nodes summed
             part = (rfft(hist.reshape(mc, k_g, size), axis=-1) * kernel[None]).sum(axis=1)
             spec[:, : size // 2 + 1] += part
