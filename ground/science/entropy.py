@@ -426,7 +426,9 @@ def mixture_information(mu: np.ndarray, sigma: np.ndarray | float, weights: np.n
             hist = np.bincount(np.concatenate(index), weights=np.concatenate(mass),
                                minlength=mc * k_g * size) if index else np.zeros(mc * k_g * size)
             # 3. each node convolved with its noise kernel, the octave's nodes summed
-            part = (rfft(hist.reshape(mc, k_g, size), axis=-1) * kernel[None]).sum(axis=1)
+            part = rfft(hist.reshape(mc, k_g, size), axis=-1)
+            part *= kernel  # in place: no second complex (mc, k_g, size) array
+            part = part.sum(axis=1)
             spec[:, : size // 2 + 1] += part
         p = irfft(spec, n=size0, axis=-1) * (1.0 / delta0)
         np.maximum(p, 1e-300, out=p)
