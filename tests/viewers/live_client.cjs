@@ -64,8 +64,9 @@ async function main() {
     }
   });
   const deadline = Date.now() + timeoutS * 1000;
-  // until the mission's server closes (after its linger) or the time is up
-  while (Date.now() < deadline && !first.report.closed) {
+  // until the mission's server closes (after its linger) both clients, or the time is up (the
+  // two close events come one after the other: stopping at the first's lost the late one's)
+  while (Date.now() < deadline && !(first.report.closed && (late === null || late.report.closed))) {
     await new Promise((r) => setTimeout(r, 100));
   }
   out.first = first.report;
