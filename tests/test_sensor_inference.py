@@ -118,18 +118,24 @@ def _assert_calibrated(name: str, **kw: float) -> None:
     model, data, o = _case(name)
     assert o.log_z_err < 0.07 and o.outside_fraction < 1e-2
     runs = [run_nested(model, data, n_live=N_LIVE, seed=1000 + s, **kw) for s in range(N_RUNS)]
+    _assert_runs_calibrated(runs, o)
+    assert all(r.names == tuple(model.names) for r in runs)
+    assert math.isfinite(float(np.mean([r.log_z_err for r in runs])))
+
+
+def _assert_runs_calibrated(runs: list, o) -> None:
+    """The runs' z-scores of ln Z against the oracle ``o``: mean 0 and sd 1 within the
+    bounds of :func:`_z_bounds` (the mean's widened by the oracle's own error); the grid
+    parameters' posterior means, pooled over the runs, within 0.15 oracle sds."""
     err = np.array([r.log_z_err for r in runs])
     z = (np.array([r.log_z for r in runs]) - o.log_z) / err
-    mean_tol, sd_lo, sd_hi = _z_bounds(N_RUNS)
+    mean_tol, sd_lo, sd_hi = _z_bounds(len(runs))
     mean_tol += o.log_z_err / float(np.median(err))
     assert abs(z.mean()) < mean_tol, f"mean z {z.mean():.2f} (tolerance {mean_tol:.2f})"
     assert sd_lo < z.std(ddof=1) < sd_hi, f"sd of z {z.std(ddof=1):.2f}"
-    # the grid parameters' posterior means, pooled over the runs
     mean = np.mean([r.mean() for r in runs], axis=0)
     grid = np.isfinite(o.mean)
     assert np.all(np.abs(mean[grid] - o.mean[grid]) < 0.15 * o.sd[grid] + 1e-9)
-    assert all(r.names == tuple(model.names) for r in runs)
-    assert math.isfinite(float(np.mean(err)))
 
 
 @pytest.mark.slow
@@ -150,14 +156,6 @@ def test_a_posterior_reweighted_by_new_readings_keeps_the_evidence_calibrated() 
         r = reweighted(model, first, data, np.random.default_rng(s), min_ess=1.0)
         assert r is not None and r.ess < first.ess
         runs.append(r)
-    err = np.array([r.log_z_err for r in runs])
-    z = (np.array([r.log_z for r in runs]) - o.log_z) / err
-    mean_tol, sd_lo, sd_hi = _z_bounds(N_RUNS)
-    mean_tol += o.log_z_err / float(np.median(err))
-    assert abs(z.mean()) < mean_tol, f"mean z {z.mean():.2f} (tolerance {mean_tol:.2f})"
-    assert sd_lo < z.std(ddof=1) < sd_hi, f"sd of z {z.std(ddof=1):.2f}"
-    mean = np.mean([r.mean() for r in runs], axis=0)
-    grid = np.isfinite(o.mean)
-    assert np.all(np.abs(mean[grid] - o.mean[grid]) < 0.15 * o.sd[grid] + 1e-9)
+    _assert_runs_calibrated(runs, o)
     # below the effective-size threshold there is no reweighted posterior
     assert reweighted(model, first, data, np.random.default_rng(0), min_ess=1e9) is None
