@@ -232,7 +232,7 @@ class FleetBook:
         self._lock = threading.Lock()
         self.missions: dict[str, Submission] = {}
         self.states: dict[str, MissionState] = {}
-        self.heard: dict[str, float] = {}  # mission -> when its newest running state came (s)
+        self._heard: dict[str, float] = {}  # mission -> when its newest running state came (s)
         self.rejected = 0
         if state_dir is not None:
             state_dir.mkdir(parents=True, exist_ok=True)
@@ -262,7 +262,7 @@ class FleetBook:
                     return False
                 self.states[mission] = st
                 if st.state == "running" and persist:
-                    self.heard[mission] = time.monotonic()
+                    self._heard[mission] = time.monotonic()
         if persist and self.state_dir is not None:
             tmp = self.state_dir / (key.replace("/", "~") + ".tmp")
             tmp.write_bytes(payload)
@@ -282,6 +282,16 @@ class FleetBook:
         with self._lock:
             st = self.states.get(mission)
         return "queued" if st is None else st.state
+
+    def running_heard(self, mission: str, *, other_than: str) -> float | None:
+        """When (monotonic s) the newest state of ``mission`` came, if it is ``running`` on a
+        worker other than ``other_than`` and came while this replica served (not reloaded
+        from its state directory); else None."""
+        with self._lock:
+            st, heard = self.states.get(mission), self._heard.get(mission)
+        if st is None or st.state != "running" or st.worker == other_than:
+            return None
+        return heard
 
     def waiting(self) -> list[Submission]:
         """Per instrument, its oldest mission that is not done or failed, oldest first."""
@@ -653,10 +663,8 @@ class PoolWorker:
         """True while another worker's ``running`` state of ``mission`` came less than
         :data:`HEARD_FRACTION` of the edge's lease time ago (known from a refusal)."""
         lease_s = self._lease_s.get(mission)
-        with self.book._lock:
-            st, heard = self.book.states.get(mission), self.book.heard.get(mission)
-        return (lease_s is not None and st is not None and heard is not None
-                and st.state == "running" and st.worker != self.config.worker
+        heard = self.book.running_heard(mission, other_than=self.config.worker)
+        return (lease_s is not None and heard is not None
                 and now - heard < HEARD_FRACTION * lease_s)
 
     def _launch(self, sub: Submission, lease: Lease, asked_at: float) -> None:
