@@ -37,25 +37,10 @@ def _ii(link, host: str, *argv: str) -> subprocess.CompletedProcess:  # noqa: AN
     return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
-def _lease_requests(protocol_log: Path) -> list[tuple[str, float, float]]:
-    """(sender, sent, received) of every lease request the edge's protocol log holds (Unix s:
-    the request's own time stamp and the log time of its arrival)."""
-    from mcap.reader import make_reader
-
-    from protocol.messages import LeaseRequest, decode
-
-    out = []
-    with protocol_log.open("rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages():
-            if "/received/" in channel.topic and channel.topic.endswith("/query/lease"):
-                req = decode(message.data, LeaseRequest)
-                out.append((req.sender, req.time, message.log_time / 1e9))
-    return out
-
-
 def test_a_cut_off_worker_keeps_no_lease_and_its_late_requests_take_no_reading(
         tmp_path: Path) -> None:
     from edge.journal import read_records
+    from ground.bench.fleet import lease_requests
 
     journal = tmp_path / "edge.journal"
     with emulated_link(static_neighbors=True, seed=3) as link:
@@ -106,8 +91,8 @@ def test_a_cut_off_worker_keeps_no_lease_and_its_late_requests_take_no_reading(
     # the far worker's lease requests sent into the cut (before the link came back) that the
     # edge received only after it had granted the lease to near: late, and refused
     near_granted = grants[1]["time"]
-    late = [(sent, got) for sender, sent, got in _lease_requests(journal.with_name(
-        journal.name + ".mcap")) if sender == "ground/pool/far" and sent < t_restore
+    late = [(req.time, got) for req, got in lease_requests(journal.with_name(
+        journal.name + ".mcap")) if req.sender == "ground/pool/far" and req.time < t_restore
         and got > near_granted]
     worst = max((g - s for s, g in late), default=0.0)
     print(f"late requests of the cut-off worker: {len(late)} lease request(s) sent into the "

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ground.remote.launcher import PYTHON, Child, child_env, router_argv
+from protocol.messages import LeaseRequest, decode
 from protocol.session import free_port
 
 SCENE_SEED = 15
@@ -190,31 +191,38 @@ def run_fleet(config: FleetBenchConfig, run_dir: Path) -> dict[str, Any]:
     return out
 
 
+def lease_requests(protocol_log: Path) -> list[tuple[LeaseRequest, float]]:
+    """Every lease request an edge received, from its protocol log (``<journal>.mcap``), with
+    its arrival (the log time, Unix s), in the log's order: ``(LeaseRequest, arrived_s)``.
+    A payload that does not decode as one (the edge refused it) is left out."""
+    from mcap.reader import make_reader
+
+    out = []
+    with protocol_log.open("rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if not channel.topic.endswith("/query/lease") or "/received/" not in channel.topic:
+                continue
+            try:
+                out.append((decode(message.data, LeaseRequest), message.log_time / 1e9))
+            except Exception:  # noqa: BLE001 - a refused request is not a lease query
+                continue
+    return out
+
+
 def lease_queries(run_dir: Path, names: list[str], holders: dict[str, str]) -> dict[str, int]:
     """Lease requests the edges received (their protocol logs ``<i>.journal.mcap``): ``total``,
     and ``standby``: those for a mission from a worker other than the one that ran it
     (``holders``: mission id -> worker name; a mission taken over counts both as holders)."""
-    from mcap.reader import make_reader
-
-    from protocol.messages import LeaseRequest, decode
-
     total = standby = 0
     for name in names:
         path = run_dir / f"{name}.journal.mcap"
         if not path.exists():
             continue
-        with path.open("rb") as f:
-            for _schema, channel, message in make_reader(f).iter_messages():
-                if not channel.topic.endswith("/query/lease") or "/received/" not in channel.topic:
-                    continue
-                try:
-                    req = decode(message.data, LeaseRequest)
-                except Exception:  # noqa: BLE001 - a refused request is not a lease query
-                    continue
-                total += 1
-                holder = holders.get(req.mission or "")
-                if holder is not None and req.sender != f"ground/pool/{holder}":
-                    standby += 1
+        for req, _arrived in lease_requests(path):
+            total += 1
+            holder = holders.get(req.mission or "")
+            if holder is not None and req.sender != f"ground/pool/{holder}":
+                standby += 1
     return {"total": total, "standby": standby}
 
 
