@@ -60,7 +60,8 @@ sigma 0.1, no footprint) runs beside the others:
   scenes); and ``calibrate-var``: ``calibrate`` choosing, once the shape is found, by the
   expected reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``);
   and ``calibrate-first``: ``calibrate`` reading each calibration patch once before the field
-  (``InquiryConfig(calibrate_first=True)``);
+  (``InquiryConfig(calibrate_first=True)``); and ``known``: told the true sensor (levels,
+  noise and footprint), the floor a calibrating ground can approach on the same scenes;
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -126,7 +127,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
     "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var",
-                  "calibrate-first"),
+                  "calibrate-first", "known"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),

@@ -82,7 +82,7 @@ def add_measurements_arguments(p: argparse.ArgumentParser) -> None:
                         "levels (unknown levels, noise and footprint; calibrate, point), "
                         "calibrate (the levels scenes with issue 12's goals checked; "
                         "calibrate, point, calibrate-shape, paper, calibrate-var, "
-                        "calibrate-first), "
+                        "calibrate-first, known: told the true sensor), "
                         "misfit-psf (FWHM 2.5-3.5 cm; point, known), misfit-levels (levels "
                         "0.7/0.25; point, known), offfield (the centre off the field; point, "
                         "wide)")
