@@ -205,3 +205,23 @@ def test_a_sensor_family_draws_squares_with_the_circles_centres_and_sensors() ->
     assert _wrapped(89.0 - 1.0, 90.0) == pytest.approx(-2.0) and _wrapped(3.0, None) == 3.0
     with pytest.raises(ValueError, match="circles or squares"):
         family_scene("footprint", 0, "triangle")
+
+
+@pytest.mark.slow
+def test_a_calibrate_scene_keeps_a_trace_of_every_steps_sds_and_where_its_reading_went() -> None:
+    from ground.bench.measurements import MeasurementsBenchConfig, family_scene, run_ground
+
+    config = MeasurementsBenchConfig(family="calibrate", scenes=1, strategies=("calibrate",),
+                                     max_measurements=6, n_live=200)
+    fs = family_scene("calibrate", 7)
+    res = run_ground("calibrate", "calibrate", fs, 0, 7, config)
+    trace = res.extra["trace"]
+    assert [row["n"] for row in trace] == list(range(res.n + 1))
+    names = ["x0", "y0", "r", "d_white", "d_black", "sigma", "psf_fwhm"]
+    assert all(list(row["sd"]) == names for row in trace)
+    # the sds fall from the prior's (r: width 14 cm, sd ~4) as the readings come in
+    assert trace[0]["sd"]["r"] > 2.0 and trace[-1]["sd"]["r"] < trace[0]["sd"]["r"]
+    assert [row["next"] for row in trace[:-1]].count("patch") == \
+        res.extra["calibration_readings"]
+    assert trace[-1]["next"] is None and trace[-1]["information"] is None
+    assert all(row["information"] > 0 for row in trace[:-1])

@@ -523,6 +523,26 @@ class StepCpuTrace:
         self.cpu_s.append(float(step.step_cpu_s))
 
 
+class SdTrace:
+    """An observer keeping, per step, where the mission stood and where its next reading went:
+    ``{"n", "sd": {name: sd}, "next": "field" | "patch" | None, "information"}`` (readings so
+    far; every parameter's posterior sd, model units, the inferred sensor parameters included;
+    the next reading's target, None at the stop; its expected information, nats): the
+    ``trace`` of a scene in the ``--json`` file, which shows what a mission waited for (e.g.
+    the shape's sds held above the tolerance while the footprint's stays wide)."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict[str, Any]] = []
+
+    def on_step(self, step: Any) -> None:
+        info = step.chosen_information
+        nxt = None if step.chosen is None else "patch" if step.calibration else "field"
+        sd = {k: round(float(v), 5) for k, v in zip(step.names, step.sd, strict=True)}
+        self.rows.append({"n": int(step.n), "sd": sd,
+                          "next": nxt,
+                          "information": None if info is None else round(float(info), 5)})
+
+
 def _wrapped(d: float, period: float | None) -> float:
     """A difference ``d`` taken into ``[-period / 2, period / 2)`` (unchanged without one)."""
     return (d + period / 2) % period - period / 2 if period else d
@@ -531,14 +551,17 @@ def _wrapped(d: float, period: float | None) -> float:
 def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
                config: MeasurementsBenchConfig) -> SceneResult:
     """One ground on one scene of a family: a full mission; ``extra`` holds the stop reason,
-    the calibration readings, and per inferred parameter whether the truth is within 2 sd."""
+    the calibration readings, every step's model check (``checks``, :class:`CheckTrace`),
+    sds and next reading (``trace``, :class:`SdTrace`) and CPU (``step_cpu_s``); ``covered``
+    says per inferred parameter whether the truth is within 2 sd."""
     if ground == "paper":  # the same circle seen by the paper's sensor: point, levels 1/0, 0.1
         fs = paper_scene(fs)
     cfg = ground_config(family, ground, fs, seed, config)
     checks = CheckTrace()
     step_cpu = StepCpuTrace()
+    sds = SdTrace()
     cpu = time.process_time()
-    res = run_mission(cfg, SceneSource(fs.scene, seed=seed), [checks, step_cpu])
+    res = run_mission(cfg, SceneSource(fs.scene, seed=seed), [checks, step_cpu, sds])
     cpu = time.process_time() - cpu
     params = res.estimate["params"]
     within = {k: bool(abs(_wrapped(fs.truth[k] - p["mean"], p.get("period"))) <= 2.0 * p["sd"])
@@ -550,7 +573,7 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
                        {"stop_reason": res.stop_reason, "calibration_readings": n_cal,
                         "p_value": (res.model_check or {}).get("p_value"),
                         "cpu_s": cpu, "steps": len(step_s), "step_cpu_s": step_cpu.cpu_s,
-                        "checks": checks.rows,
+                        "checks": checks.rows, "trace": sds.rows,
                         "truth_sensor": {k: fs.truth[k] for k in
                                          ("d_white", "d_black", "sigma", "psf_fwhm")}})
 
