@@ -610,3 +610,44 @@ def test_bounding_the_information_scores_the_best_candidates_as_scoring_all_of_t
         _, _, exact = bounded_information(model, theta, w, x, y, lambda i: i, 6)
         pruned += int(exact.sum() < len(x))
     assert pruned >= 1
+
+
+def test_edge_information_marginalizes_the_footprint_as_the_grouped_mutual_information() -> None:
+    """``information_target="edge"`` treats the footprint as a nuisance too: with the FWHM
+    drawn independently of the shape (a small spread, where the linearization of ``f`` in it
+    holds), it matches ``H[p(d)] - mean_k H[p(d | shape_k)]`` of the product set of shapes x
+    FWHM draws, each conditional the mixture over the FWHM draws; it is below the ``shape``
+    target's information (which counts what a reading tells of the footprint) where the
+    footprint matters, and a calibration patch tells about 0."""
+    from ground.science.entropy import mixture_information
+    from ground.science.inquiry import predicted_information
+    from ground.science.models import make_model
+    from ground.science.sensor import Inferred, Known, SensorModel
+
+    sensor = SensorModel(Known(0.8), Known(0.2), Known(0.05), Inferred(0.0, 3.5))
+    model = make_model("circle", sensor=sensor)
+    rng = np.random.default_rng(5)
+    k, j = 25, 200
+    shapes = np.column_stack([rng.normal(10, 0.3, k), rng.normal(15, 0.3, k),
+                              rng.normal(4, 0.3, k)])
+    fwhm = rng.normal(1.5, 0.12, j)
+    theta = np.column_stack([np.repeat(shapes, j, axis=0), np.tile(fwhm, k)])
+    w = np.full(len(theta), 1.0 / len(theta))
+    x = np.r_[np.linspace(4.0, 16.0, 25), 10.0]
+    y = np.r_[np.full(25, 15.0), 19.0]
+    h_all, joint = predicted_information(model, theta, w, x, y)
+    _, with_psf = predicted_information(model, theta, w, x, y, target="shape")
+    h_edge, edge = predicted_information(model, theta, w, x, y, target="edge")
+    assert np.array_equal(h_all, h_edge)
+    mu = model.predict(theta, x, y)
+    cond = np.mean([mixture_information(mu[i * j:(i + 1) * j], 0.05, w[:j])[0]
+                    for i in range(k)], axis=0)
+    exact = np.maximum(h_all - cond, 0.0)
+    assert exact.max() > 0.3  # the edge points do tell about the shape
+    np.testing.assert_allclose(edge, exact, atol=0.004)  # measured: 4e-4
+    # the ``shape`` target counts what the readings tell of the footprint (0.024 nats more)
+    assert np.all(edge <= with_psf + 1e-9) and np.max(with_psf - exact) > 0.015
+    _, patch = predicted_information(model, theta, w, np.array([5.0]), np.array([-10.0]),
+                                     np.array([1.0]), target="edge")
+    assert np.all(patch < 1e-9)
+    assert InquiryConfig(information_target="edge").information_target == "edge"

@@ -61,7 +61,9 @@ sigma 0.1, no footprint) runs beside the others:
   expected reduction of the shape's variances (``InquiryConfig(sensor_criterion="hybrid")``);
   and ``calibrate-first``: ``calibrate`` reading each calibration patch once before the field
   (``InquiryConfig(calibrate_first=True)``); and ``known``: told the true sensor (levels,
-  noise and footprint), the floor a calibrating ground can approach on the same scenes;
+  noise and footprint), the floor a calibrating ground can approach on the same scenes; and
+  ``calibrate-edge``: ``calibrate`` choosing by the information about the shape alone, the
+  levels, noise and footprint marginalized (``InquiryConfig(information_target="edge")``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -127,7 +129,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
     "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var",
-                  "calibrate-first", "known"),
+                  "calibrate-first", "known", "calibrate-edge"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -479,13 +481,15 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     elif ground == "inferred":
         sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
                                      psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    elif ground in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first"):
+    elif ground in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first",
+                    "calibrate-edge"):
         sensor = SensorModel.calibrating()
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
-    inquiry = InquiryConfig(information_target="shape" if ground == "calibrate-shape" else "all",
+    target = {"calibrate-shape": "shape", "calibrate-edge": "edge"}.get(ground, "all")
+    inquiry = InquiryConfig(information_target=target,
                             sensor_criterion="hybrid" if ground == "calibrate-var"
                             else "information", calibrate_first=ground == "calibrate-first")
     return MissionConfig(model=config.model, levels=truth_levels,

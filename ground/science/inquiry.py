@@ -115,7 +115,7 @@ def travel_distance(x: np.ndarray, y: np.ndarray, context: CostContext) -> np.nd
 Estimator = Literal["exact", "histogram"]
 Scoring = Literal["weighted", "resampled"]
 Criterion = Literal["entropy", "variance", "hybrid"]
-InformationTarget = Literal["all", "shape"]
+InformationTarget = Literal["all", "shape", "edge"]
 SensorCriterion = Literal["information", "hybrid"]
 
 
@@ -180,7 +180,9 @@ class InquiryConfig:
         the parameters (the default), or ``shape``: the shape and the footprint, with the
         inferred levels and noise sd marginalized (:func:`predicted_information`), so that no
         reading is chosen for what it tells about the nuisance alone (a calibration patch then
-        scores about 0).  The score is then that information plus ``nuisance_weight`` times
+        scores about 0), or ``edge``: the shape alone, the inferred footprint marginalized too
+        (:func:`predicted_information`).  The score is then that information plus
+        ``nuisance_weight`` times
         the information about all the parameters (which the stopping rule's ``uninformative``
         test and the maps keep using): where the shape's information is nil everywhere the
         sensor's decides, and a patch keeps a small value.
@@ -247,9 +249,9 @@ class InquiryConfig:
                              f"got {self.sensor_criterion!r}")
         if self.variance_nodes < 8:
             raise ValueError(f"inquiry: variance_nodes must be >= 8, got {self.variance_nodes}")
-        if self.information_target not in ("all", "shape"):
-            raise ValueError(f"inquiry: information_target must be 'all' or 'shape', got "
-                             f"{self.information_target!r}")
+        if self.information_target not in ("all", "shape", "edge"):
+            raise ValueError(f"inquiry: information_target must be 'all', 'shape' or 'edge', "
+                             f"got {self.information_target!r}")
         if not (math.isfinite(self.calibration_cost) and self.calibration_cost > 0):
             raise ValueError(f"inquiry: calibration_cost must be > 0 readings, got "
                              f"{self.calibration_cost}")
@@ -656,16 +658,33 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
     (:func:`_level_covariance`), and its entropy is taken as that of a Gaussian of this
     variance (an upper bound, so the information is at worst understated).  Information is
     clipped at 0 (nats).
+
+    ``target="edge"``: the information about the shape alone, the inferred footprint
+    marginalized as well: given the shape, ``f`` varies with the footprint's FWHM ``p`` by
+    about ``f_p (p - E[p | shape])`` (``f_p``: the derivative of each hypothesis' ``f`` in its
+    FWHM, by central differences of :data:`_EDGE_DP_CM`), so ``p(d | shape)`` has the variance
+    ``E[sigma^2] + g C g`` with ``g = (f, 1 - f, (d_W - d_B) f_p)`` and ``C`` the conditional
+    covariance of ``(d_white, d_black, psf_fwhm)`` given the shape (a known one has variance
+    0); its entropy again the Gaussian's.  The readings it values locate the edge whatever the
+    footprint (``f_p`` is 0 where a hypothesis puts the edge), not those that tell the
+    footprint's width.
     """
     theta = np.atleast_2d(np.asarray(theta, dtype=float))
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     dw, db, sig, _ = model.sensor_values(theta)
-    marginal = target == "shape" and model.sensor is not None and bool(
-        {"d_white", "d_black", "sigma"} & set(model.sensor.inferred))
+    inferred = set(model.sensor.inferred) if model.sensor is not None else set()
+    edge = target == "edge" and "psf_fwhm" in inferred
+    marginal = edge or (target in ("shape", "edge") and bool(
+        {"d_white", "d_black", "sigma"} & inferred))
     if marginal:
         w = np.asarray(weights, dtype=float) / np.sum(weights)
-        (var_w, cov), (_, var_b) = _level_covariance(model, theta, w)
+        if edge:
+            c3 = _nuisance_covariance(model, theta, w, ("d_white", "d_black", "psf_fwhm"),
+                                      ("d_white", "d_black", "sigma", "psf_fwhm"))
+            (var_w, cov), (_, var_b) = c3[:2, :2]
+        else:
+            (var_w, cov), (_, var_b) = _level_covariance(model, theta, w)
         s2 = np.broadcast_to(np.asarray(sig, dtype=float).reshape(-1) ** 2, (len(theta),))
         noise2 = float(w @ s2)
     h = np.empty(len(x))
@@ -681,6 +700,9 @@ def predicted_information(model: Model, theta: np.ndarray, weights: np.ndarray, 
             f = model.white_fraction(theta, x[sl], y[sl], kf)
             h[sl] = mixture_information(db + (dw - db) * f, sig, weights)[0]
             v = noise2 + (1.0 - f) ** 2 * var_b + f * f * var_w + 2.0 * f * (1.0 - f) * cov
+            if edge:
+                gp = (dw - db) * _footprint_slope(model, theta, x[sl], y[sl], kf)
+                v = v + gp * (2.0 * f * c3[0, 2] + 2.0 * (1.0 - f) * c3[1, 2] + gp * c3[2, 2])
             cond = w @ (0.5 * np.log(2.0 * math.pi * math.e * np.maximum(v, 1e-300)))
             info[sl] = np.maximum(h[sl] - cond, 0.0)
     return h, info
@@ -691,13 +713,40 @@ def _level_covariance(model: Model, theta: np.ndarray, w: np.ndarray) -> np.ndar
     noise sd (shape, footprint), reading units^2: the weighted posterior covariance's Schur
     complement ``S_LL - S_LS S_SS^-1 S_SL`` (the conditional covariance of a Gaussian; a
     known level has variance 0).  ``theta`` (n, d) and weights ``w`` (n,) summing to 1."""
+    return _nuisance_covariance(model, theta, w, ("d_white", "d_black"),
+                                ("d_white", "d_black", "sigma"))
+
+
+_EDGE_DP_CM = 0.05  # FWHM step (cm) of the footprint slope's central differences
+
+
+def _footprint_slope(model: Model, theta: np.ndarray, x: np.ndarray, y: np.ndarray,
+                     known_f: np.ndarray | None) -> np.ndarray:
+    """``df/dp`` (n, m), 1/cm: each hypothesis' white fraction's derivative in its footprint's
+    FWHM ``p`` by central differences of :data:`_EDGE_DP_CM` (one-sided at ``p`` = 0; 0 on a
+    calibration patch)."""
+    col = model.names.index("psf_fwhm")
+    lo, hi = theta.copy(), theta.copy()
+    lo[:, col] = np.maximum(theta[:, col] - _EDGE_DP_CM, 0.0)
+    hi[:, col] = theta[:, col] + _EDGE_DP_CM
+    step = (hi[:, col] - lo[:, col])[:, None]
+    return (model.white_fraction(hi, x, y, known_f) - model.white_fraction(lo, x, y, known_f)
+            ) / step
+
+
+def _nuisance_covariance(model: Model, theta: np.ndarray, w: np.ndarray,
+                         nuisance: tuple[str, ...], free: tuple[str, ...]) -> np.ndarray:
+    """The covariance (k, k) of the parameters named ``nuisance`` given every parameter not in
+    ``free`` (their units squared; a name the model knows has variance 0): the weighted
+    posterior covariance's Schur complement ``S_LL - S_LS S_SS^-1 S_SL`` (the conditional
+    covariance of a Gaussian).  ``theta`` (n, d) and weights ``w`` (n,) summing to 1."""
     names = model.names
-    lev = [names.index(k) if k in names else -1 for k in ("d_white", "d_black")]
-    other = [i for i, k in enumerate(names) if k not in ("d_white", "d_black", "sigma")]
+    lev = [names.index(k) if k in names else -1 for k in nuisance]
+    other = [i for i, k in enumerate(names) if k not in free]
     rows = [i for i in lev if i >= 0]
     c = theta - w @ theta
     cov = (c * w[:, None]).T @ c
-    out = np.zeros((2, 2))
+    out = np.zeros((len(nuisance), len(nuisance)))
     if not rows:
         return out
     s_ll = cov[np.ix_(rows, rows)]
@@ -769,7 +818,7 @@ def score_information(model: Model, scoring: ScoringSet, x: np.ndarray, y: np.nd
     ``exact_top`` > 0 (field candidates, target ``all``): only the candidates that can be among
     the ``exact_top`` best are scored exactly, the others get an upper bound
     (:func:`bounded_information`); 0: every one exactly."""
-    shape = config.information_target == "shape"
+    shape = config.information_target in ("shape", "edge")
     cost = total_cost(config, x, y, context)
     if exact_top > 0 and not shape and known_f is None and len(x) > _BOUND_BATCH:
         h, info, _ = bounded_information(model, scoring.theta, scoring.weights, x, y,
