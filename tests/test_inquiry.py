@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -576,6 +577,17 @@ def test_calibrate_first_reads_each_patch_once_before_the_field_then_lets_the_sc
         plain = choose(InquiryConfig(spacing_cm=2.0, refine_levels=1), data)
         assert d.index == plain.index == int(np.argmax(d.score))
         assert d.criterion == "information"
+    # two rounds: white, black, white, black, then the score
+    twice = dataclasses.replace(first, calibrate_rounds=2)
+    assert choose(twice, both).chosen_patch == patches[0]
+    three = Data(np.array([5.0, 15.0, 5.0]), np.array([-10.0, -10.0, -10.0]),
+                 np.array([0.8, 0.2, 0.8]), np.array([1.0, 0.0, 1.0]))
+    assert choose(twice, three).chosen_patch == patches[1]
+    four = Data(np.r_[three.x, 15.0], np.r_[three.y, -10.0], np.r_[three.value, 0.2],
+                np.r_[three.known_f, 0.0])
+    assert choose(twice, four).criterion == "information"
+    with pytest.raises(ValueError, match="calibrate_rounds"):
+        InquiryConfig(calibrate_rounds=0)
     known = make_model("circle", sensor=SensorModel.from_levels(model.levels, psf_fwhm=1.0))
     kt = theta[:, :3]
     d = choose_point_information(known, ScoringSet(kt, w, "dead points"),

@@ -64,6 +64,8 @@ sigma 0.1, no footprint) runs beside the others:
   noise and footprint), the floor a calibrating ground can approach on the same scenes; and
   ``calibrate-edge``: ``calibrate`` choosing by the information about the shape alone, the
   levels, noise and footprint marginalized (``InquiryConfig(information_target="edge")``);
+  ``calibrate-first2``: ``calibrate`` reading each patch twice, in turn, before the field
+  (``calibrate_rounds=2``), and ``calibrate-edge2``: the same with the ``edge`` target;
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -129,7 +131,8 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "footprint": ("known", "inferred", "point"),
     "levels": ("calibrate", "point"),
     "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var",
-                  "calibrate-first", "known", "calibrate-edge"),
+                  "calibrate-first", "known", "calibrate-edge", "calibrate-first2",
+                  "calibrate-edge2"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -481,17 +484,20 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     elif ground == "inferred":
         sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
                                      psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    elif ground in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first",
-                    "calibrate-edge"):
+    elif ground.startswith("calibrate"):
         sensor = SensorModel.calibrating()
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
         raise ValueError(f"bench measurements: unknown ground {ground!r}")
-    target = {"calibrate-shape": "shape", "calibrate-edge": "edge"}.get(ground, "all")
+    target = {"calibrate-shape": "shape", "calibrate-edge": "edge",
+              "calibrate-edge2": "edge"}.get(ground, "all")
+    rounds = 2 if ground in ("calibrate-first2", "calibrate-edge2") else 1
     inquiry = InquiryConfig(information_target=target,
                             sensor_criterion="hybrid" if ground == "calibrate-var"
-                            else "information", calibrate_first=ground == "calibrate-first")
+                            else "information",
+                            calibrate_first=ground == "calibrate-first" or rounds > 1,
+                            calibrate_rounds=rounds)
     return MissionConfig(model=config.model, levels=truth_levels,
                          tolerance_cm=config.tolerance_cm,
                          max_measurements=config.max_measurements, seed=seed,

@@ -207,6 +207,9 @@ class InquiryConfig:
         0 and 2 it took 29 15 34 38 28 16 and 21 37 31 49 46 28 readings against 42 17 28 28
         60 15 and 20 38 25 48 39 27 (372 against 387, every one covered), shorter on 4 scenes
         and longer on 8, the median worse on both seeds (bench ground ``calibrate-first``).
+    calibrate_rounds: with ``calibrate_first``, how many times each patch is read before the
+        field, the patches in turn (white, black, white, black for 2): two rounds tell the
+        noise sd too (a reading of each patch alone tells only the levels).
     """
 
     spacing_cm: float = SPACING_CM
@@ -240,6 +243,7 @@ class InquiryConfig:
     sensor_criterion: SensorCriterion = "information"
     variance_nodes: int = 96
     calibrate_first: bool = False
+    calibrate_rounds: int = 1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.nuisance_weight) and self.nuisance_weight >= 0):
@@ -249,6 +253,9 @@ class InquiryConfig:
                              f"got {self.sensor_criterion!r}")
         if self.variance_nodes < 8:
             raise ValueError(f"inquiry: variance_nodes must be >= 8, got {self.variance_nodes}")
+        if self.calibrate_rounds < 1:
+            raise ValueError(f"inquiry: calibrate_rounds must be >= 1, got "
+                             f"{self.calibrate_rounds}")
         if self.information_target not in ("all", "shape", "edge"):
             raise ValueError(f"inquiry: information_target must be 'all', 'shape' or 'edge', "
                              f"got {self.information_target!r}")
@@ -983,7 +990,8 @@ def choose_point_information(
                                        cost_readings=config.calibration_cost, known_f=kf))
     cat = _joined(parts)
     index, criterion = int(np.argmax(cat["score"])), "information"
-    unread = _unread_patch(used, data) if config.calibrate_first else None
+    unread = (_unread_patch(used, data, config.calibrate_rounds) if config.calibrate_first
+              else None)
     if unread is not None:
         index, criterion = len(cat["score"]) - len(used) + unread, "calibrate-first"
     elif config.sensor_criterion == "hybrid" and not searching and scale is not None:
@@ -994,16 +1002,21 @@ def choose_point_information(
                     criterion=criterion, patches=used)
 
 
-def _unread_patch(patches: Sequence[Patch], data: Data | None) -> int | None:
-    """Index in ``patches`` of the first one whose colour has no reading in ``data`` while no
-    field reading has been taken yet (None otherwise: every patch read, or the field begun)."""
+def _unread_patch(patches: Sequence[Patch], data: Data | None, rounds: int = 1) -> int | None:
+    """Index in ``patches`` of the next one to read while no field reading has been taken yet:
+    the first whose colour has fewer readings in ``data`` than the round under way, of
+    ``rounds`` (None otherwise: every patch read ``rounds`` times, or the field begun)."""
     if not patches:
         return None
     on = np.zeros(0, bool) if data is None else data.on_patch
     if (~on).any():
         return None
-    read = set() if data is None or data.known_f is None else set(data.known_f[on].tolist())
-    return next((i for i, p in enumerate(patches) if p.white_fraction not in read), None)
+    read = [] if data is None or data.known_f is None else data.known_f[on].tolist()
+    for k in range(rounds):
+        for i, p in enumerate(patches):
+            if read.count(p.white_fraction) <= k:
+                return i
+    return None
 
 
 _VARIANCE_CANDIDATES = 64  # at most this many of the best-scoring candidates get the variance
