@@ -40,14 +40,16 @@ N_LIVE = 100
 TRUE = Levels(0.8, 0.2, 0.08)
 
 
-def _data(n: int, patches: bool, seed: int = 0) -> Data:
-    """Readings of a circle (10, 15, 4) seen with a 1.5 cm footprint: most near its edge, a
-    few inside and far outside, and (``patches``) one reading of each calibration patch."""
+def _data(n: int, patches: bool, seed: int = 0, *, r: float = 4.0, psf: float = 1.5,
+          band: float = 1.5) -> Data:
+    """Readings of a circle (10, 15, ``r``) cm seen with a ``psf`` cm (FWHM) footprint: most
+    within ``band`` cm of its edge, a few inside and far outside, and (``patches``) one
+    reading of each calibration patch."""
     rng = np.random.default_rng(seed)
-    scene = simulated_scene("circle", (10.0, 15.0, 4.0), TRUE, psf_fwhm=1.5)
+    scene = simulated_scene("circle", (10.0, 15.0, r), TRUE, psf_fwhm=psf)
     edge = n - 6 if n >= 12 else n - 2
-    rad = np.r_[rng.uniform(2.5, 5.5, edge), rng.uniform(0, 1.5, (n - edge) // 2),
-                rng.uniform(7, 9, n - edge - (n - edge) // 2)]
+    rad = np.r_[rng.uniform(r - band, r + band, edge), rng.uniform(0, 1.5, (n - edge) // 2),
+                rng.uniform(r + 3, r + 5, n - edge - (n - edge) // 2)]
     ang = rng.uniform(0, 2 * np.pi, n)
     x, y = 10.0 + rad * np.cos(ang), 15.0 + rad * np.sin(ang)
     v = scene.level(x, y) + TRUE.sigma * rng.standard_normal(n)
@@ -67,6 +69,12 @@ CASES = {
     "levels-and-noise": (SensorModel(Inferred(0.3, 1.2), Inferred(-0.1, 0.6),
                                      Inferred(0.01, 0.3), Known(1.5)),
                          24, True, dict(per_axis=40, coarse=24, box="ns")),
+    # issue 12's bench scene 2 (seed 0): a circle of r = 9.45 cm seen with a 0.39 cm
+    # footprint, r/s = 57, readings nearly binary; the known ground ended 2.2-2.5 sd off the
+    # truth there, its posterior the grid oracle's (the noise, not the sampler)
+    "narrow-footprint": (SensorModel.from_levels(TRUE, 0.39), 14, False,
+                         dict(per_axis=48, coarse=24, box="ns"),
+                         dict(r=9.45, psf=0.39, band=0.4)),
 }
 
 
@@ -89,10 +97,10 @@ def _ns_box(model, data: Data) -> tuple[np.ndarray, np.ndarray]:
 
 @cache
 def _case(name: str):
-    sensor, n, patches, kw = CASES[name]
+    sensor, n, patches, kw, *scene = CASES[name]
     kw = dict(kw)
     model = make_model("circle", sensor=sensor)
-    data = _data(n, patches)
+    data = _data(n, patches, **(scene[0] if scene else {}))
     if kw.pop("box", None) == "ns":
         kw["box"] = _ns_box(model, data)
     return model, data, sensor_oracle(model, data, **kw)
