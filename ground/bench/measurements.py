@@ -762,8 +762,8 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{t['calibration_readings_median']:4.0f} {t['step_s_median']:7.3f} "
               f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)} "
               f"{_num(t['step_cpu_s_median'], 7, 3)} {_num(med_ratio, 7, 2)}  {reasons}; {per}")
-    for g in ("calibrate", "calibrate-shape", "calibrate-var", "calibrate-first"):
-        if g in results:
+    for g in results:
+        if g.startswith("calibrate"):
             print(f"\nissue 12's goals, ground {g}:")
             base = results.get("paper") or results.get("point")
             for line in calibrate_goals(results[g], base):
