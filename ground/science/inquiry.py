@@ -181,7 +181,9 @@ class InquiryConfig:
         inferred levels and noise sd marginalized (:func:`predicted_information`), so that no
         reading is chosen for what it tells about the nuisance alone (a calibration patch then
         scores about 0), or ``edge``: the shape alone, the inferred footprint marginalized too
-        (:func:`predicted_information`).  The score is then that information plus
+        (:func:`predicted_information`; on the ``calibrate`` bench's 12 scenes of seed 0 it
+        took a median of 28.5 readings against the default's 27, bench ground
+        ``calibrate-edge``).  The score is then that information plus
         ``nuisance_weight`` times
         the information about all the parameters (which the stopping rule's ``uninformative``
         test and the maps keep using): where the shape's information is nil everywhere the
@@ -209,7 +211,10 @@ class InquiryConfig:
         and longer on 8, the median worse on both seeds (bench ground ``calibrate-first``).
     calibrate_rounds: with ``calibrate_first``, how many times each patch is read before the
         field, the patches in turn (white, black, white, black for 2): two rounds tell the
-        noise sd too (a reading of each patch alone tells only the levels).
+        noise sd too (a reading of each patch alone tells only the levels).  On the
+        ``calibrate`` bench's 12 scenes of seed 0 two rounds took 22 16 32 32 46 16 19 22 59 28
+        69 19 readings (median 25, bench ground ``calibrate-first2``) against the default's
+        36 15 42 31 29 16 19 25 81 24 67 15 (27): shorter on 4, longer on 6.
     """
 
     spacing_cm: float = SPACING_CM
