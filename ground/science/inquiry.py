@@ -214,7 +214,8 @@ class InquiryConfig:
         noise sd too (a reading of each patch alone tells only the levels).  On the
         ``calibrate`` bench's 12 scenes of seed 0 two rounds took 22 16 32 32 46 16 19 22 59 28
         69 19 readings (median 25, bench ground ``calibrate-first2``) against the default's
-        36 15 42 31 29 16 19 25 81 24 67 15 (27): shorter on 4, longer on 6.
+        36 15 42 31 29 16 19 25 81 24 67 15 (27): shorter on 4, longer on 6; on seed 100's
+        scenes 0-5, 36 39 27 134 28 21 against 32 41 30 90 28 14 (median 32 against 31).
     """
 
     spacing_cm: float = SPACING_CM
