@@ -41,7 +41,12 @@ from protocol.cli import Parser, add_version_argument, add_zenoh_arguments, zeno
 from protocol.keys import DEFAULT_INSTRUMENT, keys, validate_instrument
 from protocol.kinematics import ArmConfig, Kinematics, load_arm_config
 from protocol.messages import VALUE_RANGE
-from protocol.session import config_from_options, stop_on_signals, zenoh_error_text
+from protocol.session import (
+    MAX_SESSIONS,
+    config_from_options,
+    stop_on_signals,
+    zenoh_error_text,
+)
 from sim.scene import DEFAULT_SHAPE, Scene, parse_shape
 
 log = logging.getLogger("edge")
@@ -259,6 +264,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=10000,
         help="samples kept by the data publishers for recovery (default 10000)",
     )
+    p.add_argument(
+        "--sessions",
+        type=int,
+        default=1,
+        metavar="N",
+        help=f"Zenoh sessions to serve on, each its own connection to the router (1-"
+        f"{MAX_SESSIONS}, default 1): readings and statuses go out on each, commands are taken "
+        "from any (copies dropped); over a lossy link a message then stalls only while every "
+        "connection stalls on it. The ground must accept them: ii ground --edge-sessions N",
+    )
     p.add_argument("--log-level", default=os.environ.get("II_LOG", "INFO"))
     return p
 
@@ -321,6 +336,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--lease must be within [0, 86400] s, got {args.lease}")
         if not args.time_scale >= 0:
             raise ValueError(f"--time-scale must be >= 0, got {args.time_scale}")
+        if not 1 <= args.sessions <= MAX_SESSIONS:
+            raise ValueError(f"--sessions must be within [1, {MAX_SESSIONS}], got "
+                             f"{args.sessions}")
+        if args.sessions > 1 and args.listen:
+            raise ValueError("--sessions: several sessions cannot all listen on --listen's "
+                             "endpoints; connect them to a router (--connect)")
         dw, db = _floats(args.levels, 2, "--levels")
         lo, hi = VALUE_RANGE
         if not (lo <= dw <= hi and lo <= db <= hi):
@@ -366,18 +387,23 @@ def main(argv: list[str] | None = None) -> int:
     # Imports that pull in zenoh and the drivers come after argument checking.
     import zenoh
 
+    sessions: list[Any] = []
     try:  # before the journal and the log are made: a failed start leaves neither behind
-        session = zenoh.open(cfg)
+        for _ in range(args.sessions):
+            sessions.append(zenoh.open(cfg))
     except Exception as exc:  # zenoh.ZError, config errors
+        for s in sessions:
+            s.close()
         print(f"ii edge: {_session_option(args, exc)}cannot open the zenoh session: "
               f"{zenoh_error_text(exc)}", file=sys.stderr)
         return 1
     try:
-        return _serve(args, session, instrument=instrument, journal_path=journal_path,
+        return _serve(args, sessions, instrument=instrument, journal_path=journal_path,
                       scene=scene, kin=kin, nxt_settings=nxt_settings, calibration=calibration,
                       field=((fx0, fx1), (fy0, fy1)))
     finally:
-        session.close()
+        for s in sessions:
+            s.close()
 
 
 def _session_option(args: argparse.Namespace, exc: BaseException) -> str:
@@ -391,11 +417,12 @@ def _session_option(args: argparse.Namespace, exc: BaseException) -> str:
     return ""
 
 
-def _serve(args: argparse.Namespace, session: Any, *, instrument: str, journal_path: Path,
+def _serve(args: argparse.Namespace, sessions: list[Any], *, instrument: str, journal_path: Path,
            scene: Scene, kin: Kinematics, nxt_settings: Any, calibration: Any,
            field: tuple[tuple[float, float], tuple[float, float]]) -> int:
     """Open the journal (recovered from the protocol logs), the protocol log and the driver,
-    then serve on the open Zenoh ``session`` until SIGTERM/SIGINT; exit code.  ``field``: the
+    then serve on the open Zenoh ``sessions`` (the first one holds the queryables and the
+    liveliness token) until SIGTERM/SIGINT; exit code.  ``field``: the
     reachable field ((x0, x1), (y0, y1)) in cm."""
     from edge.driver import Driver, DriverError
     from edge.journal import JournalCorruptError, JournalError
@@ -460,7 +487,7 @@ def _serve(args: argparse.Namespace, session: Any, *, instrument: str, journal_p
     stop = stop_on_signals(log)
 
     server = EdgeServer(
-        session,
+        sessions[0],
         keys(instrument),
         driver,
         journal,
@@ -472,6 +499,7 @@ def _serve(args: argparse.Namespace, session: Any, *, instrument: str, journal_p
         cache_samples=args.cache,
         protocol_log=protocol_log,
         lease_s=args.lease or None,
+        extra_sessions=sessions[1:],
     )
     try:
         server.start()

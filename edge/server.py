@@ -24,6 +24,18 @@ Declared entities (keys from :mod:`protocol.keys`):
 * queryable ``ii/<i>/query/journal``: replies with journaled answers (see :mod:`protocol.keys`;
   every reply has the same key, so query with ``consolidation=zenoh.ConsolidationMode.NONE``).
 
+Redundant sessions (``extra_sessions``, ``ii edge --sessions N``): the edge may serve on several
+open Zenoh sessions, each its own connection to the router (over a lossy link each TCP stream
+has its own losses and its own retransmission timer, so a message stalls only while every
+stream stalls on it).  Every reading, rejection and status is published on each session (an
+advanced publisher per session, so the ground's recovery works per connection); commands are
+taken from each: a copy already received on another session (the same bytes: the ground stamps
+every send of its own anew, so a ground's re-send is never a copy) is dropped before it is
+logged or handled and counted in :attr:`EdgeServer.copies`.  The queryables (journal, lease),
+the liveliness token and the ground's presence stay on the first session: a query is answered
+once.  The ground must accept that many sessions as the edge's (``ii ground --edge-sessions
+N``).
+
 A command payload larger than :data:`~protocol.messages.MAX_MESSAGE_BYTES` is refused at once
 (``oversize``), before it is logged, queued or decoded.
 
@@ -32,7 +44,7 @@ received (before decoding; an oversized one as its size and SHA-256 only) and ev
 published or replied as sent; an answer (a Reading, or a Rejection ending an accepted request:
 :data:`edge.executor.ANSWER_REASONS`) is fsynced to the log before it is published.
 
-:meth:`EdgeServer.close` undeclares everything and closes the session (a session left open
+:meth:`EdgeServer.close` undeclares everything and closes the sessions (a session left open
 hangs interpreter exit).
 """
 
@@ -68,9 +80,16 @@ from protocol.messages import (
     decode,
     encode,
 )
-from protocol.session import zenoh_config  # noqa: F401 - re-exported for callers
+from protocol.session import (
+    MAX_SESSIONS,
+    zenoh_config,  # noqa: F401 - re-exported for callers
+)
 
 log = logging.getLogger("edge.server")
+
+COPY_WINDOW = 4096
+"""With several sessions: digests of this many recent command payloads are kept to drop the
+copies the other sessions deliver (a mission sends a few hundred commands)."""
 
 
 class EdgeServer:
@@ -80,6 +99,8 @@ class EdgeServer:
     advanced publisher for recovery (readings of the last missions); ``miss_heartbeat``: seconds
     between the publishers' sequence-number heartbeats (last-sample miss detection);
     ``max_inbox``, ``max_inbox_bytes``: bounds of each command inbox (count, bytes).
+    ``extra_sessions``: further open sessions to serve on (redundant connections, see the
+    module doc; at most :data:`MAX_SESSIONS` in all), closed by :meth:`close`.
     """
 
     def __init__(
@@ -100,8 +121,17 @@ class EdgeServer:
         max_inbox_bytes: int = 64 << 20,
         protocol_log: ProtocolLog | None = None,
         lease_s: float | None = LEASE_S,
+        extra_sessions: Sequence[zenoh.Session] = (),
     ) -> None:
+        if 1 + len(extra_sessions) > MAX_SESSIONS:
+            raise ValueError(f"sessions: at most {MAX_SESSIONS}, got {1 + len(extra_sessions)}")
         self.session = session
+        self.sessions: tuple[zenoh.Session, ...] = (session, *extra_sessions)
+        """Every session served on, the first one (``session``) first."""
+        self.copies = 0
+        """Command copies dropped: received already on another session."""
+        self._seen: collections.OrderedDict[bytes, None] = collections.OrderedDict()
+        self._seen_lock = threading.Lock()
         self.protocol_log = protocol_log
         self.keys = keys
         self.heartbeat = float(heartbeat)
@@ -135,6 +165,8 @@ class EdgeServer:
         self._threads: list[threading.Thread] = []
         self._pub_reading = self._pub_rejection = self._pub_status = None
         self._subscriber = None
+        self._subscribers: list = []
+        self._mirrors: list[tuple] = []  # (reading, rejection, status) publishers per session
         self.ground_alive = False
         """True while a ground's liveliness token for this instrument is seen."""
 
@@ -146,23 +178,22 @@ class EdgeServer:
         cache = zext.CacheConfig(max_samples=self.cache_samples)
         miss = zext.MissDetectionConfig(heartbeat=self.miss_heartbeat)
         block = zenoh.CongestionControl.BLOCK  # answers are never dropped for congestion
-        self._pub_reading = zext.declare_advanced_publisher(
-            self.session,
-            k.data_reading,
-            congestion_control=block,
-            cache=cache,
-            sample_miss_detection=miss,
-            publisher_detection=True,
-        )
-        self._pub_rejection = zext.declare_advanced_publisher(
-            self.session,
-            k.data_rejection,
-            congestion_control=block,
-            cache=cache,
-            sample_miss_detection=miss,
-            publisher_detection=True,
-        )
-        self._pub_status = self.session.declare_publisher(k.status)
+
+        def advanced(session: zenoh.Session, key: str) -> object:
+            return zext.declare_advanced_publisher(
+                session,
+                key,
+                congestion_control=block,
+                cache=cache,
+                sample_miss_detection=miss,
+                publisher_detection=True,
+            )
+
+        for session in self.sessions:
+            self._mirrors.append((advanced(session, k.data_reading),
+                                  advanced(session, k.data_rejection),
+                                  session.declare_publisher(k.status)))
+        self._pub_reading, self._pub_rejection, self._pub_status = self._mirrors[0]
         self._queryable = self.session.declare_queryable(k.query_journal, self._on_query)
         self._lease_queryable = self.session.declare_queryable(k.query_lease,
                                                                self._on_lease_query)
@@ -171,9 +202,7 @@ class EdgeServer:
             k.alive_ground, self._on_ground_alive, history=True
         )
         self._entities = [
-            self._pub_reading,
-            self._pub_rejection,
-            self._pub_status,
+            *(pub for pubs in self._mirrors for pub in pubs),
             self._queryable,
             self._lease_queryable,
             self._ground_presence,
@@ -183,7 +212,9 @@ class EdgeServer:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        self._subscriber = self.session.declare_subscriber(k.cmd_all, self._on_command)
+        self._subscribers = [session.declare_subscriber(k.cmd_all, self._on_command)
+                             for session in self.sessions]
+        self._subscriber = self._subscribers[0]
         # the liveliness token last: a ground that sees the edge alive can command it (the
         # router has the subscriber's declaration before the token's, on the same session);
         # before, a command sent at the first sight of the token could reach no subscriber
@@ -197,8 +228,8 @@ class EdgeServer:
             if self._closed:
                 return
             self._closed = True
-        if self._subscriber is not None:
-            self._undeclare(self._subscriber)
+        for sub in self._subscribers:
+            self._undeclare(sub)
         self._stop.set()
         with self._inbox_cv:
             self._inbox_cv.notify_all()
@@ -208,12 +239,17 @@ class EdgeServer:
         with self._lock:
             entities, self._entities = self._entities, []
             self._pub_reading = self._pub_rejection = self._pub_status = None
+            self._mirrors = []
         for e in reversed(entities):
             self._undeclare(e)
-        try:
-            self.session.close()
-        except Exception:  # noqa: BLE001 - closing must not raise
-            log.exception("closing the zenoh session failed")
+        for session in self.sessions:
+            try:
+                session.close()
+            except Exception:  # noqa: BLE001 - closing must not raise
+                log.exception("closing the zenoh session failed")
+        if len(self.sessions) > 1:
+            log.info("edge %s: %d command copies dropped (received on another of its %d "
+                     "sessions first)", self.keys.base, self.copies, len(self.sessions))
         log.info("edge %s closed", self.keys.base)
 
     def _on_ground_alive(self, sample: zenoh.Sample) -> None:
@@ -236,22 +272,39 @@ class EdgeServer:
     def _publish(self, msg: Message) -> None:
         with self._lock:
             if isinstance(msg, Reading):
-                pub = self._pub_reading
+                which = 0
             elif isinstance(msg, Rejection):
-                pub = self._pub_rejection
+                which = 1
             elif isinstance(msg, Status):
-                pub = self._pub_status
+                which = 2
             else:
                 raise TypeError(f"edge does not publish {msg.KIND}")
-            if pub is None:
+            if not self._mirrors:
                 log.debug("not publishing %s: server closed", msg.KIND)
                 return
+            pubs = [mirror[which] for mirror in self._mirrors]
             data = encode(msg)
             if self.protocol_log is not None:  # logged (and synced) before the ground can see it
-                self.protocol_log.log("sent", str(pub.key_expr), data, sync=_is_answer(msg))
-            pub.put(data)
+                self.protocol_log.log("sent", str(pubs[0].key_expr), data, sync=_is_answer(msg))
+            for pub in pubs:  # one message, sent on every session (one log record)
+                pub.put(data)
+
+    def _copy(self, payload: bytes) -> bool:
+        """With several sessions: True for a command payload received already on another
+        session (counted in :attr:`copies`); False for a new one (remembered)."""
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        with self._seen_lock:
+            if digest in self._seen:
+                self.copies += 1
+                return True
+            self._seen[digest] = None
+            if len(self._seen) > COPY_WINDOW:
+                self._seen.popitem(last=False)
+        return False
 
     def _on_command(self, sample: zenoh.Sample) -> None:
+        if len(self.sessions) > 1 and self._copy(sample.payload.to_bytes()):
+            return
         key = str(sample.key_expr)
         channel = key.rsplit("/", 1)[-1] if key.startswith(self.keys.base + "/cmd/") else key
         size = len(sample.payload)

@@ -38,6 +38,10 @@ import zenoh
 
 MODES = ("peer", "client", "router")
 
+MAX_SESSIONS = 8
+"""Most redundant Zenoh sessions of one edge (``ii edge --sessions``, ``ii ground
+--edge-sessions``): each is its own connection to the router."""
+
 CONFIG_LOG_TARGET = "zenoh::api::session"
 """Zenoh's log target that prints the whole config (password included) at DEBUG."""
 
@@ -276,6 +280,6 @@ def long_link_transport(one_way_s: float) -> dict[str, Any]:
                                 "wait_before_close": int(1e6 * (5.0 + 4.0 * d))}}}}}}
 
 
-__all__ = ["CONFIG_LOG_TARGET", "MODES", "ZenohOptions", "check_not_template",
+__all__ = ["CONFIG_LOG_TARGET", "MAX_SESSIONS", "MODES", "ZenohOptions", "check_not_template",
            "config_from_options", "free_port", "long_link_transport", "read_password",
            "stop_on_signals", "zenoh_config", "zenoh_error_text"]

@@ -28,8 +28,8 @@ def _link_skip_reason() -> str | None:
 
 SYSTEM_MODULES = frozenset({
     "test_auto", "test_bad_input", "test_edge_hardening", "test_edge_log", "test_edge_storage",
-    "test_edge_plans_zenoh", "test_edge_zenoh", "test_examples", "test_fleet", "test_fuzz_zenoh",
-    "test_ground_disk_full",
+    "test_edge_plans_zenoh", "test_edge_sessions", "test_edge_zenoh", "test_examples",
+    "test_fleet", "test_fuzz_zenoh", "test_ground_disk_full",
     "test_ground_storage_error", "test_ground_trust", "test_link", "test_link_mission",
     "test_export", "test_live", "test_nxt_driver", "test_nxt_mission", "test_plan_cli",
     "test_plan_runtime", "test_pool", "test_pool_partition", "test_progress", "test_runtime",

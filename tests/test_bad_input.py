@@ -85,6 +85,8 @@ CASES: list[tuple[list[str], str, int]] = [
     (["ground", "--inproc"], r"ii ground: unrecognized arguments: --inproc", 2),
     (["ground", "--edge-wait", "-1"], r"ii ground: --edge-wait must be >= 0 s, got -1$", 2),
     (["ground", "--retry", "0"], r"ii ground: --retry must be > 0 s, got 0$", 2),
+    (["ground", "--edge-sessions", "0"],
+     r"ii ground: --edge-sessions must be within \[1, 8\], got 0$", 2),
     (["ground", "--pool", "--stall", "0"], r"ii ground --pool: --stall must be > 0 s, got 0$",
      2),
     (["ground", "--mission-id", "a b"], r"ii ground: --mission-id: 'a b' is not an id", 2),
@@ -111,6 +113,12 @@ CASES: list[tuple[list[str], str, int]] = [
      r"ii edge: --listen: cannot open the zenoh session: .*Address already in use "
      r"\(os error 98\)$", 1),
     (["edge", "--heartbeat", "0"], r"ii edge: --heartbeat must be > 0 s, got 0.0$", 2),
+    (["edge", "--sessions", "0"], r"ii edge: --sessions must be within \[1, 8\], got 0$", 2),
+    (["edge", "--sessions", "2", "--listen", "tcp/127.0.0.1:{busy}"],
+     r"ii edge: --sessions: several sessions cannot all listen on --listen's endpoints; "
+     r"connect them to a router \(--connect\)$", 2),
+    (["bench", "link", "--edge-sessions", "9"],
+     r"ii bench link: --edge-sessions: must be within \[1, 8\], got 9$", 2),
     (["router", "--config", "{repo}/deploy/zenoh/router.json5"],
      r"ii router: config: .*deploy/zenoh/router\.json5 is a template \(placeholders @CONNECT@, "
      r".*@LISTEN@.*@TLS_DIR@, @UNICAST@\); render it first with deploy/render_config\.py", 2),

@@ -24,6 +24,10 @@ same bench, as the baseline.  Printed per run:
 * readings the edge journaled for the mission that the mission did not use (``unused``: a plan
   replaced after the edge had walked on), never repeated ones.
 
+``edge_sessions`` > 1 (``--edge-sessions N``): the edge serves the profiles' runs on N Zenoh
+sessions (N TCP connections across the emulated link, every message sent on each); the
+ground's copies are counted in ``dups``.
+
 Without root only the ``loopback`` profile runs (router, edge and ground on 127.0.0.1).
 Benchmarks print figures; they assert nothing about time.
 """
@@ -44,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from ground.remote.launcher import Child, router_argv
-from protocol.session import free_port, long_link_transport
+from protocol.session import MAX_SESSIONS, free_port, long_link_transport
 
 PROFILES: dict[str, dict[str, Any]] = {
     "loopback": {"link": None},
@@ -81,6 +85,10 @@ class LinkBenchConfig:
     tcp_thin: set ``net.ipv4.tcp_thin_linear_timeouts=1`` in both host namespaces (Linux: the
         retransmission timeout of a TCP stream with fewer than 4 packets in flight is not
         doubled for its first 6 retransmissions; a host setting a deployment can make too).
+    edge_sessions: Zenoh sessions the edge serves on in the profiles' runs (``ii edge
+        --sessions``, the ground told ``--edge-sessions``): that many TCP connections across
+        the link, each message sent on each; the loopback D = 1 baseline keeps 1 (today's
+        mission).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -98,6 +106,7 @@ class LinkBenchConfig:
     transport: str = "tcp"
     skip_d1: bool = False
     tcp_thin: bool = False
+    edge_sessions: int = 1
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -126,6 +135,7 @@ class Row:
     latency_median_s: float
     latency_max_s: float
     tree_depth: int = 1
+    edge_sessions: int = 1
     loopback_wall_s: float = float("nan")
     ratio_to_loopback: float = float("nan")
 
@@ -205,9 +215,11 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
 
 
 def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
-                depth: int | str = 1) -> Row:
-    """Run one mission under profile ``name`` at plan depth ``depth``; return its figures
+                depth: int | str = 1, sessions: int | None = None) -> Row:
+    """Run one mission under profile ``name`` at plan depth ``depth`` with the edge on
+    ``sessions`` Zenoh sessions (None: ``config.edge_sessions``); return its figures
     (RuntimeError on failure)."""
+    sessions = config.edge_sessions if sessions is None else int(sessions)
     prof = PROFILES[name]
     link_kw = prof["link"]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -247,6 +259,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             py, "-m", "edge", *zopts, "--journal", str(run_dir / "edge.journal"),
             "--scene", config.scene, "--seed", str(config.seed), "--log-level", "WARNING",
             "--time-scale", str(config.time_scale),
+            *([] if sessions == 1 else ["--sessions", str(sessions)]),
             *([] if config.edge_heartbeat_s is None
               else ["--heartbeat", str(config.edge_heartbeat_s)]),
         ]), run_dir / "edge.log")
@@ -260,6 +273,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             "--no-log", "--stats", str(stats_path),
             "--edge-wait", str(max(120.0, 60.0 * delay)),
             "--plan-depth", str(depth),
+            *([] if sessions == 1 else ["--edge-sessions", str(sessions)]),
             *([] if depth == 1 or config.edge_lag is None
               else ["--edge-lag", str(config.edge_lag)]),
         ]), ground_log)
@@ -295,7 +309,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
     lat = [float(v) for v in st.get("latencies_s") or []]
     return Row(profile=name, plan_depth=depth, tree_depth=max(1, int(st.get("plan_depth_max")
                                                                      or 1)),
-               transport=config.transport, readings=n,
+               transport=config.transport, readings=n, edge_sessions=sessions,
                edge_readings=edge_n, wall_s=wall, compute_s=compute, rtt_s=rtt,
                ideal_s=ideal, ratio=wall / ideal if ideal > 0 else float("nan"), outage_s=outage,
                rt_per_reading=float(st["round_trips_per_reading"]), retries=int(st["retries"]),
@@ -331,6 +345,11 @@ def run(config: LinkBenchConfig) -> int:
         print(f"ii bench link: --profiles: unknown {', '.join(unknown)} "
               f"(known: {', '.join(PROFILES)})", file=sys.stderr)
         return 2
+    if isinstance(config.edge_sessions, bool) or not isinstance(config.edge_sessions, int) \
+            or not 1 <= config.edge_sessions <= MAX_SESSIONS:
+        print(f"ii bench link: --edge-sessions: must be within [1, {MAX_SESSIONS}], got "
+              f"{config.edge_sessions!r}", file=sys.stderr)
+        return 2
     why = _can_emulate()
     if why:
         dropped = [n for n in names if PROFILES[n]["link"] is not None]
@@ -360,7 +379,9 @@ def run(config: LinkBenchConfig) -> int:
         for name, depth in runs:
             print(f"running {name} at D = {depth} ...", file=sys.stderr, flush=True)
             try:
-                rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth))
+                sessions = 1 if (name, depth) == ("loopback", 1) else config.edge_sessions
+                rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth,
+                                        sessions))
             except RuntimeError as exc:  # the other runs go on; the exit code says it
                 print(f"ii bench link: {exc}", file=sys.stderr)
                 failed.append(f"{name} at D = {depth}")
@@ -377,7 +398,9 @@ def run(config: LinkBenchConfig) -> int:
             shutil.rmtree(base, ignore_errors=True)
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
-          f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}, edge lag "
+          f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}"
+          f"{f', edge sessions {config.edge_sessions}' if config.edge_sessions > 1 else ''}"
+          f", edge lag "
           f"{config.edge_lag}; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")

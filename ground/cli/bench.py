@@ -193,6 +193,10 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
                    help="set net.ipv4.tcp_thin_linear_timeouts=1 on both emulated hosts (TCP's "
                         "retransmission timeout does not back off for a stream with few packets "
                         "in flight)")
+    p.add_argument("--edge-sessions", type=int, default=1, metavar="N",
+                   help="the edge serves on N redundant Zenoh sessions (ii edge --sessions N, "
+                        "ii ground --edge-sessions N: N TCP connections across the link) in the "
+                        "profiles' runs; the loopback D = 1 baseline keeps 1 (default 1)")
 
 
 def _plan_depth(text: str) -> int | str:
@@ -231,7 +235,7 @@ def run_link(args: argparse.Namespace) -> int:
         keep_dir=None if args.keep is None else Path(args.keep),
         plan_depth=depth, edge_lag=lag,
         time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1,
-        tcp_thin=args.tcp_thin))
+        tcp_thin=args.tcp_thin, edge_sessions=args.edge_sessions))
 
 
 # --------------------------------------------------------------------------- models

@@ -23,6 +23,7 @@ from ground.mission.config import MissionConfig
 from ground.science.models import Field, make_model
 from ground.views.outputs import OutputConfig
 from protocol.messages import ID_PATTERN
+from protocol.session import MAX_SESSIONS
 
 
 class UsageError(ValueError):
@@ -58,6 +59,7 @@ GROUND_RULES: tuple[Rule, ...] = (
     ("retry", lambda v: v > 0, "> 0 s"),
     ("reading_timeout", lambda v: v > 0, "> 0 s"),
     ("edge_wait", lambda v: v >= 0, ">= 0 s"),
+    ("edge_sessions", lambda v: 1 <= v <= MAX_SESSIONS, f"within [1, {MAX_SESSIONS}]"),
 )
 """The numeric options of ``ii ground``'s runtime."""
 

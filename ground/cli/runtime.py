@@ -32,6 +32,7 @@ from ground.remote.ground import MOTIONS, GroundRuntimeConfig, per_instrument, r
 from ground.remote.pool import SPREAD_S, STALL_S
 from protocol.cli import add_zenoh_arguments, zenoh_options
 from protocol.keys import DEFAULT_INSTRUMENT, validate_instrument
+from protocol.session import MAX_SESSIONS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -79,6 +80,11 @@ def add_ground_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --plan-depth > 1: hand readings to the mission once N of a plan's "
                         "walk are in, while the edge walks on (hides the link); default: once the "
                         "walk leaves the plan (the readings of an in-process mission)")
+    r.add_argument("--edge-sessions", type=int, default=1, metavar="N",
+                   help=f"take up to N Zenoh sessions holding an edge's keys as that edge's: "
+                        f"for an edge on redundant connections, ii edge --sessions N (1-"
+                        f"{MAX_SESSIONS}, default 1; with N > 1 only the router's access control "
+                        f"keeps another process off the edge's keys)")
     q = p.add_argument_group("pool (ii ground --pool: missions from ii submit)")
     q.add_argument("--pool", action="store_true",
                    help="run a pool worker: take submitted missions (ii submit) one lease at a "
@@ -135,7 +141,7 @@ def runtime_config(args: argparse.Namespace) -> GroundRuntimeConfig:
         instruments=instruments(args), mission_id=args.mission_id, resume=args.resume,
         retry_s=args.retry, reading_timeout_s=args.reading_timeout, edge_wait_s=args.edge_wait,
         motion=args.motion, stats_path=None if args.stats is None else Path(args.stats),
-        edge_lag=args.edge_lag, zenoh=z, prog=args.prog_name,
+        edge_lag=args.edge_lag, edge_sessions=args.edge_sessions, zenoh=z, prog=args.prog_name,
     )
 
 

@@ -63,7 +63,7 @@ from ground.views.outputs import (
 )
 from ground.views.outputs import exit_code as strict_exit_code
 from protocol.keys import DEFAULT_INSTRUMENT, new_request_nonce, validate_instrument
-from protocol.session import ZenohOptions, config_from_options, zenoh_error_text
+from protocol.session import MAX_SESSIONS, ZenohOptions, config_from_options, zenoh_error_text
 
 log = logging.getLogger("ground.remote.ground")
 
@@ -88,6 +88,8 @@ class GroundRuntimeConfig:
         and the next plan extends the surviving branch: the link is hidden); None: once the
         edge's walk has left the plan's tree (the edge then waits for the next plan; the same
         mission as ``ii mission --inproc`` with that plan depth).
+    edge_sessions: Zenoh sessions of each edge taken as that edge's (``ii edge --sessions N``:
+        redundant connections; 1: one, the default).
     zenoh: the Zenoh session's options.
     prog: the command named at the start of error lines (``ii mission`` for its ground).
     """
@@ -101,6 +103,7 @@ class GroundRuntimeConfig:
     motion: str = "home"
     stats_path: Path | None = None
     edge_lag: int | None = None
+    edge_sessions: int = 1
     zenoh: ZenohOptions = ZenohOptions(mode="client")
     prog: str = "ii ground"
 
@@ -116,6 +119,10 @@ class GroundRuntimeConfig:
                                           or self.edge_lag < 1):
             raise ValueError(f"ground: edge lag must be a whole number of readings >= 1, got "
                              f"{self.edge_lag!r}")
+        if isinstance(self.edge_sessions, bool) or not isinstance(self.edge_sessions, int) \
+                or not 1 <= self.edge_sessions <= MAX_SESSIONS:
+            raise ValueError(f"ground: edge sessions must be a whole number within [1, "
+                             f"{MAX_SESSIONS}], got {self.edge_sessions!r}")
         if self.motion not in MOTIONS:
             raise ValueError(f"ground: motion must be one of {', '.join(MOTIONS)}, got "
                              f"{self.motion!r}")
@@ -245,6 +252,7 @@ def _prepare(m: _Mission, session: Any) -> None:
         protocol_log=None if writer is None else writer.log_protocol,
         event_log=None if writer is None else writer.log_event,
         notice=lambda text: print(f"ii ground: {m.instrument}: {text}", file=m.err, flush=True),
+        edge_sessions=runtime.edge_sessions,
     )
 
 

@@ -50,8 +50,11 @@ Whose data: the edge is the Zenoh session (its ZenohId) that holds the livelines
 edge's advanced reading publisher, ``ii/<i>/data/reading/@adv/pub/<zid>/...``.  A sample is
 taken only if Zenoh's source info names that session, a journal reply only if its replier is
 that session, and only on the exact keys ``ii/<i>/data/reading``, ``.../data/rejection`` and
-``.../query/journal``; a message's own ``sender`` field is never trusted.  While several
-sessions claim the edge's keys, nothing is taken (and a warning says so).  Messages from any
+``.../query/journal``; a message's own ``sender`` field is never trusted.  While more
+sessions claim the edge's keys than ``edge_sessions`` (1 by default; an edge serving on
+redundant sessions, ``ii edge --sessions N``, holds N), nothing is taken (and a warning says
+so); up to ``edge_sessions`` claimants are each taken as the edge's (their copies of a message
+are duplicates, counted and ignored).  Messages from any
 other session are dropped before decoding and counted (:attr:`LinkStats.not_from_edge`).  On an
 unauthenticated Zenoh (the loopback default) this stops other local processes that merely put
 on the edge's keys; one that copies the edge's source info into its own samples is stopped only
@@ -109,6 +112,7 @@ from protocol.messages import (
     encode,
 )
 from protocol.plans import next_node, walk
+from protocol.session import MAX_SESSIONS
 
 log = logging.getLogger("ground.remote.runtime")
 
@@ -253,6 +257,10 @@ class ZenohReadingSource:
     ``protocol_log``/``event_log``: optional hooks (the mission log's ``log_protocol`` and
     ``log_event``); their exceptions are swallowed (the log may already be closed).
     ``notice``: optional hook for operator lines (the edge's retried refusals, with its reason).
+    ``edge_sessions``: how many Zenoh sessions claiming the edge's keys are taken as the
+    edge's (1: one, as an edge serves by default; N for ``ii edge --sessions N``: up to N
+    sessions, each a connection of the same edge -- a further process holding the edge's keys
+    is then taken too unless the router's access control stops it, see the module doc).
     """
 
     def __init__(
@@ -274,7 +282,12 @@ class ZenohReadingSource:
         protocol_log: ProtocolLog | None = None,
         event_log: EventLog | None = None,
         notice: Notice | None = None,
+        edge_sessions: int = 1,
     ) -> None:
+        if isinstance(edge_sessions, bool) or not isinstance(edge_sessions, int) or not (
+                1 <= edge_sessions <= MAX_SESSIONS):
+            raise ValueError(f"edge_sessions: must be a whole number within [1, "
+                             f"{MAX_SESSIONS}], got {edge_sessions!r}")
         nonce = new_request_nonce() if nonce is None else nonce
         request_id(mission_id, start_index, nonce=nonce)  # validates all three
         for name, v in (("retry_s", retry_s), ("max_retry_s", max_retry_s)):
@@ -301,6 +314,7 @@ class ZenohReadingSource:
         self.event_log = event_log
         self.notice = notice
         self.stats = LinkStats()
+        self.edge_sessions = edge_sessions
         self.srtt: float | None = None
         """Smoothed latency request -> reading (from the first send, capped at ``max_retry_s``)
         or the catch-up query's round trip, s (None until measured)."""
@@ -483,7 +497,7 @@ class ZenohReadingSource:
         ``timeout_s`` seconds."""
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            while not (self.edge_alive and self._edge_zid() is not None) and not self._closed:
+            while not (self.edge_alive and self._edge_zids()) and not self._closed:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -962,11 +976,11 @@ class ZenohReadingSource:
         rid = getattr(msg, "request_id", "")
         self._warn("rejected", "data message %s refused: %s", rid or "<unreadable>", why)
 
-    def _edge_zid(self) -> str | None:
-        """The ZenohId of the edge's session: the one session holding the edge's reading
-        publisher token (None while there is none, or several)."""
-        zids = set(self._edge_tokens.values())
-        return next(iter(zids)) if len(zids) == 1 else None
+    def _edge_zids(self) -> frozenset[str]:
+        """The ZenohIds of the edge's sessions: those holding the edge's reading publisher
+        token (empty while there is none, or more than :attr:`edge_sessions`)."""
+        zids = frozenset(self._edge_tokens.values())
+        return zids if len(zids) <= self.edge_sessions else frozenset()
 
     def _on_edge_publisher(self, sample: zenoh.Sample) -> None:
         try:
@@ -984,14 +998,18 @@ class ZenohReadingSource:
                 after = set(self._edge_tokens.values())
                 self._cv.notify_all()
             if after != before:
-                if len(after) > 1:
+                if len(after) > self.edge_sessions:
                     log.warning("%s: %d sessions hold the edge's publisher keys (%s): no "
-                                "reading is taken until one remains", self.instrument,
-                                len(after), ", ".join(sorted(after)))
+                                "reading is taken until %s remain%s", self.instrument,
+                                len(after), ", ".join(sorted(after)),
+                                "one" if self.edge_sessions == 1 else
+                                f"at most {self.edge_sessions}",
+                                "s" if self.edge_sessions == 1 else "")
                     self._event("edge_claimants", zids=sorted(after))
                 else:
-                    log.info("%s: edge session %s", self.instrument,
-                             next(iter(after)) if after else "gone")
+                    log.info("%s: edge session%s %s", self.instrument,
+                             "s" if len(after) > 1 else "",
+                             ", ".join(sorted(after)) if after else "gone")
         except Exception:  # noqa: BLE001
             log.exception("%s: edge publisher token handling failed", self.instrument)
 
@@ -1010,8 +1028,8 @@ class ZenohReadingSource:
             source = None if replier is None else str(replier.zid)
             if reply.ok is None:
                 with self._cv:
-                    edge = self._edge_zid()
-                if source is not None and source == edge:
+                    edges = self._edge_zids()
+                if source is not None and source in edges:
                     err = reply.err
                     text = err.payload.to_bytes()[:200] if err is not None else b""
                     log.warning("%s: journal query error: %r", self.instrument, text)
@@ -1032,13 +1050,13 @@ class ZenohReadingSource:
             self._warn("key", "refused a message on %s (not this instrument's data key)", key)
             return
         with self._cv:
-            edge = self._edge_zid()
-        if source is None or source != edge:
+            edges = self._edge_zids()
+        if source is None or source not in edges:
             with self._cv:
                 self.stats.not_from_edge += 1
             self._warn("not_from_edge", "dropped a %d-byte message on %s from session %s: not "
                        "the edge's (%s)", len(payload), key, source or "<unknown>",
-                       edge or "edge not known yet")
+                       ", ".join(sorted(edges)) or "edge not known yet")
             return
         self._log_protocol("received", key, payload)
         expect = (Reading, Rejection)
@@ -1176,11 +1194,11 @@ class ZenohReadingSource:
         info = sample.source_info
         source = None if info is None else str(info.source_id.zid)
         with self._cv:
-            sent, edge = self._start_sent, self._edge_zid()
+            sent, edges = self._start_sent, self._edge_zids()
             # (a plain put carries no source info: a status naming another session is not
             # the edge's; this times the link only, it decides nothing about data)
             timed = (sent is not None and msg.mission == self.mission_id  # type: ignore[attr-defined]
-                     and (source is None or source == edge))
+                     and (source is None or source in edges))
             if timed:
                 self._start_sent = None
         if timed:
