@@ -4,7 +4,8 @@ Ground host: the router (``ii router`` on 10.77.0.1:7447) and the ground; edge h
 with its simulated arm.  Every frame between them crosses the userspace link emulator
 (``sim/link.py``).  Faults: (a) 250 ms one-way delay, (b) 1 s delay and 10 % loss, (c) a 10 s
 outage in the middle of the mission, (d) the edge process killed (SIGKILL) and restarted,
-(e) the ground process killed (SIGKILL) and restarted from its mission log.
+(e) the ground process killed (SIGKILL) and restarted from its mission log, (g) as (b) with
+the edge on two Zenoh sessions (``--sessions 2``: two TCP connections across the link).
 
 Each mission must end with exactly the readings of the same mission run in process without any
 link (same count, points and values), each reading taken once by the edge (journal) and counted
@@ -89,7 +90,8 @@ Fault = Callable[[object, dict], None]
 
 def run_link_mission(tmp: Path, reference: dict, mission: str, link_kwargs: dict,
                      fault: Fault | None = None, timeout_s: float = 300.0,
-                     edge_extra: tuple[str, ...] = ()) -> dict:
+                     edge_extra: tuple[str, ...] = (),
+                     ground_extra: tuple[str, ...] = ()) -> dict:
     """Run the mission across an emulated link, apply ``fault(link, state)`` (it may replace
     ``state["ground"]`` / ``state["edge"]``), check the outcome; return figures."""
     journal = tmp / "edge.journal"
@@ -107,7 +109,7 @@ def run_link_mission(tmp: Path, reference: dict, mission: str, link_kwargs: dict
             *MISSION_ARGS, "--plan-depth", str(reference["depth"]),
             "--mission-id", mission, "--log", str(log), "--resume",
             "--summary", str(summary), "--stats", str(stats_path), "--edge-wait", "120",
-            "--log-level", "INFO"])
+            "--log-level", "INFO", *ground_extra])
         state["edge"] = HostProcess(link, "edge", state["edge_argv"], name="edge")
         state["ground"] = HostProcess(link, "ground", state["ground_argv"], name="ground")
         state["reference"] = reference
@@ -136,7 +138,7 @@ def run_link_mission(tmp: Path, reference: dict, mission: str, link_kwargs: dict
                "readings": got["n_measurements"], "requests_sent": stats["requests_sent"],
                "retries": stats["retries"], "duplicates_ignored": stats["duplicates"],
                "rt_per_reading": round(stats["round_trips_per_reading"], 2),
-               "ping_s": stats["ping_s"],
+               "ping_s": stats["ping_s"], "not_from_edge": stats["not_from_edge"],
                "lost_frames": {k: v.lost for k, v in link_stats.items()}}
     print(f"{mission}: {figures}")
     return figures
@@ -153,6 +155,17 @@ def test_b_1s_delay_and_10pc_loss(tmp_path: Path, reference: dict) -> None:
     f = run_link_mission(tmp_path, reference, "link-b", {"delay_s": 1.0, "loss": 0.10},
                          timeout_s=400)
     assert sum(f["lost_frames"].values()) > 0  # the loss did happen
+
+
+def test_g_1s_delay_and_10pc_loss_over_two_edge_sessions(tmp_path: Path,
+                                                         reference: dict) -> None:
+    """The edge on two sessions (two TCP connections across the lossy link): the same mission,
+    every reading once in the journal and the log, the other session's copies ignored."""
+    f = run_link_mission(tmp_path, reference, "link-g", {"delay_s": 1.0, "loss": 0.10},
+                         timeout_s=400, edge_extra=("--sessions", "2"),
+                         ground_extra=("--edge-sessions", "2"))
+    assert sum(f["lost_frames"].values()) > 0
+    assert f["duplicates_ignored"] >= f["readings"] and f["not_from_edge"] == 0
 
 
 def _edge_reading_times(journal: Path, mission: str) -> list[float]:
@@ -281,12 +294,12 @@ def test_bench_link_smoke(tmp_path: Path) -> None:
     out = tmp_path / "rows.json"
     p = subprocess.run([PYTHON, "-m", "ground", "bench", "link", "--profiles",
                         "loopback,lan-5ms", "--plan-depth", "3", "--time-scale", "0.5",
-                        "--json", str(out)], env=env(), cwd=tmp_path,
+                        "--edge-sessions", "2", "--json", str(out)], env=env(), cwd=tmp_path,
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     rows = json.loads(out.read_text())
-    assert [(r["profile"], r["plan_depth"]) for r in rows] == [
-        ("loopback", 1), ("loopback", 3), ("lan-5ms", 1), ("lan-5ms", 3)]
+    assert [(r["profile"], r["plan_depth"], r["edge_sessions"]) for r in rows] == [
+        ("loopback", 1, 1), ("loopback", 3, 2), ("lan-5ms", 1, 2), ("lan-5ms", 3, 2)]
     for r in rows:
         assert r["readings"] > 0 and r["wall_s"] > 0 and r["edge_readings"] >= r["readings"]
         assert r["loopback_wall_s"] == rows[0]["wall_s"]
@@ -296,7 +309,8 @@ def test_bench_link_smoke(tmp_path: Path) -> None:
             assert r["rt_per_reading"] >= 1.0 and r["tree_depth"] == 1
         else:
             assert r["tree_depth"] == 3  # plans were sent
-    assert "to loop" in p.stdout and "lan-5ms" in p.stdout
+    assert "to loop" in p.stdout and "lan-5ms" in p.stdout and "edge sessions 2" in p.stdout
+    assert all(r["duplicates"] > 0 for r in rows[1:])  # the second session's copies
 
 
 def test_bench_link_configs_scale_the_lease_and_the_blocked_send_wait_with_the_delay(

@@ -20,7 +20,9 @@ same bench, as the baseline.  Printed per run:
 * ping: the round trip at start (s): the mission's ``MissionStart`` answered by the edge's
   status (or an answered catch-up journal query); lost frames (both
   directions, counted by the emulator); latency request -> reading, median and max (s; for a
-  plan node: from the first plan holding it being sent to its reading's arrival);
+  plan node: from the first plan holding it being sent to the mission's taking its reading);
+  delivery, median and max (s): from the edge's publishing a reading (its stamp) to the
+  ground's first copy of it (``del``: the link alone; the hosts share one clock);
 * readings the edge journaled for the mission that the mission did not use (``unused``: a plan
   replaced after the edge had walked on), never repeated ones.
 
@@ -136,6 +138,8 @@ class Row:
     latency_max_s: float
     tree_depth: int = 1
     edge_sessions: int = 1
+    delivery_median_s: float = 0.0
+    delivery_max_s: float = 0.0
     loopback_wall_s: float = float("nan")
     ratio_to_loopback: float = float("nan")
 
@@ -307,6 +311,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
     outage = float(prof.get("outage_s") or 0.0) if link is not None else 0.0
     ideal = n * rtt + compute + outage
     lat = [float(v) for v in st.get("latencies_s") or []]
+    deliv = [float(v) for v in st.get("delivery_s") or []]
     return Row(profile=name, plan_depth=depth, tree_depth=max(1, int(st.get("plan_depth_max")
                                                                      or 1)),
                transport=config.transport, readings=n, edge_sessions=sessions,
@@ -315,7 +320,9 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                rt_per_reading=float(st["round_trips_per_reading"]), retries=int(st["retries"]),
                duplicates=int(st["duplicates"]), ping_s=st.get("ping_s"), lost_frames=lost,
                latency_median_s=float(statistics.median(lat)) if lat else 0.0,
-               latency_max_s=float(max(lat)) if lat else 0.0)
+               latency_max_s=float(max(lat)) if lat else 0.0,
+               delivery_median_s=float(statistics.median(deliv)) if deliv else 0.0,
+               delivery_max_s=float(max(deliv)) if deliv else 0.0)
 
 
 def format_rows(rows: list[Row]) -> str:
@@ -323,7 +330,7 @@ def format_rows(rows: list[Row]) -> str:
     head = (f"{'profile':<20} {'D':>2} {'readings':>8} {'unused':>6} {'wall s':>8} "
             f"{'to loop':>7} {'ideal s':>8} {'ratio':>6} "
             f"{'RT/read':>7} {'retries':>7} {'dups':>5} {'ping s':>7} {'lost fr':>7} "
-            f"{'lat med':>7} {'lat max':>7}")
+            f"{'lat med':>7} {'lat max':>7} {'del med':>7} {'del max':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         ping = "-" if r.ping_s is None else f"{r.ping_s:.3f}"
@@ -333,7 +340,8 @@ def format_rows(rows: list[Row]) -> str:
                      f"{r.ratio_to_loopback:>7.2f} {r.ideal_s:>8.1f} "
                      f"{r.ratio:>6.2f} {r.rt_per_reading:>7.2f} {r.retries:>7d} "
                      f"{r.duplicates:>5d} {ping:>7} {r.lost_frames:>7d} "
-                     f"{r.latency_median_s:>7.2f} {r.latency_max_s:>7.2f}")
+                     f"{r.latency_median_s:>7.2f} {r.latency_max_s:>7.2f} "
+                     f"{r.delivery_median_s:>7.2f} {r.delivery_max_s:>7.2f}")
     return "\n".join(lines)
 
 

@@ -197,7 +197,11 @@ class ReadingTimeout(LinkError, TimeoutError):
 
 @dataclass
 class LinkStats:
-    """Counters of one source (all plain ints/floats; ``latencies_s`` per reading, s)."""
+    """Counters of one source (all plain ints/floats; ``latencies_s`` per reading, s:
+    from the first send of its request or plan to the mission's taking it; ``delivery_s`` per
+    reading, s: from the edge's stamp on it (``Reading.time``, when it was published) to its
+    first copy's arrival here -- the link's delivery time when both hosts' clocks agree, as in
+    ``ii bench link``, where they are one clock)."""
 
     readings: int = 0
     requests_sent: int = 0  # MeasureRequest publications, retries included
@@ -225,6 +229,7 @@ class LinkStats:
     plan_depth_max: int = 0  # deepest plan tree sent (levels)
     stale_plans: int = 0  # stale_plan answers to this ground's plans
     latencies_s: list[float] = field(default_factory=list)
+    delivery_s: list[float] = field(default_factory=list)
 
     def round_trips_per_reading(self) -> float:
         """Request publications plus retry journal queries per reading (1.0 on a perfect
@@ -233,8 +238,9 @@ class LinkStats:
         return (self.requests_sent + self.plans_sent + max(0, extra)) / max(1, self.readings)
 
     def to_dict(self) -> dict[str, Any]:
-        d = {k: v for k, v in self.__dict__.items() if k != "latencies_s"}
+        d = {k: v for k, v in self.__dict__.items() if k not in ("latencies_s", "delivery_s")}
         d["latencies_s"] = list(self.latencies_s)
+        d["delivery_s"] = list(self.delivery_s)
         d["round_trips_per_reading"] = self.round_trips_per_reading()
         return d
 
@@ -672,6 +678,7 @@ class ZenohReadingSource:
                        len(self._plan_got))
             return True
         self._plan_got[rid] = msg
+        self.stats.delivery_s.append(time.time() - msg.time)
         if via_query:
             self.stats.via_query += 1
         self._cv.notify_all()
@@ -1107,6 +1114,7 @@ class ZenohReadingSource:
                                 "(%g, %g) cm; using that reading", self.instrument, rid,
                                 msg.target_x, msg.target_y, pending[1], pending[2])
                 self._answer = msg
+                self.stats.delivery_s.append(time.time() - msg.time)
                 if via_query:
                     self.stats.via_query += 1
                 self._cv.notify_all()
