@@ -274,6 +274,13 @@ def build_parser() -> argparse.ArgumentParser:
         "from any (copies dropped); over a lossy link a message then stalls only while every "
         "connection stalls on it. The ground must accept them: ii ground --edge-sessions N",
     )
+    p.add_argument(
+        "--sporadic-heartbeat",
+        action="store_true",
+        help="the data publishers' sequence-number heartbeat (every 0.5 s, for the ground's "
+        "last-sample recovery) goes out only when a reading or rejection was published since "
+        "the last one, not always: over a lossy link fewer segments stall each TCP stream",
+    )
     p.add_argument("--log-level", default=os.environ.get("II_LOG", "INFO"))
     return p
 
@@ -500,6 +507,7 @@ def _serve(args: argparse.Namespace, sessions: list[Any], *, instrument: str, jo
         protocol_log=protocol_log,
         lease_s=args.lease or None,
         extra_sessions=sessions[1:],
+        sporadic_heartbeat=args.sporadic_heartbeat,
     )
     try:
         server.start()

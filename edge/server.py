@@ -101,6 +101,10 @@ class EdgeServer:
     ``max_inbox``, ``max_inbox_bytes``: bounds of each command inbox (count, bytes).
     ``extra_sessions``: further open sessions to serve on (redundant connections, see the
     module doc; at most :data:`MAX_SESSIONS` in all), closed by :meth:`close`.
+    ``sporadic_heartbeat``: the data publishers' sequence-number heartbeat goes out every
+    ``miss_heartbeat`` seconds only if a sample was published since the last one (False: every
+    period, always; on a lossy link each heartbeat is one more segment that can stall a TCP
+    stream).
     """
 
     def __init__(
@@ -122,6 +126,7 @@ class EdgeServer:
         protocol_log: ProtocolLog | None = None,
         lease_s: float | None = LEASE_S,
         extra_sessions: Sequence[zenoh.Session] = (),
+        sporadic_heartbeat: bool = False,
     ) -> None:
         if 1 + len(extra_sessions) > MAX_SESSIONS:
             raise ValueError(f"sessions: at most {MAX_SESSIONS}, got {1 + len(extra_sessions)}")
@@ -137,6 +142,7 @@ class EdgeServer:
         self.heartbeat = float(heartbeat)
         self.cache_samples = int(cache_samples)
         self.miss_heartbeat = float(miss_heartbeat)
+        self.sporadic_heartbeat = bool(sporadic_heartbeat)
         self.sequencer = Sequencer(sender or f"edge/{keys.instrument}")
         self.executor = Executor(
             driver,
@@ -176,7 +182,9 @@ class EdgeServer:
         """Declare publishers, token and queryable, start the executor, then subscribe."""
         k = self.keys
         cache = zext.CacheConfig(max_samples=self.cache_samples)
-        miss = zext.MissDetectionConfig(heartbeat=self.miss_heartbeat)
+        miss = (zext.MissDetectionConfig(sporadic_heartbeat=self.miss_heartbeat)
+                if self.sporadic_heartbeat else
+                zext.MissDetectionConfig(heartbeat=self.miss_heartbeat))
         block = zenoh.CongestionControl.BLOCK  # answers are never dropped for congestion
 
         def advanced(session: zenoh.Session, key: str) -> object:

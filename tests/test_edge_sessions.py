@@ -102,3 +102,47 @@ def test_a_mission_with_an_edge_on_two_sessions_counts_every_reading_once(
     assert len(got["delivery_s"]) == len(ids) and all(0 <= d < 10 for d in got["delivery_s"])
     assert edge.stop() == 0
 
+
+
+@pytest.mark.parametrize("sporadic", [False, True], ids=["periodic", "sporadic"])
+def test_a_sporadic_heartbeat_is_sent_only_after_a_publication(
+        router, edges, ground_factory, tmp_path, sporadic) -> None:  # noqa: F811
+    """The data publishers' sequence-number heartbeats (every 0.5 s) on an idle edge after one
+    reading: the reading publisher sends 2 per second by default (the rejection publisher,
+    which published nothing, none), with ``--sporadic-heartbeat`` only the one after the
+    reading."""
+    import threading
+    import time
+
+    k = keys(f"zt-hb-{'s' if sporadic else 'p'}")
+    g = ground_factory(k)
+    beats: list[str] = []
+    lock = threading.Lock()
+
+    def on_beat(sample) -> None:
+        with lock:
+            beats.append(str(sample.key_expr))
+
+    sub = g.session.declare_subscriber(f"{k.base}/data/*/@adv/**", on_beat)
+    try:
+        edge = EdgeProcess(router, k.instrument, journal := tmp_path / "edge.journal",
+                           *(["--sporadic-heartbeat"] if sporadic else []))
+        edges.append(edge)
+        g.wait(lambda: g.edge_alive())
+        g.send("measure", encode(MeasureRequest(mission="hb", request_id="r1", x=12.0,
+                                                y=17.0)))
+        g.reading("r1")
+        time.sleep(0.3)
+        with lock:
+            beats.clear()
+        time.sleep(3.0)
+        with lock:
+            n = len(beats)
+    finally:
+        sub.undeclare()
+    if sporadic:
+        assert n <= 1, beats
+    else:
+        assert n >= 4, beats  # 2 per second x 3 s, less the edges
+    assert journal_counts(journal)[0] == {"r1": 1}
+    assert edge.stop() == 0

@@ -91,6 +91,8 @@ class LinkBenchConfig:
         --sessions``, the ground told ``--edge-sessions``): that many TCP connections across
         the link, each message sent on each; the loopback D = 1 baseline keeps 1 (today's
         mission).
+    edge_sporadic: the edge's publishers send their sequence-number heartbeat only after
+        a publication (``ii edge --sporadic-heartbeat``) in the profiles' runs.
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -109,6 +111,7 @@ class LinkBenchConfig:
     skip_d1: bool = False
     tcp_thin: bool = False
     edge_sessions: int = 1
+    edge_sporadic: bool = False
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -264,6 +267,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             "--scene", config.scene, "--seed", str(config.seed), "--log-level", "WARNING",
             "--time-scale", str(config.time_scale),
             *([] if sessions == 1 else ["--sessions", str(sessions)]),
+            *(["--sporadic-heartbeat"] if config.edge_sporadic and name != "loopback" else []),
             *([] if config.edge_heartbeat_s is None
               else ["--heartbeat", str(config.edge_heartbeat_s)]),
         ]), run_dir / "edge.log")
@@ -408,6 +412,9 @@ def run(config: LinkBenchConfig) -> int:
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
           f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}"
           f"{f', edge sessions {config.edge_sessions}' if config.edge_sessions > 1 else ''}"
+          f"{', sporadic heartbeat' if config.edge_sporadic else ''}"
+          f"{'' if config.edge_heartbeat_s is None else ', edge status every '}"
+          f"{'' if config.edge_heartbeat_s is None else f'{config.edge_heartbeat_s:g} s'}"
           f", edge lag "
           f"{config.edge_lag}; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "

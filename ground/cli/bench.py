@@ -197,6 +197,10 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
                    help="the edge serves on N redundant Zenoh sessions (ii edge --sessions N, "
                         "ii ground --edge-sessions N: N TCP connections across the link) in the "
                         "profiles' runs; the loopback D = 1 baseline keeps 1 (default 1)")
+    p.add_argument("--edge-sporadic", action="store_true",
+                   help="the edge's data publishers send their sequence-number heartbeat only "
+                        "after a publication (ii edge --sporadic-heartbeat) in the profiles' "
+                        "runs")
 
 
 def _plan_depth(text: str) -> int | str:
@@ -235,7 +239,8 @@ def run_link(args: argparse.Namespace) -> int:
         keep_dir=None if args.keep is None else Path(args.keep),
         plan_depth=depth, edge_lag=lag,
         time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1,
-        tcp_thin=args.tcp_thin, edge_sessions=args.edge_sessions))
+        tcp_thin=args.tcp_thin, edge_sessions=args.edge_sessions,
+        edge_sporadic=args.edge_sporadic))
 
 
 # --------------------------------------------------------------------------- models
