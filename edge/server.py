@@ -27,8 +27,9 @@ Declared entities (keys from :mod:`protocol.keys`):
 Redundant sessions (``extra_sessions``, ``ii edge --sessions N``): the edge may serve on several
 open Zenoh sessions, each its own connection to the router (over a lossy link each TCP stream
 has its own losses and its own retransmission timer, so a message stalls only while every
-stream stalls on it).  Every reading, rejection and status is published on each session (an
-advanced publisher per session, so the ground's recovery works per connection); commands are
+stream stalls on it).  Every reading and rejection is published on each session (an advanced
+publisher per session, so the ground's recovery works per connection), statuses on the first
+only (on the others each would be one more segment that can stall a stream); commands are
 taken from each: a copy already received on another session (the same bytes: the ground stamps
 every send of its own anew, so a ground's re-send is never a copy) is dropped before it is
 logged or handled and counted in :attr:`EdgeServer.copies`.  The queryables (journal, lease),
@@ -172,7 +173,7 @@ class EdgeServer:
         self._pub_reading = self._pub_rejection = self._pub_status = None
         self._subscriber = None
         self._subscribers: list = []
-        self._mirrors: list[tuple] = []  # (reading, rejection, status) publishers per session
+        self._mirrors: list[tuple] = []  # per session: (reading, rejection[, status: the first])
         self.ground_alive = False
         """True while a ground's liveliness token for this instrument is seen."""
 
@@ -197,10 +198,10 @@ class EdgeServer:
                 publisher_detection=True,
             )
 
-        for session in self.sessions:
+        for i, session in enumerate(self.sessions):
             self._mirrors.append((advanced(session, k.data_reading),
                                   advanced(session, k.data_rejection),
-                                  session.declare_publisher(k.status)))
+                                  *([session.declare_publisher(k.status)] if i == 0 else [])))
         self._pub_reading, self._pub_rejection, self._pub_status = self._mirrors[0]
         self._queryable = self.session.declare_queryable(k.query_journal, self._on_query)
         self._lease_queryable = self.session.declare_queryable(k.query_lease,
@@ -290,7 +291,10 @@ class EdgeServer:
             if not self._mirrors:
                 log.debug("not publishing %s: server closed", msg.KIND)
                 return
-            pubs = [mirror[which] for mirror in self._mirrors]
+            # statuses on the first session only: on the others each would be one more
+            # segment that can stall the stream the next reading takes
+            mirrors = self._mirrors if which < 2 else self._mirrors[:1]
+            pubs = [mirror[which] for mirror in mirrors]
             data = encode(msg)
             if self.protocol_log is not None:  # logged (and synced) before the ground can see it
                 self.protocol_log.log("sent", str(pubs[0].key_expr), data, sync=_is_answer(msg))

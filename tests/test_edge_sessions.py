@@ -56,6 +56,9 @@ def test_an_edge_on_two_sessions_takes_each_command_once_and_answers_on_both(
     refused = [m for m in g.rejections if m.request_id == stale.request_id]
     assert {m.reason for m in refused} == {Reason.STALE_PLAN} and refused[0] == refused[1]
 
+    # statuses on the first session only: no two statuses with the same seq
+    seqs = [m.seq for m in g.statuses]
+    assert seqs and len(seqs) == len(set(seqs))
     readings, started = journal_counts(journal)
     assert readings == {"r1": 1, **{rid: 1 for rid in ids}}  # each taken once
     assert started == readings and "m2.old0" not in started
