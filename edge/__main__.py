@@ -270,9 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         metavar="N",
         help=f"Zenoh sessions to serve on, each its own connection to the router (1-"
-        f"{MAX_SESSIONS}, default 1): readings and statuses go out on each, commands are taken "
-        "from any (copies dropped); over a lossy link a message then stalls only while every "
-        "connection stalls on it. The ground must accept them: ii ground --edge-sessions N",
+        f"{MAX_SESSIONS}, default 1): readings and rejections go out on each (statuses on the "
+        "first), commands are taken from any (copies dropped); over a lossy link a message "
+        "then stalls only while every connection stalls on it. The ground must accept them: "
+        "ii ground --edge-sessions N",
     )
     p.add_argument(
         "--sporadic-heartbeat",
