@@ -159,7 +159,8 @@ def run_pool_worker(args: argparse.Namespace) -> int:
             state_dir=args.state_dir, max_missions=args.max_missions, spread_s=args.spread,
             stall_s=args.stall,
             retry_s=runtime.retry_s, reading_timeout_s=runtime.reading_timeout_s,
-            edge_wait_s=runtime.edge_wait_s, zenoh=runtime.zenoh, prog=prog, **kw)
+            edge_wait_s=runtime.edge_wait_s, edge_sessions=runtime.edge_sessions,
+            zenoh=runtime.zenoh, prog=prog, **kw)
         for d in (config.summary_dir, config.log_dir, config.state_dir):
             if d is not None:
                 d.mkdir(parents=True, exist_ok=True)

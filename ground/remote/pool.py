@@ -474,7 +474,8 @@ class PoolConfig:
     ``<mission>.json`` (None: none).  state_dir: the replica of the fleet's records on disk.
     max_missions: missions at once.  spread_s, tick_s, stall_s: see :data:`SPREAD_S`,
     :data:`TICK_S`, :data:`STALL_S`.
-    retry_s, reading_timeout_s, edge_wait_s: as for ``ii ground``.  zenoh: session options.
+    retry_s, reading_timeout_s, edge_wait_s, edge_sessions: as for ``ii ground``.  zenoh:
+    session options.
     """
 
     worker: str = dataclasses.field(
@@ -489,6 +490,7 @@ class PoolConfig:
     retry_s: float = 2.0
     reading_timeout_s: float = 600.0
     edge_wait_s: float = EDGE_WAIT_S
+    edge_sessions: int = 1
     zenoh: ZenohOptions = ZenohOptions(mode="client")
     prog: str = "ii ground --pool"
 
@@ -711,7 +713,7 @@ class PoolWorker:
             runtime = GroundRuntimeConfig(
                 instruments=(sub.instrument,), mission_id=mid, retry_s=c.retry_s,
                 reading_timeout_s=c.reading_timeout_s, edge_wait_s=c.edge_wait_s,
-                motion=sub.motion, zenoh=c.zenoh, prog=c.prog)
+                edge_sessions=c.edge_sessions, motion=sub.motion, zenoh=c.zenoh, prog=c.prog)
             m = _Mission(sub.instrument, config, outputs, runtime, mid,
                          _LinePrefixer(self.out, f"[{mid}] "),
                          _LinePrefixer(self.err, f"[{mid}] "), nonce=sub.nonce,
