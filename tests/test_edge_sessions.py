@@ -99,7 +99,8 @@ def test_a_mission_with_an_edge_on_two_sessions_counts_every_reading_once(
     ids = exactly_once(journal, log, "mz1")
     got = json.loads(stats.read_text())["zt-mission"]
     assert got["n_measurements"] == len(ids) > 3
-    assert got["duplicates"] >= len(ids)  # the other session's copy of every reading
+    # the other session's copy of every reading (the last one's may come after the end)
+    assert got["duplicates"] >= len(ids) - 1
     assert got["not_from_edge"] == 0
     # the link's delivery per reading (edge's stamp -> first copy here; one clock): once each
     assert len(got["delivery_s"]) == len(ids) and all(0 <= d < 10 for d in got["delivery_s"])
