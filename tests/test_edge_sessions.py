@@ -11,7 +11,7 @@ import re
 import subprocess
 
 import pytest
-from runtimeutil import env, exactly_once, ground_argv
+from runtimeutil import PYTHON, env, exactly_once, ground_argv
 from test_edge_plans import OUTSIDE, chain_plan
 from test_edge_zenoh import (  # noqa: F401 - fixtures
     EdgeProcess,
@@ -104,6 +104,11 @@ def test_a_mission_with_an_edge_on_two_sessions_counts_every_reading_once(
     assert got["not_from_edge"] == 0
     # the link's delivery per reading (edge's stamp -> first copy here; one clock): once each
     assert len(got["delivery_s"]) == len(ids) and all(0 <= d < 10 for d in got["delivery_s"])
+    # the log (both sessions' copies in it) replays to the same mission
+    replay = subprocess.run([PYTHON, "-m", "ground", "replay", "--quiet", str(log)], cwd=tmp_path,
+                            env=env(), capture_output=True, text=True, timeout=300)
+    assert replay.returncode == 0 and "OK: replay reproduces the log" in replay.stdout, (
+        replay.stdout[-2000:] + replay.stderr[-2000:])
     assert edge.stop() == 0
 
 
