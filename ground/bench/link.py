@@ -20,9 +20,15 @@ same bench, as the baseline.  Printed per run:
 * ping: the round trip at start (s): the mission's ``MissionStart`` answered by the edge's
   status (or an answered catch-up journal query); lost frames (both
   directions, counted by the emulator); latency request -> reading, median and max (s; for a
-  plan node: from the first plan holding it being sent to its reading's arrival);
+  plan node: from the first plan holding it being sent to the mission's taking its reading);
+  delivery, median and max (s): from the edge's publishing a reading (its stamp) to the
+  ground's first copy of it (``del``: the link alone; the hosts share one clock);
 * readings the edge journaled for the mission that the mission did not use (``unused``: a plan
   replaced after the edge had walked on), never repeated ones.
+
+``edge_sessions`` > 1 (``--edge-sessions N``): the edge serves the profiles' runs on N Zenoh
+sessions (N TCP connections across the emulated link, every message sent on each); the
+ground's copies are counted in ``dups``.
 
 Without root only the ``loopback`` profile runs (router, edge and ground on 127.0.0.1).
 Benchmarks print figures; they assert nothing about time.
@@ -44,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 from ground.remote.launcher import Child, router_argv
-from protocol.session import free_port, long_link_transport
+from protocol.session import MAX_SESSIONS, free_port, long_link_transport
 
 PROFILES: dict[str, dict[str, Any]] = {
     "loopback": {"link": None},
@@ -81,6 +87,12 @@ class LinkBenchConfig:
     tcp_thin: set ``net.ipv4.tcp_thin_linear_timeouts=1`` in both host namespaces (Linux: the
         retransmission timeout of a TCP stream with fewer than 4 packets in flight is not
         doubled for its first 6 retransmissions; a host setting a deployment can make too).
+    edge_sessions: Zenoh sessions the edge serves on in the profiles' runs (``ii edge
+        --sessions``, the ground told ``--edge-sessions``): that many TCP connections across
+        the link, each message sent on each; the loopback D = 1 baseline keeps 1 (today's
+        mission).
+    edge_sporadic: the edge's publishers send their sequence-number heartbeat only after
+        a publication (``ii edge --sporadic-heartbeat``) in the profiles' runs.
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -98,6 +110,8 @@ class LinkBenchConfig:
     transport: str = "tcp"
     skip_d1: bool = False
     tcp_thin: bool = False
+    edge_sessions: int = 1
+    edge_sporadic: bool = False
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -126,6 +140,9 @@ class Row:
     latency_median_s: float
     latency_max_s: float
     tree_depth: int = 1
+    edge_sessions: int = 1
+    delivery_median_s: float = 0.0
+    delivery_max_s: float = 0.0
     loopback_wall_s: float = float("nan")
     ratio_to_loopback: float = float("nan")
 
@@ -205,9 +222,11 @@ def _zenoh_configs(run_dir: Path, transport: str, router_host: str,
 
 
 def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
-                depth: int | str = 1) -> Row:
-    """Run one mission under profile ``name`` at plan depth ``depth``; return its figures
+                depth: int | str = 1, sessions: int | None = None) -> Row:
+    """Run one mission under profile ``name`` at plan depth ``depth`` with the edge on
+    ``sessions`` Zenoh sessions (None: ``config.edge_sessions``); return its figures
     (RuntimeError on failure)."""
+    sessions = config.edge_sessions if sessions is None else int(sessions)
     prof = PROFILES[name]
     link_kw = prof["link"]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -247,6 +266,8 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             py, "-m", "edge", *zopts, "--journal", str(run_dir / "edge.journal"),
             "--scene", config.scene, "--seed", str(config.seed), "--log-level", "WARNING",
             "--time-scale", str(config.time_scale),
+            *([] if sessions == 1 else ["--sessions", str(sessions)]),
+            *(["--sporadic-heartbeat"] if config.edge_sporadic and name != "loopback" else []),
             *([] if config.edge_heartbeat_s is None
               else ["--heartbeat", str(config.edge_heartbeat_s)]),
         ]), run_dir / "edge.log")
@@ -260,6 +281,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             "--no-log", "--stats", str(stats_path),
             "--edge-wait", str(max(120.0, 60.0 * delay)),
             "--plan-depth", str(depth),
+            *([] if sessions == 1 else ["--edge-sessions", str(sessions)]),
             *([] if depth == 1 or config.edge_lag is None
               else ["--edge-lag", str(config.edge_lag)]),
         ]), ground_log)
@@ -293,15 +315,18 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
     outage = float(prof.get("outage_s") or 0.0) if link is not None else 0.0
     ideal = n * rtt + compute + outage
     lat = [float(v) for v in st.get("latencies_s") or []]
+    deliv = [float(v) for v in st.get("delivery_s") or []]
     return Row(profile=name, plan_depth=depth, tree_depth=max(1, int(st.get("plan_depth_max")
                                                                      or 1)),
-               transport=config.transport, readings=n,
+               transport=config.transport, readings=n, edge_sessions=sessions,
                edge_readings=edge_n, wall_s=wall, compute_s=compute, rtt_s=rtt,
                ideal_s=ideal, ratio=wall / ideal if ideal > 0 else float("nan"), outage_s=outage,
                rt_per_reading=float(st["round_trips_per_reading"]), retries=int(st["retries"]),
                duplicates=int(st["duplicates"]), ping_s=st.get("ping_s"), lost_frames=lost,
                latency_median_s=float(statistics.median(lat)) if lat else 0.0,
-               latency_max_s=float(max(lat)) if lat else 0.0)
+               latency_max_s=float(max(lat)) if lat else 0.0,
+               delivery_median_s=float(statistics.median(deliv)) if deliv else 0.0,
+               delivery_max_s=float(max(deliv)) if deliv else 0.0)
 
 
 def format_rows(rows: list[Row]) -> str:
@@ -309,7 +334,7 @@ def format_rows(rows: list[Row]) -> str:
     head = (f"{'profile':<20} {'D':>2} {'readings':>8} {'unused':>6} {'wall s':>8} "
             f"{'to loop':>7} {'ideal s':>8} {'ratio':>6} "
             f"{'RT/read':>7} {'retries':>7} {'dups':>5} {'ping s':>7} {'lost fr':>7} "
-            f"{'lat med':>7} {'lat max':>7}")
+            f"{'lat med':>7} {'lat max':>7} {'del med':>7} {'del max':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         ping = "-" if r.ping_s is None else f"{r.ping_s:.3f}"
@@ -319,7 +344,8 @@ def format_rows(rows: list[Row]) -> str:
                      f"{r.ratio_to_loopback:>7.2f} {r.ideal_s:>8.1f} "
                      f"{r.ratio:>6.2f} {r.rt_per_reading:>7.2f} {r.retries:>7d} "
                      f"{r.duplicates:>5d} {ping:>7} {r.lost_frames:>7d} "
-                     f"{r.latency_median_s:>7.2f} {r.latency_max_s:>7.2f}")
+                     f"{r.latency_median_s:>7.2f} {r.latency_max_s:>7.2f} "
+                     f"{r.delivery_median_s:>7.2f} {r.delivery_max_s:>7.2f}")
     return "\n".join(lines)
 
 
@@ -330,6 +356,11 @@ def run(config: LinkBenchConfig) -> int:
     if unknown:
         print(f"ii bench link: --profiles: unknown {', '.join(unknown)} "
               f"(known: {', '.join(PROFILES)})", file=sys.stderr)
+        return 2
+    if isinstance(config.edge_sessions, bool) or not isinstance(config.edge_sessions, int) \
+            or not 1 <= config.edge_sessions <= MAX_SESSIONS:
+        print(f"ii bench link: --edge-sessions: must be within [1, {MAX_SESSIONS}], got "
+              f"{config.edge_sessions!r}", file=sys.stderr)
         return 2
     why = _can_emulate()
     if why:
@@ -360,7 +391,9 @@ def run(config: LinkBenchConfig) -> int:
         for name, depth in runs:
             print(f"running {name} at D = {depth} ...", file=sys.stderr, flush=True)
             try:
-                rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth))
+                sessions = 1 if (name, depth) == ("loopback", 1) else config.edge_sessions
+                rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth,
+                                        sessions))
             except RuntimeError as exc:  # the other runs go on; the exit code says it
                 print(f"ii bench link: {exc}", file=sys.stderr)
                 failed.append(f"{name} at D = {depth}")
@@ -377,7 +410,12 @@ def run(config: LinkBenchConfig) -> int:
             shutil.rmtree(base, ignore_errors=True)
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
-          f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}, edge lag "
+          f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}"
+          f"{f', edge sessions {config.edge_sessions}' if config.edge_sessions > 1 else ''}"
+          f"{', sporadic heartbeat' if config.edge_sporadic else ''}"
+          f"{'' if config.edge_heartbeat_s is None else ', edge status every '}"
+          f"{'' if config.edge_heartbeat_s is None else f'{config.edge_heartbeat_s:g} s'}"
+          f", edge lag "
           f"{config.edge_lag}; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")
