@@ -17,6 +17,10 @@ same scenes with the same sensor noise sequence, until every parameter's posteri
   plans walked by the in-process edge emulator to their leaves before the ground hears of any
   reading (the outage, worst case); ``ours-d4-lag1``: the same edge telling every reading
   before it goes on (the plan kept and extended while the full posterior agrees with it).
+* ``ours-d4-ahead2``, ``ours-d12-ahead9``: the remote mission's pipeline (issue 13): the edge
+  walks 2 (9: a 10 s cut at the arm's 1 s per reading, or a 5 s one-way link) readings ahead of
+  the readings the ground was told, which it is told one per step
+  (:func:`ground.mission.loop.run_ahead`); the readings past the stop go unused.
 * ``ours-look2``: ``ours`` choosing each point by two-step lookahead among its 4 best
   candidates (the expected information of the reading and of the best follow-up for each
   outcome; optional part of issue 13).
@@ -111,8 +115,12 @@ ADAPTIVE: dict[str, InquiryConfig] = {
     "ours-d4": InquiryConfig(),
     "ours-d4-lag1": InquiryConfig(),
     "ours-look2": InquiryConfig(),
+    "ours-d4-ahead2": InquiryConfig(),
+    "ours-d12-ahead9": InquiryConfig(),
 }
 PLANNED: dict[str, tuple[int, int | None]] = {"ours-d4": (4, None), "ours-d4-lag1": (4, 1)}
+AHEAD: dict[str, tuple[int, int]] = {"ours-d4-ahead2": (4, 2), "ours-d12-ahead9": (12, 9)}
+"""Strategies whose edge walks ahead of the ground: (plan depth, readings ahead)."""
 LOOKAHEADS: dict[str, int] = {"ours-look2": 4}
 """Strategies that choose each point by two-step lookahead among this many candidates."""
 """Strategies that plan ahead (issue 13): (plan depth, the emulated edge's readings per ground
@@ -236,13 +244,14 @@ def run_adaptive(name: str, scene: Any, i: int, seed: int, config: MeasurementsB
                  ) -> SceneResult:
     """An adaptive strategy on one scene: a full mission (planned ones: :data:`PLANNED`)."""
     depth, lag = PLANNED.get(name, (1, None))
+    depth, ahead = AHEAD.get(name, (depth, None))
     cfg = MissionConfig(model=config.model, levels=config.levels,
                         tolerance_cm=config.tolerance_cm,
                         max_measurements=config.max_measurements, seed=seed,
                         n_live=config.n_live, inquiry=ADAPTIVE[name],
                         compare_models=(config.model,), plan_depth=depth,
                         lookahead=LOOKAHEADS.get(name, 0))
-    res = run_mission(cfg, SceneSource(scene, seed=seed), edge_lag=lag)
+    res = run_mission(cfg, SceneSource(scene, seed=seed), edge_lag=lag, edge_ahead=ahead)
     truth = list(scene.shape.params)
     step_s = list(np.add(res.timing["inference_s"], res.timing["inquiry_s"]))
     return SceneResult(name, i, truth, res.n_measurements, res.converged,

@@ -1182,6 +1182,7 @@ def run_mission(
     prior_readings: Iterable[Measurement | Mapping[str, Any]] = (),
     *,
     edge_lag: int | None = None,
+    edge_ahead: int | None = None,
     fast_replay: bool = False,
 ) -> MissionResult:
     """Run a mission: choose points, take readings from ``source``, infer, until stopped.
@@ -1194,18 +1195,24 @@ def run_mission(
     in-process edge emulator :func:`run_planned` (``edge_lag``: readings the edge takes per
     ground update, the plans then going through the predicted stop, ``config.plan_past_stop``,
     as the remote runtime's with ``--edge-lag``; None: the whole path the plan holds, the
-    outage case).
+    outage case; ``edge_ahead``: instead, the edge keeps that many readings ahead of the
+    readings the ground was told, which it is told one per step, :func:`run_ahead`).
 
     The :class:`Mission` stepper, each point it asks for answered by ``source.measure(x_cm,
     y_cm)`` (a Measurement, or a map :meth:`Measurement.from_any` reads).  ``source`` may be None
     only if the prior readings already end the mission.  Returns a :class:`MissionResult`;
     observers see every step and reading (see the module docstring).
     """
-    if edge_lag is not None and config.plan_depth != 1 and not config.plan_past_stop:
+    if edge_lag is not None and edge_ahead is not None:
+        raise ValueError("mission: give edge_lag or edge_ahead, not both")
+    if ((edge_lag is not None or edge_ahead is not None) and config.plan_depth != 1
+            and not config.plan_past_stop):
         config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     prior = [Measurement.from_any(r) for r in prior_readings]
     mission = Mission(config, observers, prior,
                       replay_points=replay_points_of(prior) if fast_replay else ())
+    if mission.plan_depth > 1 and edge_ahead is not None:
+        return run_ahead(mission, source, ahead=edge_ahead)
     if mission.plan_depth > 1:
         return run_planned(mission, source, edge_lag=edge_lag)
     while (point := mission.next_point()) is not None:
@@ -1256,6 +1263,49 @@ def run_planned(mission: Mission, source: ReadingSource | None, *,
     return mission.result
 
 
+def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> MissionResult:
+    """The mission against an in-process edge that walks ``ahead`` readings ahead of the ground.
+
+    The pipeline of a remote mission whose round trip and compute span ``ahead`` arm cycles
+    (or, for a while, an outage): the ground is told one reading per step (the remote runtime
+    with ``--edge-lag 1``), and before each step's plan is told, the edge has walked on with
+    the plan it had until it holds ``ahead`` readings the ground was not told yet, or the walk
+    left the tree.  A new plan reaches the edge with its own readings in hand: the nodes it read
+    already (a kept subtree) are not read again, and the readings of nodes the new plan dropped
+    are told all the same, in the order the edge took them (the runtime's orphans), each under
+    the plan version it was taken from.  The mission stops at the reading it would stop at had
+    the readings come one by one; the readings the edge took past it go unused.
+    Deterministic for a seed.
+    """
+    if ahead < 0:
+        raise ValueError(f"edge ahead must be >= 0 readings, got {ahead}")
+    taken: list[tuple[int, Measurement, int]] = []  # (key, reading, plan version), edge order
+    values: dict[str, float] = {}
+    told = 0
+    while (tree := mission.plan()) is not None:
+        nodes = tree.protocol_nodes(str)
+        while len(taken) - told <= ahead:
+            i = next_node(nodes, values)
+            if i is None:
+                break
+            if source is None:
+                raise ValueError("mission: no reading source and the prior readings ran out")
+            node = tree.nodes[i]
+            meas = source.measure(node.x, node.y)
+            if not isinstance(meas, Measurement):
+                meas = Measurement.from_any(meas)
+            values[nodes[i].request_id] = meas.value
+            assert node.key is not None
+            taken.append((node.key, meas, tree.version))
+        if told >= len(taken):
+            raise RuntimeError("mission: the plan holds no node the edge can read")
+        key, meas, version = taken[told]
+        told += 1
+        mission.tell_planned([(key, meas)], plan_version=version)
+    assert mission.result is not None
+    return mission.result
+
+
 def replay_points_of(readings: Sequence[Measurement]) -> list[tuple[float, float]]:
     """The points ``readings`` were requested at (x_cm, y_cm), up to the first one that does
     not say (:class:`Mission`'s ``replay_points``)."""
@@ -1280,5 +1330,5 @@ class StepRecorder:
 __all__ = [
     "Mission", "MissionObserver", "MissionResult", "Posterior", "PosteriorSummary", "Step",
     "StepRecorder", "model_lead", "models_decided", "replay_points_of", "run_mission",
-    "run_planned", "step_rng",
+    "run_ahead", "run_planned", "step_rng",
 ]
