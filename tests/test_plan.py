@@ -383,3 +383,56 @@ def test_two_step_lookahead_prefers_the_root_whose_follow_up_tells_more() -> Non
     best, totals = lookahead_choice(model, sc, Data.empty(), cands, choose=choose, n=0)
     assert best == 1
     np.testing.assert_allclose(totals, [0.6 + 0.1, 0.6 + 0.5], atol=2e-3)
+
+
+@pytest.mark.slow
+def test_an_edge_walking_ahead_has_each_reading_told_once_and_the_mission_replays() -> None:
+    """The pipeline of a remote mission (the edge 3 readings ahead of the readings told, one
+    told per step): every reading the mission counts is of a node it issued, none twice, the
+    edge read at most 3 past the stop, and the mission resumed from its readings makes the same
+    plans and result."""
+    cfg = dataclasses.replace(CFG, plan_depth=5)
+    rec = StepRecorder()
+    src = SceneSource(SCENE, seed=4)
+    res = run_mission(cfg, src, [rec], edge_ahead=3)
+    assert res.converged
+    keys = [m.extras["plan_node"] for m in res.measurements]
+    assert len(keys) == len(set(keys))
+    assert len(rec.steps) == res.n_measurements + 1  # one reading told per step
+    rec2 = StepRecorder()
+    again = run_mission(dataclasses.replace(cfg, plan_past_stop=True), None, [rec2],
+                        prior_readings=res.measurements)
+    assert again.resume_divergences == []
+    assert again.estimate == res.estimate
+    assert [s.plan.version for s in rec2.steps if s.plan] == [
+        s.plan.version for s in rec.steps if s.plan]
+    with pytest.raises(ValueError, match="not both"):
+        run_mission(cfg, src, edge_lag=1, edge_ahead=1)
+
+
+def test_a_replaced_plan_keeps_the_levels_an_edge_ahead_may_have_read(monkeypatch) -> None:
+    """When the full posterior no longer values the plan's next node (here: never, PLAN_KEEP
+    above 1), a mission whose edge is not ahead makes a fresh plan; one whose edge may be 2
+    readings ahead keeps the next node and the level below it and chooses anew only deeper."""
+    import ground.mission.loop as loop
+
+    monkeypatch.setattr(loop, "PLAN_KEEP", 2.0)
+    src = SceneSource(SCENE, seed=4)
+    kept = {}
+    for ahead in (0, 2):
+        m = Mission(dataclasses.replace(CFG, plan_depth=4))
+        m.set_edge_ahead(ahead)
+        tree = m.plan()
+        root = tree.nodes[0]
+        meas = src.measure(root.x, root.y)
+        m.tell_planned([(root.key, meas)])
+        nxt = tree.child(0, meas.value)
+        old = {n.key: n for n in tree.nodes}
+        new = m.plan()
+        kept[ahead] = [n.depth for n in new.nodes if n.key in old]
+        if ahead:
+            assert new.nodes[0].key == tree.nodes[nxt].key
+    assert kept[0] == []
+    assert kept[2] and max(kept[2]) == 1 and 0 in kept[2]
+    with pytest.raises(ValueError, match="edge ahead"):
+        Mission(CFG).set_edge_ahead(-1)

@@ -553,6 +553,7 @@ class Mission:
         self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
         self._plan_basis: tuple[Model, ScoringSet] | None = None  # the samples of the plan
         self._told: list[tuple[PlanNode, float]] = []  # plan nodes read since the last step
+        self._ahead = 0  # readings the edge may have taken ahead of those told (set_edge_ahead)
         # the last step's posterior under a sensor model, its model and the effective sample
         # size of the nested run it came from: the next step may reweight it (_reused)
         self._reuse: tuple[Model, Any, float] | None = None
@@ -640,6 +641,17 @@ class Mission:
         if isinstance(depth, bool) or int(depth) != depth or not 1 <= depth <= PLAN_MAX_DEPTH:
             raise ValueError(f"plan depth must be 1 to {PLAN_MAX_DEPTH}, got {depth!r}")
         self._depth = int(depth)
+
+    def set_edge_ahead(self, readings: int) -> None:
+        """How many readings the edge may have taken beyond those told (its walk goes on while
+        the ground thinks: about the round trip and the compute over the arm's time per
+        reading).  When the full posterior no longer values the plan's next unread node, the
+        plan keeps that many levels of its subtree (their readings may be taken already: a
+        plan chosen without them would ask again what they told) and chooses anew below them;
+        0 (the default): the plan is replaced from the step's choice.  ValueError below 0."""
+        if isinstance(readings, bool) or int(readings) != readings or readings < 0:
+            raise ValueError(f"edge ahead must be a number of readings >= 0, got {readings!r}")
+        self._ahead = int(readings)
 
     def plan(self) -> PlanTree | None:
         """The contingent plan rooted at the point :meth:`next_point` returns (None once done).
@@ -758,9 +770,15 @@ class Mission:
         kf = None if node.known_f is None else np.array([node.known_f])
         info = float(predicted_information(model, scoring.theta, scoring.weights,
                                            np.array([node.x]), np.array([node.y]), kf)[1][0])
-        if not info >= PLAN_KEEP * choice.max_information:
-            return fresh
         sub = tree.subtree(nxt)
+        if not info >= PLAN_KEEP * choice.max_information:
+            if self._ahead < 1:
+                return fresh
+            # the edge walks ahead: it may have read this node and the next ones already, so
+            # the top ``_ahead`` levels stay (their readings are taken or being taken) and the
+            # nodes below them are chosen again from the full posterior
+            top = node.depth + self._ahead
+            sub = [i for i in sub if tree.nodes[i].depth < top]
         where = {i: j for j, i in enumerate(sub)}
         return [Skeleton(tree.nodes[i].key, tree.nodes[i].x, tree.nodes[i].y,
                          -1 if j == 0 else where[tree.nodes[i].parent],
@@ -1273,13 +1291,15 @@ def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> 
     left the tree.  A new plan reaches the edge with its own readings in hand: the nodes it read
     already (a kept subtree) are not read again, and the readings of nodes the new plan dropped
     are told all the same, in the order the edge took them (the runtime's orphans), each under
-    the plan version it was taken from.  The mission stops at the reading it would stop at had
+    the plan version current when it is told (as the remote runtime's later chunks: ``ii
+    replay`` then tells the same readings per step).  The mission stops at the reading it would stop at had
     the readings come one by one; the readings the edge took past it go unused.
     Deterministic for a seed.
     """
     if ahead < 0:
         raise ValueError(f"edge ahead must be >= 0 readings, got {ahead}")
-    taken: list[tuple[int, Measurement, int]] = []  # (key, reading, plan version), edge order
+    mission.set_edge_ahead(ahead)
+    taken: list[tuple[int, Measurement]] = []  # (key, reading), in the order the edge took them
     values: dict[str, float] = {}
     told = 0
     while (tree := mission.plan()) is not None:
@@ -1296,12 +1316,11 @@ def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> 
                 meas = Measurement.from_any(meas)
             values[nodes[i].request_id] = meas.value
             assert node.key is not None
-            taken.append((node.key, meas, tree.version))
+            taken.append((node.key, meas))
         if told >= len(taken):
             raise RuntimeError("mission: the plan holds no node the edge can read")
-        key, meas, version = taken[told]
         told += 1
-        mission.tell_planned([(key, meas)], plan_version=version)
+        mission.tell_planned(taken[told - 1:told])
     assert mission.result is not None
     return mission.result
 

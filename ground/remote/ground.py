@@ -323,7 +323,9 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     smoothed round trip (s), the median move time of the readings so far (s) and the last
     step's compute time (s), with :data:`~ground.records.PLAN_RIDE_OUT_S` of outage to read
     through (the first plan, made before any reading, covers the round trip alone: it goes
-    out sooner).  With ``edge_lag`` the plans go through the predicted stop
+    out sooner).  The readings the edge walks ahead of those told, ``choose_depth`` of the
+    same times less one, go to :meth:`~ground.mission.loop.Mission.set_edge_ahead` after each
+    batch.  With ``edge_lag`` the plans go through the predicted stop
     (``MissionConfig.plan_past_stop``, as :func:`ground.mission.loop.run_mission`'s with an edge
     lag): the edge walking on never waits for the ground's confirmation of a stop.
     """
@@ -343,14 +345,19 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
         batch = source.walk_plan(tree, tell_after=edge_lag)
         if not batch:  # every node of this tree was told: plan again from the readings
             continue
+        moves += [float((m.extras or {}).get("move_time", 0.0)) for _, m in batch]
+        step = mission.step
+        compute = 0.0 if step is None else float(step.inference_s + step.inquiry_s)
+        rtt = float(source.srtt or 0.0)
+        move = sorted(moves)[len(moves) // 2]
         if config.plan_depth == PLAN_DEPTH_AUTO:
-            moves += [float(m.extras.get("move_time", 0.0)) for _, m in batch]
-            step = mission.step
-            compute = 0.0 if step is None else float(step.inference_s + step.inquiry_s)
-            rtt = float(source.srtt or 0.0)
             mission.set_plan_depth(choose_depth(
-                rtt_s=rtt, move_s=sorted(moves)[len(moves) // 2], compute_s=compute,
+                rtt_s=rtt, move_s=move, compute_s=compute,
                 max_depth=PLAN_MAX_DEPTH, outage_s=PLAN_RIDE_OUT_S))
+        # the readings the edge walks ahead of those told while the link holds: a plan the
+        # full posterior disagrees with keeps that many levels (Mission.set_edge_ahead)
+        mission.set_edge_ahead(choose_depth(rtt_s=rtt, move_s=move, compute_s=compute,
+                                            max_depth=mission.plan_depth) - 1)
         # With an edge lag the mission is told ``edge_lag`` readings per step, however many
         # came at once (after an outage, a stall): it stops at the reading it would stop at
         # had they come one by one, as ``run_mission``'s emulator with that lag, and the
