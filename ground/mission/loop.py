@@ -1292,9 +1292,9 @@ def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> 
     already (a kept subtree) are not read again, and the readings of nodes the new plan dropped
     are told all the same, in the order the edge took them (the runtime's orphans), each under
     the plan version current when it is told (as the remote runtime's later chunks: ``ii
-    replay`` then tells the same readings per step).  The mission stops at the reading it would stop at had
-    the readings come one by one; the readings the edge took past it go unused.
-    Deterministic for a seed.
+    replay`` then tells the same readings per step).  The mission stops at the reading it
+    would stop at had the readings come one by one; the readings the edge took past it go
+    unused.  Deterministic for a seed.
     """
     if ahead < 0:
         raise ValueError(f"edge ahead must be >= 0 readings, got {ahead}")
