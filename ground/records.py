@@ -157,6 +157,14 @@ PLAN_STOP_MARGIN = 1.1
 """A plan branch ends (the edge waits for the ground) when every sd of the posterior
 reweighted on the path is below this many tolerances: the ground's full inference, which
 confirms stops from ``CONFIRM_MARGIN`` tolerances on, decides there."""
+PLAN_REFRESH_ESS = 400.0
+"""A plan node whose reweighted samples' effective size falls below this many is chosen from
+``PLAN_REFRESH_SIZE`` fresh samples of its posterior instead (``ground.science.plan.rejuvenate``:
+the heavy samples copied and moved by ``PLAN_REFRESH_STEPS`` Metropolis steps under the readings
+and the path's outcome classes): the 4000 scoring samples halve at each binary level, about 100
+left 5 levels down."""
+PLAN_REFRESH_SIZE = 2000
+PLAN_REFRESH_STEPS = 5
 PLAN_MIN_BRANCH = 1e-3
 """A branch the walk reaches with a smaller predicted probability gets no node."""
 LOOKAHEAD = 0

@@ -436,3 +436,41 @@ def test_a_replaced_plan_keeps_the_levels_an_edge_ahead_may_have_read(monkeypatc
     assert kept[2] and max(kept[2]) == 1 and 0 in kept[2]
     with pytest.raises(ValueError, match="edge ahead"):
         Mission(CFG).set_edge_ahead(-1)
+
+
+def test_rejuvenated_samples_of_a_deep_node_are_its_posterior_and_no_longer_few() -> None:
+    """Five outcome events deep (white at one point, black at four), the reweighted prior
+    samples keep a few dozen; rejuvenate's 2000 samples satisfy every event, are mostly
+    distinct, and their mean agrees with the event posterior of 400 000 prior samples reweighted
+    (z-scores of the mean over 10 seeds, the error from the rejuvenated samples' own spread
+    and their autocorrelated copies: a generous factor 3 on 1/sqrt(n))."""
+    from ground.science.plan import PlanNode, node_class_probabilities, rejuvenate
+
+    model = make_model("circle")
+    pts = [(10.0, 15.0, 1), (4.0, 6.0, 0), (16.0, 24.0, 0), (4.0, 24.0, 0), (16.0, 6.0, 0)]
+    path = [(PlanNode(key=None, x=x, y=y, parent=-1, branch=0, bounds=(0.5,), depth=0,
+                      reach=1.0, mean=(), sd=()), c) for x, y, c in pts]
+
+    def weights(theta):
+        w = np.ones(len(theta))
+        for node, c in path:
+            w *= node_class_probabilities(model, theta, node)[:, c]
+        return w
+
+    big = model.sample_prior(400_000, np.random.default_rng(99))
+    wb = weights(big)
+    exact = (wb / wb.sum()) @ big
+    z = []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        theta = model.sample_prior(1000, rng)
+        w = weights(theta)
+        assert 1.0 / np.sum((w / w.sum()) ** 2) < 200  # few samples left
+        th, w2 = rejuvenate(model, theta, w, Data.empty(), path, rng, size=2000, steps=5)
+        assert th.shape == (2000, 3) and np.allclose(w2, 1 / 2000)
+        assert weights(th).min() > 0.5  # every event holds for every sample
+        assert len(np.unique(th[:, 0])) > 1000
+        z.append((th.mean(axis=0) - exact) / (3 * th.std(axis=0) / np.sqrt(len(np.unique(
+            np.flatnonzero(w > 1e-6))) + 1)))
+    z = np.array(z)
+    assert np.all(np.abs(z.mean(axis=0)) < 1.0), z

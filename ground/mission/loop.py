@@ -83,6 +83,9 @@ from ground.records import (
     PLAN_MAX_DEPTH,
     PLAN_MAX_NODES,
     PLAN_MIN_BRANCH,
+    PLAN_REFRESH_ESS,
+    PLAN_REFRESH_SIZE,
+    PLAN_REFRESH_STEPS,
     PLAN_STOP_MARGIN,
     SENSOR_DLOGZ,
     SENSOR_LIVE_FRACTION,
@@ -140,6 +143,7 @@ PURPOSE_DISCRIMINATE = 5
 PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
 PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
+PURPOSE_REFRESH = 9  # the fresh samples of a plan's deep nodes (ground.science.plan.rejuvenate)
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 PURPOSE_REWEIGHT = 40  # the levels and noise drawn again for a reweighted posterior
 PURPOSE_RETRY = 1000  # + the purpose of a run that spent its likelihood-call budget
@@ -1061,7 +1065,10 @@ class Mission:
                          max_measurements=config.max_measurements,
                          stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH,
                          past_stop=config.plan_past_stop,
-                         max_nodes=None if self._depth <= PLAN_FULL_DEPTH else PLAN_MAX_NODES)
+                         max_nodes=None if self._depth <= PLAN_FULL_DEPTH else PLAN_MAX_NODES,
+                         refresh_ess=PLAN_REFRESH_ESS, refresh_size=PLAN_REFRESH_SIZE,
+                         refresh_steps=PLAN_REFRESH_STEPS,
+                         rng=step_rng(config.seed, n, PURPOSE_REFRESH))
             plan = self._issue(nodes)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]

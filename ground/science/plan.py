@@ -214,6 +214,44 @@ def node_class_probabilities(model: Model, theta: np.ndarray, node: PlanNode) ->
     return class_probabilities(mu, model.sensor_values(theta)[2], node.bounds)
 
 
+def rejuvenate(model: Model, theta: np.ndarray, weights: np.ndarray, data: Data,
+               path: Sequence[tuple[PlanNode, int]], rng: np.random.Generator, *,
+               size: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """A fresh equally weighted sample of a plan node's posterior, whose reweighted samples
+    have become few (each binary branch halves their effective size).
+
+    The target is the posterior given the readings ``data`` and the events of the path, each
+    ``(node, class)``: ``prior(theta) L(theta | data) prod_k P(class_k | theta)``
+    (:meth:`Model.log_likelihood`, :func:`node_class_probabilities`).  ``size`` samples are
+    drawn from ``theta`` (n, d) by their ``weights`` and moved by ``steps`` Metropolis random-walk
+    steps in the prior's unit cube (the prior uniform there; the step's sd per coordinate half
+    the samples' own, at least 1e-3), which leave that target invariant and spread the copies
+    of the few heavy samples.  Vectorized over the samples; cost ``(steps + 1) * size`` likelihood
+    evaluations of ``len(data) + len(path)`` readings.  Returns (theta (size, d), weights)."""
+    w = np.asarray(weights, dtype=float)
+    pick = rng.choice(len(w), size=size, p=w / w.sum())
+    u = np.asarray(model.to_unit(np.asarray(theta)[pick]), dtype=float)
+
+    def log_target(uu: np.ndarray) -> np.ndarray:
+        th = model.from_unit(uu)
+        ll = np.asarray(model.log_likelihood(th, data), dtype=float).copy()
+        for node, c in path:
+            ll += np.log(np.maximum(node_class_probabilities(model, th, node)[:, c], 1e-300))
+        return ll
+
+    cur = log_target(u)
+    scale = 0.5 * np.maximum(u.std(axis=0), 1e-3)
+    for _ in range(steps):
+        prop = u + rng.normal(size=u.shape) * scale
+        ok = np.all((prop >= 0.0) & (prop <= 1.0), axis=1)
+        new = np.full(size, -np.inf)
+        if ok.any():
+            new[ok] = log_target(prop[ok])
+        acc = np.log(rng.random(size)) < new - cur
+        u[acc], cur[acc] = prop[acc], new[acc]
+    return np.asarray(model.from_unit(u)), np.full(size, 1.0 / size)
+
+
 @dataclass(frozen=True)
 class Skeleton:
     """A node kept from an earlier plan (the surviving subtree re-rooted at index 0): its key,
@@ -232,7 +270,8 @@ class Skeleton:
 def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton], *,
          depth: int, choose: Chooser, tolerances: np.ndarray, n: int, max_measurements: int,
          stop_margin: float = 1.0, min_branch: float = 1e-3, past_stop: bool = False,
-         max_nodes: int | None = None) -> list[PlanNode]:
+         max_nodes: int | None = None, refresh_ess: float = 0.0, refresh_size: int = 2000,
+         refresh_steps: int = 5, rng: np.random.Generator | None = None) -> list[PlanNode]:
     """The plan ``depth`` levels deep below ``kept[0]`` (the root: the next point to measure).
 
     ``scoring``: weighted posterior samples after ``n`` readings ``data``; ``kept``: nodes of
@@ -253,6 +292,11 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
     deep plan follows the likely paths (None: every node above the last level is expanded,
     level by level).
 
+    ``refresh_ess``: a new node whose reweighted samples' effective size (Kish) falls below
+    this many chooses instead from ``refresh_size`` samples of its posterior moved by
+    ``refresh_steps`` Metropolis steps (:func:`rejuvenate`, drawing from ``rng``), and its
+    children are reweighted from those (0: never; the samples of a binary plan halve per level).
+
     Returns the nodes (new ones with ``key`` None), parents before children.  Cost: one
     ``choose`` per new node, on the samples whose reweighted weight is not negligible.
     """
@@ -260,18 +304,19 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
         raise ValueError(f"plan: depth must be >= 1, got {depth}")
     if not kept or kept[0].parent != -1:
         raise ValueError("plan: the kept nodes must start with the root (parent -1)")
-    theta_all = np.asarray(scoring.theta)
+    if refresh_ess > 0 and rng is None:
+        raise ValueError("plan: refresh_ess needs an rng")
     tol = np.asarray(tolerances, dtype=float)
     out: list[PlanNode] = []
-    # per output node: (sample indices, normalized weights, data along the path)
-    state: list[tuple[np.ndarray, np.ndarray, Data]] = []
+    # per output node: (samples, normalized weights, data along the path, (node, class) events)
+    state: list[tuple[np.ndarray, np.ndarray, Data, tuple[tuple[PlanNode, int], ...]]] = []
     kids_of: dict[int, dict[int, int]] = {}
     for k, s in enumerate(kept[1:], 1):
         kids_of.setdefault(s.parent, {})[s.branch] = k
 
-    def add(s: Skeleton | Choice, parent: int, branch: int, idx: np.ndarray, w: np.ndarray,
-            path: Data, reach: float, key: int | None, bounds: tuple[float, ...] | None) -> int:
-        th = theta_all[idx]
+    def add(s: Skeleton | Choice, parent: int, branch: int, th: np.ndarray, w: np.ndarray,
+            path: Data, events: tuple[tuple[PlanNode, int], ...], reach: float,
+            key: int | None, bounds: tuple[float, ...] | None) -> int:
         kf = s.known_f
         if bounds is None:
             bounds, _ = reading_classes(model, th, w, s.x, s.y, kf)
@@ -282,13 +327,14 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
                             mean=tuple(float(v) for v in st.mean),
                             sd=tuple(float(v) for v in st.sd), known_f=kf,
                             information=float(s.information)))
-        state.append((idx, w, path.append(s.x, s.y, 0.0, kf)))
+        state.append((th, w, path.append(s.x, s.y, 0.0, kf), events))
         return len(out) - 1
 
     w0 = np.asarray(scoring.weights, dtype=float)
     idx0 = np.flatnonzero(w0 > PRUNE_WEIGHT * w0.sum())
     root = kept[0]
-    add(root, -1, 0, idx0, w0[idx0] / w0[idx0].sum(), data, 1.0, root.key, root.bounds)
+    add(root, -1, 0, np.asarray(scoring.theta)[idx0], w0[idx0] / w0[idx0].sum(), data, (), 1.0,
+        root.key, root.bounds)
     src_of = {0: 0}  # output index -> kept index
     if max_nodes is not None and max_nodes < 1:
         raise ValueError(f"plan: max_nodes must be >= 1, got {max_nodes}")
@@ -296,8 +342,7 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
     def expand(i: int) -> None:
         """Add the children of node ``i`` (one per class that passes the rules above)."""
         node = out[i]
-        idx, w, path = state[i]
-        th = theta_all[idx]
+        th, w, path, events = state[i]
         prob = node_class_probabilities(model, th, node)
         reads = n + node.depth + 1  # readings once this node is read
         kept_kids = kids_of.get(src_of.get(i, -1), {}) if i in src_of else {}
@@ -310,24 +355,29 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
             if max_nodes is not None and len(out) >= max_nodes:
                 return
             keep = wc > PRUNE_WEIGHT * pc
-            cidx, cw = idx[keep], wc[keep] / wc[keep].sum()
+            cth, cw = th[keep], wc[keep] / wc[keep].sum()
+            cev = (*events, (node, c))
+            if refresh_ess > 0 and 1.0 / float(np.sum(cw**2)) < refresh_ess:
+                assert rng is not None
+                cth, cw = rejuvenate(model, cth, cw, data, cev, rng, size=refresh_size,
+                                     steps=refresh_steps)
             if past_stop:
                 if reads >= max_measurements:
                     continue
             else:
-                st = posterior_stats(model, theta_all[cidx], cw, intervals=False)
+                st = posterior_stats(model, cth, cw, intervals=False)
                 if (stop_rule(st.sd, tol, reads, max_measurements).stop
                         or bool(np.all(st.sd < stop_margin * tol))):
                     continue
             if c in kept_kids:
                 s = kept[kept_kids[c]]
-                j = add(s, i, c, cidx, cw, path, reach, s.key, s.bounds)
+                j = add(s, i, c, cth, cw, path, cev, reach, s.key, s.bounds)
                 src_of[j] = kept_kids[c]
                 continue
-            picked = choose(ScoringSet(theta_all[cidx], cw, scoring.source), path, reads)
+            picked = choose(ScoringSet(cth, cw, scoring.source), path, reads)
             if picked is None:
                 continue
-            add(picked, i, c, cidx, cw, path, reach, None, None)
+            add(picked, i, c, cth, cw, path, cev, reach, None, None)
 
     if max_nodes is None:  # level by level: every node above the last level
         i = 0
@@ -402,4 +452,4 @@ def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: in
 
 __all__ = ["Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton", "choose_depth",
            "class_probabilities", "grow", "lookahead_choice", "node_class_probabilities",
-           "predictive_bounds", "reading_classes"]
+           "predictive_bounds", "reading_classes", "rejuvenate"]
