@@ -162,7 +162,9 @@ PLAN_REFRESH_ESS = 400.0
 ``PLAN_REFRESH_SIZE`` fresh samples of its posterior instead (``ground.science.plan.rejuvenate``:
 the heavy samples copied and moved by ``PLAN_REFRESH_STEPS`` Metropolis steps under the readings
 and the path's outcome classes): the 4000 scoring samples halve at each binary level, about 100
-left 5 levels down."""
+left 5 levels down.  Only plans up to ``PLAN_FULL_DEPTH`` deep: at 5 s one way (``ii bench link
+--profiles delay-5s --skip-d1``, plans 12 deep, one run each) the missions took 49.1 and 55.7 s
+with it and 39.3 s without (main: 37.7 s), the refreshed best-first nodes slowing every step."""
 PLAN_REFRESH_SIZE = 2000
 PLAN_REFRESH_STEPS = 5
 PLAN_MIN_BRANCH = 1e-3
@@ -199,7 +201,10 @@ round trip, the compute and this many seconds of readings (``choose_depth``'s ``
 plan deeper than ``PLAN_FULL_DEPTH`` costs no more nodes).  0: measured with 10 s (``ii bench
 link``, one scene), the edge took 9 readings through a 10 s cut, but the readings of a
 63-node plan 7-9 levels deep, chosen on ever fewer reweighted samples, left the mission
-needing 15 readings instead of 12-13, and its wall time went up (1.84 x loopback, 1.51 on main)."""
+needing 15 readings instead of 12-13, and its wall time went up (1.84 x loopback, 1.51 on main).
+Again with the plans kept for an edge ahead and the deep nodes' samples refreshed (h19b, one
+bench, load 8-9): outage-10s 2.36 (15 readings, 14 unused), delay-250ms 1.32 (15 readings): a
+12-deep plan's extension costs more than the arm's 0.95 s per reading, the ground falls behind."""
 PLAN_COMPUTE_GUESS_S = 2.0
 """The ground's compute time per step (s) the remote ground assumes for the first plan of
 ``--plan-depth auto`` (made before any step was timed: its depth covers the round trip and this

@@ -1066,7 +1066,8 @@ class Mission:
                          stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH,
                          past_stop=config.plan_past_stop,
                          max_nodes=None if self._depth <= PLAN_FULL_DEPTH else PLAN_MAX_NODES,
-                         refresh_ess=PLAN_REFRESH_ESS, refresh_size=PLAN_REFRESH_SIZE,
+                         refresh_ess=PLAN_REFRESH_ESS if self._depth <= PLAN_FULL_DEPTH
+                         else 0.0, refresh_size=PLAN_REFRESH_SIZE,
                          refresh_steps=PLAN_REFRESH_STEPS,
                          rng=step_rng(config.seed, n, PURPOSE_REFRESH))
             plan = self._issue(nodes)
