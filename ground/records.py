@@ -158,16 +158,17 @@ PLAN_STOP_MARGIN = 1.1
 reweighted on the path is below this many tolerances: the ground's full inference, which
 confirms stops from ``CONFIRM_MARGIN`` tolerances on, decides there."""
 PLAN_REFRESH_ESS = 0.0
-"""0: off.  Above 0, a plan node whose reweighted samples' effective size falls below this many
-is chosen from ``PLAN_REFRESH_SIZE`` fresh samples of its posterior instead
+"""0: off. Above 0, a plan node whose reweighted samples' effective size falls below this many is
+chosen from ``PLAN_REFRESH_SIZE`` fresh samples of its posterior instead
 (``ground.science.plan.rejuvenate``: the heavy samples copied and moved by
-``PLAN_REFRESH_STEPS`` Metropolis steps under the readings and the path's outcome classes):
-the 4000 scoring samples halve at each binary level, about 100 left 5 levels down.
-Only plans up to ``PLAN_FULL_DEPTH`` deep: at 5 s one way (``ii bench link --profiles
-delay-5s --skip-d1``, plans 12 deep, one run each) the missions took 49.1 and 55.7 s with it and 39.3 s without (main: 37.7 s), the refreshed best-first nodes slowing every step.
-Off since: with 400 at D = 4 and the edge 2 ahead (``ii bench measurements --scenes 20
---strategies ours-d4-ahead2``) the median was 18.0 readings and every parameter covered in 0.80
-of the scenes, against 17.5 and 1.00 without (``ours``: 17.5, 0.95): no gain measured."""
+``PLAN_REFRESH_STEPS`` Metropolis steps under the readings and the path's outcome classes): the
+4000 scoring samples halve at each binary level, about 100 left 5 levels down. Only plans up to
+``PLAN_FULL_DEPTH`` deep: at 5 s one way (``ii bench link --profiles delay-5s --skip-d1``, plans
+12 deep, one run each) the missions took 49.1 and 55.7 s with it and 39.3 s without (main: 37.7
+s), the refreshed best-first nodes slowing every step. Off since: with 400 at D = 4 and the edge
+2 ahead (``ii bench measurements --scenes 20 --strategies ours-d4-ahead2``) the median was 18.0
+readings and every parameter covered in 0.80 of the scenes, against 17.5 and 1.00 without
+(``ours``: 17.5, 0.95): no gain measured."""
 PLAN_REFRESH_SIZE = 2000
 PLAN_REFRESH_STEPS = 5
 PLAN_MIN_BRANCH = 1e-3
