@@ -383,3 +383,94 @@ def test_two_step_lookahead_prefers_the_root_whose_follow_up_tells_more() -> Non
     best, totals = lookahead_choice(model, sc, Data.empty(), cands, choose=choose, n=0)
     assert best == 1
     np.testing.assert_allclose(totals, [0.6 + 0.1, 0.6 + 0.5], atol=2e-3)
+
+
+@pytest.mark.slow
+def test_an_edge_walking_ahead_has_each_reading_told_once_and_the_mission_replays() -> None:
+    """The pipeline of a remote mission (the edge 3 readings ahead of the readings told, one
+    told per step): every reading the mission counts is of a node it issued, none twice, the
+    edge read at most 3 past the stop, and the mission resumed from its readings makes the same
+    plans and result."""
+    cfg = dataclasses.replace(CFG, plan_depth=5)
+    rec = StepRecorder()
+    src = SceneSource(SCENE, seed=4)
+    res = run_mission(cfg, src, [rec], edge_ahead=3)
+    assert res.converged
+    keys = [m.extras["plan_node"] for m in res.measurements]
+    assert len(keys) == len(set(keys))
+    assert len(rec.steps) == res.n_measurements + 1  # one reading told per step
+    rec2 = StepRecorder()
+    again = run_mission(dataclasses.replace(cfg, plan_past_stop=True), None, [rec2],
+                        prior_readings=res.measurements)
+    assert again.resume_divergences == []
+    assert again.estimate == res.estimate
+    assert [s.plan.version for s in rec2.steps if s.plan] == [
+        s.plan.version for s in rec.steps if s.plan]
+    with pytest.raises(ValueError, match="not both"):
+        run_mission(cfg, src, edge_lag=1, edge_ahead=1)
+
+
+def test_a_replaced_plan_keeps_the_levels_an_edge_ahead_may_have_read(monkeypatch) -> None:
+    """When the full posterior no longer values the plan's next node (here: never, PLAN_KEEP
+    above 1), a mission whose edge is not ahead makes a fresh plan; one whose edge may be 2
+    readings ahead keeps the next node and the level below it and chooses anew only deeper."""
+    import ground.mission.loop as loop
+
+    monkeypatch.setattr(loop, "PLAN_KEEP", 2.0)
+    src = SceneSource(SCENE, seed=4)
+    kept = {}
+    for ahead in (0, 2):
+        m = Mission(dataclasses.replace(CFG, plan_depth=4))
+        m.set_edge_ahead(ahead)
+        tree = m.plan()
+        root = tree.nodes[0]
+        meas = src.measure(root.x, root.y)
+        m.tell_planned([(root.key, meas)])
+        nxt = tree.child(0, meas.value)
+        old = {n.key: n for n in tree.nodes}
+        new = m.plan()
+        kept[ahead] = [n.depth for n in new.nodes if n.key in old]
+        if ahead:
+            assert new.nodes[0].key == tree.nodes[nxt].key
+    assert kept[0] == []
+    assert kept[2] and max(kept[2]) == 1 and 0 in kept[2]
+    with pytest.raises(ValueError, match="edge ahead"):
+        Mission(CFG).set_edge_ahead(-1)
+
+
+def test_rejuvenated_samples_of_a_deep_node_are_its_posterior_and_no_longer_few() -> None:
+    """Five outcome events deep (white at one point, black at four), the reweighted prior
+    samples keep a few dozen; rejuvenate's 2000 samples satisfy every event, are mostly
+    distinct, and their mean agrees with the event posterior of 400 000 prior samples reweighted
+    (z-scores of the mean over 10 seeds, the error from the rejuvenated samples' own spread
+    and their autocorrelated copies: a generous factor 3 on 1/sqrt(n))."""
+    from ground.science.plan import PlanNode, node_class_probabilities, rejuvenate
+
+    model = make_model("circle")
+    pts = [(10.0, 15.0, 1), (4.0, 6.0, 0), (16.0, 24.0, 0), (4.0, 24.0, 0), (16.0, 6.0, 0)]
+    path = [(PlanNode(key=None, x=x, y=y, parent=-1, branch=0, bounds=(0.5,), depth=0,
+                      reach=1.0, mean=(), sd=()), c) for x, y, c in pts]
+
+    def weights(theta):
+        w = np.ones(len(theta))
+        for node, c in path:
+            w *= node_class_probabilities(model, theta, node)[:, c]
+        return w
+
+    big = model.sample_prior(400_000, np.random.default_rng(99))
+    wb = weights(big)
+    exact = (wb / wb.sum()) @ big
+    z = []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        theta = model.sample_prior(1000, rng)
+        w = weights(theta)
+        assert 1.0 / np.sum((w / w.sum()) ** 2) < 200  # few samples left
+        th, w2 = rejuvenate(model, theta, w, Data.empty(), path, rng, size=2000, steps=5)
+        assert th.shape == (2000, 3) and np.allclose(w2, 1 / 2000)
+        assert weights(th).min() > 0.5  # every event holds for every sample
+        assert len(np.unique(th[:, 0])) > 1000
+        z.append((th.mean(axis=0) - exact) / (3 * th.std(axis=0) / np.sqrt(len(np.unique(
+            np.flatnonzero(w > 1e-6))) + 1)))
+    z = np.array(z)
+    assert np.all(np.abs(z.mean(axis=0)) < 1.0), z

@@ -83,6 +83,9 @@ from ground.records import (
     PLAN_MAX_DEPTH,
     PLAN_MAX_NODES,
     PLAN_MIN_BRANCH,
+    PLAN_REFRESH_ESS,
+    PLAN_REFRESH_SIZE,
+    PLAN_REFRESH_STEPS,
     PLAN_STOP_MARGIN,
     SENSOR_DLOGZ,
     SENSOR_LIVE_FRACTION,
@@ -140,6 +143,7 @@ PURPOSE_DISCRIMINATE = 5
 PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
 PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
+PURPOSE_REFRESH = 9  # the fresh samples of a plan's deep nodes (ground.science.plan.rejuvenate)
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 PURPOSE_REWEIGHT = 40  # the levels and noise drawn again for a reweighted posterior
 PURPOSE_RETRY = 1000  # + the purpose of a run that spent its likelihood-call budget
@@ -553,6 +557,7 @@ class Mission:
         self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
         self._plan_basis: tuple[Model, ScoringSet] | None = None  # the samples of the plan
         self._told: list[tuple[PlanNode, float]] = []  # plan nodes read since the last step
+        self._ahead = 0  # readings the edge may have taken ahead of those told (set_edge_ahead)
         # the last step's posterior under a sensor model, its model and the effective sample
         # size of the nested run it came from: the next step may reweight it (_reused)
         self._reuse: tuple[Model, Any, float] | None = None
@@ -640,6 +645,17 @@ class Mission:
         if isinstance(depth, bool) or int(depth) != depth or not 1 <= depth <= PLAN_MAX_DEPTH:
             raise ValueError(f"plan depth must be 1 to {PLAN_MAX_DEPTH}, got {depth!r}")
         self._depth = int(depth)
+
+    def set_edge_ahead(self, readings: int) -> None:
+        """How many readings the edge may have taken beyond those told (its walk goes on while
+        the ground thinks: about the round trip and the compute over the arm's time per
+        reading).  When the full posterior no longer values the plan's next unread node, the
+        plan keeps that many levels of its subtree (their readings may be taken already: a
+        plan chosen without them would ask again what they told) and chooses anew below them;
+        0 (the default): the plan is replaced from the step's choice.  ValueError below 0."""
+        if isinstance(readings, bool) or int(readings) != readings or readings < 0:
+            raise ValueError(f"edge ahead must be a number of readings >= 0, got {readings!r}")
+        self._ahead = int(readings)
 
     def plan(self) -> PlanTree | None:
         """The contingent plan rooted at the point :meth:`next_point` returns (None once done).
@@ -758,9 +774,15 @@ class Mission:
         kf = None if node.known_f is None else np.array([node.known_f])
         info = float(predicted_information(model, scoring.theta, scoring.weights,
                                            np.array([node.x]), np.array([node.y]), kf)[1][0])
-        if not info >= PLAN_KEEP * choice.max_information:
-            return fresh
         sub = tree.subtree(nxt)
+        if not info >= PLAN_KEEP * choice.max_information:
+            if self._ahead < 1:
+                return fresh
+            # the edge walks ahead: it may have read this node and the next ones already, so
+            # the top ``_ahead`` levels stay (their readings are taken or being taken) and the
+            # nodes below them are chosen again from the full posterior
+            top = node.depth + self._ahead
+            sub = [i for i in sub if tree.nodes[i].depth < top]
         where = {i: j for j, i in enumerate(sub)}
         return [Skeleton(tree.nodes[i].key, tree.nodes[i].x, tree.nodes[i].y,
                          -1 if j == 0 else where[tree.nodes[i].parent],
@@ -1043,7 +1065,11 @@ class Mission:
                          max_measurements=config.max_measurements,
                          stop_margin=PLAN_STOP_MARGIN, min_branch=PLAN_MIN_BRANCH,
                          past_stop=config.plan_past_stop,
-                         max_nodes=None if self._depth <= PLAN_FULL_DEPTH else PLAN_MAX_NODES)
+                         max_nodes=None if self._depth <= PLAN_FULL_DEPTH else PLAN_MAX_NODES,
+                         refresh_ess=PLAN_REFRESH_ESS if self._depth <= PLAN_FULL_DEPTH
+                         else 0.0, refresh_size=PLAN_REFRESH_SIZE,
+                         refresh_steps=PLAN_REFRESH_STEPS,
+                         rng=step_rng(config.seed, n, PURPOSE_REFRESH))
             plan = self._issue(nodes)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]
@@ -1182,6 +1208,7 @@ def run_mission(
     prior_readings: Iterable[Measurement | Mapping[str, Any]] = (),
     *,
     edge_lag: int | None = None,
+    edge_ahead: int | None = None,
     fast_replay: bool = False,
 ) -> MissionResult:
     """Run a mission: choose points, take readings from ``source``, infer, until stopped.
@@ -1194,18 +1221,24 @@ def run_mission(
     in-process edge emulator :func:`run_planned` (``edge_lag``: readings the edge takes per
     ground update, the plans then going through the predicted stop, ``config.plan_past_stop``,
     as the remote runtime's with ``--edge-lag``; None: the whole path the plan holds, the
-    outage case).
+    outage case; ``edge_ahead``: instead, the edge keeps that many readings ahead of the
+    readings the ground was told, which it is told one per step, :func:`run_ahead`).
 
     The :class:`Mission` stepper, each point it asks for answered by ``source.measure(x_cm,
     y_cm)`` (a Measurement, or a map :meth:`Measurement.from_any` reads).  ``source`` may be None
     only if the prior readings already end the mission.  Returns a :class:`MissionResult`;
     observers see every step and reading (see the module docstring).
     """
-    if edge_lag is not None and config.plan_depth != 1 and not config.plan_past_stop:
+    if edge_lag is not None and edge_ahead is not None:
+        raise ValueError("mission: give edge_lag or edge_ahead, not both")
+    if ((edge_lag is not None or edge_ahead is not None) and config.plan_depth != 1
+            and not config.plan_past_stop):
         config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     prior = [Measurement.from_any(r) for r in prior_readings]
     mission = Mission(config, observers, prior,
                       replay_points=replay_points_of(prior) if fast_replay else ())
+    if mission.plan_depth > 1 and edge_ahead is not None:
+        return run_ahead(mission, source, ahead=edge_ahead)
     if mission.plan_depth > 1:
         return run_planned(mission, source, edge_lag=edge_lag)
     while (point := mission.next_point()) is not None:
@@ -1256,6 +1289,50 @@ def run_planned(mission: Mission, source: ReadingSource | None, *,
     return mission.result
 
 
+def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> MissionResult:
+    """The mission against an in-process edge that walks ``ahead`` readings ahead of the ground.
+
+    The pipeline of a remote mission whose round trip and compute span ``ahead`` arm cycles
+    (or, for a while, an outage): the ground is told one reading per step (the remote runtime
+    with ``--edge-lag 1``), and before each step's plan is told, the edge has walked on with
+    the plan it had until it holds ``ahead`` readings the ground was not told yet, or the walk
+    left the tree.  A new plan reaches the edge with its own readings in hand: the nodes it read
+    already (a kept subtree) are not read again, and the readings of nodes the new plan dropped
+    are told all the same, in the order the edge took them (the runtime's orphans), each under
+    the plan version current when it is told (as the remote runtime's later chunks: ``ii
+    replay`` then tells the same readings per step).  The mission stops at the reading it
+    would stop at had the readings come one by one; the readings the edge took past it go
+    unused.  Deterministic for a seed.
+    """
+    if ahead < 0:
+        raise ValueError(f"edge ahead must be >= 0 readings, got {ahead}")
+    mission.set_edge_ahead(ahead)
+    taken: list[tuple[int, Measurement]] = []  # (key, reading), in the order the edge took them
+    values: dict[str, float] = {}
+    told = 0
+    while (tree := mission.plan()) is not None:
+        nodes = tree.protocol_nodes(str)
+        while len(taken) - told <= ahead:
+            i = next_node(nodes, values)
+            if i is None:
+                break
+            if source is None:
+                raise ValueError("mission: no reading source and the prior readings ran out")
+            node = tree.nodes[i]
+            meas = source.measure(node.x, node.y)
+            if not isinstance(meas, Measurement):
+                meas = Measurement.from_any(meas)
+            values[nodes[i].request_id] = meas.value
+            assert node.key is not None
+            taken.append((node.key, meas))
+        if told >= len(taken):
+            raise RuntimeError("mission: the plan holds no node the edge can read")
+        told += 1
+        mission.tell_planned(taken[told - 1:told])
+    assert mission.result is not None
+    return mission.result
+
+
 def replay_points_of(readings: Sequence[Measurement]) -> list[tuple[float, float]]:
     """The points ``readings`` were requested at (x_cm, y_cm), up to the first one that does
     not say (:class:`Mission`'s ``replay_points``)."""
@@ -1280,5 +1357,5 @@ class StepRecorder:
 __all__ = [
     "Mission", "MissionObserver", "MissionResult", "Posterior", "PosteriorSummary", "Step",
     "StepRecorder", "model_lead", "models_decided", "replay_points_of", "run_mission",
-    "run_planned", "step_rng",
+    "run_ahead", "run_planned", "step_rng",
 ]
