@@ -6,7 +6,7 @@ with its simulated arm.  Every frame between them crosses the userspace link emu
 outage in the middle of the mission, (d) the edge process killed (SIGKILL) and restarted,
 (e) the ground process killed (SIGKILL) and restarted from its mission log, (g) as (b) with
 the edge on two Zenoh sessions (``--sessions 2``: two TCP connections across the link), (h) as
-(c) with the edge on three quiet sessions (``--sessions 3 --sporadic-heartbeat``).
+(c) with the edge on five quiet sessions (``--sessions 5 --sporadic-heartbeat``).
 
 Each mission must end with exactly the readings of the same mission run in process without any
 link (same count, points and values), each reading taken once by the edge (journal) and counted
@@ -235,9 +235,9 @@ def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
     assert f["mission_wall_s"] >= outage_s
 
 
-def test_h_10s_outage_with_the_edge_on_three_quiet_sessions(tmp_path: Path,
-                                                            reference: dict) -> None:
-    """As (c), with the lossy-link options of deploy/README (three sessions, the sequence
+def test_h_10s_outage_with_the_edge_on_five_quiet_sessions(tmp_path: Path,
+                                                           reference: dict) -> None:
+    """As (c), with the lossy-link options of deploy/README (five sessions, the sequence
     heartbeat only after a publication, statuses every 5 s): the reading taken during the cut
     reaches the ground after it, the same mission, every reading once."""
     outage_s = 10.0
@@ -250,9 +250,9 @@ def test_h_10s_outage_with_the_edge_on_three_quiet_sessions(tmp_path: Path,
         link.outage(outage_s)
 
     f = run_link_mission(tmp_path, reference, "link-h", {"delay_s": 0.05}, outage,
-                         edge_extra=("--time-scale", "1.5", "--sessions", "3",
+                         edge_extra=("--time-scale", "1.5", "--sessions", "5",
                                      "--sporadic-heartbeat", "--heartbeat", "5"),
-                         ground_extra=("--edge-sessions", "3"))
+                         ground_extra=("--edge-sessions", "5"))
     t0 = state_box["outage_at"]
     during = [t for t in _edge_reading_times(tmp_path / "edge.journal", "link-h")
               if t0 < t < t0 + outage_s]
