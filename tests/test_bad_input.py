@@ -119,6 +119,12 @@ CASES: list[tuple[list[str], str, int]] = [
      r"connect them to a router \(--connect\)$", 2),
     (["bench", "link", "--edge-sessions", "9"],
      r"ii bench link: --edge-sessions: must be within \[1, 8\], got 9$", 2),
+    (["bench", "link", "--seeds", "1,x"],
+     r"ii bench link: --seeds: expected integers or ranges like 1,2,5-8, got '1,x'$", 2),
+    (["bench", "link", "--seeds", "1,2,1-3"],
+     r"ii bench link: --seeds: a seed is given twice in '1,2,1-3'$", 2),
+    (["bench", "link", "--seed", "3", "--seeds", "1,2"],
+     r"ii bench link: --seed and --seeds: give one of them$", 2),
     (["router", "--config", "{repo}/deploy/zenoh/router.json5"],
      r"ii router: config: .*deploy/zenoh/router\.json5 is a template \(placeholders @CONNECT@, "
      r".*@LISTEN@.*@TLS_DIR@, @UNICAST@\); render it first with deploy/render_config\.py", 2),

@@ -30,6 +30,12 @@ same bench, as the baseline.  Printed per run:
 sessions (N TCP connections across the emulated link, every message sent on each); the
 ground's copies are counted in ``dups``.
 
+``seeds`` (``--seeds 1,2,3``): the bench runs once per seed (its own loopback baseline each),
+then prints per profile and depth the ratios of every seed, their median and the pooled ratio
+(the sum of the walls over the sum of their baselines, :func:`pool_rows`): one seed's ratio
+moves with its baseline (a D = 1 mission pays each step's compute in series) and with the
+readings its path takes.
+
 Without root only the ``loopback`` profile runs (router, edge and ground on 127.0.0.1).
 Benchmarks print figures; they assert nothing about time.
 """
@@ -45,7 +51,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +100,8 @@ class LinkBenchConfig:
         mission).
     edge_sporadic: the edge's publishers send their sequence-number heartbeat only after
         a publication (``ii edge --sporadic-heartbeat``) in the profiles' runs.
+    seeds: several seeds, each a bench of its own (its loopback baseline included), pooled at
+        the end (:func:`pool_rows`); empty: ``seed`` alone.
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -112,6 +121,7 @@ class LinkBenchConfig:
     tcp_thin: bool = False
     edge_sessions: int = 1
     edge_sporadic: bool = False
+    seeds: tuple[int, ...] = ()
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -145,9 +155,66 @@ class Row:
     delivery_max_s: float = 0.0
     loopback_wall_s: float = float("nan")
     ratio_to_loopback: float = float("nan")
+    seed: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Pooled:
+    """One profile at one depth over several seeds (times in s): the seeds, each seed's
+    readings and ratio to its own loopback baseline, the pooled ratio (the sum of the walls
+    over the sum of the baselines) and the median of the ratios."""
+
+    profile: str
+    plan_depth: int | str
+    seeds: tuple[int, ...]
+    readings: tuple[int, ...]
+    ratios: tuple[float, ...]
+    wall_s: float
+    loopback_wall_s: float
+    pooled_ratio: float
+    median_ratio: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def pool_rows(rows: Sequence[Row]) -> list[Pooled]:
+    """The rows of several seeds' benches grouped by profile and depth, in their first order;
+    the loopback D = 1 baselines (ratio 1 by definition) are left out.  Raises ValueError for a
+    row without a finite baseline."""
+    groups: dict[tuple[str, str], list[Row]] = {}
+    for r in rows:
+        if (r.profile, str(r.plan_depth)) == ("loopback", "1"):
+            continue
+        if not (r.loopback_wall_s > 0):
+            raise ValueError(f"pool: {r.profile} (seed {r.seed}) has no loopback baseline")
+        groups.setdefault((r.profile, str(r.plan_depth)), []).append(r)
+    out = []
+    for rs in groups.values():
+        wall = sum(r.wall_s for r in rs)
+        base = sum(r.loopback_wall_s for r in rs)
+        ratios = tuple(r.wall_s / r.loopback_wall_s for r in rs)
+        out.append(Pooled(profile=rs[0].profile, plan_depth=rs[0].plan_depth,
+                          seeds=tuple(r.seed for r in rs),
+                          readings=tuple(r.readings for r in rs), ratios=ratios, wall_s=wall,
+                          loopback_wall_s=base, pooled_ratio=wall / base,
+                          median_ratio=statistics.median(ratios)))
+    return out
+
+
+def format_pooled(pooled: Sequence[Pooled]) -> str:
+    """The pooled table: per profile and depth, every seed's ratio, the median and the pooled
+    ratio."""
+    head = f"{'profile':<20} {'D':>4} {'pooled':>6} {'median':>6}  ratio to loopback per seed"
+    lines = [head, "-" * len(head)]
+    for g in pooled:
+        per = " ".join(f"{s}:{r:.2f}" for s, r in zip(g.seeds, g.ratios, strict=True))
+        lines.append(f"{g.profile:<20} {str(g.plan_depth):>4} {g.pooled_ratio:>6.2f} "
+                     f"{g.median_ratio:>6.2f}  {per}")
+    return "\n".join(lines)
 
 
 def _can_emulate() -> str | None:
@@ -362,6 +429,12 @@ def run(config: LinkBenchConfig) -> int:
         print(f"ii bench link: --edge-sessions: must be within [1, {MAX_SESSIONS}], got "
               f"{config.edge_sessions!r}", file=sys.stderr)
         return 2
+    seeds = tuple(config.seeds) or (config.seed,)
+    bad = [v for v in seeds if isinstance(v, bool) or not isinstance(v, int)]
+    if bad or len(set(seeds)) != len(seeds):
+        print(f"ii bench link: --seeds: expected distinct integers, got "
+              f"{','.join(map(str, seeds))}", file=sys.stderr)
+        return 2
     why = _can_emulate()
     if why:
         dropped = [n for n in names if PROFILES[n]["link"] is not None]
@@ -381,33 +454,69 @@ def run(config: LinkBenchConfig) -> int:
     depths = [1] if config.plan_depth == 1 else [1, config.plan_depth]
     if config.skip_d1 and config.plan_depth != 1:
         depths = [config.plan_depth]
-    rows: list[Row] = []
-    failed: list[str] = []
     keep = config.keep_dir
     base = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="ii-bench-link-"))
+    rows: list[Row] = []
+    failed: list[str] = []
     try:
-        runs = [("loopback", 1)] + [(n, d) for n in names for d in depths
-                                    if (n, d) != ("loopback", 1)]
-        for name, depth in runs:
-            print(f"running {name} at D = {depth} ...", file=sys.stderr, flush=True)
-            try:
-                sessions = 1 if (name, depth) == ("loopback", 1) else config.edge_sessions
-                rows.append(run_profile(name, config, base / f"{name}-d{depth}", depth,
-                                        sessions))
-            except RuntimeError as exc:  # the other runs go on; the exit code says it
-                print(f"ii bench link: {exc}", file=sys.stderr)
-                failed.append(f"{name} at D = {depth}")
-                if not rows:  # no baseline: nothing to compare with
-                    return 1
-        base_wall = rows[0].wall_s
-        for r in rows:
-            r.loopback_wall_s = base_wall
-            r.ratio_to_loopback = r.wall_s / base_wall if base_wall > 0 else float("nan")
-        if "loopback" not in names:
-            rows = rows[1:]
+        for seed in seeds:
+            one = replace(config, seed=seed)
+            where = base if len(seeds) == 1 else base / f"seed-{seed}"
+            got, bad_runs = _run_seed(one, names, depths, where)
+            failed += [f"{w} (seed {seed})" if len(seeds) > 1 else w for w in bad_runs]
+            if got is None:
+                return 1
+            _print_seed(one, got)
+            rows += got
     finally:
         if not keep:
             shutil.rmtree(base, ignore_errors=True)
+    if len(seeds) > 1:
+        print(f"\n{len(seeds)} seeds: pooled = the sum of the walls / the sum of their "
+              f"loopback D = 1 walls; median of the ratios")
+        print(format_pooled(pool_rows(rows)))
+    if config.json_path:
+        Path(config.json_path).write_text(
+            json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
+    if failed:
+        print(f"failed: {', '.join(failed)}")
+        return 1
+    return 0
+
+
+def _run_seed(config: LinkBenchConfig, names: list[str], depths: list[int | str],
+              base: Path) -> tuple[list[Row] | None, list[str]]:
+    """The loopback D = 1 baseline, then every profile at every depth, for ``config.seed``:
+    the rows (None when the baseline failed) and the runs that failed."""
+    rows: list[Row] = []
+    failed: list[str] = []
+    runs = [("loopback", 1)] + [(n, d) for n in names for d in depths
+                                if (n, d) != ("loopback", 1)]
+    for name, depth in runs:
+        print(f"running {name} at D = {depth} (seed {config.seed}) ...", file=sys.stderr,
+              flush=True)
+        try:
+            sessions = 1 if (name, depth) == ("loopback", 1) else config.edge_sessions
+            row = run_profile(name, config, base / f"{name}-d{depth}", depth, sessions)
+        except RuntimeError as exc:  # the other runs go on; the exit code says it
+            print(f"ii bench link: {exc}", file=sys.stderr)
+            failed.append(f"{name} at D = {depth}")
+            if not rows:  # no baseline: nothing to compare with
+                return None, failed
+            continue
+        row.seed = config.seed
+        rows.append(row)
+    base_wall = rows[0].wall_s
+    for r in rows:
+        r.loopback_wall_s = base_wall
+        r.ratio_to_loopback = r.wall_s / base_wall if base_wall > 0 else float("nan")
+    if "loopback" not in names:
+        rows = rows[1:]
+    return rows, failed
+
+
+def _print_seed(config: LinkBenchConfig, rows: list[Row]) -> None:
+    """One seed's header line and table."""
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
           f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}"
@@ -420,13 +529,7 @@ def run(config: LinkBenchConfig) -> int:
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")
     print(format_rows(rows))
-    if config.json_path:
-        Path(config.json_path).write_text(
-            json.dumps([r.to_dict() for r in rows], indent=2) + "\n")
-    if failed:
-        print(f"failed: {', '.join(failed)}")
-        return 1
-    return 0
 
 
-__all__ = ["PROFILES", "LinkBenchConfig", "Row", "format_rows", "run", "run_profile"]
+__all__ = ["PROFILES", "LinkBenchConfig", "Pooled", "Row", "format_pooled", "format_rows",
+           "pool_rows", "run", "run_profile"]

@@ -163,7 +163,12 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profiles", default=",".join(PROFILES),
                    help=f"comma-separated profiles (default all: {', '.join(PROFILES)})")
     p.add_argument("--scene", default="circle:11,16,4.5", help="true shape (cm), edge side")
-    p.add_argument("--seed", type=int, default=1, help="mission and sensor seed")
+    p.add_argument("--seed", type=int, default=None,
+                   help="mission and sensor seed (default 1)")
+    p.add_argument("--seeds", default=None, metavar="LIST",
+                   help="several seeds (e.g. 1,2,3,4 or 1-4), each a bench with its own loopback "
+                        "baseline, then every profile's ratios, median and pooled ratio (the sum "
+                        "of the walls over the sum of the baselines); instead of --seed")
     p.add_argument("--tolerance", type=float, default=0.7, metavar="CM",
                    help="mission stopping tolerance, cm (default 0.7: about 10 readings)")
     p.add_argument("--n-live", type=int, default=120, help="nested-sampling live points")
@@ -224,16 +229,44 @@ def _edge_lag(text: str) -> int | None:
     return n
 
 
+def _seeds(text: str | None, seed: int | None) -> tuple[int, ...]:
+    """``--seeds``: comma-separated integers or ranges ``A-B`` (inclusive), distinct; () when
+    not given.  Raises ValueError with the option's name."""
+    if text is None:
+        return ()
+    if seed is not None:
+        raise ValueError("--seed and --seeds: give one of them")
+    out: list[int] = []
+    try:
+        for part in str(text).split(","):
+            lo, sep, hi = part.strip().partition("-")
+            if sep and lo:  # a range (a leading "-" is a negative seed)
+                a, b = int(lo), int(hi)
+                if b < a:
+                    raise ValueError
+                out += range(a, b + 1)
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ValueError(f"--seeds: expected integers or ranges like 1,2,5-8, got {text!r}"
+                         ) from None
+    if len(set(out)) != len(out):
+        raise ValueError(f"--seeds: a seed is given twice in {text!r}")
+    return tuple(out)
+
+
 def run_link(args: argparse.Namespace) -> int:
     """``ii bench link``."""
     try:
         depth, lag = _plan_depth(args.plan_depth), _edge_lag(args.edge_lag)
+        seeds = _seeds(args.seeds, args.seed)
     except ValueError as exc:
         print(f"ii bench link: {exc}", file=sys.stderr)
         return 2
     return link.run(LinkBenchConfig(
         profiles=tuple(n.strip() for n in str(args.profiles).split(",") if n.strip()),
-        scene=args.scene, seed=args.seed, tolerance_cm=args.tolerance, n_live=args.n_live,
+        scene=args.scene, seed=1 if args.seed is None else args.seed, seeds=seeds,
+        tolerance_cm=args.tolerance, n_live=args.n_live,
         timeout_s=args.timeout, edge_heartbeat_s=args.edge_heartbeat,
         json_path=None if args.json is None else Path(args.json),
         keep_dir=None if args.keep is None else Path(args.keep),
