@@ -162,9 +162,13 @@ def test_a_full_disk_is_answered_storage_error_and_the_request_completes_once_sp
         assert all(r.reason == Reason.STORAGE_ERROR for r in out.of(Rejection))
         assert out.of(Reading) == []
         # a failed write leaves no partial record behind: the file is whole records only
-        assert scan_journal(journal.read_bytes()).damage == ()
+        # between writes (the executor's retries go on meanwhile; under the journal's lock
+        # none is half done: one run read a retry's 1-byte frame start before its truncation)
+        with j._lock:
+            data, size = journal.read_bytes(), journal.stat().st_size
+        assert scan_journal(data).damage == ()
         written = {"accepted": 0, "started": accepted, "answer": accepted + started}[failing]
-        assert journal.stat().st_size == size_full + written
+        assert size == size_full + written
     finally:
         filler.unlink()
     (reading,) = out.wait(lambda: out.of(Reading), timeout=10)  # no new request needed
