@@ -1277,16 +1277,24 @@ def run_planned(mission: Mission, source: ReadingSource | None, *,
             i = next_node(nodes, values)
             if i is None:
                 break
-            node = tree.nodes[i]
-            meas = source.measure(node.x, node.y)
-            if not isinstance(meas, Measurement):
-                meas = Measurement.from_any(meas)
-            values[nodes[i].request_id] = meas.value
-            assert node.key is not None
-            batch.append((node.key, meas))
+            batch.append(_read_node(tree, nodes, i, source, values))
         mission.tell_planned(batch, plan_version=version)
     assert mission.result is not None
     return mission.result
+
+
+def _read_node(tree: PlanTree, nodes: Sequence[Any], i: int, source: ReadingSource,
+               values: dict[str, float]) -> tuple[int, Measurement]:
+    """The in-process edge reads plan node ``i`` (``nodes``: the tree's protocol nodes): the
+    reading's value goes into ``values`` under the node's request id (what
+    :func:`protocol.plans.next_node` walks by); returns (node key, reading)."""
+    node = tree.nodes[i]
+    meas = source.measure(node.x, node.y)
+    if not isinstance(meas, Measurement):
+        meas = Measurement.from_any(meas)
+    values[nodes[i].request_id] = meas.value
+    assert node.key is not None
+    return node.key, meas
 
 
 def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> MissionResult:
@@ -1304,9 +1312,7 @@ def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> 
     would stop at had the readings come one by one; the readings the edge took past it go
     unused.  Deterministic for a seed.
     """
-    if ahead < 0:
-        raise ValueError(f"edge ahead must be >= 0 readings, got {ahead}")
-    mission.set_edge_ahead(ahead)
+    mission.set_edge_ahead(ahead)  # ValueError below 0
     taken: list[tuple[int, Measurement]] = []  # (key, reading), in the order the edge took them
     values: dict[str, float] = {}
     told = 0
@@ -1318,13 +1324,7 @@ def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> 
                 break
             if source is None:
                 raise ValueError("mission: no reading source and the prior readings ran out")
-            node = tree.nodes[i]
-            meas = source.measure(node.x, node.y)
-            if not isinstance(meas, Measurement):
-                meas = Measurement.from_any(meas)
-            values[nodes[i].request_id] = meas.value
-            assert node.key is not None
-            taken.append((node.key, meas))
+            taken.append(_read_node(tree, nodes, i, source, values))
         if told >= len(taken):
             raise RuntimeError("mission: the plan holds no node the edge can read")
         told += 1
