@@ -209,12 +209,13 @@ def wait_reading_underway(journal: Path, mission: str, timeout_s: float = 120.0,
     raise AssertionError(f"no reading of {mission} underway within {timeout_s} s")
 
 
-def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
-    """The link goes down (both directions, 10 s) just after a request left the ground; the
-    edge's arm moves in real time (time scale 1.5: the sensor is read about 0.8 s after the
-    request arrives), so that reading is taken during the outage; it reaches the ground after."""
-    outage_s = 10.0
-
+def _outage_mid_mission(tmp_path: Path, reference: dict, mission: str, outage_s: float,
+                        edge_extra: tuple[str, ...] = (), ground_extra: tuple[str, ...] = ()
+                        ) -> tuple[dict, list[float]]:
+    """The mission with the link down for ``outage_s`` (both directions) from the moment a
+    reading is underway after half the readings (the edge's arm at time scale 1.5: the sensor
+    is read about 0.8 s after the request arrives); returns its figures and the edge's reading
+    times (journal) inside the cut."""
     state_box: dict = {}
 
     def outage(link, state: dict) -> None:
@@ -222,15 +223,25 @@ def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
         # with plans the edge may be waiting at a plan's leaves when that line is printed (the
         # ground still computing the extension, e.g. on a loaded machine): cut when a reading
         # is underway, the arm moving for it (about 0.8 s at time scale 1.5)
-        wait_reading_underway(state["journal"], "link-c")
+        wait_reading_underway(state["journal"], mission)
         state_box["outage_at"] = time.time()
         link.outage(outage_s)
 
-    f = run_link_mission(tmp_path, reference, "link-c", {"delay_s": 0.05}, outage,
-                         edge_extra=("--time-scale", "1.5"))
+    f = run_link_mission(tmp_path, reference, mission, {"delay_s": 0.05}, outage,
+                         edge_extra=("--time-scale", "1.5", *edge_extra),
+                         ground_extra=ground_extra)
     t0 = state_box["outage_at"]
-    during = [t for t in _edge_reading_times(tmp_path / "edge.journal", "link-c")
+    during = [t for t in _edge_reading_times(tmp_path / "edge.journal", mission)
               if t0 < t < t0 + outage_s]
+    return f, during
+
+
+def test_c_10s_outage_in_the_middle(tmp_path: Path, reference: dict) -> None:
+    """The link goes down (both directions, 10 s) just after a request left the ground; the
+    edge's arm moves in real time (time scale 1.5: the sensor is read about 0.8 s after the
+    request arrives), so that reading is taken during the outage; it reaches the ground after."""
+    outage_s = 10.0
+    f, during = _outage_mid_mission(tmp_path, reference, "link-c", outage_s)
     assert during, "no reading was taken while the link was down"
     assert f["mission_wall_s"] >= outage_s
 
@@ -241,21 +252,10 @@ def test_h_10s_outage_with_the_edge_on_five_quiet_sessions(tmp_path: Path,
     heartbeat only after a publication, statuses every 5 s): the reading taken during the cut
     reaches the ground after it, the same mission, every reading once."""
     outage_s = 10.0
-    state_box: dict = {}
-
-    def outage(link, state: dict) -> None:
-        wait_progress(state["ground"], reference["n_measurements"] // 2)
-        wait_reading_underway(state["journal"], "link-h")
-        state_box["outage_at"] = time.time()
-        link.outage(outage_s)
-
-    f = run_link_mission(tmp_path, reference, "link-h", {"delay_s": 0.05}, outage,
-                         edge_extra=("--time-scale", "1.5", "--sessions", "5",
-                                     "--sporadic-heartbeat", "--heartbeat", "5"),
-                         ground_extra=("--edge-sessions", "5"))
-    t0 = state_box["outage_at"]
-    during = [t for t in _edge_reading_times(tmp_path / "edge.journal", "link-h")
-              if t0 < t < t0 + outage_s]
+    f, during = _outage_mid_mission(
+        tmp_path, reference, "link-h", outage_s,
+        edge_extra=("--sessions", "5", "--sporadic-heartbeat", "--heartbeat", "5"),
+        ground_extra=("--edge-sessions", "5"))
     assert during, "no reading was taken while the link was down"
     assert f["mission_wall_s"] >= outage_s and f["not_from_edge"] == 0
 
