@@ -171,6 +171,17 @@ readings and every parameter covered in 0.80 of the scenes, against 17.5 and 1.0
 (``ours``: 17.5, 0.95): no gain measured."""
 PLAN_REFRESH_SIZE = 2000
 PLAN_REFRESH_STEPS = 5
+PLAN_TAIL = 8
+"""Readings of the tail below each plan leaf that deploy/README advises for a link with cuts
+(``--plan-tail``; the default is 0): a chain of points fixed in advance
+(``ground.science.plan.tail_points``) that the edge reads instead of waiting when the next plan
+is late -- a cut of the link, a stalled stream."""
+PLAN_TAIL_NODES = 64
+"""Most tail nodes in one plan (the likeliest leaves get theirs first)."""
+PLAN_TAIL_CANDIDATES = 96
+"""Candidates a tail chooses among: the step's most informative ones."""
+PLAN_MAX_TAIL = 32
+"""Longest tail ``--plan-tail`` takes (readings)."""
 PLAN_MIN_BRANCH = 1e-3
 """A branch the walk reaches with a smaller predicted probability gets no node."""
 LOOKAHEAD = 0
@@ -419,6 +430,8 @@ class MissionConfigRecord(TypedDict):
     lookahead: NotRequired[int]
     #: Plans go through the predicted stop (written only when true: ``--edge-lag``).
     plan_past_stop: NotRequired[bool]
+    #: Readings of the tail below each plan leaf (written only when above 0).
+    plan_tail: NotRequired[int]
 
 
 # =============================================================================================
@@ -494,6 +507,10 @@ class PlanRecord(TypedDict):
     version: int
     #: Readings the root's posterior was conditioned on.
     n: int
+    #: The mission's plan depth and edge-ahead settings it was grown with (logs before have
+    #: none: a replay keeps its own).
+    plan_depth: NotRequired[int]
+    edge_ahead: NotRequired[int]
 
 
 class ReweightedRecord(TypedDict):

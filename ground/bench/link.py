@@ -56,6 +56,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from ground.records import PLAN_MAX_TAIL
 from ground.remote.launcher import Child, router_argv
 from protocol.session import MAX_SESSIONS, free_port, long_link_transport
 
@@ -102,6 +103,8 @@ class LinkBenchConfig:
         a publication (``ii edge --sporadic-heartbeat``) in the profiles' runs.
     seeds: several seeds, each a bench of its own (its loopback baseline included), pooled at
         the end (:func:`pool_rows`); empty: ``seed`` alone.
+    plan_tail: readings of the tail below each plan leaf in the D > 1 runs (``ii ground
+        --plan-tail``; 0: none).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -122,6 +125,7 @@ class LinkBenchConfig:
     edge_sessions: int = 1
     edge_sporadic: bool = False
     seeds: tuple[int, ...] = ()
+    plan_tail: int = 0
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -351,6 +355,8 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
             *([] if sessions == 1 else ["--edge-sessions", str(sessions)]),
             *([] if depth == 1 or config.edge_lag is None
               else ["--edge-lag", str(config.edge_lag)]),
+            *([] if depth == 1 or not config.plan_tail
+              else ["--plan-tail", str(config.plan_tail)]),
         ]), ground_log)
         children.append(ground)
         if prof.get("outage_s") and link is not None:
@@ -428,6 +434,11 @@ def run(config: LinkBenchConfig) -> int:
             or not 1 <= config.edge_sessions <= MAX_SESSIONS:
         print(f"ii bench link: --edge-sessions: must be within [1, {MAX_SESSIONS}], got "
               f"{config.edge_sessions!r}", file=sys.stderr)
+        return 2
+    if isinstance(config.plan_tail, bool) or not isinstance(config.plan_tail, int) \
+            or not 0 <= config.plan_tail <= PLAN_MAX_TAIL:
+        print(f"ii bench link: --plan-tail: must be within [0, {PLAN_MAX_TAIL}] readings, got "
+              f"{config.plan_tail!r}", file=sys.stderr)
         return 2
     seeds = tuple(config.seeds) or (config.seed,)
     bad = [v for v in seeds if isinstance(v, bool) or not isinstance(v, int)]

@@ -206,6 +206,10 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
                    help="the edge's data publishers send their sequence-number heartbeat only "
                         "after a publication (ii edge --sporadic-heartbeat) in the profiles' "
                         "runs")
+    p.add_argument("--plan-tail", type=int, default=0, metavar="N",
+                   help="with D > 1, N readings fixed in advance below each plan leaf (ii "
+                        "ground --plan-tail N), read by the edge when the next plan is late "
+                        "(default 0)")
 
 
 def _plan_depth(text: str) -> int | str:
@@ -273,7 +277,7 @@ def run_link(args: argparse.Namespace) -> int:
         plan_depth=depth, edge_lag=lag,
         time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1,
         tcp_thin=args.tcp_thin, edge_sessions=args.edge_sessions,
-        edge_sporadic=args.edge_sporadic))
+        edge_sporadic=args.edge_sporadic, plan_tail=args.plan_tail))
 
 
 # --------------------------------------------------------------------------- models

@@ -20,6 +20,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from ground.mission.config import MissionConfig
+from ground.records import PLAN_MAX_TAIL
 from ground.science.models import Field, make_model
 from ground.views.outputs import OutputConfig
 from protocol.messages import ID_PATTERN
@@ -52,6 +53,7 @@ MISSION_RULES: tuple[Rule, ...] = (
     ("foxglove_port", lambda v: 0 <= v <= 65535, "a TCP port, 0 .. 65535"),
     ("foxglove_wait", lambda v: v >= 0, ">= 0 s"),
     ("foxglove_linger", lambda v: v >= 0, ">= 0 s"),
+    ("plan_tail", lambda v: 0 <= v <= PLAN_MAX_TAIL, f"0 to {PLAN_MAX_TAIL} readings"),
 )
 """The numeric options of ``ii mission`` (and ``ii ground``)."""
 
@@ -62,6 +64,14 @@ GROUND_RULES: tuple[Rule, ...] = (
     ("edge_sessions", lambda v: 1 <= v <= MAX_SESSIONS, f"within [1, {MAX_SESSIONS}]"),
 )
 """The numeric options of ``ii ground``'s runtime."""
+
+
+def check_plan_tail(args: argparse.Namespace) -> None:
+    """``ii ground --plan-tail N`` needs ``--edge-lag``: a ground told a plan's walk only once
+    it leaves the plan would wait for the tail's readings too (:class:`UsageError`)."""
+    if getattr(args, "plan_tail", 0) and getattr(args, "edge_lag", None) is None:
+        raise UsageError("--plan-tail needs --edge-lag N (the mission told readings as they "
+                         "come): without it the ground would wait for the tail's readings too")
 
 
 def check_rules(args: argparse.Namespace, rules: Sequence[Rule]) -> None:

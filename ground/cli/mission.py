@@ -209,6 +209,12 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
                         f"{R.PLAN_MAX_DEPTH}; default {R.PLAN_DEPTH}: one reading per round "
                         f"trip); {R.PLAN_DEPTH_AUTO}: from the measured round trip, move and "
                         "compute times")
+    g.add_argument("--plan-tail", type=int, default=0, metavar="N",
+                   help="with --plan-depth > 1: N readings fixed in advance below each leaf of "
+                        "a plan, which the edge reads instead of waiting when the next plan is "
+                        "late (a cut of the link, a stalled stream; 0 to "
+                        f"{R.PLAN_MAX_TAIL}, default 0; with --edge-lag, so that the mission is "
+                        "told readings as they come)")
     if not ground:
         g.add_argument("--edge-lag", type=int, default=None, metavar="N",
                        help="with --inproc and --plan-depth > 1: readings the emulated edge "
@@ -374,6 +380,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     lag = getattr(args, "edge_lag", None)
     if lag is not None and lag < 1:
         raise ValueError(f"--edge-lag must be >= 1 reading, got {lag}")
+    tail = getattr(args, "plan_tail", 0)
     prior = make_prior(args)
     patches = () if args.no_patches else tuple(Patch(x, y, c) for x, y, c in R.PATCHES)
     return MissionConfig(
@@ -382,7 +389,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         confirm_n_live=args.confirm_n_live, confirm_margin=args.confirm_margin,
         decide_models=args.decide_models,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
-        sensor=sensor, patches=patches, prior=prior, plan_depth=plan_depth,
+        sensor=sensor, patches=patches, prior=prior, plan_depth=plan_depth, plan_tail=tail,
     )
 
 
@@ -465,6 +472,10 @@ def run(args: argparse.Namespace) -> int:
         config = make_config(args, scene)
         outputs = output_config(args)
         check_outputs(outputs, config)
+        if config.plan_tail and not args.inproc:
+            raise ValueError("--plan-tail: the ground ii mission starts is told a plan's "
+                             "walk once it leaves the plan and would wait for the tail's "
+                             "readings too (use it with ii ground --edge-lag N, or --inproc)")
     except ValueError as exc:
         print(f"ii mission: {exc}", file=sys.stderr)
         return 2

@@ -23,6 +23,7 @@ from ground.cli.checks import (
     check_mission_id,
     check_output_file,
     check_outputs,
+    check_plan_tail,
     check_rules,
 )
 from ground.cli.mission import add_mission_arguments, make_config, make_scene, output_config
@@ -179,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
     try:  # every option and output path, before any work
         check_rules(args, MISSION_RULES)
         check_rules(args, GROUND_RULES)
+        check_plan_tail(args)
         check_mission_id(args.mission_id)
         runtime = runtime_config(args)
         config = mission_config(args)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -139,6 +139,17 @@ class _Comparer:
         self.report.number_divergences.extend(f"{label}: {x}" for x in d)
 
 
+def plan_settings(steps: Sequence[Mapping[str, Any]]) -> dict[int, tuple[int, int]]:
+    """Step n -> (plan depth, edge ahead) each logged plan was grown with (the remote ground
+    sets both from the link as it goes; logs before they were recorded give none)."""
+    out: dict[int, tuple[int, int]] = {}
+    for step in steps:
+        plan = step.get("plan")
+        if isinstance(plan, Mapping) and "plan_depth" in plan:
+            out[int(step["n"])] = (int(plan["plan_depth"]), int(plan.get("edge_ahead", 0)))
+    return out
+
+
 def replay(path: str | Path, *, rtol: float = 0.0,
            observers: Sequence[Any] = ()) -> ReplayReport:
     """Re-run the mission of the log at ``path`` on its readings; see :class:`ReplayReport`.
@@ -162,7 +173,7 @@ def replay(path: str | Path, *, rtol: float = 0.0,
     result = None
     try:
         result = run_mission(config, _LogSource(), observers=[comparer, *observers],
-                             prior_readings=log.readings)
+                             prior_readings=log.readings, replay_plans=plan_settings(log.steps))
     except _EndOfLog:
         report.stopped_early = True
         if log.complete and log.result is not None:

@@ -286,14 +286,16 @@ class AutoMission:
 def run_mission(config: MissionConfig, source: ReadingSource | None,
                 observers: Iterable[MissionObserver] = (),
                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
-                edge_lag: int | None = None, fast_replay: bool = False) -> MissionResult:
+                edge_lag: int | None = None, fast_replay: bool = False,
+                replay_plans: Mapping[int, tuple[int, int]] | None = None) -> MissionResult:
     """Run the mission of ``config`` with ``source`` answering: an :class:`AutoMission` for
     ``model="auto"`` (one reading at a time: its phases ask and tell, whatever
     ``plan_depth``), else :func:`ground.mission.loop.run_mission` (``edge_lag``,
-    ``fast_replay``: see there); the result."""
+    ``fast_replay``, ``replay_plans``: see there); the result."""
     if config.model != MODEL_AUTO:
         return run_one_model(config, source, observers, prior_readings, edge_lag=edge_lag,
-                             fast_replay=fast_replay and config.plan_depth == 1)
+                             fast_replay=fast_replay and config.plan_depth == 1,
+                             replay_plans=replay_plans)
     mission = AutoMission(config, observers, prior_readings, fast_replay=fast_replay)
     while (point := mission.next_point()) is not None:
         if source is None:

@@ -25,6 +25,7 @@ from ground.records import (
     PLAN_DEPTH,
     PLAN_DEPTH_AUTO,
     PLAN_MAX_DEPTH,
+    PLAN_MAX_TAIL,
     SEED,
     TOLERANCE_CM,
 )
@@ -128,6 +129,10 @@ class MissionConfig:
         ground thinks (``--edge-lag``, which sets it): it then never waits a round trip when
         the full inference does not confirm a predicted stop; the readings it took past a
         confirmed stop go unused.  False (the default) is not written by :meth:`to_dict`.
+    plan_tail: with ``plan_depth`` > 1, readings of a tail below each leaf of a plan, 0 to
+        ``PLAN_MAX_TAIL`` (:func:`ground.science.plan.grow`'s ``tail``): points fixed in advance
+        that an edge reads instead of waiting when the next plan is late (in process the edge
+        never waits: it never reads them).  0 (the default) is not written by :meth:`to_dict`.
     """
 
     model: str = MODEL
@@ -156,8 +161,13 @@ class MissionConfig:
     plan_depth: int | str = PLAN_DEPTH
     lookahead: int = LOOKAHEAD
     plan_past_stop: bool = False
+    plan_tail: int = 0
 
     def __post_init__(self) -> None:
+        if isinstance(self.plan_tail, bool) or not (isinstance(self.plan_tail, int)
+                                                    and 0 <= self.plan_tail <= PLAN_MAX_TAIL):
+            raise ValueError(f"mission: plan_tail must be 0 to {PLAN_MAX_TAIL} readings, got "
+                             f"{self.plan_tail!r}")
         if isinstance(self.lookahead, bool) or not (isinstance(self.lookahead, int)
                                                     and 0 <= self.lookahead <= 50):
             raise ValueError(f"mission: lookahead must be 0 to 50 candidates, got "
@@ -249,6 +259,7 @@ class MissionConfig:
             "plan_depth": self.plan_depth,
             "lookahead": int(self.lookahead),
             **({"plan_past_stop": True} if self.plan_past_stop else {}),
+            **({"plan_tail": int(self.plan_tail)} if self.plan_tail else {}),
         }
 
     @classmethod

@@ -87,6 +87,8 @@ from ground.records import (
     PLAN_REFRESH_SIZE,
     PLAN_REFRESH_STEPS,
     PLAN_STOP_MARGIN,
+    PLAN_TAIL_CANDIDATES,
+    PLAN_TAIL_NODES,
     SENSOR_DLOGZ,
     SENSOR_LIVE_FRACTION,
     SENSOR_MAX_CALLS,
@@ -120,6 +122,7 @@ from ground.science.inquiry import (
 )
 from ground.science.models import Data, Model
 from ground.science.plan import (
+    TAIL_BOUNDS,
     Choice,
     Chooser,
     PlanNode,
@@ -365,6 +368,15 @@ def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
                       "pooled")
 
 
+def _tail_candidates(choice: Decision) -> np.ndarray:
+    """The field candidates of a step's choice a plan's tails choose among (k, 2) cm: the
+    ``PLAN_TAIL_CANDIDATES`` most informative (the tails stay where readings inform)."""
+    info = np.asarray(choice.information, dtype=float)
+    order = np.argsort(-info, kind="stable")[:PLAN_TAIL_CANDIDATES]
+    return np.column_stack([np.asarray(choice.x, dtype=float)[order],
+                            np.asarray(choice.y, dtype=float)[order]])
+
+
 def _assess(model: Model, res: Any, config: MissionConfig, n: int
             ) -> tuple[PosteriorStats, np.ndarray, StopDecision]:
     """Posterior statistics of a nested-sampling run, the tolerances and the stopping decision
@@ -520,10 +532,13 @@ class Mission:
     def __init__(self, config: MissionConfig, observers: Iterable[MissionObserver] = (),
                  prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
                  known_readings: Iterable[Measurement | Mapping[str, Any]] = (),
-                 replay_points: Sequence[tuple[float, float]] = ()) -> None:
+                 replay_points: Sequence[tuple[float, float]] = (),
+                 replay_plans: Mapping[int, tuple[int, int]] | None = None) -> None:
         if replay_points and config.plan_depth != 1:
             raise ValueError("mission: a fast replay (replay_points) needs plan_depth 1")
         self.config = config
+        # ``ii replay``: step n -> (plan depth, edge ahead) the logged plan was grown with
+        self._replay_plans = dict(replay_plans or {})
         self._replay_points = [(float(x), float(y)) for x, y in replay_points]
         self._observers = list(observers)
         known = [Measurement.from_any(r) for r in known_readings]
@@ -753,7 +768,7 @@ class Mission:
             self._issued.setdefault(node.key, node)
             out.append(node)
         self._plan_version += 1
-        self._plan = PlanTree(tuple(out), self._plan_version, self.n)
+        self._plan = PlanTree(tuple(out), self._plan_version, self.n, self._depth, self._ahead)
         return self._plan
 
     def _kept(self, model: Model, scoring: ScoringSet, choice: Decision) -> list[Skeleton]:
@@ -783,10 +798,14 @@ class Mission:
             # nodes below them are chosen again from the full posterior
             top = node.depth + self._ahead
             sub = [i for i in sub if tree.nodes[i].depth < top]
+        # a tail is chosen anew with every plan: the kept nodes end above it (a kept node
+        # that was read as a tail's head is classed by bounds of its own again)
+        sub = [i for k, i in enumerate(sub) if k == 0 or not tree.in_tail(i)]
         where = {i: j for j, i in enumerate(sub)}
         return [Skeleton(tree.nodes[i].key, tree.nodes[i].x, tree.nodes[i].y,
                          -1 if j == 0 else where[tree.nodes[i].parent],
-                         0 if j == 0 else tree.nodes[i].branch, tree.nodes[i].bounds,
+                         0 if j == 0 else tree.nodes[i].branch,
+                         None if tree.nodes[i].bounds == TAIL_BOUNDS else tree.nodes[i].bounds,
                          tree.nodes[i].known_f, info if j == 0 else tree.nodes[i].information)
                 for j, i in enumerate(sub)]
 
@@ -931,6 +950,8 @@ class Mission:
         # inquiry looks at the field's readings (nested sampling adds the patches' constant)
         fdata = data if sensed else data.field_only()
         n = self.n
+        if n in self._replay_plans:  # the settings the logged plan of this step was grown with
+            self._depth, self._ahead = self._replay_plans[n]
         other_models = self._other_models
         # ---- inference on the readings so far
         t0, c0 = time.perf_counter(), time.process_time()
@@ -1069,7 +1090,9 @@ class Mission:
                          refresh_ess=PLAN_REFRESH_ESS if self._depth <= PLAN_FULL_DEPTH
                          else 0.0, refresh_size=PLAN_REFRESH_SIZE,
                          refresh_steps=PLAN_REFRESH_STEPS,
-                         rng=step_rng(config.seed, n, PURPOSE_REFRESH))
+                         rng=step_rng(config.seed, n, PURPOSE_REFRESH),
+                         tail=config.plan_tail, tail_nodes=PLAN_TAIL_NODES,
+                         tail_candidates=_tail_candidates(choice))
             plan = self._issue(nodes)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]
@@ -1210,9 +1233,12 @@ def run_mission(
     edge_lag: int | None = None,
     edge_ahead: int | None = None,
     fast_replay: bool = False,
+    replay_plans: Mapping[int, tuple[int, int]] | None = None,
 ) -> MissionResult:
     """Run a mission: choose points, take readings from ``source``, infer, until stopped.
 
+    ``replay_plans``: step n -> (plan depth, edge ahead) of a logged mission's plans, which
+    the replay's steps grow theirs with (:class:`Mission`; ``ii replay``).
     ``fast_replay``: the prior readings' steps skip their inquiry (a pool worker's takeover:
     :class:`Mission`'s ``replay_points``, from :func:`replay_points_of` the prior readings);
     only with ``plan_depth`` 1.
@@ -1236,7 +1262,8 @@ def run_mission(
         config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     prior = [Measurement.from_any(r) for r in prior_readings]
     mission = Mission(config, observers, prior,
-                      replay_points=replay_points_of(prior) if fast_replay else ())
+                      replay_points=replay_points_of(prior) if fast_replay else (),
+                      replay_plans=replay_plans)
     if mission.plan_depth > 1 and edge_ahead is not None:
         return run_ahead(mission, source, ahead=edge_ahead)
     if mission.plan_depth > 1:
@@ -1275,7 +1302,7 @@ def run_planned(mission: Mission, source: ReadingSource | None, *,
         batch: list[tuple[int, Measurement]] = []
         while edge_lag is None or len(batch) < edge_lag:
             i = next_node(nodes, values)
-            if i is None:
+            if i is None or tree.in_tail(i):  # (an in-process edge never waits for a plan)
                 break
             batch.append(_read_node(tree, nodes, i, source, values))
         mission.tell_planned(batch, plan_version=version)
@@ -1320,7 +1347,7 @@ def run_ahead(mission: Mission, source: ReadingSource | None, *, ahead: int) -> 
         nodes = tree.protocol_nodes(str)
         while len(taken) - told <= ahead:
             i = next_node(nodes, values)
-            if i is None:
+            if i is None or tree.in_tail(i):
                 break
             if source is None:
                 raise ValueError("mission: no reading source and the prior readings ran out")

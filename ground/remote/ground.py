@@ -337,6 +337,10 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     (``MissionConfig.plan_past_stop``, as :func:`ground.mission.loop.run_mission`'s with an edge
     lag): the edge walking on never waits for the ground's confirmation of a stop.
     """
+    if config.plan_tail and edge_lag is None:
+        raise ValueError("mission: plan_tail needs an edge lag (the mission told readings as "
+                         "they come): told a walk once it leaves the plan, the ground would "
+                         "wait for the tail's readings too")
     if edge_lag is not None and not config.plan_past_stop:
         config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     # a real round trip first (the MissionStart answered by the edge's status): the depth and

@@ -21,6 +21,11 @@ meets the stopping rule, or nearly (every sd below ``stop_margin`` times its tol
 ground's full inference, which confirms stops, decides there), or when the criterion finds no
 informative point.
 
+A *tail* (:func:`tail_points`) hangs below a leaf: a chain of readings fixed in advance,
+the same whatever they read, that the edge walks only when the next plan is late (a cut of
+the link, a stalled stream) instead of waiting idle.  Its points are chosen greedily for the
+information they hold together, not each alone.
+
 Nothing here does I/O or keeps state; the mission (:mod:`ground.mission.loop`) supplies the
 criterion as a callable and assigns the nodes' keys.  Vectorized over samples and candidates.
 Lengths in cm, readings in sensor units, probabilities in [0, 1].
@@ -28,6 +33,7 @@ Lengths in cm, readings in sensor units, probabilities in [0, 1].
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -35,12 +41,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-from ground.science.inquiry import ScoringSet, posterior_stats, stop_rule
+from ground.science.inquiry import ScoringSet, posterior_stats, predicted_information, stop_rule
 from ground.science.models import Data, Model
+from protocol.messages import VALUE_RANGE
 from protocol.messages import PlanNode as ProtocolNode
 from protocol.plans import next_node
 
 PRUNE_WEIGHT = 1e-9
+TAIL_BOUNDS: tuple[float, ...] = (VALUE_RANGE[0],)
+"""The bounds of a node whose reading, whatever it is, leads to the same child (every reading
+is at least ``VALUE_RANGE[0]``: class 1, :data:`TAIL_BRANCH`): a leaf of the tree with a tail
+below it, and each node of the tail."""
+TAIL_BRANCH = 1
 """Reweighted samples below this fraction of the total are dropped before a child is chosen
 (their influence on any expectation is below that fraction)."""
 
@@ -94,22 +106,37 @@ class PlanNode:
 class PlanTree:
     """A contingent plan: ``nodes`` (parents before children, ``nodes[0]`` the root),
     ``version`` (increases with every plan of a mission, from 1) and ``n``, the readings the
-    root's posterior was conditioned on."""
+    root's posterior was conditioned on; ``plan_depth`` and ``edge_ahead``: the mission's
+    settings it was grown with (:meth:`ground.mission.loop.Mission.set_plan_depth`,
+    :meth:`~ground.mission.loop.Mission.set_edge_ahead`: ``ii replay`` grows it again so)."""
 
     nodes: tuple[PlanNode, ...]
     version: int
     n: int
+    plan_depth: int = 1
+    edge_ahead: int = 0
 
     @property
     def depth(self) -> int:
-        """Levels of the tree (1: the root alone)."""
-        return 1 + max(n.depth for n in self.nodes)
+        """Levels of the tree (1: the root alone), its tails not counted."""
+        return 1 + max(n.depth for i, n in enumerate(self.nodes) if not self.in_tail(i))
+
+    @property
+    def tail_nodes(self) -> int:
+        """Nodes in the tree's tails."""
+        return sum(1 for i in range(len(self.nodes)) if self.in_tail(i))
 
     @property
     def leaves(self) -> int:
         """Nodes without a child."""
         parents = {n.parent for n in self.nodes}
         return sum(1 for i in range(len(self.nodes)) if i not in parents)
+
+    def in_tail(self, index: int) -> bool:
+        """Whether node ``index`` is a tail node (below a node of :data:`TAIL_BOUNDS`): a
+        reading the edge takes only while it waits for the next plan."""
+        parent = self.nodes[index].parent
+        return parent >= 0 and self.nodes[parent].bounds == TAIL_BOUNDS
 
     def index_of(self, key: int) -> int | None:
         """Index of the node with ``key`` (None if the tree has none)."""
@@ -271,7 +298,8 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
          depth: int, choose: Chooser, tolerances: np.ndarray, n: int, max_measurements: int,
          stop_margin: float = 1.0, min_branch: float = 1e-3, past_stop: bool = False,
          max_nodes: int | None = None, refresh_ess: float = 0.0, refresh_size: int = 2000,
-         refresh_steps: int = 5, rng: np.random.Generator | None = None) -> list[PlanNode]:
+         refresh_steps: int = 5, rng: np.random.Generator | None = None, tail: int = 0,
+         tail_nodes: int = 0, tail_candidates: np.ndarray | None = None) -> list[PlanNode]:
     """The plan ``depth`` levels deep below ``kept[0]`` (the root: the next point to measure).
 
     ``scoring``: weighted posterior samples after ``n`` readings ``data``; ``kept``: nodes of
@@ -297,9 +325,16 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
     ``refresh_steps`` Metropolis steps (:func:`rejuvenate`, drawing from ``rng``), and its
     children are reweighted from those (0: never; the samples of a binary plan halve per level).
 
+    ``tail``: readings of a tail below each leaf (:func:`tail_points` from ``tail_candidates``
+    (k, 2) cm, on the leaf's reweighted samples), the likeliest leaves first, within
+    ``tail_nodes`` tail nodes in all; the leaf's and the tail nodes' bounds are
+    :data:`TAIL_BOUNDS` (0: no tail).
+
     Returns the nodes (new ones with ``key`` None), parents before children.  Cost: one
     ``choose`` per new node, on the samples whose reweighted weight is not negligible.
     """
+    if tail < 0 or tail_nodes < 0:
+        raise ValueError(f"plan: tail and tail_nodes must be >= 0, got {tail}, {tail_nodes}")
     if depth < 1:
         raise ValueError(f"plan: depth must be >= 1, got {depth}")
     if not kept or kept[0].parent != -1:
@@ -379,13 +414,40 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
                 continue
             add(picked, i, c, cth, cw, path, cev, reach, None, None)
 
+    def with_tails() -> list[PlanNode]:
+        """``out`` with a tail below each leaf, the likeliest first, within the budget."""
+        if tail < 1 or tail_nodes < 1 or tail_candidates is None or not len(tail_candidates):
+            return out
+        parents = {node.parent for node in out}
+        leaves = sorted((i for i in range(len(out)) if i not in parents),
+                        key=lambda i: -out[i].reach)
+        budget = tail_nodes
+        cx = np.asarray(tail_candidates, dtype=float)[:, 0]
+        cy = np.asarray(tail_candidates, dtype=float)[:, 1]
+        for i in leaves:
+            if budget < 1:
+                break
+            th, w, _, _ = state[i]
+            picks = tail_points(model, th, w, cx, cy, length=min(tail, budget))
+            if not picks:
+                continue
+            leaf = out[i] = dataclasses.replace(out[i], bounds=TAIL_BOUNDS)
+            parent = i
+            for k, (x, y, info) in enumerate(picks, 1):
+                out.append(PlanNode(key=None, x=x, y=y, parent=parent, branch=TAIL_BRANCH,
+                                    bounds=TAIL_BOUNDS, depth=leaf.depth + k, reach=leaf.reach,
+                                    mean=leaf.mean, sd=leaf.sd, information=info))
+                parent = len(out) - 1
+            budget -= len(picks)
+        return out
+
     if max_nodes is None:  # level by level: every node above the last level
         i = 0
         while i < len(out):
             if out[i].depth < depth - 1:
                 expand(i)
             i += 1
-        return out
+        return with_tails()
     # best first: the open node the walk most probably reaches (ties: the older)
     heap = [(-out[0].reach, 0)]
     while heap and len(out) < max_nodes:
@@ -395,6 +457,78 @@ def grow(model: Model, scoring: ScoringSet, data: Data, kept: Sequence[Skeleton]
         for j in range(before, len(out)):
             if out[j].depth < depth - 1:
                 heapq.heappush(heap, (-out[j].reach, j))
+    return with_tails()
+
+
+def tail_points(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndarray,
+                y: np.ndarray, *, length: int) -> list[tuple[float, float, float]]:
+    """A tail: ``length`` field points among the candidates ``(x, y)`` (m,) cm, to be read one
+    after another whatever their readings, chosen greedily for the information they hold
+    together under the weighted samples ``theta`` (n, d), ``weights`` (n,).
+
+    Each candidate's reading is classed per hypothesis by its predicted mean: against the
+    midpoint of the levels for a point sensor with known levels (then exact: the reading's
+    class is the hypothesis' colour there), else at the terciles of the predicted means.  The
+    next point maximizes ``I_j H(c_j | c_1..c_k) / H(c_j)``: its own mutual information
+    (:func:`~ground.science.inquiry.predicted_information`, nats) scaled by the part of its class
+    entropy the readings already chosen do not explain (hypotheses grouped by their classes
+    there; for binary noise-free readings the ratio times ``I_j`` is the joint-entropy gain of
+    greedy batch design).  Returns ``[(x, y, information), ...]`` (cm, cm, nats; information
+    the scaled gain when chosen), shorter when no candidate is left with a gain.  Cost:
+    one prediction of the m candidates and ``length`` weighted counts over n x m classes."""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    if length < 1 or not len(x):
+        return []
+    mu = np.asarray(model.predict(theta, x, y, None), dtype=float)  # (n, m)
+    info = np.asarray(predicted_information(model, theta, w, x, y)[1], dtype=float)
+    point = model.sensor.levels if model.sensor is not None and model.sensor.is_point_known \
+        else (model.levels if model.sensor is None else None)
+    if point is not None:
+        classes = 2
+        cls = (mu >= 0.5 * (point.d_white + point.d_black)).astype(np.int64)
+    else:  # the terciles of the predicted means under w, per candidate
+        classes = 3
+        order = np.argsort(mu, axis=0, kind="stable")
+        ws = w[order]
+        mid = np.cumsum(ws, axis=0) - 0.5 * ws
+        sorted_cls = np.minimum((mid * classes).astype(np.int64), classes - 1)
+        cls = np.empty_like(sorted_cls)
+        np.put_along_axis(cls, order, sorted_cls, axis=0)
+    n, m = cls.shape
+    wide = np.broadcast_to(w[:, None], (n, m)).ravel()
+
+    def class_entropy(group: np.ndarray, groups: int) -> np.ndarray:
+        """H(c_j | group) per candidate (nats)."""
+        flat = ((np.arange(m)[None, :] * groups + group[:, None]) * classes + cls).ravel()
+        tab = np.bincount(flat, weights=wide, minlength=m * groups * classes)
+        tab = tab.reshape(m, groups, classes)
+        pg = tab.sum(axis=2, keepdims=True)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            terms = np.where(tab > 0, tab * np.log(np.where(tab > 0, tab, 1.0) /
+                                                    np.where(pg > 0, pg, 1.0)), 0.0)
+        return -terms.sum(axis=(1, 2))
+
+    h0 = class_entropy(np.zeros(n, dtype=np.int64), 1)
+    group = np.zeros(n, dtype=np.int64)
+    groups = 1
+    out: list[tuple[float, float, float]] = []
+    taken = np.zeros(m, dtype=bool)
+    for _ in range(length):
+        h = class_entropy(group, groups)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gain = np.where(h0 > 1e-12, np.maximum(info, 0.0) * h / h0, 0.0)
+        gain[taken] = -np.inf
+        j = int(np.argmax(gain))
+        if not gain[j] > 1e-9:
+            break
+        taken[j] = True
+        out.append((float(x[j]), float(y[j]), float(gain[j])))
+        _, group = np.unique(group * classes + cls[:, j], return_inverse=True)
+        group = group.ravel().astype(np.int64)
+        groups = int(group.max()) + 1
     return out
 
 
@@ -450,6 +584,7 @@ def choose_depth(*, rtt_s: float, move_s: float, compute_s: float, max_depth: in
     return int(min(max_depth, 1 + np.ceil(wait / move_s)))
 
 
-__all__ = ["Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton", "choose_depth",
+__all__ = ["TAIL_BOUNDS", "TAIL_BRANCH", "Choice", "Chooser", "PlanNode", "PlanTree", "Skeleton",
+           "choose_depth",
            "class_probabilities", "grow", "lookahead_choice", "node_class_probabilities",
-           "predictive_bounds", "reading_classes", "rejuvenate"]
+           "predictive_bounds", "reading_classes", "rejuvenate", "tail_points"]
