@@ -251,3 +251,33 @@ def test_the_log_of_a_mission_whose_settings_changed_replays_to_the_same_mission
     assert not report.decision_divergences and not report.number_divergences, (
         report.decision_divergences[:5], report.number_divergences[:5])
     assert not report.result_divergences
+
+
+def test_a_self_calibrating_mission_s_tails_read_the_field_never_a_patch() -> None:
+    """Under ``--calibrate`` the step's candidates include the calibration patches; a tail's
+    points are field points (a patch's reading is not one)."""
+    import argparse
+
+    from ground.cli.mission import add_mission_arguments, make_config, make_scene
+
+    p = argparse.ArgumentParser()
+    add_mission_arguments(p)
+    args = p.parse_args(["--scene", SCENE, "--calibrate", "--seed", "4", "--n-live", "120",
+                         "--tolerance", "0.7", "--max-measurements", "12"])
+    scene = make_scene(args)
+    cfg = dataclasses.replace(make_config(args, scene), plan_depth=2, plan_tail=4,
+                              plan_past_stop=True)
+    assert cfg.patches
+    m = Mission(cfg)
+    src = SceneSource(scene, seed=4)
+    values: dict[str, float] = {}
+    tails = 0
+    while (tree := m.plan()) is not None:
+        for i, node in enumerate(tree.nodes):
+            if tree.in_tail(i):
+                tails += 1
+                assert node.known_f is None and m._model.field.contains(node.x, node.y)
+        nodes = tree.protocol_nodes(str)
+        i = next_node(nodes, values)
+        m.tell_planned([_read_node(tree, nodes, i, src, values)])
+    assert tails > 0

@@ -368,13 +368,16 @@ def _scoring_set(model: Model, data: Data, res: Any, hypotheses: np.ndarray,
                       "pooled")
 
 
-def _tail_candidates(choice: Decision) -> np.ndarray:
+def _tail_candidates(model: Model, choice: Decision) -> np.ndarray:
     """The field candidates of a step's choice a plan's tails choose among (k, 2) cm: the
-    ``PLAN_TAIL_CANDIDATES`` most informative (the tails stay where readings inform)."""
-    info = np.asarray(choice.information, dtype=float)
-    order = np.argsort(-info, kind="stable")[:PLAN_TAIL_CANDIDATES]
-    return np.column_stack([np.asarray(choice.x, dtype=float)[order],
-                            np.asarray(choice.y, dtype=float)[order]])
+    ``PLAN_TAIL_CANDIDATES`` most informative (the tails stay where readings inform), on the
+    field only (a calibration patch's reading is not a field reading)."""
+    x = np.asarray(choice.x, dtype=float)
+    y = np.asarray(choice.y, dtype=float)
+    on = np.flatnonzero(model.field.contains(x, y))
+    info = np.asarray(choice.information, dtype=float)[on]
+    order = on[np.argsort(-info, kind="stable")[:PLAN_TAIL_CANDIDATES]]
+    return np.column_stack([x[order], y[order]])
 
 
 def _assess(model: Model, res: Any, config: MissionConfig, n: int
@@ -1092,7 +1095,7 @@ class Mission:
                          refresh_steps=PLAN_REFRESH_STEPS,
                          rng=step_rng(config.seed, n, PURPOSE_REFRESH),
                          tail=config.plan_tail, tail_nodes=PLAN_TAIL_NODES,
-                         tail_candidates=_tail_candidates(choice))
+                         tail_candidates=_tail_candidates(model, choice))
             plan = self._issue(nodes)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]
