@@ -160,6 +160,7 @@ class Row:
     loopback_wall_s: float = float("nan")
     ratio_to_loopback: float = float("nan")
     seed: int = 1
+    plan_tail: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -399,7 +400,8 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                latency_median_s=float(statistics.median(lat)) if lat else 0.0,
                latency_max_s=float(max(lat)) if lat else 0.0,
                delivery_median_s=float(statistics.median(deliv)) if deliv else 0.0,
-               delivery_max_s=float(max(deliv)) if deliv else 0.0)
+               delivery_max_s=float(max(deliv)) if deliv else 0.0,
+               plan_tail=0 if depth == 1 else config.plan_tail)
 
 
 def format_rows(rows: list[Row]) -> str:
@@ -536,7 +538,8 @@ def _print_seed(config: LinkBenchConfig, rows: list[Row]) -> None:
           f"{'' if config.edge_heartbeat_s is None else ', edge status every '}"
           f"{'' if config.edge_heartbeat_s is None else f'{config.edge_heartbeat_s:g} s'}"
           f", edge lag "
-          f"{config.edge_lag}; to loop = wall / the loopback D = 1 "
+          f"{config.edge_lag}{f', plan tail {config.plan_tail}' if config.plan_tail else ''}"
+          f"; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")
     print(format_rows(rows))
