@@ -20,7 +20,7 @@ from ground.mission.loop import Mission, _read_node, run_mission
 from ground.mission.sources import SceneSource
 from ground.records import PLAN_MAX_TAIL
 from ground.science.inquiry import ScoringSet, predicted_information
-from ground.science.models import make_model
+from ground.science.models import Data, make_model
 from ground.science.plan import TAIL_BOUNDS, TAIL_BRANCH, Choice, Skeleton, grow, tail_points
 from protocol.messages import VALUE_RANGE, Plan
 from protocol.plans import next_node
@@ -105,9 +105,7 @@ def _grown(tail: int, tail_nodes: int, depth: int = 3) -> list:
         i = next(calls) % len(cand)
         return Choice(float(cand[i, 0]), float(cand[i, 1]), None, 0.5)
 
-    from ground.science.models import Data
-
-    data = Data(np.empty(0), np.empty(0), np.empty(0))
+    data = Data.empty()
     root = Skeleton(None, 10.0, 15.0, -1, 0, None)
     return grow(model, ScoringSet(theta, w, "test"), data, [root], depth=depth, choose=choose,
                 tolerances=np.full(3, 0.01), n=0, max_measurements=100, past_stop=True,

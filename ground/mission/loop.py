@@ -1095,7 +1095,8 @@ class Mission:
                          refresh_steps=PLAN_REFRESH_STEPS,
                          rng=step_rng(config.seed, n, PURPOSE_REFRESH),
                          tail=config.plan_tail, tail_nodes=PLAN_TAIL_NODES,
-                         tail_candidates=_tail_candidates(model, choice))
+                         tail_candidates=_tail_candidates(model, choice)
+                         if config.plan_tail else None)
             plan = self._issue(nodes)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]

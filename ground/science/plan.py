@@ -43,18 +43,20 @@ from scipy.special import ndtr
 
 from ground.science.inquiry import ScoringSet, posterior_stats, predicted_information, stop_rule
 from ground.science.models import Data, Model
+from ground.science.sensor import Levels
 from protocol.messages import VALUE_RANGE
 from protocol.messages import PlanNode as ProtocolNode
 from protocol.plans import next_node
 
 PRUNE_WEIGHT = 1e-9
+"""Reweighted samples below this fraction of the total are dropped before a child is chosen
+(their influence on any expectation is below that fraction)."""
 TAIL_BOUNDS: tuple[float, ...] = (VALUE_RANGE[0],)
 """The bounds of a node whose reading, whatever it is, leads to the same child (every reading
 is at least ``VALUE_RANGE[0]``: class 1, :data:`TAIL_BRANCH`): a leaf of the tree with a tail
 below it, and each node of the tail."""
 TAIL_BRANCH = 1
-"""Reweighted samples below this fraction of the total are dropped before a child is chosen
-(their influence on any expectation is below that fraction)."""
+"""The class every reading of a :data:`TAIL_BOUNDS` node falls in: its child's ``branch``."""
 
 
 @dataclass(frozen=True)
@@ -214,6 +216,14 @@ def predictive_bounds(mu: np.ndarray, sigma: np.ndarray | float, weights: np.nda
     return tuple(float(v) for v in np.maximum.accumulate(out))
 
 
+def _known_levels(model: Model) -> Levels | None:
+    """The levels of a point sensor whose levels and noise are known (its reading's class is
+    the hypothesis' colour there), else None (a footprint, inferred levels or noise)."""
+    if model.sensor is None:
+        return model.levels
+    return model.sensor.levels if model.sensor.is_point_known else None
+
+
 def reading_classes(model: Model, theta: np.ndarray, weights: np.ndarray, x: float, y: float,
                     known_f: float | None = None) -> tuple[tuple[float, ...], np.ndarray]:
     """The class bounds of a reading at (x, y) cm and ``P(class | theta_i)`` (n, C).
@@ -225,8 +235,7 @@ def reading_classes(model: Model, theta: np.ndarray, weights: np.ndarray, x: flo
     kf = None if known_f is None else np.array([float(known_f)])
     mu = model.predict(theta, np.array([x]), np.array([y]), kf)[:, 0]
     sigma = model.sensor_values(theta)[2]
-    point = model.sensor.levels if model.sensor is not None and model.sensor.is_point_known \
-        else (model.levels if model.sensor is None else None)
+    point = _known_levels(model)
     if point is not None:
         bounds: tuple[float, ...] = (0.5 * (point.d_white + point.d_black),)
     else:
@@ -484,8 +493,7 @@ def tail_points(model: Model, theta: np.ndarray, weights: np.ndarray, x: np.ndar
         return []
     mu = np.asarray(model.predict(theta, x, y, None), dtype=float)  # (n, m)
     info = np.asarray(predicted_information(model, theta, w, x, y)[1], dtype=float)
-    point = model.sensor.levels if model.sensor is not None and model.sensor.is_point_known \
-        else (model.levels if model.sensor is None else None)
+    point = _known_levels(model)
     if point is not None:
         classes = 2
         cls = (mu >= 0.5 * (point.d_white + point.d_black)).astype(np.int64)
