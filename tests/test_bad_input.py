@@ -94,6 +94,11 @@ CASES: list[tuple[list[str], str, int]] = [
     (["mission", "--plan-depth", "4", "--plan-tail", "8"],
      r"ii mission: --plan-tail: the ground ii mission starts is told a plan's walk once it "
      r"leaves the plan", 2),
+    (["bench", "bound", "--family", "prior"],
+     r"ii bench bound: --family must be one of footprint, calibrate \(a sensor with a "
+     r"footprint\), got 'prior'$", 2),
+    (["bench", "bound", "--grid", "0"], r"ii bench bound: --grid must be 0\.05 to 2 cm, got 0\.0$",
+     2),
     (["bench", "link", "--plan-tail", "-1"],
      r"ii bench link: --plan-tail: must be within \[0, 32\] readings, got -1$", 2),
     (["ground", "--pool", "--stall", "0"], r"ii ground --pool: --stall must be > 0 s, got 0$",

@@ -16,7 +16,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ground import records as R
-from ground.bench import fleet, inference, link, measurements, models, plan
+from ground.bench import bound, fleet, inference, link, measurements, models, plan
+from ground.bench.bound import BOUND_FAMILIES, BoundBenchConfig
 from ground.bench.inference import InferenceBenchConfig
 from ground.bench.link import PROFILES, TRANSPORTS, LinkBenchConfig
 from ground.bench.measurements import FAMILIES, STRATEGIES, MeasurementsBenchConfig
@@ -409,6 +410,38 @@ def run_plan(args: argparse.Namespace) -> int:
     return plan.run(config)
 
 
+# --------------------------------------------------------------------------- bound
+
+
+def add_bound_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``ii bench bound``."""
+    p.add_argument("--family", default="calibrate",
+                   help=f"sensor family of the scenes: {', '.join(BOUND_FAMILIES)} (default "
+                        "calibrate: the sensor known against inferred; footprint: its width "
+                        "known against inferred)")
+    p.add_argument("--scenes", type=int, default=12, help="scenes (default 12)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the scenes (default 0)")
+    p.add_argument("--model", default="circle", help="circle (default) or square")
+    p.add_argument("--tolerance", type=float, default=R.TOLERANCE_CM, metavar="CM",
+                   help=f"posterior sd tolerance, cm (default {R.TOLERANCE_CM:g})")
+    p.add_argument("--grid", type=float, default=0.25, metavar="CM",
+                   help="the candidates' grid cell, cm (default 0.25)")
+    p.add_argument("--json", metavar="PATH", default=None, help="also write the per-scene rows")
+
+
+def run_bound(args: argparse.Namespace) -> int:
+    """``ii bench bound`` (exit code 2 on bad options)."""
+    try:
+        config = BoundBenchConfig(family=args.family, scenes=args.scenes, seed=args.seed,
+                                  model=args.model, tolerance_cm=args.tolerance,
+                                  grid_cm=args.grid,
+                                  json_path=None if args.json is None else Path(args.json))
+    except ValueError as exc:
+        print(f"ii bench bound: {exc}", file=sys.stderr)
+        return 2
+    return bound.run(config)
+
+
 # --------------------------------------------------------------------------- ii bench
 
 # name -> (add its options, run it, help)
@@ -428,6 +461,11 @@ BENCHES: dict[str, tuple[Callable[[argparse.ArgumentParser], None],
         add_models_arguments, run_models,
         "--model auto against the true model on circle and square scenes from the priors: "
         "how often auto names the true shape and its extra readings",
+    ),
+    "bound": (
+        add_bound_arguments, run_bound,
+        "readings the locally optimal design needs (Cramer-Rao, a certified lower bound) on "
+        "the sensor families' scenes, the sensor known against inferred (issue 12)",
     ),
     "plan": (
         add_plan_arguments, run_plan,
