@@ -99,6 +99,9 @@ CASES: list[tuple[list[str], str, int]] = [
      r"footprint\), got 'prior'$", 2),
     (["bench", "bound", "--grid", "0"], r"ii bench bound: --grid must be 0\.05 to 2 cm, got 0\.0$",
      2),
+    (["bench", "link", "--congestion", "nosuch"],
+     r"ii bench link: --congestion: 'nosuch' is not auto, host or a TCP congestion control "
+     r"this kernel has \(", 2),
     (["bench", "link", "--plan-tail", "-1"],
      r"ii bench link: --plan-tail: must be within \[0, 32\] readings, got -1$", 2),
     (["ground", "--pool", "--stall", "0"], r"ii ground --pool: --stall must be > 0 s, got 0$",

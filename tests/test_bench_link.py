@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from runtimeutil import PYTHON, env
 
-from ground.bench.link import Row, pool_rows
+from ground.bench.link import LONG_LINK_CONGESTION, Row, pool_rows, profile_congestion
 from ground.cli.bench import _seeds
 
 
@@ -41,6 +41,15 @@ def test_pooled_link_ratios_are_the_walls_over_their_baselines_per_profile_and_d
     assert cut.pooled_ratio == pytest.approx(41 / 24)
     with pytest.raises(ValueError, match="outage-10s .seed 4. has no loopback baseline"):
         pool_rows([_row("outage-10s", "auto", 4, 20.0, float("nan"))])
+
+
+def test_auto_congestion_is_the_long_link_advice_on_the_5_s_link_only() -> None:
+    assert profile_congestion("delay-5s", "auto") == LONG_LINK_CONGESTION == "cubic"
+    for name in ("delay-250ms", "delay-1s-loss-10pc", "outage-10s", "outage-60s", "loopback"):
+        assert profile_congestion(name, "auto") is None, name
+    assert profile_congestion("delay-5s", "host") is None
+    assert profile_congestion("delay-250ms", "reno") == "reno"
+    assert profile_congestion("loopback", "reno") is None  # no link, no route to give it
 
 
 def test_the_seeds_option_takes_lists_and_inclusive_ranges() -> None:

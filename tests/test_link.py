@@ -74,6 +74,7 @@ def test_profile_round_trips_and_rejects_unknown_fields() -> None:
         ({"mtu": 100}, "mtu"),
         ({"profile": LinkProfile(), "delay_s": 1.0}, "not both"),
         ({"reverse": 0.5}, "reverse"),
+        ({"congestion": "nosuch"}, "congestion: 'nosuch' is not a TCP congestion control"),
     ],
 )
 def test_emulator_rejects_bad_arguments(kwargs: dict, match: str) -> None:
@@ -343,6 +344,44 @@ def test_zenoh_reliable_pub_sub_in_order_under_delay_and_loss() -> None:
     assert got == list(range(n)), f"{len(got)} samples, in order: {got == sorted(got)}; {missing}"
     for d, s in stats.items():
         assert s.lost > 0, f"{d}: the loss really hit the session"
+
+
+TCP_PAIR = """
+import socket, sys, time
+if sys.argv[1] == "serve":
+    s = socket.create_server((sys.argv[2], 47100))
+    print("listening", flush=True)
+    c, _ = s.accept()
+else:
+    c = socket.create_connection((sys.argv[2], 47100))
+print("connected", flush=True)
+time.sleep(30)
+"""
+
+
+def _tcp_algorithms(link: LinkEmulator, host: str) -> list[str]:
+    """The congestion control of each established TCP connection in ``host``'s namespace."""
+    out = link.run(host, ["ss", "-tin", "state", "established"], capture_output=True,
+                   text=True, check=True).stdout
+    return re.findall(r"^\s+(?:ts |sack |ecn |ecnseen |fastopen )*([a-z]+) wscale", out, re.M)
+
+
+@pytest.mark.link
+def test_congestion_sets_the_tcp_algorithm_of_every_connection_across_the_link() -> None:
+    default = open("/proc/sys/net/ipv4/tcp_congestion_control").read().strip()
+    other = "reno" if default != "reno" else "cubic"
+    for congestion, expect in ((other, other), (None, default)):
+        with emulated_link(delay_s=0.01, congestion=congestion, static_neighbors=True) as link:
+            server = HostProcess(link, "ground", python_argv(TCP_PAIR, "serve",
+                                                             link.addr("ground")))
+            server.wait_for("listening", timeout_s=10)
+            client = HostProcess(link, "edge", python_argv(TCP_PAIR, "connect",
+                                                           link.addr("ground")))
+            client.wait_for("connected", timeout_s=10)
+            server.wait_for("connected", timeout_s=10)
+            # both ends: the connecting socket and the one the listener accepted
+            assert _tcp_algorithms(link, "edge") == [expect]
+            assert _tcp_algorithms(link, "ground") == [expect]
 
 
 @pytest.mark.link

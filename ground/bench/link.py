@@ -30,6 +30,13 @@ same bench, as the baseline.  Printed per run:
 sessions (N TCP connections across the emulated link, every message sent on each); the
 ground's copies are counted in ``dups``.
 
+``congestion`` (``--congestion auto|host|NAME``): the TCP congestion control of both emulated
+hosts' route over the link (``ip route ... congctl``).  ``auto``, the default, is deploy/README's
+advice: ``cubic`` on a link of 2 s or more one way (``delay-5s``), the host's default elsewhere.
+BBR, this machine's default, enters PROBE_RTT (4 packets in flight for a round trip) whenever its
+10 s minimum-RTT window expires: at 5 s one way that is half the time, and the edge's readings
+queued behind it (``delivery`` median 6.4-8.3 s instead of 5.0).  Rows carry the one in force.
+
 ``seeds`` (``--seeds 1,2,3``): the bench runs once per seed (its own loopback baseline each),
 then prints per profile and depth the ratios of every seed, their median and the pooled ratio
 (the sum of the walls over the sum of their baselines, :func:`pool_rows`): one seed's ratio
@@ -72,6 +79,29 @@ PROFILES: dict[str, dict[str, Any]] = {
 """Profile name -> LinkEmulator keyword arguments (None: no link) and an optional outage (s)
 started when half of the readings are in."""
 
+LONG_LINK_DELAY_S = 2.0
+"""One-way delay (s) from which ``--congestion auto`` gives the link's route
+:data:`LONG_LINK_CONGESTION` (deploy/README's advice): a round trip of 4 s or more holds more
+than BBR's 4-packet PROBE_RTT window of readings at the arm's one per second."""
+LONG_LINK_CONGESTION = "cubic"
+"""The TCP congestion control advised for a link of :data:`LONG_LINK_DELAY_S` or more."""
+CONGESTION_CHOICES = ("auto", "host")
+"""``--congestion`` besides a kernel's algorithm names: ``auto`` (:data:`LONG_LINK_CONGESTION`
+on links of :data:`LONG_LINK_DELAY_S` one way or more, the host's default elsewhere) and
+``host`` (the host's default everywhere)."""
+
+
+def profile_congestion(profile: str, congestion: str) -> str | None:
+    """The TCP congestion control ``--congestion congestion`` gives ``profile``'s link route
+    (None: the host's default; always None for ``loopback``, which has no link)."""
+    link_kw = PROFILES[profile]["link"]
+    if link_kw is None or congestion == "host":
+        return None
+    if congestion == "auto":
+        long = float(link_kw.get("delay_s", 0.0)) >= LONG_LINK_DELAY_S
+        return LONG_LINK_CONGESTION if long else None
+    return congestion
+
 
 @dataclass(frozen=True)
 class LinkBenchConfig:
@@ -105,6 +135,8 @@ class LinkBenchConfig:
         the end (:func:`pool_rows`); empty: ``seed`` alone.
     plan_tail: readings of the tail below each plan leaf in the D > 1 runs (``ii ground
         --plan-tail``; 0: none).
+    congestion: TCP congestion control of the emulated hosts' link route
+        (:func:`profile_congestion`: ``auto``, ``host`` or an algorithm of this kernel).
     """
 
     profiles: tuple[str, ...] = tuple(PROFILES)
@@ -126,6 +158,7 @@ class LinkBenchConfig:
     edge_sporadic: bool = False
     seeds: tuple[int, ...] = ()
     plan_tail: int = 0
+    congestion: str = "auto"
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -161,6 +194,7 @@ class Row:
     ratio_to_loopback: float = float("nan")
     seed: int = 1
     plan_tail: int = 0
+    congestion: str = "host"
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -315,7 +349,9 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
         else:
             from sim.link.emulator import LinkEmulator
 
-            link = LinkEmulator(static_neighbors=True, seed=config.seed, **link_kw).start()
+            link = LinkEmulator(static_neighbors=True, seed=config.seed,
+                                congestion=profile_congestion(name, config.congestion),
+                                **link_kw).start()
             if config.tcp_thin:
                 for h in ("ground", "edge"):
                     link.run(h, ["sysctl", "-qw", "net.ipv4.tcp_thin_linear_timeouts=1"],
@@ -401,7 +437,8 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                latency_max_s=float(max(lat)) if lat else 0.0,
                delivery_median_s=float(statistics.median(deliv)) if deliv else 0.0,
                delivery_max_s=float(max(deliv)) if deliv else 0.0,
-               plan_tail=0 if depth == 1 else config.plan_tail)
+               plan_tail=0 if depth == 1 else config.plan_tail,
+               congestion=profile_congestion(name, config.congestion) or "host")
 
 
 def format_rows(rows: list[Row]) -> str:
@@ -442,6 +479,14 @@ def run(config: LinkBenchConfig) -> int:
         print(f"ii bench link: --plan-tail: must be within [0, {PLAN_MAX_TAIL}] readings, got "
               f"{config.plan_tail!r}", file=sys.stderr)
         return 2
+    if config.congestion not in CONGESTION_CHOICES:
+        from sim.link.emulator import available_congestion
+
+        if config.congestion not in available_congestion():
+            print(f"ii bench link: --congestion: {config.congestion!r} is not auto, host or a "
+                  f"TCP congestion control this kernel has "
+                  f"({', '.join(available_congestion()) or 'none listed'})", file=sys.stderr)
+            return 2
     seeds = tuple(config.seeds) or (config.seed,)
     bad = [v for v in seeds if isinstance(v, bool) or not isinstance(v, int)]
     if bad or len(set(seeds)) != len(seeds):
@@ -533,6 +578,7 @@ def _print_seed(config: LinkBenchConfig, rows: list[Row]) -> None:
     print(f"mission: scene {config.scene}, seed {config.seed}, tolerance {config.tolerance_cm} "
           f"cm, n_live {config.n_live}, arm time scale {config.time_scale:g}, transport "
           f"{config.transport}{' (thin-stream timeouts)' if config.tcp_thin else ''}"
+          f", TCP congestion {config.congestion}"
           f"{f', edge sessions {config.edge_sessions}' if config.edge_sessions > 1 else ''}"
           f"{', sporadic heartbeat' if config.edge_sporadic else ''}"
           f"{'' if config.edge_heartbeat_s is None else ', edge status every '}"

@@ -199,6 +199,11 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
                    help="set net.ipv4.tcp_thin_linear_timeouts=1 on both emulated hosts (TCP's "
                         "retransmission timeout does not back off for a stream with few packets "
                         "in flight)")
+    p.add_argument("--congestion", default="auto", metavar="auto|host|NAME",
+                   help="TCP congestion control of both emulated hosts' route over the link: "
+                        "auto (default: cubic at 2 s one way or more, as deploy/README advises, "
+                        "the host's default elsewhere), host, or an algorithm of this kernel "
+                        "(cubic, bbr, reno, ...)")
     p.add_argument("--edge-sessions", type=int, default=1, metavar="N",
                    help="the edge serves on N redundant Zenoh sessions (ii edge --sessions N, "
                         "ii ground --edge-sessions N: N TCP connections across the link) in the "
@@ -278,7 +283,8 @@ def run_link(args: argparse.Namespace) -> int:
         plan_depth=depth, edge_lag=lag,
         time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1,
         tcp_thin=args.tcp_thin, edge_sessions=args.edge_sessions,
-        edge_sporadic=args.edge_sporadic, plan_tail=args.plan_tail))
+        edge_sporadic=args.edge_sporadic, plan_tail=args.plan_tail,
+        congestion=args.congestion))
 
 
 # --------------------------------------------------------------------------- models

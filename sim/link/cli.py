@@ -131,6 +131,9 @@ def _add_net_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mtu", type=int, default=1500, help="MTU, bytes")
     p.add_argument("--static-neighbors", action="store_true",
                    help="permanent ARP entries (no ARP across the link)")
+    p.add_argument("--congestion", default=None, metavar="NAME",
+                   help="TCP congestion control of both hosts' route over the link (ip route "
+                        "... congctl NAME, e.g. cubic; default: the kernel's)")
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -221,6 +224,7 @@ def _link_kwargs(a: argparse.Namespace) -> dict[str, Any]:
     return {
         "profile": fwd, "reverse": rev, "hosts": [h.strip() for h in a.hosts.split(",")],
         "subnet": a.subnet, "mtu": a.mtu, "seed": a.seed, "static_neighbors": a.static_neighbors,
+        "congestion": a.congestion,
     }  # fmt: skip
 
 

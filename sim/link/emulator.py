@@ -309,6 +309,16 @@ class _Direction:
         }
 
 
+def available_congestion() -> tuple[str, ...]:
+    """The TCP congestion controls this kernel has (``net.ipv4.tcp_available_congestion_control``;
+    empty where it cannot be read)."""
+    try:
+        text = Path("/proc/sys/net/ipv4/tcp_available_congestion_control").read_text()
+    except OSError:
+        return ()
+    return tuple(text.split())
+
+
 def _open_packet_socket(ifname: str) -> socket.socket:
     """Raw socket that receives every frame arriving on ``ifname`` and sends frames out of it."""
     s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, 0)  # receives nothing until bound
@@ -674,6 +684,13 @@ class LinkEmulator:
         like everything else otherwise).
     detached: the link outlives this process (used by ``ii link up``); otherwise the forwarder
         tears the link down by itself if this process dies without closing it.
+    congestion: TCP congestion control of the hosts' route over the link (``ip route ...
+        congctl NAME``, one of :func:`available_congestion`), which every TCP connection across
+        the link then uses; None: the kernel's default.  A long round trip needs it: BBR (some
+        machines' default) enters PROBE_RTT, a congestion window of 4 packets for a round
+        trip, whenever its 10 s minimum-RTT window expires, so at 5 s one way it holds 4
+        packets half the time and a stream of more than 4 small messages per round trip queues
+        (README, "Link emulation").
     """
 
     def __init__(
@@ -688,6 +705,7 @@ class LinkEmulator:
         name: str | None = None,
         static_neighbors: bool = False,
         detached: bool = False,
+        congestion: str | None = None,
         python: str = sys.executable,
         startup_timeout_s: float = 10.0,
         **profile_fields: Any,
@@ -719,6 +737,9 @@ class LinkEmulator:
             )
         if not isinstance(mtu, int) or not 576 <= mtu <= 9000:
             raise ValueError(f"mtu must be an integer in [576, 9000] bytes, got {mtu!r}")
+        if congestion is not None and congestion not in available_congestion():
+            raise ValueError(f"congestion: {congestion!r} is not a TCP congestion control this "
+                             f"kernel has ({', '.join(available_congestion()) or 'none listed'})")
         if name is None:
             name = secrets.token_hex(4)
         if not _NAME_RE.match(name):
@@ -732,6 +753,7 @@ class LinkEmulator:
         self.seed = int(seed)
         self.static_neighbors = static_neighbors
         self.detached = detached
+        self.congestion = congestion
         self.python = python
         self.startup_timeout_s = startup_timeout_s
         self.state_dir = instance_dir(name)
@@ -865,6 +887,12 @@ class LinkEmulator:
                 netns.ip(
                     "-n", self.netns(h), "neigh", "replace", self.addresses[p],
                     "lladdr", macs[p], "dev", HOST_IFACE, "nud", "permanent",
+                )  # fmt: skip
+            if self.congestion is not None:  # the link's own route, as the kernel made it
+                netns.ip(
+                    "-n", self.netns(h), "route", "change", str(self.network), "dev", HOST_IFACE,
+                    "proto", "kernel", "scope", "link", "src", self.addresses[h],
+                    "congctl", self.congestion,
                 )  # fmt: skip
         self._macs = macs
 
