@@ -65,7 +65,7 @@ BOUND_FAMILIES = ("footprint", "calibrate")
 one)."""
 BOUND_SENSORS = ("known", "inferred", "levels", "calibrate")
 """What the design's model is told of the sensor: everything (``known``), all but the
-footprint's width (``inferred``), the footprint only (``levels``: d_white, d_black and sigma
+footprint's width (``inferred``), only the footprint (``levels``: d_white, d_black and sigma
 inferred), nothing (``calibrate``); each inferred parameter with the mission's default prior."""
 GRADIENT_STEP = 1e-3
 """Central-difference step of the gradients, as a fraction of each parameter's prior width."""
