@@ -43,17 +43,17 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ground.bench.measurements import FamilyScene, family_scene, scene_seed
-from ground.records import PATCHES, PSF_FWHM_PRIOR, TOLERANCE_CM
+from ground.bench.measurements import FamilyScene, belief_sensor, family_scene, scene_seed
+from ground.records import PATCHES, TOLERANCE_CM
 from ground.science.inquiry import parameter_tolerances
 from ground.science.models import Field, Model, make_model
-from ground.science.sensor import Inferred, Known, Levels, Patch, SensorModel
+from ground.science.sensor import Patch
 
 __all__ = [
     "BOUND_FAMILIES", "BOUND_SENSORS", "BoundBenchConfig", "DesignBound", "design_bound",
@@ -157,17 +157,6 @@ def mean_gradients(model: Model, theta: np.ndarray, x: np.ndarray, y: np.ndarray
     return grads.T, names
 
 
-def _sensor(which: str, t: dict[str, float]) -> SensorModel:
-    levels = Levels(t["d_white"], t["d_black"], t["sigma"])
-    if which == "known":
-        return SensorModel.from_levels(levels, psf_fwhm=t["psf_fwhm"])
-    if which == "inferred":
-        return replace(SensorModel.from_levels(levels), psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
-    if which == "levels":
-        return replace(SensorModel.calibrating(), psf_fwhm=Known(t["psf_fwhm"]))
-    return SensorModel.calibrating()
-
-
 def candidates(field: Field, grid_cm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``x``, ``y`` (cm) and ``known_f`` of the bound's candidates: the centres of the field's
     ``grid_cm`` cells (``known_f`` nan), then the calibration patches (1 white, 0 black)."""
@@ -191,14 +180,16 @@ def scene_bounds(fs: FamilyScene, *, sensors: tuple[str, ...] = BOUND_SENSORS,
     if not t["psf_fwhm"] > 0:
         raise ValueError("bench bound: the scene's sensor is a point (psf_fwhm 0): its reading "
                          "is a step of the shape and has no Fisher information")
+    unknown = [w for w in sensors if w not in BOUND_SENSORS]
+    if unknown:
+        raise ValueError(f"bench bound: unknown sensor belief {unknown[0]!r}; "
+                         f"one of {', '.join(BOUND_SENSORS)}")
+    cx, cy, ckf = candidates(Field(), grid_cm)  # the models' field (make_model's default)
     out = {}
     for which in sensors:
-        if which not in BOUND_SENSORS:
-            raise ValueError(f"bench bound: unknown sensor belief {which!r}; "
-                             f"one of {', '.join(BOUND_SENSORS)}")
-        m = make_model(model, sensor=_sensor(which, t))
+        m = make_model(model, sensor=belief_sensor(which, t))
         theta = np.array([t[n] for n in m.names])
-        x, y, kf = candidates(m.field, grid_cm)
+        x, y, kf = cx, cy, ckf
         if which == "known":  # no inferred level: the patches tell nothing (and cost nothing)
             x, y, kf = x[np.isnan(kf)], y[np.isnan(kf)], None
         g, names = mean_gradients(m, theta, x, y, kf)

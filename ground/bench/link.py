@@ -335,6 +335,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
     sessions = config.edge_sessions if sessions is None else int(sessions)
     prof = PROFILES[name]
     link_kw = prof["link"]
+    congestion = profile_congestion(name, config.congestion)
     run_dir.mkdir(parents=True, exist_ok=True)
     py = sys.executable
     link = None
@@ -349,8 +350,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
         else:
             from sim.link.emulator import LinkEmulator
 
-            link = LinkEmulator(static_neighbors=True, seed=config.seed,
-                                congestion=profile_congestion(name, config.congestion),
+            link = LinkEmulator(static_neighbors=True, seed=config.seed, congestion=congestion,
                                 **link_kw).start()
             if config.tcp_thin:
                 for h in ("ground", "edge"):
@@ -438,7 +438,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                delivery_median_s=float(statistics.median(deliv)) if deliv else 0.0,
                delivery_max_s=float(max(deliv)) if deliv else 0.0,
                plan_tail=0 if depth == 1 else config.plan_tail,
-               congestion=profile_congestion(name, config.congestion) or "host")
+               congestion=congestion or "host")
 
 
 def format_rows(rows: list[Row]) -> str:

@@ -106,7 +106,7 @@ from ground.records import D_BLACK, D_WHITE, PATCHES, PSF_FWHM_PRIOR, SIGMA
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.science.models import Data, Field, Levels, make_model
-from ground.science.sensor import Inferred, Patch, SensorModel
+from ground.science.sensor import Inferred, Known, Patch, SensorModel
 from ground.views.console import Progress
 
 ADAPTIVE: dict[str, InquiryConfig] = {
@@ -478,6 +478,25 @@ def paper_scene(fs: FamilyScene) -> FamilyScene:
     return FamilyScene(scene, t)
 
 
+def belief_sensor(belief: str, truth: dict[str, float]) -> SensorModel:
+    """What a ground believes of a family scene's sensor (``truth``: the scene's true
+    ``d_white``, ``d_black``, ``sigma``, ``psf_fwhm``): ``known``, the truth; ``inferred``, the
+    truth but the footprint's width, inferred over :data:`~ground.records.PSF_FWHM_PRIOR`;
+    ``levels``, the footprint known, the levels and noise inferred; ``calibrate``, everything
+    inferred (:meth:`~ground.science.sensor.SensorModel.calibrating`'s default priors)."""
+    levels = Levels(truth["d_white"], truth["d_black"], truth["sigma"])
+    if belief == "known":
+        return SensorModel.from_levels(levels, psf_fwhm=truth["psf_fwhm"])
+    if belief == "inferred":
+        return dataclasses.replace(SensorModel.from_levels(levels),
+                                   psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
+    if belief == "levels":
+        return dataclasses.replace(SensorModel.calibrating(), psf_fwhm=Known(truth["psf_fwhm"]))
+    if belief == "calibrate":
+        return SensorModel.calibrating()
+    raise ValueError(f"bench: unknown sensor belief {belief!r}")
+
+
 def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
                   config: MeasurementsBenchConfig) -> MissionConfig:
     """The mission a ``ground`` of ``family`` runs on scene ``fs``: what it believes about its
@@ -488,13 +507,10 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     prior: dict[str, tuple[float, float]] = {}
     if ground in ("point", "paper"):
         sensor = SensorModel.from_levels(Levels())
-    elif ground == "known":
-        sensor = SensorModel.from_levels(truth_levels, psf_fwhm=t["psf_fwhm"])
-    elif ground == "inferred":
-        sensor = dataclasses.replace(SensorModel.from_levels(truth_levels),
-                                     psf_fwhm=Inferred(*PSF_FWHM_PRIOR))
+    elif ground in ("known", "inferred"):
+        sensor = belief_sensor(ground, t)
     elif ground.startswith("calibrate"):
-        sensor = SensorModel.calibrating()
+        sensor = belief_sensor("calibrate", t)
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
     else:
