@@ -58,6 +58,12 @@ SIGMA_PRIOR = (0.01, 0.3)
 """Uniform prior range of an inferred noise sd (sensor units)."""
 PSF_FWHM_PRIOR = (0.0, 3.5)
 """Uniform prior range of an inferred footprint FWHM, cm (0: a point)."""
+SENSOR_CARRY_SD = 2.0
+"""Half-width, in posterior sds, of the prior range a carried calibration gives each sensor
+parameter an earlier mission inferred (``--sensor-from``: mean +- 2 sd, within the broad default
+range): a uniform range whose sd is 2 / sqrt(3) = 1.15 times the earlier posterior's, so little
+of what the earlier mission learned is lost (measured against 3 and 4 sd: README); a sensor
+that left it since is caught by the model check's calibration bounds."""
 PATCHES = ((5.0, -10.0, "white"), (15.0, -10.0, "black"))
 """Calibration reference patches of the simulated workspace: (x cm, y cm, colour), the centres of
 cards of radius 5 cm whose edge is 5 cm below the field's lower edge (so a footprint read at a

@@ -70,6 +70,11 @@ sigma 0.1, no footprint) runs beside the others:
   levels, noise and footprint marginalized (``InquiryConfig(information_target="edge")``);
   ``calibrate-first2``: ``calibrate`` reading each patch twice, in turn, before the field
   (``calibrate_rounds=2``), and ``calibrate-edge2``: the same with the ``edge`` target;
+  ``carried``: a ground that calibrated on an earlier mission of the same sensor
+  (:func:`earlier_scene`: another circle, the same true sensor; a ``calibrate`` mission) and
+  carries that calibration (``--sensor-from``: :meth:`SensorModel.carried` of the earlier
+  summary), reading each patch once first to check it (as ``--sensor-from`` does), the earlier
+  mission's readings in its ``extra`` (``first_readings``);
 * ``misfit-psf``: FWHM 2.5-3.5 cm, levels 1/0; ``misfit-levels``: levels 0.7/0.25, a point
   sensor; ground ``point`` (is the misfit reported?) beside ``known`` (the right model: is an
   alarm raised?);
@@ -102,6 +107,7 @@ import numpy as np
 from ground.mission.config import DEFAULT_N_LIVE, MissionConfig
 from ground.mission.loop import run_mission, step_rng
 from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
+from ground.mission.summary import build_summary, sensor_calibration
 from ground.records import D_BLACK, D_WHITE, PATCHES, PSF_FWHM_PRIOR, SIGMA
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
@@ -140,7 +146,7 @@ FAMILIES: dict[str, tuple[str, ...]] = {
     "levels": ("calibrate", "point"),
     "calibrate": ("calibrate", "point", "calibrate-shape", "paper", "calibrate-var",
                   "calibrate-first", "known", "calibrate-edge", "calibrate-first2",
-                  "calibrate-edge2"),
+                  "calibrate-edge2", "carried"),
     "misfit-psf": ("point", "known"),
     "misfit-levels": ("point", "known"),
     "offfield": ("point", "wide"),
@@ -478,6 +484,22 @@ def paper_scene(fs: FamilyScene) -> FamilyScene:
     return FamilyScene(scene, t)
 
 
+EARLIER_SEED = 5000
+"""Offset of the seed of the earlier mission a ``carried`` ground calibrated on
+(:func:`earlier_scene`)."""
+
+
+def earlier_scene(fs: FamilyScene, seed: int) -> FamilyScene:
+    """The scene of the earlier mission a ``carried`` ground calibrated on: the circle of
+    family scene ``seed + EARLIER_SEED`` seen by ``fs``'s true sensor (the same instrument)."""
+    other = family_scene("calibrate", seed + EARLIER_SEED).truth
+    t = {**other, **{k: fs.truth[k] for k in ("d_white", "d_black", "sigma", "psf_fwhm")}}
+    scene = simulated_scene("circle", (t["x0"], t["y0"], t["r"]),
+                            Levels(t["d_white"], t["d_black"], t["sigma"]), Field(),
+                            t["psf_fwhm"])
+    return FamilyScene(scene, t)
+
+
 def belief_sensor(belief: str, truth: dict[str, float]) -> SensorModel:
     """What a ground believes of a family scene's sensor (``truth``: the scene's true
     ``d_white``, ``d_black``, ``sigma``, ``psf_fwhm``): ``known``, the truth; ``inferred``, the
@@ -509,7 +531,7 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
         sensor = SensorModel.from_levels(Levels())
     elif ground in ("known", "inferred"):
         sensor = belief_sensor(ground, t)
-    elif ground.startswith("calibrate"):
+    elif ground.startswith("calibrate") or ground == "carried":
         sensor = belief_sensor("calibrate", t)
     elif ground == "wide":
         sensor, prior = SensorModel.from_levels(truth_levels), dict(WIDE_PRIOR)
@@ -521,7 +543,8 @@ def ground_config(family: str, ground: str, fs: FamilyScene, seed: int,
     inquiry = InquiryConfig(information_target=target,
                             sensor_criterion="hybrid" if ground == "calibrate-var"
                             else "information",
-                            calibrate_first=ground == "calibrate-first" or rounds > 1,
+                            calibrate_first=(ground in ("calibrate-first", "carried")
+                                             or rounds > 1),
                             calibrate_rounds=rounds)
     return MissionConfig(model=config.model, levels=truth_levels,
                          tolerance_cm=config.tolerance_cm,
@@ -592,6 +615,19 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
     if ground == "paper":  # the same circle seen by the paper's sensor: point, levels 1/0, 0.1
         fs = paper_scene(fs)
     cfg = ground_config(family, ground, fs, seed, config)
+    earlier: dict[str, Any] = {}
+    if ground == "carried":  # the earlier mission of the same sensor, then its calibration
+        first = earlier_scene(fs, seed)
+        first_seed = seed + EARLIER_SEED
+        r1 = run_mission(ground_config(family, "calibrate", first, first_seed, config),
+                         SceneSource(first.scene, seed=first_seed))
+        earlier = {"first_readings": r1.n_measurements, "first_stop": r1.stop_reason}
+        try:
+            cfg = replace(cfg, sensor=cfg.sensor.carried(
+                sensor_calibration(build_summary(r1, first.scene))))
+        except ValueError as e:  # nothing to carry: it calibrates afresh
+            earlier["not_carried"] = str(e)
+        earlier["prior"] = cfg.sensor.to_dict()
     checks = CheckTrace()
     step_cpu = StepCpuTrace()
     sds = SdTrace()
@@ -610,7 +646,8 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
                         "cpu_s": cpu, "steps": len(step_s), "step_cpu_s": step_cpu.cpu_s,
                         "checks": checks.rows, "trace": sds.rows,
                         "truth_sensor": {k: fs.truth[k] for k in
-                                         ("d_white", "d_black", "sigma", "psf_fwhm")}})
+                                         ("d_white", "d_black", "sigma", "psf_fwhm")},
+                        **earlier})
 
 
 def summarize_ground(rows: Sequence[SceneResult]) -> dict[str, Any]:
@@ -763,7 +800,9 @@ def run_family(config: MeasurementsBenchConfig) -> int:
                 print(f"  {ground:9s} scene {i:3d} ({truth}): {r.n:4d} readings "
                       f"{r.extra['stop_reason']:16s} within2sd={miss} "
                       f"cal={r.extra['calibration_readings']} "
-                      f"cpu/step={r.extra['cpu_s'] / max(r.extra['steps'], 1):.3f}", flush=True)
+                      f"cpu/step={r.extra['cpu_s'] / max(r.extra['steps'], 1):.3f}"
+                      + (f" earlier={r.extra['first_readings']}" if "first_readings" in r.extra
+                         else ""), flush=True)
     for ground in grounds:
         print(f"# {ground}: {spent[ground]:.1f} s", flush=True)
     table = {g: summarize_ground(rows) for g, rows in results.items()}
@@ -788,8 +827,10 @@ def run_family(config: MeasurementsBenchConfig) -> int:
               f"{_num(ratio, 7, 2)} {t['cpu_s_per_step']:7.3f} {_num(cpu_ratio, 7, 2)} "
               f"{_num(t['step_cpu_s_median'], 7, 3)} {_num(med_ratio, 7, 2)}  {reasons}; {per}")
     for g in results:
-        if g.startswith("calibrate"):
-            print(f"\nissue 12's goals, ground {g}:")
+        if g.startswith("calibrate") or g == "carried":
+            print(f"\nissue 12's goals, ground {g}"
+                  + (" (told an earlier mission's calibration: not --calibrate's case)"
+                     if g == "carried" else "") + ":")
             base = results.get("paper") or results.get("point")
             for line in calibrate_goals(results[g], base):
                 print(f"  {line}")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -34,6 +35,7 @@ from ground.mission.auto import run_mission
 from ground.mission.config import MissionConfig, check_prior
 from ground.mission.loop import StepRecorder
 from ground.mission.sources import SCENE_PURPOSE, SceneSource, prior_scene, simulated_scene
+from ground.mission.summary import read_summary, sensor_calibration
 from ground.remote.launcher import DRIVERS, run_orchestrated
 from ground.science.inquiry import InquiryConfig
 from ground.science.models import MODELS, Field, Levels, parse_scene
@@ -142,6 +144,13 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
                         f"{R.PSF_FWHM_PRIOR[0]:g}-{R.PSF_FWHM_PRIOR[1]:g} cm), reading the "
                         "calibration patches when that is worth it; an --assume-* option fixes "
                         "that parameter instead")
+    g.add_argument("--sensor-from", default=None, metavar="SUMMARY.json",
+                   help="carry the calibration of an earlier mission of this sensor (its "
+                        "--summary): infer each sensor parameter that mission inferred over "
+                        f"its posterior mean +- {R.SENSOR_CARRY_SD:g} sd (within the "
+                        "--calibrate priors), the others as --calibrate does; each patch is "
+                        "read once first to check it, and a sensor that left that calibration "
+                        "since ends the mission as prior_boundary")
     g.add_argument("--assume-levels", type=_levels_option("--assume-levels"), default=None,
                    metavar="DW,DB", help="the levels on white and black the ground believes")
     g.add_argument("--assume-noise", type=float, default=None, metavar="SIGMA",
@@ -339,10 +348,30 @@ def make_scene(args: argparse.Namespace) -> Any:
 def make_sensor(args: argparse.Namespace) -> SensorModel:
     """What the ground believes about its sensor (ValueError naming a bad option): with
     ``--calibrate`` every parameter inferred (:meth:`SensorModel.calibrating`), else the truth
-    (``--levels``, ``--noise``, ``--psf``); each ``--assume-*`` fixes its parameter."""
+    (``--levels``, ``--noise``, ``--psf``); ``--sensor-from`` narrows the inferred ones to an
+    earlier summary's calibration (:meth:`SensorModel.carried`); each ``--assume-*`` fixes its
+    parameter."""
     levels = make_levels(args)
-    sensor = (SensorModel.calibrating() if args.calibrate
+    carry = getattr(args, "sensor_from", None)
+    sensor = (SensorModel.calibrating() if args.calibrate or carry
               else SensorModel.from_levels(levels, psf_fwhm=_psf(args)))
+    if carry:
+        try:
+            summary = read_summary(args.sensor_from)
+        except OSError as e:
+            raise ValueError(f"--sensor-from {args.sensor_from}: {e.strerror or e}") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"--sensor-from {args.sensor_from}: not a JSON summary (not UTF-8 "
+                             "text)") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--sensor-from {args.sensor_from}: not a JSON summary ({e})"
+                             ) from None
+        except ValueError as e:
+            raise ValueError(f"--sensor-from {args.sensor_from}: {e}") from None
+        try:
+            sensor = sensor.carried(sensor_calibration(summary))
+        except ValueError as e:
+            raise ValueError(f"--sensor-from {args.sensor_from}: {e}") from None
     fixed: dict[str, Any] = {}
     if args.assume_levels is not None:
         dw, db = args.assume_levels
@@ -358,7 +387,12 @@ def make_sensor(args: argparse.Namespace) -> SensorModel:
         if not (math.isfinite(args.assume_psf) and args.assume_psf >= 0):
             raise ValueError(f"--assume-psf must be >= 0 cm, got {args.assume_psf}")
         fixed["psf_fwhm"] = Known(args.assume_psf)
-    return dataclasses.replace(sensor, **fixed) if fixed else sensor
+    sensor = dataclasses.replace(sensor, **fixed) if fixed else sensor
+    if carry and not getattr(args, "quiet", False):
+        ranges = ", ".join(f"{n} {getattr(sensor, n).low:.3g}..{getattr(sensor, n).high:.3g}"
+                           for n in sensor.inferred)
+        print(f"sensor: calibration carried from {args.sensor_from}: {ranges or 'none left'}")
+    return sensor
 
 
 def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
@@ -372,9 +406,11 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         raise ValueError(f"--spacing must be > 0 cm, got {args.spacing}")
     if not (math.isfinite(args.search_spacing) and args.search_spacing >= 0):
         raise ValueError(f"--search-spacing must be >= 0 cm, got {args.search_spacing}")
+    # a carried calibration is checked first: each patch read once before the field
     inquiry = InquiryConfig(spacing_cm=args.spacing, search_spacing_cm=args.search_spacing or None,
                             estimator=args.estimator, scoring=args.scoring,
-                            criterion=args.criterion)
+                            criterion=args.criterion,
+                            calibrate_first=bool(getattr(args, "sensor_from", None)))
     sensor = make_sensor(args)
     plan_depth = plan_depth_arg(getattr(args, "plan_depth", str(R.PLAN_DEPTH)))
     lag = getattr(args, "edge_lag", None)

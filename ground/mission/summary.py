@@ -61,6 +61,7 @@ from ground.records import (
     SummaryModelCheck,
     SummaryScene,
 )
+from ground.science.sensor import SENSOR_PARAMETERS
 from protocol.schema import load as load_schema
 from protocol.schema import validate as validate_schema
 
@@ -266,3 +267,24 @@ def read_summary(path: str | os.PathLike) -> dict[str, Any]:
     d = json.loads(Path(path).read_text())
     validate_summary(d)
     return d
+
+
+def sensor_calibration(summary: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """The sensor parameters a mission inferred, from its (validated) ``summary``: name ->
+    ``{"mean", "sd"}`` (reading units; ``psf_fwhm`` cm), for
+    :meth:`ground.science.sensor.SensorModel.carried`.  ValueError when there is nothing to
+    carry (the mission was told its sensor, or a version 1 summary) or when the mission's
+    model check failed (its sensor estimate fits a wrong model: not a calibration)."""
+    params = summary["estimate"]["params"]
+    out = {n: {"mean": float(params[n]["mean"]), "sd": float(params[n]["sd"])}
+           for n in SENSOR_PARAMETERS if n in params}
+    if not out:
+        raise ValueError(f"summary: no inferred sensor parameter ({', '.join(SENSOR_PARAMETERS)})"
+                         f" in its estimate (version {summary['version']}): that mission was "
+                         "told its sensor, so there is no calibration to carry")
+    check = summary.get("model_check") or {}
+    if not check.get("ok", False):
+        raise ValueError(f"summary: its mission ended {summary['stop_reason']} with a failed "
+                         f"model check: its sensor estimate is no calibration to carry")
+    return out
+

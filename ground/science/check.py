@@ -64,8 +64,14 @@ Does the posterior press against a bound of the prior?  (prior-boundary check)
     ``BOUNDARY_MASS`` (1/2) of that posterior lies beyond it (:func:`boundary_test`).  It costs
     one nested-sampling run, made only at the step that would end the mission (or raises a
     misfit) and only near a bound.  Periodic parameters (a square's angle) have no bound, and
-    only the shape's parameters (those ``--prior`` sets) are judged: the sensor's priors are
-    broad by design and some of their bounds are physical (a footprint of FWHM 0 is a point).
+    only the shape's parameters (those ``--prior`` sets) are judged, with the sensor's bounds
+    that a calibration set (``--sensor-from``: a range narrower than the broad default prior,
+    :data:`BROAD_SENSOR`): the broad priors' own bounds are wide by design and some are
+    physical (a footprint of FWHM 0 is a point).  A calibration's bound is widened out to the
+    broad prior's, and it is pressed (``kind="calibration"``) when the readings also favour the
+    outside by a Bayes factor of :data:`CALIBRATION_ODDS` (a sensor parameter the readings
+    hardly inform spreads over the widened range by volume alone); it is not widened further:
+    it ends the mission as ``prior_boundary``, since the sensor changed since its calibration.
 
     Pressed is not yet outside.  The readings were chosen under the box, so a truth just inside
     a bound and one just outside give the same readings (measured: circles whose centres were
@@ -104,8 +110,16 @@ from ground.records import (
     MISFIT_OFFSET,
 )
 from ground.science import nested
-from ground.science.sensor import SENSOR_PARAMETERS
+from ground.science.sensor import SENSOR_PARAMETERS, Inferred, SensorModel
 
+CALIBRATION_ODDS = 20.0
+"""A calibration's bound is pressed when, widened to the broad prior's, the readings put more
+than half the posterior beyond it *and* favour beyond over inside by this Bayes factor
+(:func:`calibration_odds`; 20: "strong" on Kass and Raftery's scale)."""
+BROAD_SENSOR = SensorModel.calibrating()
+"""The broad default priors of the sensor parameters: a bound of an inferred sensor parameter
+that is not theirs is a calibration's (``--sensor-from``, :meth:`SensorModel.carried`) and is
+judged as a shape's bound is, widened out to the broad prior's (``kind="calibration"``)."""
 MAX_WIDENINGS = BOUNDARY_WIDENINGS
 """How many times a mission may widen its prior box (:func:`widened_box`)."""
 
@@ -224,13 +238,22 @@ def boundary_test(model: Any, data: Any, near: Sequence[BoundaryFlag], *,
         return []
     params = {p.name: p for p in model.params}
     box = {p.name: (p.low, p.high) for p in model.params}
+    sensor: dict[str, Inferred] = {}
     for f in near:
         lo, hi = box[f.name]
-        box[f.name] = widened(f.name, f.side, lo, hi, size=f.name == model.size_parameter)
-    prior = tuple((k, *box[k]) for k in box if (params[k].low, params[k].high) != box[k])
+        if f.name in SENSOR_PARAMETERS:  # a calibration's range: out to the broad prior's
+            broad = getattr(BROAD_SENSOR, f.name)
+            box[f.name] = (broad.low, hi) if f.side == "low" else (lo, broad.high)
+            sensor[f.name] = Inferred(*box[f.name])
+        else:
+            box[f.name] = widened(f.name, f.side, lo, hi, size=f.name == model.size_parameter)
+    prior = tuple((k, *box[k]) for k in box if (params[k].low, params[k].high) != box[k]
+                  and k not in SENSOR_PARAMETERS)
     merged = {k: (lo, hi) for k, lo, hi in getattr(model, "prior", ())}
     merged.update({k: (lo, hi) for k, lo, hi in prior})
     wide = dataclasses.replace(model, prior=tuple((k, lo, hi) for k, (lo, hi) in merged.items()))
+    if sensor:
+        wide = dataclasses.replace(wide, sensor=dataclasses.replace(model.sensor, **sensor))
     res = nested.run_nested(wide, data, n_live=n_live, rng=rng)
     w = np.exp(np.asarray(res.log_w) - np.max(res.log_w))
     w /= w.sum()
@@ -240,9 +263,47 @@ def boundary_test(model: Any, data: Any, near: Sequence[BoundaryFlag], *,
     for f in near:
         col = theta[:, names.index(f.name)]
         out_mass = float(w @ (col < f.bound) if f.side == "low" else w @ (col > f.bound))
-        if out_mass > mass:
+        if f.name in SENSOR_PARAMETERS:  # a calibration's bound: do the readings move out?
+            if out_mass > mass and calibration_odds(out_mass, f, *box[f.name]) > CALIBRATION_ODDS:
+                out.append(dataclasses.replace(f, beyond=out_mass, kind="calibration"))
+        elif out_mass > mass:
             out.append(dataclasses.replace(f, beyond=out_mass))
     return out
+
+
+def calibrated(model: Any) -> list[str]:
+    """The inferred sensor parameters of ``model`` whose range a calibration narrowed (a bound
+    strictly inside the broad prior's, :data:`BROAD_SENSOR`), in :data:`SENSOR_PARAMETERS`
+    order."""
+    sensor = getattr(model, "sensor", None)
+    if sensor is None:
+        return []
+    out = []
+    for name in sensor.inferred:
+        here, broad = getattr(sensor, name), getattr(BROAD_SENSOR, name)
+        if broad.low < here.low or here.high < broad.high:
+            out.append(name)
+    return out
+
+
+def _calibration_bound(flag: BoundaryFlag) -> bool:
+    """``flag``'s bound (a sensor parameter's) lies strictly inside the broad prior's range:
+    a calibration set it (:data:`BROAD_SENSOR`)."""
+    broad = getattr(BROAD_SENSOR, flag.name)
+    return broad.low < flag.bound if flag.side == "low" else flag.bound < broad.high
+
+
+def calibration_odds(beyond: float, flag: BoundaryFlag, low: float, high: float) -> float:
+    """The Bayes factor of "beyond ``flag``'s bound" against "inside it" once the range is
+    widened to ``[low, high]``: the posterior odds ``beyond / (1 - beyond)`` over the uniform
+    prior's odds of the same event.  A sensor parameter the readings hardly inform (a
+    footprint's width after a few readings) has a posterior close to its widened prior, whose
+    mass beyond the bound can exceed 1/2 by volume alone; its odds stay near 1 (inf: no
+    posterior mass inside)."""
+    prior = (flag.bound - low if flag.side == "low" else high - flag.bound) / (high - low)
+    if beyond >= 1.0:
+        return math.inf
+    return (beyond / (1.0 - beyond)) / (prior / (1.0 - prior))
 
 
 def widened_box(model: Any, pressed: Sequence[BoundaryFlag],
@@ -358,6 +419,14 @@ def advice_for(model: Any, misfit: bool, boundary: Sequence[BoundaryFlag],
     (:func:`widened`), for a misfit the sensor-model options (the levels and noise when the
     best hypothesis's median standardized residual ``residual_median`` is 1 or more, i.e. the
     readings sit off the levels, else the footprint)."""
+    calibration = [b for b in boundary if b.kind == "calibration"]
+    if calibration:
+        where = ", ".join(f"{b.name} = {_fmt(b.mean)} ± {_fmt(b.sd)} against its {b.side} bound "
+                          f"{_fmt(b.bound)}" for b in calibration)
+        return (f"the sensor lies outside the calibration the ground was given ({where}; "
+                f"beyond it once widened: probability {min(b.beyond for b in calibration):.2f}):"
+                f" the sensor changed since that calibration; calibrate it again (--calibrate, "
+                f"without --sensor-from)")
     if boundary:
         box = {p.name: (p.low, p.high) for p in model.params}
         for b in boundary:
@@ -369,6 +438,11 @@ def advice_for(model: Any, misfit: bool, boundary: Sequence[BoundaryFlag],
                             for b in boundary)
         return (f"the posterior presses against the prior box ({pressed}): the truth may lie "
                 f"outside it; widen the box, e.g. --prior {wide}")
+    carried = calibrated(model)
+    if misfit and carried:
+        return (f"the readings do not fit the calibration the ground was given "
+                f"({', '.join(carried)} narrowed by --sensor-from): the sensor changed since "
+                f"that calibration; calibrate it again (--calibrate, without --sensor-from)")
     if misfit:
         if abs(residual_median) >= 1.0:
             return ("the readings do not fit the sensor model (they sit off its levels): give "
@@ -448,7 +522,8 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
     if final or misfit:
         shape = set(model.names) - set(SENSOR_PARAMETERS)
         near = [f for f in near_bounds(model.names, stats.mean, stats.sd, model.low, model.high,
-                                       stats.periods, tolerances) if f.name in shape]
+                                       stats.periods, tolerances)
+                if f.name in shape or _calibration_bound(f)]
         flags = boundary_test(model, data, near, rng=rng, n_live=n_live)
     best = int(np.argmin(d))
     sb = np.asarray(sig, dtype=float)

@@ -24,6 +24,7 @@ Units: readings in the sensor's units, lengths in cm.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from ground.records import (
     D_WHITE,
     D_WHITE_PRIOR,
     PSF_FWHM_PRIOR,
+    SENSOR_CARRY_SD,
     SIGMA,
     SIGMA_PRIOR,
 )
@@ -188,6 +190,40 @@ class SensorModel:
         :data:`~ground.records.PSF_FWHM_PRIOR` (0-3.5 cm)."""
         return cls(Inferred(*D_WHITE_PRIOR), Inferred(*D_BLACK_PRIOR), Inferred(*SIGMA_PRIOR),
                    Inferred(*PSF_FWHM_PRIOR))
+
+    def carried(self, posterior: Mapping[str, Any], *,
+                k_sd: float = SENSOR_CARRY_SD) -> SensorModel:
+        """This belief with a calibration carried from an earlier mission of the same sensor:
+        each parameter inferred here and in ``posterior`` (an earlier summary's
+        ``estimate.params``: name -> ``{"mean", "sd"}``, reading units or cm; its shape
+        parameters are ignored) is inferred over ``mean +- k_sd * sd`` clipped to its range
+        here; known parameters and those ``posterior`` lacks stay as they are.  The earlier
+        posterior, approximated by a uniform range (its sd is ``k_sd / sqrt(3)`` times the
+        earlier sd, the price of keeping the prior a box), becomes this mission's prior, so a
+        mission after the first pays for the levels only what is still unknown.  Returns the
+        new belief; ValueError naming the parameter whose mean or sd is not a finite number
+        (sd > 0), or whose carried range misses its range here."""
+        if not (math.isfinite(k_sd) and k_sd > 0):
+            raise ValueError(f"sensor: a carried calibration's width must be > 0 sds, got {k_sd}")
+        out: dict[str, Belief] = {}
+        for name in self.inferred:
+            p = posterior.get(name)
+            if p is None:
+                continue
+            if not isinstance(p, Mapping):
+                raise ValueError(f"sensor: carried {name} must be a map with mean and sd, got "
+                                 f"{p!r}")
+            mean = _number(f"carried {name}'s mean", p.get("mean"))
+            sd = _number(f"carried {name}'s sd", p.get("sd"))
+            if not sd > 0:
+                raise ValueError(f"sensor: carried {name}'s sd must be > 0, got {sd}")
+            here = getattr(self, name)
+            lo, hi = max(here.low, mean - k_sd * sd), min(here.high, mean + k_sd * sd)
+            if not hi > lo:
+                raise ValueError(f"sensor: carried {name} = {mean:g} +- {k_sd:g} x {sd:g} misses "
+                                 f"its prior range {here.low:g}..{here.high:g}")
+            out[name] = Inferred(lo, hi)
+        return dataclasses.replace(self, **out) if out else self
 
     @property
     def inferred(self) -> tuple[str, ...]:

@@ -141,7 +141,8 @@ def check_line(check: Mapping[str, Any] | None) -> str:
     if check.get("prior_boundary"):
         kinds = {b.get("kind", "pressed") for b in check["prior_boundary"]}
         what = "PRIOR BOUNDARY" + (" (the truth lies outside the box)" if kinds == {"outside"}
-                                   else "")
+                                   else " (the sensor left its calibration)"
+                                   if kinds == {"calibration"} else "")
     else:
         what = (f"MODEL MISFIT (readings vs the model: p = {check['p_value']:.2g} < "
                 f"{check['level']:.2g}, sum of squared standardized residuals "
