@@ -482,10 +482,10 @@ def run(config: LinkBenchConfig) -> int:
     if config.congestion not in CONGESTION_CHOICES:
         from sim.link.emulator import available_congestion
 
-        if config.congestion not in available_congestion():
+        if config.congestion not in (have := available_congestion()):
             print(f"ii bench link: --congestion: {config.congestion!r} is not auto, host or a "
                   f"TCP congestion control this kernel has "
-                  f"({', '.join(available_congestion()) or 'none listed'})", file=sys.stderr)
+                  f"({', '.join(have) or 'none listed'})", file=sys.stderr)
             return 2
     seeds = tuple(config.seeds) or (config.seed,)
     bad = [v for v in seeds if isinstance(v, bool) or not isinstance(v, int)]

@@ -112,7 +112,7 @@ from ground.records import D_BLACK, D_WHITE, PATCHES, PSF_FWHM_PRIOR, SIGMA
 from ground.science import nested
 from ground.science.inquiry import InquiryConfig, parameter_tolerances, posterior_stats
 from ground.science.models import Data, Field, Levels, make_model
-from ground.science.sensor import Inferred, Known, Patch, SensorModel
+from ground.science.sensor import SENSOR_PARAMETERS, Inferred, Known, Patch, SensorModel
 from ground.views.console import Progress
 
 ADAPTIVE: dict[str, InquiryConfig] = {
@@ -493,7 +493,7 @@ def earlier_scene(fs: FamilyScene, seed: int) -> FamilyScene:
     """The scene of the earlier mission a ``carried`` ground calibrated on: the circle of
     family scene ``seed + EARLIER_SEED`` seen by ``fs``'s true sensor (the same instrument)."""
     other = family_scene("calibrate", seed + EARLIER_SEED).truth
-    t = {**other, **{k: fs.truth[k] for k in ("d_white", "d_black", "sigma", "psf_fwhm")}}
+    t = {**other, **{k: fs.truth[k] for k in SENSOR_PARAMETERS}}
     scene = simulated_scene("circle", (t["x0"], t["y0"], t["r"]),
                             Levels(t["d_white"], t["d_black"], t["sigma"]), Field(),
                             t["psf_fwhm"])
@@ -645,8 +645,7 @@ def run_ground(family: str, ground: str, fs: FamilyScene, i: int, seed: int,
                         "p_value": (res.model_check or {}).get("p_value"),
                         "cpu_s": cpu, "steps": len(step_s), "step_cpu_s": step_cpu.cpu_s,
                         "checks": checks.rows, "trace": sds.rows,
-                        "truth_sensor": {k: fs.truth[k] for k in
-                                         ("d_white", "d_black", "sigma", "psf_fwhm")},
+                        "truth_sensor": {k: fs.truth[k] for k in SENSOR_PARAMETERS},
                         **earlier})
 
 

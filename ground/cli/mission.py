@@ -357,21 +357,16 @@ def make_sensor(args: argparse.Namespace) -> SensorModel:
               else SensorModel.from_levels(levels, psf_fwhm=_psf(args)))
     if carry:
         try:
-            summary = read_summary(args.sensor_from)
+            sensor = sensor.carried(sensor_calibration(read_summary(carry)))
         except OSError as e:
-            raise ValueError(f"--sensor-from {args.sensor_from}: {e.strerror or e}") from None
+            raise ValueError(f"--sensor-from {carry}: {e.strerror or e}") from None
         except UnicodeDecodeError:
-            raise ValueError(f"--sensor-from {args.sensor_from}: not a JSON summary (not UTF-8 "
-                             "text)") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"--sensor-from {args.sensor_from}: not a JSON summary ({e})"
+            raise ValueError(f"--sensor-from {carry}: not a JSON summary (not UTF-8 text)"
                              ) from None
-        except ValueError as e:
-            raise ValueError(f"--sensor-from {args.sensor_from}: {e}") from None
-        try:
-            sensor = sensor.carried(sensor_calibration(summary))
-        except ValueError as e:
-            raise ValueError(f"--sensor-from {args.sensor_from}: {e}") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--sensor-from {carry}: not a JSON summary ({e})") from None
+        except ValueError as e:  # the summary's or the calibration's own line
+            raise ValueError(f"--sensor-from {carry}: {e}") from None
     fixed: dict[str, Any] = {}
     if args.assume_levels is not None:
         dw, db = args.assume_levels
@@ -391,7 +386,7 @@ def make_sensor(args: argparse.Namespace) -> SensorModel:
     if carry and not getattr(args, "quiet", False):
         ranges = ", ".join(f"{n} {getattr(sensor, n).low:.3g}..{getattr(sensor, n).high:.3g}"
                            for n in sensor.inferred)
-        print(f"sensor: calibration carried from {args.sensor_from}: {ranges or 'none left'}")
+        print(f"sensor: calibration carried from {carry}: {ranges or 'none left'}")
     return sensor
 
 

@@ -273,24 +273,21 @@ def boundary_test(model: Any, data: Any, near: Sequence[BoundaryFlag], *,
 
 def calibrated(model: Any) -> list[str]:
     """The inferred sensor parameters of ``model`` whose range a calibration narrowed (a bound
-    strictly inside the broad prior's, :data:`BROAD_SENSOR`), in :data:`SENSOR_PARAMETERS`
-    order."""
+    strictly inside the broad prior's, :func:`_calibration_bound`), in
+    :data:`SENSOR_PARAMETERS` order."""
     sensor = getattr(model, "sensor", None)
     if sensor is None:
         return []
-    out = []
-    for name in sensor.inferred:
-        here, broad = getattr(sensor, name), getattr(BROAD_SENSOR, name)
-        if broad.low < here.low or here.high < broad.high:
-            out.append(name)
-    return out
+    return [n for n in sensor.inferred
+            if _calibration_bound(n, "low", getattr(sensor, n).low)
+            or _calibration_bound(n, "high", getattr(sensor, n).high)]
 
 
-def _calibration_bound(flag: BoundaryFlag) -> bool:
-    """``flag``'s bound (a sensor parameter's) lies strictly inside the broad prior's range:
-    a calibration set it (:data:`BROAD_SENSOR`)."""
-    broad = getattr(BROAD_SENSOR, flag.name)
-    return broad.low < flag.bound if flag.side == "low" else flag.bound < broad.high
+def _calibration_bound(name: str, side: str, bound: float) -> bool:
+    """Sensor parameter ``name``'s ``side`` bound ``bound`` lies strictly inside the broad
+    prior's range: a calibration set it (:data:`BROAD_SENSOR`)."""
+    broad = getattr(BROAD_SENSOR, name)
+    return broad.low < bound if side == "low" else bound < broad.high
 
 
 def calibration_odds(beyond: float, flag: BoundaryFlag, low: float, high: float) -> float:
@@ -413,6 +410,10 @@ def _fmt(v: float) -> str:
     return f"{v:.4g}"
 
 
+_RECALIBRATE = ("the sensor changed since that calibration; calibrate it again (--calibrate, "
+                "without --sensor-from)")
+
+
 def advice_for(model: Any, misfit: bool, boundary: Sequence[BoundaryFlag],
                residual_median: float) -> str:
     """One line naming what to change: for pressed bounds a ``--prior`` box that widens them
@@ -425,8 +426,7 @@ def advice_for(model: Any, misfit: bool, boundary: Sequence[BoundaryFlag],
                           f"{_fmt(b.bound)}" for b in calibration)
         return (f"the sensor lies outside the calibration the ground was given ({where}; "
                 f"beyond it once widened: probability {min(b.beyond for b in calibration):.2f}):"
-                f" the sensor changed since that calibration; calibrate it again (--calibrate, "
-                f"without --sensor-from)")
+                f" {_RECALIBRATE}")
     if boundary:
         box = {p.name: (p.low, p.high) for p in model.params}
         for b in boundary:
@@ -441,8 +441,7 @@ def advice_for(model: Any, misfit: bool, boundary: Sequence[BoundaryFlag],
     carried = calibrated(model)
     if misfit and carried:
         return (f"the readings do not fit the calibration the ground was given "
-                f"({', '.join(carried)} narrowed by --sensor-from): the sensor changed since "
-                f"that calibration; calibrate it again (--calibrate, without --sensor-from)")
+                f"({', '.join(carried)} narrowed by --sensor-from): {_RECALIBRATE}")
     if misfit:
         if abs(residual_median) >= 1.0:
             return ("the readings do not fit the sensor model (they sit off its levels): give "
@@ -523,7 +522,7 @@ def check_model(model: Any, data: Any, theta: np.ndarray, weights: np.ndarray, *
         shape = set(model.names) - set(SENSOR_PARAMETERS)
         near = [f for f in near_bounds(model.names, stats.mean, stats.sd, model.low, model.high,
                                        stats.periods, tolerances)
-                if f.name in shape or _calibration_bound(f)]
+                if f.name in shape or _calibration_bound(f.name, f.side, f.bound)]
         flags = boundary_test(model, data, near, rng=rng, n_live=n_live)
     best = int(np.argmin(d))
     sb = np.asarray(sig, dtype=float)

@@ -737,9 +737,9 @@ class LinkEmulator:
             )
         if not isinstance(mtu, int) or not 576 <= mtu <= 9000:
             raise ValueError(f"mtu must be an integer in [576, 9000] bytes, got {mtu!r}")
-        if congestion is not None and congestion not in available_congestion():
+        if congestion is not None and congestion not in (have := available_congestion()):
             raise ValueError(f"congestion: {congestion!r} is not a TCP congestion control this "
-                             f"kernel has ({', '.join(available_congestion()) or 'none listed'})")
+                             f"kernel has ({', '.join(have) or 'none listed'})")
         if name is None:
             name = secrets.token_hex(4)
         if not _NAME_RE.match(name):
