@@ -68,6 +68,7 @@ from protocol.messages import (
     MissionStop,
     Motion,
     Plan,
+    PlanNode,
     Reading,
     Reason,
     Rejection,
@@ -78,7 +79,7 @@ from protocol.messages import (
     encode,
     request_id_of,
 )
-from protocol.plans import next_node
+from protocol.plans import expand, next_node
 
 log = logging.getLogger("edge.executor")
 
@@ -686,9 +687,11 @@ class Executor:
             del self._plans[m]
             log.info("plan of mission %r ended (%s)", m, why)
 
-    def _plan_candidate(self) -> tuple[str, Plan, int] | None:
-        """Called with the lock held: the (mission, plan, node index) the worker would execute
-        next, or None (nothing to walk, the walk waits, or the edge is stopped)."""
+    def _plan_candidate(self) -> tuple[str, Plan, int, PlanNode] | None:
+        """Called with the lock held: the (mission, plan, node index, node) the worker would
+        execute next, or None (nothing to walk, the walk waits, or the edge is stopped).  The
+        nodes are the plan's, and below its tree its policy's readings
+        (:func:`protocol.plans.expand`: index ``len(plan.nodes) + k`` is policy reading ``k``)."""
         if self._stopped() or not self._plans:
             return None
         readings = JournalReadings(self.journal)
@@ -699,13 +702,14 @@ class Executor:
             if holder and plan.sender and holder != plan.sender:
                 continue  # another ground holds the lease now: its plans only (an expired
                 # lease, e.g. a lone ground behind a cut link, lets the walk go on)
-            i = next_node(plan, readings)
+            nodes = expand(plan, readings)
+            i = next_node(nodes, readings)
             if i is None:
                 continue
-            rid = plan.nodes[i].request_id
+            rid = nodes[i].request_id
             if self.journal.known(rid) or rid in self._queued_ids or rid == self._current:
                 continue  # answered by a rejection (the walk waits), or running already
-            return mission, plan, i
+            return mission, plan, i, nodes[i]
         return None
 
     def _plan_next(self) -> Accepted | None:
@@ -714,8 +718,7 @@ class Executor:
         found = self._plan_candidate()
         if found is None:
             return None
-        mission, plan, i = found
-        node = plan.nodes[i]
+        mission, plan, i, node = found
         acc = Accepted(node.request_id, mission, float(node.x), float(node.y),
                        plan.motion.value, time.time(), plan.version, i, node.parent,
                        node.branch if node.parent >= 0 else -1)

@@ -61,13 +61,29 @@ class JournalReadings(Mapping[str, float]):
         return sum(1 for _ in self)
 
 
+def _used_for(journal: Journal, rid: str, plan: Plan,
+              points: set[tuple[float, float]], where: str) -> str:
+    """What request id ``rid``, known to the journal, was used for if not one of ``points`` of
+    ``plan``'s mission and motion ("" when it matches; ``where`` names the points)."""
+    target = journal.target_of(rid)
+    mission, motion = journal.identity_of(rid)
+    if target is not None and (target[0], target[1]) not in points:
+        return f"target ({target[0]:g}, {target[1]:g}) cm, not {where}"
+    if mission is not None and mission != plan.mission:
+        return f"mission {mission!r}, not {plan.mission!r}"
+    if motion is not None and motion != plan.motion.value:
+        return f"motion {motion!r}, not {plan.motion.value!r}"
+    return ""
+
+
 def check_plan(plan: Plan, journal: Journal,
                check_target: TargetCheck) -> tuple[Reason, str] | None:
     """Why ``plan`` cannot be accepted as a whole (reason, one line naming the node), or None.
 
     Every node must be a target the arm can measure (``check_target``, as for a batch target),
     and a node id the journal already knows must have been used for the same point, mission
-    and motion (else ``duplicate_conflict``).
+    and motion (else ``duplicate_conflict``); so must every point of the plan's policy, and a
+    policy id the journal knows must have been used for one of them.
     """
     for i, node in enumerate(plan.nodes):
         problem = check_target(node.x, node.y)
@@ -75,18 +91,24 @@ def check_plan(plan: Plan, journal: Journal,
             reason, text = problem
             return reason, f"plan {plan.request_id} node {i} ({node.request_id}): {text}"
         if journal.known(node.request_id):
-            target = journal.target_of(node.request_id)
-            mission, motion = journal.identity_of(node.request_id)
-            what = ""
-            if target is not None and (target[0] != node.x or target[1] != node.y):
-                what = f"target ({target[0]:g}, {target[1]:g}) cm, not ({node.x:g}, {node.y:g})"
-            elif mission is not None and mission != plan.mission:
-                what = f"mission {mission!r}, not {plan.mission!r}"
-            elif motion is not None and motion != plan.motion.value:
-                what = f"motion {motion!r}, not {plan.motion.value!r}"
+            what = _used_for(journal, node.request_id, plan, {(node.x, node.y)},
+                             f"({node.x:g}, {node.y:g})")
             if what:
                 return (Reason.DUPLICATE_CONFLICT, f"plan {plan.request_id} node {i}: request id "
                         f"{node.request_id!r} was already used for {what}")
+    for policy in plan.policy:
+        points = set(zip(policy.points[::2], policy.points[1::2], strict=True))
+        for k, (x, y) in enumerate(sorted(points)):
+            problem = check_target(x, y)
+            if problem is not None:
+                reason, text = problem
+                return reason, f"plan {plan.request_id} policy point {k}: {text}"
+        for k, rid in enumerate(policy.ids):
+            what = (_used_for(journal, rid, plan, points, "a point of the policy")
+                    if journal.known(rid) else "")
+            if what:
+                return (Reason.DUPLICATE_CONFLICT, f"plan {plan.request_id} policy reading {k}: "
+                        f"request id {rid!r} was already used for {what}")
     return None
 
 

@@ -188,6 +188,30 @@ PLAN_TAIL_CANDIDATES = 96
 """Candidates a tail chooses among: the step's most informative ones."""
 PLAN_MAX_TAIL = 32
 """Longest tail ``--plan-tail`` takes (readings)."""
+PLAN_POLICY = 12
+"""Readings of the policy below each plan's tree that deploy/README advises for a link with
+cuts (``--plan-policy``; the default is 0): the edge chooses them itself, each the greedy
+choice given the readings of its walk, from the hypotheses the ground sent with the plan
+(``ground.science.plan.Policy``), when the next plan is late."""
+PLAN_MAX_POLICY = 64
+"""Longest policy ``--plan-policy`` takes (readings; ``protocol.messages.MAX_POLICY_READINGS``)."""
+PLAN_POLICY_SAMPLES = 2048
+"""Hypotheses a policy carries: each binary reading halves those that agree with the walk, so
+2048 hold about 11 readings of maximum entropy."""
+PLAN_POLICY_POINTS = 400
+"""Most candidate points of a policy (with the tree's nodes, at most
+``protocol.messages.MAX_POLICY_COLUMNS`` columns): 2048 x 463 bits, a plan message of about
+147 KB (base64)."""
+PLAN_POLICY_SPACING = 0.5
+"""Spacing (cm) of the jittered grid over the field a policy's candidate points come from (the
+points where its hypotheses disagree, ``PLAN_POLICY_POINTS`` of them at most).  Measured in
+process (circle 11, 16, 4.5, seeds 1-12, tolerance 0.25 cm, 10 readings chosen by the policy
+after the 5th): 196 readings in all from this grid, 197 with the ground choosing every one; a
+1 cm grid's 448 most informative points 202, the 0.5 cm grid's 192 most informative 208."""
+PLAN_POLICY_STEPS = 20
+"""Metropolis steps that spread the policy's hypotheses (``ground.science.plan.rejuvenate``)."""
+PLAN_POLICY_MIN_ALIVE = 2
+"""A policy's walk ends when fewer hypotheses than this agree with its readings."""
 PLAN_MIN_BRANCH = 1e-3
 """A branch the walk reaches with a smaller predicted probability gets no node."""
 LOOKAHEAD = 0
@@ -438,6 +462,8 @@ class MissionConfigRecord(TypedDict):
     plan_past_stop: NotRequired[bool]
     #: Readings of the tail below each plan leaf (written only when above 0).
     plan_tail: NotRequired[int]
+    #: Readings of the policy below each plan's tree (written only when above 0).
+    plan_policy: NotRequired[int]
 
 
 # =============================================================================================
@@ -517,6 +543,24 @@ class PlanRecord(TypedDict):
     #: none: a replay keeps its own).
     plan_depth: NotRequired[int]
     edge_ahead: NotRequired[int]
+    #: The policy the edge walks below the tree (``--plan-policy``; None or absent: none).
+    policy: NotRequired[PolicyRecord | None]
+
+
+class PolicyRecord(TypedDict):
+    """The policy below a plan's tree (``ground.science.plan.Policy``), without the hypotheses'
+    classes (``ii replay`` draws them again from the mission's seed)."""
+
+    #: Mission keys of its readings, in walk order (a reading's ``plan_node``).
+    keys: list[int]
+    #: Its candidate points, ``[x, y]`` cm.
+    points: list[list[float]]
+    #: Hypotheses it carries.
+    samples: int
+    #: Class boundary of a reading, sensor units.
+    bound: float
+    #: The walk ends when fewer hypotheses than this agree with its readings.
+    min_alive: int
 
 
 class ReweightedRecord(TypedDict):

@@ -28,6 +28,8 @@ within :data:`VALUE_RANGE`; its ``joints`` within +-:data:`MAX_JOINT_DEG` and ``
 
 from __future__ import annotations
 
+import base64
+import binascii
 import dataclasses
 import math
 import re
@@ -65,6 +67,18 @@ MAX_PLAN_NODES = 512
 
 MAX_PLAN_CLASSES = 8
 """Most outcome classes of one planned reading (``len(bounds) + 1``)."""
+
+MAX_POLICY_READINGS = 64
+"""Most readings a :class:`PlanPolicy` lets the edge take below its plan's tree."""
+
+MAX_POLICY_SAMPLES = 4096
+"""Most hypotheses (samples) in one :class:`PlanPolicy`."""
+
+MAX_POLICY_COLUMNS = 512
+"""Most columns of one :class:`PlanPolicy`: its plan's tree nodes plus its candidate points."""
+
+BASE64_PATTERN = re.compile(r"[A-Za-z0-9+/]*={0,2}")
+"""Standard base64 (RFC 4648, section 4) with its padding."""
 
 MAX_ID_LEN = 128
 """Longest request id, mission id or sender name, characters."""
@@ -505,6 +519,54 @@ class PlanNode:
 
 
 @dataclass(frozen=True, kw_only=True)
+class PlanPolicy:
+    """The walk below a :class:`Plan`'s tree, chosen by the edge from the ground's hypotheses.
+
+    A tree that holds every outcome of ``k`` readings of maximum entropy holds ``2^k`` nodes; a
+    policy holds the answers to all of them in ``samples`` x columns bits.  ``samples``
+    equally weighted hypotheses of the plan root's posterior each predict the class of the
+    reading (0 below ``bound``, 1 at or above it) at every *column*: the plan's tree nodes first
+    (column ``i`` = node ``i``), then the candidate ``points`` (``x0, y0, x1, y1, ...`` cm).
+    ``classes`` holds the predictions, base64 of the columns one after another, each
+    ``ceil(samples / 8)`` bytes with hypothesis ``s`` at bit ``s % 8`` of byte ``s // 8``.
+
+    When the walk leaves the tree, the edge keeps the hypotheses whose classes agree with every
+    reading of the walk and reads the candidate whose classes split them most evenly, then goes
+    on so, one id of ``ids`` per reading, until the ids are used up, fewer than ``min_alive``
+    hypotheses agree, or no candidate splits them (:func:`protocol.plans.expand`, the rule edge
+    and ground share).  Each such reading is a greedy maximum-entropy choice conditioned
+    exactly on the walk's readings, as the tree's nodes are, made by the edge at the moment it
+    needs it.
+    """
+
+    ids: tuple[str, ...] = _meta(min_len=1, max_len=MAX_POLICY_READINGS, **_ID)
+    points: tuple[float, ...] = _meta(min_len=2, max_len=2 * MAX_POLICY_COLUMNS)
+    samples: int = _meta(min=1, max=MAX_POLICY_SAMPLES)
+    classes: str = _meta(pattern=BASE64_PATTERN,
+                         max_len=4 * ((MAX_POLICY_COLUMNS * MAX_POLICY_SAMPLES // 8 + 2) // 3))
+    bound: float = _meta(min=VALUE_RANGE[0], max=VALUE_RANGE[1])
+    min_alive: int = _meta(1, min=1, max=MAX_POLICY_SAMPLES)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    def _extra_checks(self) -> None:
+        if len(self.points) % 2:
+            raise FieldError(f"policy.points: {len(self.points)} numbers are not x, y pairs")
+        if len(set(self.ids)) != len(self.ids):
+            dup = next(i for i in self.ids if self.ids.count(i) > 1)
+            raise FieldError(f"policy.ids: request id {dup!r} appears more than once")
+        if self.min_alive > self.samples:
+            raise FieldError(f"policy.min_alive: {self.min_alive} is above the "
+                             f"{self.samples} samples")
+
+    @property
+    def columns_bytes(self) -> int:
+        """Bytes of one column of ``classes``."""
+        return (self.samples + 7) // 8
+
+
+@dataclass(frozen=True, kw_only=True)
 class Plan(Message):
     """Ground -> edge: a contingent plan, the tree of the next readings for each outcome.
 
@@ -522,9 +584,12 @@ class Plan(Message):
     version: int = _meta(min=1)
     nodes: tuple[PlanNode, ...] = _meta(min_len=1, max_len=MAX_PLAN_NODES)
     motion: Motion = Motion.HOME
+    policy: tuple[PlanPolicy, ...] = _meta((), max_len=1, since=3)
 
     def _extra_checks(self) -> None:
         ids = [n.request_id for n in self.nodes]
+        if self.policy:
+            self._check_policy(self.policy[0], ids)
         if len(set(ids)) != len(ids) or self.request_id in ids:
             dup = next((i for i in ids if ids.count(i) > 1), self.request_id)
             raise FieldError(f"{self.KIND}.nodes: request id {dup!r} appears more than once")
@@ -548,6 +613,30 @@ class Plan(Message):
                 raise FieldError(f"{where}: node {node.parent} already has a child for class "
                                  f"{node.branch}")
             taken.add((node.parent, node.branch))
+
+    def _check_policy(self, pol: PlanPolicy, ids: list[str]) -> None:
+        clash = next((i for i in pol.ids if i in ids or i == self.request_id), None)
+        if clash is not None:
+            raise FieldError(f"{self.KIND}.policy.ids: request id {clash!r} is also a node's "
+                             "or the plan's")
+        if len(self.nodes) + len(pol.ids) > MAX_PLAN_NODES:
+            raise OversizeError(f"{self.KIND}.policy: {len(self.nodes)} nodes and "
+                                f"{len(pol.ids)} policy readings exceed {MAX_PLAN_NODES}")
+        columns = len(self.nodes) + len(pol.points) // 2
+        if columns > MAX_POLICY_COLUMNS:
+            raise OversizeError(f"{self.KIND}.policy: {columns} columns exceed "
+                                f"{MAX_POLICY_COLUMNS}")
+        want = columns * pol.columns_bytes
+        if len(pol.classes) != 4 * ((want + 2) // 3):
+            raise FieldError(f"{self.KIND}.policy.classes: {len(pol.classes)} base64 "
+                             f"characters, not the {4 * ((want + 2) // 3)} of {columns} "
+                             f"columns of {pol.samples} samples")
+        try:
+            raw = base64.b64decode(pol.classes, validate=True)
+        except (binascii.Error, ValueError):
+            raise FieldError(f"{self.KIND}.policy.classes: not valid base64") from None
+        if len(raw) != want:
+            raise FieldError(f"{self.KIND}.policy.classes: {len(raw)} bytes, not {want}")
 
 
 @dataclass(frozen=True, kw_only=True)

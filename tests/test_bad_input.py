@@ -103,6 +103,22 @@ CASES: list[tuple[list[str], str, int]] = [
     (["mission", "--plan-depth", "4", "--plan-tail", "8"],
      r"ii mission: --plan-tail: the ground ii mission starts is told a plan's walk once it "
      r"leaves the plan", 2),
+    (["ground", "--plan-policy", "65", "--edge-lag", "1"],
+     r"ii ground: --plan-policy must be 0 to 64 readings, got 65$", 2),
+    (["ground", "--plan-depth", "4", "--plan-policy", "8"],
+     r"ii ground: --plan-policy needs --edge-lag N \(the mission told readings as they "
+     r"come\)", 2),
+    (["ground", "--plan-depth", "4", "--edge-lag", "1", "--plan-policy", "8", "--plan-tail",
+      "8"], r"ii ground: --plan-tail and --plan-policy both read below a plan's tree", 2),
+    (["mission", "--plan-depth", "4", "--plan-policy", "8"],
+     r"ii mission: --plan-policy: the ground ii mission starts is told a plan's walk once it "
+     r"leaves the plan", 2),
+    (["mission", "--inproc", "--plan-depth", "4", "--plan-policy", "8", "--calibrate"],
+     r"ii mission: mission: plan_policy needs a point sensor with known levels and noise", 2),
+    (["bench", "link", "--plan-policy", "-1"],
+     r"ii bench link: --plan-policy: must be within \[0, 64\] readings, got -1$", 2),
+    (["bench", "link", "--plan-policy", "4", "--plan-tail", "4"],
+     r"ii bench link: --plan-policy and --plan-tail both read below a plan's tree", 2),
     (["bench", "bound", "--family", "prior"],
      r"ii bench bound: --family must be one of footprint, calibrate \(a sensor with a "
      r"footprint\), got 'prior'$", 2),

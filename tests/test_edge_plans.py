@@ -4,9 +4,13 @@ rest of the walk, stop/abort/e-stop end it, and a restarted executor goes on fro
 
 from __future__ import annotations
 
+import base64
+import dataclasses
 import time
 from pathlib import Path
 
+import numpy as np
+import pytest
 from test_edge_executor import SCENE, Outbox
 
 from edge.executor import Executor
@@ -17,13 +21,14 @@ from protocol.messages import (
     MissionStop,
     Plan,
     PlanNode,
+    PlanPolicy,
     Reading,
     Reason,
     Rejection,
     Reset,
     encode,
 )
-from protocol.plans import walk
+from protocol.plans import expand, next_node, walk
 
 INSIDE = (12.0, 17.0)  # the scene's circle: a white reading (about 1)
 OUTSIDE = [(3.0, 5.0), (4.0, 6.0), (5.0, 7.0), (6.0, 8.0), (3.0, 25.0), (4.0, 26.0),
@@ -83,14 +88,27 @@ def test_the_edge_walks_the_branch_of_each_readings_class_and_waits_at_the_leaf(
     ex.stop()
 
 
+def _policy_off_field() -> Plan:
+    """A plan whose policy (readings the edge would choose below the tree) has a point off
+    the field."""
+    classes = base64.b64encode(np.packbits(np.ones((3, 8), dtype=bool), axis=1,
+                                           bitorder="little").tobytes()).decode()
+    policy = PlanPolicy(ids=("p0",), points=(*OUTSIDE[0], 25.0, 5.0), samples=8,
+                        classes=classes, bound=0.5)
+    return dataclasses.replace(chain_plan("m", 1, [INSIDE]), policy=(policy,))
+
+
+@pytest.mark.parametrize(("plan", "named"), [
+    (chain_plan("m", 1, [INSIDE, (25.0, 5.0), OUTSIDE[0]]), "node 1 (n1)"),
+    (_policy_off_field(), "policy point 1"),
+], ids=["node", "policy"])
 def test_a_node_out_of_reach_rejects_the_whole_plan_naming_it_and_nothing_moves(
-        tmp_path: Path) -> None:
+        tmp_path: Path, plan: Plan, named: str) -> None:
     ex, drv, j, out = make(tmp_path)
-    plan = chain_plan("m", 1, [INSIDE, (25.0, 5.0), OUTSIDE[0]])
     ex.handle("measure", encode(plan))
     (rej,) = out.wait(lambda: out.of(Rejection))
     assert rej.request_id == "m.plan1" and rej.reason == Reason.OFF_FIELD
-    assert "node 1 (n1)" in rej.message
+    assert named in rej.message
     time.sleep(0.3)
     assert drv.reads == 0 and drv.arm.moves == 0 and j.plan_version("m") == 0
     ex.stop()
@@ -173,23 +191,49 @@ def test_mission_stop_abort_and_emergency_stop_end_the_walk(tmp_path: Path) -> N
     ex.stop()
 
 
+def _policy_walk_plan() -> tuple[Plan, list[PlanNode]]:
+    """A root inside the circle (white: the tree ends there) and a policy of 256 random
+    hypotheses over the black points; the nodes the edge walks (every policy point black)."""
+    bits = np.random.default_rng(2).random((1 + len(OUTSIDE), 256)) < 0.5
+    bits[0] = True  # every hypothesis predicts the root white
+    classes = base64.b64encode(np.packbits(bits, axis=1, bitorder="little").tobytes()).decode()
+    policy = PlanPolicy(ids=tuple(f"p{k}" for k in range(len(OUTSIDE))),
+                        points=tuple(v for p in OUTSIDE for v in p), samples=256,
+                        classes=classes, bound=0.5)
+    plan = dataclasses.replace(chain_plan("m", 1, [INSIDE]), policy=(policy,))
+    values = {"n0": 1.0}
+    while (i := next_node(exp := expand(plan, values), values)) is not None:
+        values[exp[i].request_id] = 0.0
+    return plan, list(expand(plan, values))
+
+
+def _chain_walk_plan() -> tuple[Plan, list[PlanNode]]:
+    plan = chain_plan("m", 1, OUTSIDE[:7], white_child=False)
+    return plan, list(plan.nodes)
+
+
+@pytest.mark.parametrize("make_plan", [_chain_walk_plan, _policy_walk_plan],
+                         ids=["tree", "policy"])
 def test_a_restarted_executor_reloads_the_plan_and_finishes_the_walk_once(
-        tmp_path: Path) -> None:
+        tmp_path: Path, make_plan) -> None:
+    """Also below the tree: the policy's choices are made again from the journal's readings,
+    the same ones, so the walk goes on where it stood."""
+    plan, want = make_plan()
+    assert len(want) >= 5
     ex, drv, j, out = make(tmp_path, time_scale=0.05)
-    pts = OUTSIDE[:7]
-    plan = chain_plan("m", 1, pts, white_child=False)
     ex.handle("measure", encode(plan))
     out.wait(lambda: len(readings(out)) >= 2)
     ex.stop()  # after the node in progress
     j.close()
     first = [r.request_id for r in readings(out)]
-    assert 2 <= len(first) < len(pts)
+    assert 2 <= len(first) < len(want)
     ex2, drv2, j2, out2 = make(tmp_path, time_scale=0.0)
-    out2.wait(lambda: len(readings(out2)) + len(first) == len(pts))
+    out2.wait(lambda: len(readings(out2)) + len(first) == len(want))
     assert ex2.wait_idle()
-    second = [r.request_id for r in readings(out2)]
-    assert first + second == [n.request_id for n in plan.nodes]
-    assert all(j2.executions(n.request_id) == 1 for n in plan.nodes)
-    assert walk(plan, {r.request_id: r.value for r in readings(out) + readings(out2)}) == list(
-        range(len(pts)))
+    second = readings(out2)
+    assert first + [r.request_id for r in second] == [n.request_id for n in want]
+    assert [(r.target_x, r.target_y) for r in second] == [(n.x, n.y) for n in want[len(first):]]
+    assert all(j2.executions(n.request_id) == 1 for n in want)
+    values = {r.request_id: r.value for r in readings(out) + second}
+    assert walk(expand(plan, values), values) == list(range(len(want)))
     ex2.stop()

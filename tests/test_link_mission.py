@@ -7,7 +7,8 @@ outage in the middle of the mission, (d) the edge process killed (SIGKILL) and r
 (e) the ground process killed (SIGKILL) and restarted from its mission log, (g) as (b) with
 the edge on two Zenoh sessions (``--sessions 2``: two TCP connections across the link), (h) as
 (c) with the edge on five quiet sessions (``--sessions 5 --sporadic-heartbeat``), (i) a 10 s
-outage with a plan tail (``--plan-tail 6``: the edge reads on past the tree's leaves).
+outage with a plan tail (``--plan-tail 6``) or a plan policy (``--plan-policy 8``): the edge
+reads on past the tree's leaves.
 
 Each mission must end with exactly the readings of the same mission run in process without any
 link (same count, points and values), each reading taken once by the edge (journal) and counted
@@ -18,8 +19,9 @@ nested-sampling settings; faults are triggered by the ground's progress lines.
 Every test runs twice: D = 1 (one reading per round trip) and D = 4 (contingent plans: the edge
 walks each plan to its leaves by itself, the ground tells the mission the walk's readings at
 once; its in-process reference is ``run_mission`` with ``plan_depth`` 4, whose emulated edge
-walks the same way). (i) runs once, at D = 3 with a tail: its readings are not an in-process
-mission's (an in-process edge never reads a tail), so it checks exactly-once and the replay.
+walks the same way). (i) runs at D = 3 with a tail, then with a policy: its readings are not
+an in-process mission's (an in-process edge never reads below the tree), so it checks
+exactly-once and the replay.
 """
 
 from __future__ import annotations
@@ -300,11 +302,15 @@ def test_f_a_long_outage_the_edge_walks_its_plan_alone(tmp_path: Path, reference
     assert len(during) >= 2, f"{len(during)} reading(s) taken while the link was down"
 
 
-def test_i_a_10s_outage_the_edge_reads_its_plan_tail(tmp_path: Path) -> None:
-    """With plans 3 deep and a tail of 6 (``--edge-lag 1 --plan-tail 6``), a 10 s cut in the
-    middle: the edge reads on past the tree's leaves, down the tail, instead of waiting; every
-    reading reaches the ground once (journal and mission log), the mission converges, and its
-    log replays to the same mission."""
+@pytest.mark.parametrize("below", [("--plan-tail", "6"), ("--plan-policy", "8")],
+                         ids=["tail", "policy"])
+def test_i_a_10s_outage_the_edge_reads_below_its_plan_s_tree(tmp_path: Path,
+                                                              below: tuple[str, str]) -> None:
+    """With plans 3 deep and a tail of 6 (``--edge-lag 1 --plan-tail 6``) or a policy of 8
+    (``--plan-policy 8``: the edge chooses those readings itself), a 10 s cut in the middle:
+    the edge reads on past the tree's leaves instead of waiting; every reading reaches the
+    ground once (journal and mission log), the mission converges, and its log replays to the
+    same mission."""
     mission, outage_s = "link-i", 10.0
     journal, log, summary = tmp_path / "edge.journal", tmp_path / "m.mcap", tmp_path / "s.json"
     with emulated_link(static_neighbors=True, seed=3, delay_s=0.05) as link:
@@ -314,7 +320,7 @@ def test_i_a_10s_outage_the_edge_reads_its_plan_tail(tmp_path: Path) -> None:
         edge = HostProcess(link, "edge", edge_argv(endpoint, journal, seed=SEED,
                                                    extra=("--time-scale", "1")), name="edge")
         ground = HostProcess(link, "ground", ground_argv(endpoint, scene=SCENE, seed=SEED, extra=[
-            *MISSION_ARGS, "--plan-depth", "3", "--edge-lag", "1", "--plan-tail", "6",
+            *MISSION_ARGS, "--plan-depth", "3", "--edge-lag", "1", *below,
             "--mission-id", mission, "--log", str(log), "--summary", str(summary),
             "--edge-wait", "120"]), name="ground")
         try:
@@ -339,7 +345,7 @@ def test_i_a_10s_outage_the_edge_reads_its_plan_tail(tmp_path: Path) -> None:
     ids = log_request_ids(log)
     assert all(n == 1 for n in taken.values()), taken
     assert len(ids) == len(set(ids)) == got["n_measurements"] and set(ids) <= set(taken)
-    # the log, tail readings and all, replays to the same mission
+    # the log, readings below the tree and all, replays to the same mission
     replay = subprocess.run([PYTHON, "-m", "ground", "replay", "--quiet", str(log)], cwd=tmp_path,
                             env=env(), capture_output=True, text=True, timeout=300)
     assert replay.returncode == 0 and "OK: replay reproduces the log" in replay.stdout, (

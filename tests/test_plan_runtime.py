@@ -10,6 +10,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 from runtimeutil import (
@@ -27,7 +28,7 @@ from runtimeutil import (
 from test_runtime import InprocEdge, _wait, router  # noqa: F401 - fixture
 
 from ground.remote.runtime import ZenohReadingSource
-from ground.science.plan import PlanNode, PlanTree
+from ground.science.plan import PlanNode, PlanTree, Policy
 from protocol.keys import new_request_nonce
 from protocol.session import zenoh_config
 from sim.scene import Scene, Sensor, parse_shape
@@ -167,6 +168,45 @@ def test_readings_of_a_replaced_plan_reach_the_mission_once_before_the_new_walk(
         assert src.stats.plan_readings == 4 and edge.driver.reads == 4
         assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 2, 3, 5))
         assert src.walk_plan(tree2) == []  # nothing left: told once
+    finally:
+        src.close()
+        session.close()
+        edge.close()
+
+
+def test_a_replaced_plan_s_policy_reading_reaches_the_mission_after_the_readings_before_it(
+        router: str, tmp_path: Path) -> None:  # noqa: F811
+    """The edge walks plan 1's root and its child A, leaves the tree there and takes a policy
+    reading; plan 2 (built when the ground knew the root only) keeps A and hangs N below it.
+    The policy reading is handed over only after A, the reading its walk came through (its
+    point is where plan 1's walk put it)."""
+    # every hypothesis white at the root (11, 16) and at A (12, 17); they split at (3, 5)
+    classes = np.array([[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], dtype=bool)
+    policy = Policy((50,), np.array([[3.0, 5.0], [4.0, 26.0]]), classes, 0.5, 1)
+    tree1 = PlanTree((_node(0, 11.0, 16.0), _node(1, 12.0, 17.0, 0, 1)), 1, 0, policy=policy)
+    edge = InprocEdge(router, tmp_path / "edge.journal")
+    session = zenoh.open(zenoh_config(mode="client", connect=[router]))
+    src = ZenohReadingSource(session, "sim", "pp", edge_wait_s=10, nonce=new_request_nonce())
+    try:
+        src.start()
+        edge.driver.arm.time_scale = 0.3  # a reading takes about 0.3 s: the ground keeps up
+        first = src.walk_plan(tree1, tell_after=1)
+        assert _wait(lambda: edge.driver.reads == 3)  # root, A, then the policy's (3, 5)
+        tree2 = PlanTree((_node(1, 12.0, 17.0, bounds=(0.5,)), _node(9, 4.0, 6.0, 0, 1, ())),
+                         2, 1)
+        later = []
+        got = dict(first)
+        while batch := src.walk_plan(tree2):
+            later.append([k for k, _ in batch])
+            got.update(batch)
+        keys = [k for k, _ in first] + [k for b in later for k in b]
+        assert sorted(keys) == [0, 1, 9, 50]  # each reading once
+        assert keys.index(1) < keys.index(50)  # A before the policy reading that came through it
+        if [k for k, _ in first] == [0]:  # A not told with the root: the policy reading waited
+            assert later == [[1, 9], [50]], later
+        assert (got[50].extras["target_x"], got[50].extras["target_y"]) == (3.0, 5.0)
+        assert src.stats.plan_readings == 4 and edge.driver.reads == 4
+        assert all(edge.journal.executions(src.plan_request_id(k)) == 1 for k in (0, 1, 9, 50))
     finally:
         src.close()
         session.close()

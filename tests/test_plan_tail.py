@@ -170,12 +170,15 @@ def test_plan_tail_is_checked_and_written_only_when_set() -> None:
     assert "plan_tail" not in MissionConfig().to_dict()
 
 
-def test_an_in_process_edge_never_reads_a_tail() -> None:
-    """The in-process edge never waits for a plan, so tails change no reading."""
+@pytest.mark.parametrize("below", [{"plan_tail": 6}, {"plan_policy": 8}],
+                         ids=["tail", "policy"])
+def test_an_in_process_edge_never_reads_a_tail_or_a_policy(below: dict) -> None:
+    """The in-process edge never waits for a plan, so tails and policies (the readings below
+    a plan's tree) change no reading."""
     scene = Scene(parse_shape(SCENE))
     base = MissionConfig(tolerance_cm=0.7, n_live=120, seed=3, plan_depth=3)
     a = run_mission(base, SceneSource(scene, seed=3), edge_lag=1)
-    b = run_mission(dataclasses.replace(base, plan_tail=6), SceneSource(scene, seed=3),
+    b = run_mission(dataclasses.replace(base, **below), SceneSource(scene, seed=3),
                     edge_lag=1)
     assert [(m.x, m.y, m.value) for m in a.measurements] == \
         [(m.x, m.y, m.value) for m in b.measurements]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import math
 import typing
@@ -101,10 +102,27 @@ def plan_nodes(draw: st.DrawFn) -> tuple[messages.PlanNode, ...]:
     return tuple(nodes)
 
 
+@st.composite
+def plan_policy(draw: st.DrawFn, n_nodes: int, taken: set[str]) -> messages.PlanPolicy:
+    """A valid policy below a plan of ``n_nodes`` nodes whose ids (and the plan's) are
+    ``taken``: its columns' classes random bits of the right length."""
+    pids = draw(st.lists(ids.filter(lambda r: r not in taken), min_size=1, max_size=4,
+                         unique=True))
+    n_points = draw(st.integers(min_value=1, max_value=5))
+    samples = draw(st.integers(min_value=1, max_value=40))
+    raw = draw(st.binary(min_size=(n_nodes + n_points) * ((samples + 7) // 8),
+                         max_size=(n_nodes + n_points) * ((samples + 7) // 8)))
+    return messages.PlanPolicy(
+        ids=tuple(pids), points=tuple(draw(st.lists(finite, min_size=2 * n_points,
+                                                   max_size=2 * n_points))),
+        samples=samples, classes=base64.b64encode(raw).decode(), bound=draw(levels),
+        min_alive=draw(st.integers(min_value=1, max_value=samples)))
+
+
 def message_strategy(cls: type) -> st.SearchStrategy:
     hints = typing.get_type_hints(cls)
     fields = {f.name: strategy_for(hints[f.name], f) for f in dataclasses.fields(cls)
-              if not (cls is messages.Plan and f.name == "nodes")}
+              if not (cls is messages.Plan and f.name in ("nodes", "policy"))}
     if cls is messages.Plan:
         @st.composite
         def plans(draw: st.DrawFn) -> messages.Plan:
@@ -112,7 +130,9 @@ def message_strategy(cls: type) -> st.SearchStrategy:
             taken = {n.request_id for n in nodes}
             kw = {k: draw(v) for k, v in fields.items() if k != "request_id"}
             rid = draw(ids.filter(lambda r: r not in taken))
-            return messages.Plan(request_id=rid, nodes=nodes, **kw)
+            policy = draw(st.none() | plan_policy(len(nodes), {*taken, rid}))
+            return messages.Plan(request_id=rid, nodes=nodes, **kw,
+                                 policy=() if policy is None else (policy,))
         return plans()
     return st.builds(cls, **fields)
 

@@ -63,7 +63,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from ground.records import PLAN_MAX_TAIL
+from ground.records import PLAN_MAX_POLICY, PLAN_MAX_TAIL
 from ground.remote.launcher import Child, router_argv
 from protocol.session import MAX_SESSIONS, free_port, long_link_transport
 
@@ -135,6 +135,8 @@ class LinkBenchConfig:
         the end (:func:`pool_rows`); empty: ``seed`` alone.
     plan_tail: readings of the tail below each plan leaf in the D > 1 runs (``ii ground
         --plan-tail``; 0: none).
+    plan_policy: readings of the policy below each plan's tree in the D > 1 runs (``ii ground
+        --plan-policy``; 0: none).
     congestion: TCP congestion control of the emulated hosts' link route
         (:func:`profile_congestion`: ``auto``, ``host`` or an algorithm of this kernel).
     """
@@ -159,6 +161,7 @@ class LinkBenchConfig:
     seeds: tuple[int, ...] = ()
     plan_tail: int = 0
     congestion: str = "auto"
+    plan_policy: int = 0
 
 
 TRANSPORTS = ("tcp", "tls", "quic", "udp")
@@ -195,6 +198,7 @@ class Row:
     seed: int = 1
     plan_tail: int = 0
     congestion: str = "host"
+    plan_policy: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -394,6 +398,8 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
               else ["--edge-lag", str(config.edge_lag)]),
             *([] if depth == 1 or not config.plan_tail
               else ["--plan-tail", str(config.plan_tail)]),
+            *([] if depth == 1 or not config.plan_policy
+              else ["--plan-policy", str(config.plan_policy)]),
         ]), ground_log)
         children.append(ground)
         if prof.get("outage_s") and link is not None:
@@ -438,6 +444,7 @@ def run_profile(name: str, config: LinkBenchConfig, run_dir: Path,
                delivery_median_s=float(statistics.median(deliv)) if deliv else 0.0,
                delivery_max_s=float(max(deliv)) if deliv else 0.0,
                plan_tail=0 if depth == 1 else config.plan_tail,
+               plan_policy=0 if depth == 1 else config.plan_policy,
                congestion=congestion or "host")
 
 
@@ -478,6 +485,15 @@ def run(config: LinkBenchConfig) -> int:
             or not 0 <= config.plan_tail <= PLAN_MAX_TAIL:
         print(f"ii bench link: --plan-tail: must be within [0, {PLAN_MAX_TAIL}] readings, got "
               f"{config.plan_tail!r}", file=sys.stderr)
+        return 2
+    if isinstance(config.plan_policy, bool) or not isinstance(config.plan_policy, int) \
+            or not 0 <= config.plan_policy <= PLAN_MAX_POLICY:
+        print(f"ii bench link: --plan-policy: must be within [0, {PLAN_MAX_POLICY}] readings, "
+              f"got {config.plan_policy!r}", file=sys.stderr)
+        return 2
+    if config.plan_policy and config.plan_tail:
+        print("ii bench link: --plan-policy and --plan-tail both read below a plan's tree; give "
+              "one of them", file=sys.stderr)
         return 2
     if config.congestion not in CONGESTION_CHOICES:
         from sim.link.emulator import available_congestion
@@ -585,6 +601,7 @@ def _print_seed(config: LinkBenchConfig, rows: list[Row]) -> None:
           f"{'' if config.edge_heartbeat_s is None else f'{config.edge_heartbeat_s:g} s'}"
           f", edge lag "
           f"{config.edge_lag}{f', plan tail {config.plan_tail}' if config.plan_tail else ''}"
+          f"{f', plan policy {config.plan_policy}' if config.plan_policy else ''}"
           f"; to loop = wall / the loopback D = 1 "
           f"wall ({rows[0].loopback_wall_s if rows else float('nan'):.1f} s); ideal = readings "
           f"x 2 x one-way delay + ground compute (+ outage)")

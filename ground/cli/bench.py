@@ -216,6 +216,10 @@ def add_link_arguments(p: argparse.ArgumentParser) -> None:
                    help="with D > 1, N readings fixed in advance below each plan leaf (ii "
                         "ground --plan-tail N), read by the edge when the next plan is late "
                         "(default 0)")
+    p.add_argument("--plan-policy", type=int, default=0, metavar="N",
+                   help="with D > 1, up to N readings below each plan's tree that the edge "
+                        "chooses itself from the hypotheses sent with the plan (ii ground "
+                        "--plan-policy N) when the next plan is late (default 0)")
 
 
 def _plan_depth(text: str) -> int | str:
@@ -284,7 +288,7 @@ def run_link(args: argparse.Namespace) -> int:
         time_scale=args.time_scale, transport=args.transport, skip_d1=args.skip_d1,
         tcp_thin=args.tcp_thin, edge_sessions=args.edge_sessions,
         edge_sporadic=args.edge_sporadic, plan_tail=args.plan_tail,
-        congestion=args.congestion))
+        congestion=args.congestion, plan_policy=args.plan_policy))
 
 
 # --------------------------------------------------------------------------- models

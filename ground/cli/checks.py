@@ -20,7 +20,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from ground.mission.config import MissionConfig
-from ground.records import PLAN_MAX_TAIL
+from ground.records import PLAN_MAX_POLICY, PLAN_MAX_TAIL
 from ground.science.models import Field, make_model
 from ground.views.outputs import OutputConfig
 from protocol.messages import ID_PATTERN
@@ -54,6 +54,7 @@ MISSION_RULES: tuple[Rule, ...] = (
     ("foxglove_wait", lambda v: v >= 0, ">= 0 s"),
     ("foxglove_linger", lambda v: v >= 0, ">= 0 s"),
     ("plan_tail", lambda v: 0 <= v <= PLAN_MAX_TAIL, f"0 to {PLAN_MAX_TAIL} readings"),
+    ("plan_policy", lambda v: 0 <= v <= PLAN_MAX_POLICY, f"0 to {PLAN_MAX_POLICY} readings"),
 )
 """The numeric options of ``ii mission`` (and ``ii ground``)."""
 
@@ -67,11 +68,17 @@ GROUND_RULES: tuple[Rule, ...] = (
 
 
 def check_plan_tail(args: argparse.Namespace) -> None:
-    """``ii ground --plan-tail N`` needs ``--edge-lag``: a ground told a plan's walk only once
-    it leaves the plan would wait for the tail's readings too (:class:`UsageError`)."""
-    if getattr(args, "plan_tail", 0) and getattr(args, "edge_lag", None) is None:
-        raise UsageError("--plan-tail needs --edge-lag N (the mission told readings as they "
-                         "come): without it the ground would wait for the tail's readings too")
+    """``ii ground --plan-tail N`` and ``--plan-policy N`` need ``--edge-lag``: a ground told
+    a plan's walk only once it leaves the plan would wait for the readings below the tree too
+    (:class:`UsageError`); and the two exclude each other."""
+    for dest, what in (("plan_tail", "--plan-tail"), ("plan_policy", "--plan-policy")):
+        if getattr(args, dest, 0) and getattr(args, "edge_lag", None) is None:
+            raise UsageError(f"{what} needs --edge-lag N (the mission told readings as they "
+                             "come): without it the ground would wait for the readings below "
+                             "the tree too")
+    if getattr(args, "plan_tail", 0) and getattr(args, "plan_policy", 0):
+        raise UsageError("--plan-tail and --plan-policy both read below a plan's tree; give "
+                         "one of them")
 
 
 def check_rules(args: argparse.Namespace, rules: Sequence[Rule]) -> None:

@@ -224,6 +224,13 @@ def add_mission_arguments(p: argparse.ArgumentParser, *, ground: bool = False) -
                         "late (a cut of the link, a stalled stream; 0 to "
                         f"{R.PLAN_MAX_TAIL}, default 0; with --edge-lag, so that the mission is "
                         "told readings as they come)")
+    g.add_argument("--plan-policy", type=int, default=0, metavar="N",
+                   help="with --plan-depth > 1: up to N readings below each plan's tree that the "
+                        "edge chooses itself, each the greedy choice given its walk's readings, "
+                        "from hypotheses the ground sends with the plan, instead of waiting "
+                        "when the next plan is late (a point sensor with known levels; 0 to "
+                        f"{R.PLAN_MAX_POLICY}, default 0; advised {R.PLAN_POLICY} for links "
+                        "with cuts; with --edge-lag, as --plan-tail; not with --plan-tail)")
     if not ground:
         g.add_argument("--edge-lag", type=int, default=None, metavar="N",
                        help="with --inproc and --plan-depth > 1: readings the emulated edge "
@@ -412,6 +419,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
     if lag is not None and lag < 1:
         raise ValueError(f"--edge-lag must be >= 1 reading, got {lag}")
     tail = getattr(args, "plan_tail", 0)
+    policy = getattr(args, "plan_policy", 0)
     prior = make_prior(args)
     patches = () if args.no_patches else tuple(Patch(x, y, c) for x, y, c in R.PATCHES)
     return MissionConfig(
@@ -421,6 +429,7 @@ def make_config(args: argparse.Namespace, scene: Any = None) -> MissionConfig:
         decide_models=args.decide_models,
         inquiry=inquiry, scene=None if scene is None else scene.describe(),
         sensor=sensor, patches=patches, prior=prior, plan_depth=plan_depth, plan_tail=tail,
+        plan_policy=policy,
     )
 
 
@@ -503,10 +512,13 @@ def run(args: argparse.Namespace) -> int:
         config = make_config(args, scene)
         outputs = output_config(args)
         check_outputs(outputs, config)
-        if config.plan_tail and not args.inproc:
-            raise ValueError("--plan-tail: the ground ii mission starts is told a plan's "
-                             "walk once it leaves the plan and would wait for the tail's "
-                             "readings too (use it with ii ground --edge-lag N, or --inproc)")
+        for what, on in (("--plan-tail", config.plan_tail), ("--plan-policy",
+                                                              config.plan_policy)):
+            if on and not args.inproc:
+                raise ValueError(f"{what}: the ground ii mission starts is told a plan's "
+                                 "walk once it leaves the plan and would wait for the "
+                                 "readings below it too (use it with ii ground --edge-lag N, "
+                                 "or --inproc)")
     except ValueError as exc:
         print(f"ii mission: {exc}", file=sys.stderr)
         return 2

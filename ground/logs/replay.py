@@ -139,14 +139,17 @@ class _Comparer:
         self.report.number_divergences.extend(f"{label}: {x}" for x in d)
 
 
-def plan_settings(steps: Sequence[Mapping[str, Any]]) -> dict[int, tuple[int, int]]:
-    """Step n -> (plan depth, edge ahead) each logged plan was grown with (the remote ground
-    sets both from the link as it goes; logs before they were recorded give none)."""
-    out: dict[int, tuple[int, int]] = {}
+def plan_settings(steps: Sequence[Mapping[str, Any]]) -> dict[int, tuple[int, int, bool]]:
+    """Step n -> (plan depth, edge ahead, with a policy) each logged plan was grown with (the
+    remote ground sets them as it goes: the depth and edge ahead from the link, no policy for
+    the steps of a catch-up whose plans it does not send; logs before they were recorded give
+    none, and a plan logged before policies has its mission's)."""
+    out: dict[int, tuple[int, int, bool]] = {}
     for step in steps:
         plan = step.get("plan")
         if isinstance(plan, Mapping) and "plan_depth" in plan:
-            out[int(step["n"])] = (int(plan["plan_depth"]), int(plan.get("edge_ahead", 0)))
+            out[int(step["n"])] = (int(plan["plan_depth"]), int(plan.get("edge_ahead", 0)),
+                                   "policy" not in plan or plan["policy"] is not None)
     return out
 
 

@@ -287,7 +287,7 @@ def run_mission(config: MissionConfig, source: ReadingSource | None,
                 observers: Iterable[MissionObserver] = (),
                 prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
                 edge_lag: int | None = None, fast_replay: bool = False,
-                replay_plans: Mapping[int, tuple[int, int]] | None = None) -> MissionResult:
+                replay_plans: Mapping[int, tuple[int, int, bool]] | None = None) -> MissionResult:
     """Run the mission of ``config`` with ``source`` answering: an :class:`AutoMission` for
     ``model="auto"`` (one reading at a time: its phases ask and tell, whatever
     ``plan_depth``), else :func:`ground.mission.loop.run_mission` (``edge_lag``,

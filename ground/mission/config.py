@@ -25,6 +25,7 @@ from ground.records import (
     PLAN_DEPTH,
     PLAN_DEPTH_AUTO,
     PLAN_MAX_DEPTH,
+    PLAN_MAX_POLICY,
     PLAN_MAX_TAIL,
     SEED,
     TOLERANCE_CM,
@@ -133,6 +134,11 @@ class MissionConfig:
         ``PLAN_MAX_TAIL`` (:func:`ground.science.plan.grow`'s ``tail``): points fixed in advance
         that an edge reads instead of waiting when the next plan is late (in process the edge
         never waits: it never reads them).  0 (the default) is not written by :meth:`to_dict`.
+    plan_policy: with ``plan_depth`` > 1, readings of a policy below each plan's tree, 0 to
+        ``PLAN_MAX_POLICY`` (:class:`ground.science.plan.Policy`): the edge chooses them itself,
+        greedily, from hypotheses the ground sends with the plan, when the next plan is late (in
+        process the edge never waits: it never reads them).  A point sensor with known levels
+        only, and not with ``plan_tail``.  0 (the default) is not written by :meth:`to_dict`.
     """
 
     model: str = MODEL
@@ -162,8 +168,19 @@ class MissionConfig:
     lookahead: int = LOOKAHEAD
     plan_past_stop: bool = False
     plan_tail: int = 0
+    plan_policy: int = 0
 
     def __post_init__(self) -> None:
+        if isinstance(self.plan_policy, bool) or not (
+                isinstance(self.plan_policy, int) and 0 <= self.plan_policy <= PLAN_MAX_POLICY):
+            raise ValueError(f"mission: plan_policy must be 0 to {PLAN_MAX_POLICY} readings, "
+                             f"got {self.plan_policy!r}")
+        if self.plan_policy and self.plan_tail:
+            raise ValueError("mission: plan_policy and plan_tail both read below the tree; "
+                             "give one of them")
+        if self.plan_policy and not self.sensor_model.is_point_known:
+            raise ValueError("mission: plan_policy needs a point sensor with known levels and "
+                             "noise (a policy classes readings by colour)")
         if isinstance(self.plan_tail, bool) or not (isinstance(self.plan_tail, int)
                                                     and 0 <= self.plan_tail <= PLAN_MAX_TAIL):
             raise ValueError(f"mission: plan_tail must be 0 to {PLAN_MAX_TAIL} readings, got "
@@ -260,6 +277,7 @@ class MissionConfig:
             "lookahead": int(self.lookahead),
             **({"plan_past_stop": True} if self.plan_past_stop else {}),
             **({"plan_tail": int(self.plan_tail)} if self.plan_tail else {}),
+            **({"plan_policy": int(self.plan_policy)} if self.plan_policy else {}),
         }
 
     @classmethod

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -83,6 +84,11 @@ from ground.records import (
     PLAN_MAX_DEPTH,
     PLAN_MAX_NODES,
     PLAN_MIN_BRANCH,
+    PLAN_POLICY_MIN_ALIVE,
+    PLAN_POLICY_POINTS,
+    PLAN_POLICY_SAMPLES,
+    PLAN_POLICY_SPACING,
+    PLAN_POLICY_STEPS,
     PLAN_REFRESH_ESS,
     PLAN_REFRESH_SIZE,
     PLAN_REFRESH_STEPS,
@@ -109,6 +115,7 @@ from ground.science.inquiry import (
     PosteriorStats,
     ScoringSet,
     StopDecision,
+    candidate_grid,
     choose_discriminating_point,
     choose_point,
     choose_point_information,
@@ -127,14 +134,17 @@ from ground.science.plan import (
     Chooser,
     PlanNode,
     PlanTree,
+    Policy,
     Skeleton,
     grow,
     lookahead_choice,
     node_class_probabilities,
+    policy_classes,
     reading_classes,
 )
 from ground.science.sensor import Patch, finite_number
-from protocol.plans import next_node
+from protocol.messages import MAX_POLICY_COLUMNS
+from protocol.plans import expand, next_node
 
 # purposes of the per-step random generators: default_rng([seed, n, purpose])
 PURPOSE_INFER = 0
@@ -147,6 +157,7 @@ PURPOSE_BOUNDARY = 6
 PURPOSE_PLAN = 7  # + the node's number in the plan's growth: default_rng([seed, n, 7, k])
 PURPOSE_LOOK = 8  # + the follow-up's number in the two-step lookahead
 PURPOSE_REFRESH = 9  # the fresh samples of a plan's deep nodes (ground.science.plan.rejuvenate)
+PURPOSE_POLICY = 11  # the hypotheses of a plan's policy (ground.science.plan.policy_classes)
 PURPOSE_EVIDENCE = 10  # + index of the model in config.compare_models
 PURPOSE_REWEIGHT = 40  # the levels and noise drawn again for a reweighted posterior
 PURPOSE_RETRY = 1000  # + the purpose of a run that spent its likelihood-call budget
@@ -536,7 +547,7 @@ class Mission:
                  prior_readings: Iterable[Measurement | Mapping[str, Any]] = (), *,
                  known_readings: Iterable[Measurement | Mapping[str, Any]] = (),
                  replay_points: Sequence[tuple[float, float]] = (),
-                 replay_plans: Mapping[int, tuple[int, int]] | None = None) -> None:
+                 replay_plans: Mapping[int, tuple[int, int, bool]] | None = None) -> None:
         if replay_points and config.plan_depth != 1:
             raise ValueError("mission: a fast replay (replay_points) needs plan_depth 1")
         self.config = config
@@ -571,11 +582,14 @@ class Mission:
         self._plan_version = 0
         self._next_key = 0
         self._issued: dict[int, PlanNode] = {}
+        # policy reading key -> its plan as the edge walks it (protocol nodes, policy; ids = keys)
+        self._policy_walks: dict[int, tuple[tuple[Any, ...], Any]] = {}
         self._node_values: dict[int, float] = {}
         self._plan_ctx: tuple[Model, ScoringSet, Decision] | None = None
         self._plan_basis: tuple[Model, ScoringSet] | None = None  # the samples of the plan
         self._told: list[tuple[PlanNode, float]] = []  # plan nodes read since the last step
         self._ahead = 0  # readings the edge may have taken ahead of those told (set_edge_ahead)
+        self._policy_on = True  # the plans carry config.plan_policy's policy (set_plan_policy)
         # the last step's posterior under a sensor model, its model and the effective sample
         # size of the nested run it came from: the next step may reweight it (_reused)
         self._reuse: tuple[Model, Any, float] | None = None
@@ -675,6 +689,12 @@ class Mission:
             raise ValueError(f"edge ahead must be a number of readings >= 0, got {readings!r}")
         self._ahead = int(readings)
 
+    def set_plan_policy(self, on: bool) -> None:
+        """Whether the next steps' plans carry a policy (with ``config.plan_policy``; on by
+        default).  The remote ground turns it off for the steps of a catch-up, whose plans it
+        does not send (``ii replay`` does as the log says)."""
+        self._policy_on = bool(on)
+
     def plan(self) -> PlanTree | None:
         """The contingent plan rooted at the point :meth:`next_point` returns (None once done).
 
@@ -727,6 +747,11 @@ class Mission:
                 raise RuntimeError(f"tell_planned: no plan issued a node {key!r}")
             if key in self._node_values:
                 raise RuntimeError(f"tell_planned: node {key} was already read")
+            if math.isnan(node.x):
+                node = self._policy_node(key, self._node_values)
+                if node is None:
+                    raise RuntimeError(f"tell_planned: the walk of policy reading {key}'s plan "
+                                       "does not reach it (a reading missing before it?)")
             if not isinstance(meas, Measurement):
                 meas = Measurement.from_any(meas)
             meas = dataclasses.replace(meas, requested_x=node.x, requested_y=node.y, extras={
@@ -761,8 +786,11 @@ class Mission:
         return next((p for p in self.config.patches if (p.x_cm, p.y_cm) == (node.x, node.y)),
                     None)
 
-    def _issue(self, nodes: Sequence[PlanNode]) -> PlanTree:
-        """Number the new nodes, make them the current plan (a new version)."""
+    def _issue(self, nodes: Sequence[PlanNode],
+               policy: tuple[np.ndarray, np.ndarray, float] | None = None) -> PlanTree:
+        """Number the new nodes (and the readings of the ``policy`` below them, from
+        :func:`~ground.science.plan.policy_classes`), make them the current plan (a new
+        version)."""
         out = []
         for node in nodes:
             if node.key is None:
@@ -771,8 +799,35 @@ class Mission:
             self._issued.setdefault(node.key, node)
             out.append(node)
         self._plan_version += 1
-        self._plan = PlanTree(tuple(out), self._plan_version, self.n, self._depth, self._ahead)
+        pol = None
+        if policy is not None and self.config.plan_policy:
+            points, classes, bound = policy
+            keys = tuple(range(self._next_key, self._next_key + self.config.plan_policy))
+            self._next_key += len(keys)
+            pol = Policy(keys, points, classes, bound, PLAN_POLICY_MIN_ALIVE)
+            for k in keys:  # a policy reading's point is where the edge's walk took it
+                self._issued[k] = PlanNode(key=k, x=math.nan, y=math.nan, parent=-1, branch=0,
+                                           bounds=(bound,), depth=-1, reach=0.0, mean=(), sd=())
+        self._plan = PlanTree(tuple(out), self._plan_version, self.n, self._depth, self._ahead,
+                              pol)
+        if pol is not None:
+            walk_nodes = self._plan.protocol_nodes(str)
+            walk_policy = self._plan.protocol_policy(str)[0]
+            for k in pol.keys:
+                self._policy_walks[k] = (walk_nodes, walk_policy)
         return self._plan
+
+    def _policy_node(self, key: int, values: Mapping[int, float]) -> PlanNode | None:
+        """The node of policy reading ``key`` where its plan's walk takes it given the
+        readings by key ``values`` (:func:`protocol.plans.expand`, the edge's own rule), None
+        when the walk does not reach it."""
+        nodes, policy = self._policy_walks[key]
+        walk_nodes = expand(nodes, {str(k): v for k, v in values.items()}, policy)
+        got = next((nd for nd in walk_nodes[len(nodes):] if nd.request_id == str(key)), None)
+        if got is None:
+            return None
+        return PlanNode(key=key, x=got.x, y=got.y, parent=-1, branch=0,
+                        bounds=(policy.bound,), depth=-1, reach=0.0, mean=(), sd=())
 
     def _kept(self, model: Model, scoring: ScoringSet, choice: Decision) -> list[Skeleton]:
         """The root of the next plan and the nodes kept below it: the current plan's next unread
@@ -895,6 +950,8 @@ class Mission:
         for meas in batch:
             key = int(meas.extras["plan_node"])
             node = self._issued.get(key)
+            if node is not None and math.isnan(node.x) and key not in values:
+                node = self._policy_node(key, values)
             req = (meas.requested_x, meas.requested_y)
             if node is None or key in values or (req[0] is not None and req != (node.x, node.y)):
                 break
@@ -954,7 +1011,7 @@ class Mission:
         fdata = data if sensed else data.field_only()
         n = self.n
         if n in self._replay_plans:  # the settings the logged plan of this step was grown with
-            self._depth, self._ahead = self._replay_plans[n]
+            self._depth, self._ahead, self._policy_on = self._replay_plans[n]
         other_models = self._other_models
         # ---- inference on the readings so far
         t0, c0 = time.perf_counter(), time.process_time()
@@ -1097,7 +1154,19 @@ class Mission:
                          tail=config.plan_tail, tail_nodes=PLAN_TAIL_NODES,
                          tail_candidates=_tail_candidates(model, choice)
                          if config.plan_tail else None)
-            plan = self._issue(nodes)
+            policy = None
+            if config.plan_policy and self._policy_on:
+                prng = step_rng(config.seed, n, PURPOSE_POLICY)
+                cx, cy = candidate_grid(model.field, PLAN_POLICY_SPACING, prng,
+                                        config.reachable)
+                policy = policy_classes(
+                    model, np.asarray(res.theta), np.exp(np.asarray(res.log_w)
+                                                         - np.max(res.log_w)),
+                    fdata, np.array([(nd.x, nd.y) for nd in nodes], dtype=float).reshape(-1, 2),
+                    np.column_stack([cx, cy]), prng, samples=PLAN_POLICY_SAMPLES,
+                    steps=PLAN_POLICY_STEPS,
+                    max_points=min(PLAN_POLICY_POINTS, MAX_POLICY_COLUMNS - len(nodes)))
+            plan = self._issue(nodes, policy)
             self._plan_basis = (model, scoring)
             root = plan.nodes[0]
             chosen, chosen_info = (root.x, root.y), root.information
@@ -1237,11 +1306,12 @@ def run_mission(
     edge_lag: int | None = None,
     edge_ahead: int | None = None,
     fast_replay: bool = False,
-    replay_plans: Mapping[int, tuple[int, int]] | None = None,
+    replay_plans: Mapping[int, tuple[int, int, bool]] | None = None,
 ) -> MissionResult:
     """Run a mission: choose points, take readings from ``source``, infer, until stopped.
 
-    ``replay_plans``: step n -> (plan depth, edge ahead) of a logged mission's plans, which
+    ``replay_plans``: step n -> (plan depth, edge ahead, with a policy) of a logged mission's
+    plans, which
     the replay's steps grow theirs with (:class:`Mission`; ``ii replay``).
     ``fast_replay``: the prior readings' steps skip their inquiry (a pool worker's takeover:
     :class:`Mission`'s ``replay_points``, from :func:`replay_points_of` the prior readings);

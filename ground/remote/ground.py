@@ -337,10 +337,10 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
     (``MissionConfig.plan_past_stop``, as :func:`ground.mission.loop.run_mission`'s with an edge
     lag): the edge walking on never waits for the ground's confirmation of a stop.
     """
-    if config.plan_tail and edge_lag is None:
-        raise ValueError("mission: plan_tail needs an edge lag (the mission told readings as "
-                         "they come): told a walk once it leaves the plan, the ground would "
-                         "wait for the tail's readings too")
+    if (config.plan_tail or config.plan_policy) and edge_lag is None:
+        raise ValueError("mission: plan_tail and plan_policy need an edge lag (the mission "
+                         "told readings as they come): told a walk once it leaves the plan, the "
+                         "ground would wait for the readings below the tree too")
     if edge_lag is not None and not config.plan_past_stop:
         config = dataclasses.replace(config, plan_past_stop=True)  # the edge walks on
     # a real round trip first (the MissionStart answered by the edge's status): the depth and
@@ -378,13 +378,18 @@ def run_remote_planned(config: MissionConfig, source: ZenohReadingSource,
         size = len(batch) if edge_lag is None else edge_lag
         for k in range(0, len(batch), size):
             if k:  # the step of the readings told so far
+                # no policy: the edge would choose many readings from a posterior that lacks
+                # the rest of this batch, which the ground holds already (not sent, not made)
+                mission.set_plan_policy(False)
                 if (later := mission.plan()) is None:
                     break
                 # the edge walks on with it meanwhile if it waits (its nodes below the
                 # readings of this batch are new to it): after an outage it took them all
-                source.offer_plan(later)
+                if not config.plan_policy:
+                    source.offer_plan(later)
             mission.tell_planned(batch[k:k + size], plan_version=tree.version if k == 0
                                  else None)
+        mission.set_plan_policy(True)
     assert mission.result is not None
     return mission.result
 

@@ -103,6 +103,7 @@ from protocol.messages import (
     MissionStop,
     Motion,
     Plan,
+    PlanPolicy,
     Reading,
     Reason,
     Rejection,
@@ -111,7 +112,7 @@ from protocol.messages import (
     decode,
     encode,
 )
-from protocol.plans import next_node, walk
+from protocol.plans import expand, next_node, walk
 from protocol.session import MAX_SESSIONS
 
 log = logging.getLogger("ground.remote.runtime")
@@ -361,7 +362,10 @@ class ZenohReadingSource:
         self._seen_read = 0
         self._plan_walking: set[str] = set()  # ids of the plan being walked and its nodes
         self._plan_due = 0.0  # monotonic s before which a new plan version waits (PLAN_GAP_RTT)
-        self._plan_last: tuple[Any, ...] | None = None  # nodes of the plan last sent
+        # nodes and policy of the plan last sent
+        self._plan_last: tuple[tuple[Any, ...], Any] | None = None
+        # policy reading id -> its plan's nodes and policy (the walk that chose it)
+        self._policy_plans: dict[str, tuple[tuple[Any, ...], PlanPolicy]] = {}
         self._start_sent: float | None = None  # monotonic s of the timed MissionStart
         self._plan_offered: tuple[int, str] | None = None  # (version, digest) offer_plan sent
 
@@ -732,11 +736,13 @@ class ZenohReadingSource:
             self.start()
         if tell_after is not None and tell_after < 1:
             raise ValueError(f"tell_after: must be >= 1 reading or None, got {tell_after}")
-        nodes, digest = self._issue_plan(tree)
+        nodes, policy, digest = self._issue_plan(tree)
         now = time.monotonic()
         with self._cv:
             self._plan_failure = None
             self._plan_walking = {pn.request_id for pn in nodes}
+            if policy is not None:
+                self._plan_walking.update(policy.ids)
             walking = frozenset(self._plan_walking)
             offered = self._plan_offered
             self._plan_offered = None
@@ -756,16 +762,17 @@ class ZenohReadingSource:
             with self._cv:
                 values = {rid: r.value for rid, r in self._plan_got.items()}
                 values.update({rid: v for rid, v in self._told_values.items()})
-                path = walk(nodes, values)
-                read = [i for i in path if nodes[i].request_id in values
-                        and nodes[i].request_id not in self._plan_told]
-                orphans = self._orphans(walking)
-                left_tree = next_node(nodes, values) is None
+                exp = self._policy_walk(nodes, policy, values)
+                path = walk(exp, values)
+                read = [i for i in path if exp[i].request_id in values
+                        and exp[i].request_id not in self._plan_told]
+                handover = self._handover(walking, exp, read)
+                left_tree = next_node(exp, values) is None
                 failure = self._plan_failure
                 resend, self._plan_resend = self._plan_resend, False
                 kick, self._kick = self._kick, False
                 closed = self._closed
-                count = len(read) + len(orphans)
+                count = len(handover)
                 ready = count > 0 and (left_tree or (tell_after is not None
                                                      and count >= tell_after))
                 if ready and sent_version == tree.version + self._plan_offset:
@@ -786,8 +793,7 @@ class ZenohReadingSource:
             version = tree.version + self._plan_offset
             now = time.monotonic()
             with self._cv:  # the edge (as far as the ground knows) still walks the last sent
-                walks_on = (self._plan_last is not None
-                            and next_node(self._plan_last, values) is not None)
+                walks_on = self._walks_on(values)
             defer = (version != sent_version and not (resend or kick) and now < self._plan_due
                      and walks_on)
             if defer and not ready:  # a plan went out less than half a round trip ago: wait
@@ -795,10 +801,10 @@ class ZenohReadingSource:
             elif version != sent_version or resend or kick or now >= next_send:
                 if version == sent_version and not resend:
                     self.stats.retries += 1
-                    nxt = next_node(nodes, values)
+                    nxt = next_node(exp, values)
                     if nxt is not None:  # the catch-up path: ask the journal for it
-                        self._query_journal(nodes[nxt].request_id)
-                self._send_plan(version, nodes, digest, new=version != sent_version)
+                        self._query_journal(exp[nxt].request_id)
+                self._send_plan(version, nodes, policy, digest, new=version != sent_version)
                 n_sent += 1
                 if version != sent_version:
                     interval = self._plan_interval()
@@ -813,7 +819,7 @@ class ZenohReadingSource:
         out: list[tuple[int, Measurement]] = []
         t_now = time.monotonic()
         with self._cv:
-            for rid in [*self._orphans(walking), *(nodes[i].request_id for i in read)]:
+            for rid in self._handover(walking, exp, read):
                 answer = self._plan_got.pop(rid)
                 self._plan_told.add(rid)
                 self._told_values[rid] = answer.value
@@ -841,27 +847,34 @@ class ZenohReadingSource:
         does not send it again.  True if it was sent."""
         if not self._started:
             self.start()
-        nodes, digest = self._issue_plan(tree)
+        nodes, policy, digest = self._issue_plan(tree)
         with self._cv:
             values = {rid: r.value for rid, r in self._plan_got.items()}
             values.update(self._told_values)
-            idle = self._plan_last is None or next_node(self._plan_last, values) is None
-            news = next_node(nodes, values) is not None
+            idle = not self._walks_on(values)
+            news = next_node(expand(nodes, values, policy), values) is not None
         if not (idle and news):
             return False
         version = tree.version + self._plan_offset
-        self._send_plan(version, nodes, digest, new=True)
+        self._send_plan(version, nodes, policy, digest, new=True)
         with self._cv:
             self._plan_offered = (version, digest)
         return True
 
-    def _issue_plan(self, tree: PlanTree) -> tuple[tuple[Any, ...], str]:
-        """Register ``tree``'s nodes (ids, points, first-sent times); (protocol nodes, digest of
-        their content)."""
+    def _issue_plan(self, tree: PlanTree) -> tuple[tuple[Any, ...], PlanPolicy | None, str]:
+        """Register ``tree``'s nodes (ids, points, first-sent times) and its policy's reading
+        ids; (protocol nodes, protocol policy or None, digest of their content)."""
         nodes = tree.protocol_nodes(self.plan_request_id)
-        digest = hashlib.sha256(repr(nodes).encode()).hexdigest()[:8]
+        policies = tree.protocol_policy(self.plan_request_id)
+        policy = policies[0] if policies else None
+        digest = hashlib.sha256(repr((nodes, policy)).encode()).hexdigest()[:8]
         now = time.monotonic()
         with self._cv:
+            if policy is not None and tree.policy is not None:
+                for rid, key in zip(policy.ids, tree.policy.keys, strict=True):
+                    self._plan_ids[rid] = int(key)
+                    self._policy_plans[rid] = (tuple(nodes), policy)
+                    self._plan_sent_at.setdefault(rid, now)
             self.stats.plan_depth_max = max(self.stats.plan_depth_max, tree.depth)
             for pn, node in zip(nodes, tree.nodes, strict=True):
                 self._plan_ids[pn.request_id] = int(node.key)  # type: ignore[arg-type]
@@ -871,23 +884,73 @@ class ZenohReadingSource:
                     del self._plan_got[pn.request_id]  # kept before its node was issued
                     self._reject_data(early, "target differs from the plan node's point")
                 self._plan_sent_at.setdefault(pn.request_id, now)
-        return tuple(nodes), digest
+        return tuple(nodes), policy, digest
 
-    def _send_plan(self, version: int, nodes: tuple[Any, ...], digest: str, *,
-                   new: bool) -> None:
+    def _walks_on(self, values: dict[str, float]) -> bool:
+        """Called with the lock held: the edge, as far as the ground knows from the readings
+        ``values``, still walks the plan last sent (its tree or its policy)."""
+        if self._plan_last is None:
+            return False
+        nodes, policy = self._plan_last
+        return next_node(expand(nodes, values, policy), values) is not None
+
+    def _policy_walk(self, nodes: tuple[Any, ...], policy: PlanPolicy | None,
+                     values: dict[str, float]) -> tuple[Any, ...]:
+        """Called with the lock held: the plan's nodes and the policy readings its walk has
+        reached (:func:`protocol.plans.expand`).  A reading of a policy id taken at another
+        point than the walk's choice there is dropped, rejected and logged (the edge and this
+        ground disagree about the rule; the walk then waits at that reading)."""
+        exp = expand(nodes, values, policy)
+        for node in exp[len(nodes):]:
+            got = self._plan_got.get(node.request_id)
+            if got is not None and not self._matches(got, node.x, node.y):
+                del self._plan_got[node.request_id]
+                values.pop(node.request_id, None)
+                self._reject_data(got, "target differs from the plan policy's choice")
+                return expand(nodes, values, policy)
+        return exp
+
+    def _send_plan(self, version: int, nodes: tuple[Any, ...], policy: PlanPolicy | None,
+                   digest: str, *, new: bool) -> None:
         """Publish plan ``version`` (``new``: not sent before: it becomes the plan last sent)."""
         # the id names the content too: a resumed ground's different tree under a version the
         # edge accepted already is stale, not a duplicate
         plan_rid = f"{self.mission_id}.plan{version}.{digest}"
         msg = Plan(mission=self.mission_id, request_id=plan_rid, version=version,
-                   nodes=nodes, motion=self.motion)
+                   nodes=nodes, motion=self.motion, policy=() if policy is None else (policy,))
         with self._cv:
             self._plan_walking.add(plan_rid)
         self._send(self.keys.cmd_measure, msg)
         self.stats.plans_sent += 1
         if new:
             self._plan_due = time.monotonic() + PLAN_GAP_RTT * (self.srtt or 0.0)
-            self._plan_last = nodes
+            self._plan_last = (nodes, policy)
+
+    def _handover(self, walking: frozenset[str], exp: tuple[Any, ...], read: list[int]
+                  ) -> list[str]:
+        """Called with the lock held: the ids of the readings to hand to the mission now: the
+        earlier plans' (:meth:`_orphans`), then the walk's read nodes ``read`` (indices into its
+        nodes ``exp``).  A reading of an earlier plan's policy waits until the readings its
+        walk took before it are told or handed over before it (a tree node kept into the plan
+        being walked may be one), and it must lie where that walk put it (else it is dropped,
+        rejected and logged)."""
+        values = dict(self._told_values)
+        out = []
+        for rid in [*self._orphans(walking), *(exp[i].request_id for i in read)]:
+            owner = self._policy_plans.get(rid) if rid not in walking else None
+            if owner is not None:
+                nodes, policy = owner
+                node = next((n for n in expand(nodes, values, policy)[len(nodes):]
+                             if n.request_id == rid), None)
+                if node is None:
+                    continue
+                if not self._matches(self._plan_got[rid], node.x, node.y):
+                    self._reject_data(self._plan_got.pop(rid),
+                                      "target differs from the plan policy's choice")
+                    continue
+            out.append(rid)
+            values[rid] = self._plan_got[rid].value
+        return out
 
     def _orphans(self, walking: frozenset[str]) -> list[str]:
         """Called with the lock held: ids of readings of nodes this ground issued in an earlier

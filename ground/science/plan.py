@@ -26,6 +26,12 @@ the same whatever they read, that the edge walks only when the next plan is late
 the link, a stalled stream) instead of waiting idle.  Its points are chosen greedily for the
 information they hold together, not each alone.
 
+A *policy* (:class:`Policy`, :func:`policy_classes`) goes on below the tree adaptively: the
+plan carries hypotheses of the root's posterior and their predicted colours at the tree's nodes
+and at candidate points, and the edge itself chooses each next reading as the greedy split of
+the hypotheses that agree with its walk (:func:`protocol.plans.expand`), when the next plan is
+late.  A point sensor with known levels only (its reading's class is a colour).
+
 Nothing here does I/O or keeps state; the mission (:mod:`ground.mission.loop`) supplies the
 criterion as a callable and assigns the nodes' keys.  Vectorized over samples and candidates.
 Lengths in cm, readings in sensor units, probabilities in [0, 1].
@@ -33,10 +39,12 @@ Lengths in cm, readings in sensor units, probabilities in [0, 1].
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import heapq
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.special import ndtr
@@ -46,6 +54,7 @@ from ground.science.models import Data, Model
 from ground.science.sensor import Levels
 from protocol.messages import VALUE_RANGE
 from protocol.messages import PlanNode as ProtocolNode
+from protocol.messages import PlanPolicy as ProtocolPolicy
 from protocol.plans import next_node
 
 PRUNE_WEIGHT = 1e-9
@@ -110,13 +119,15 @@ class PlanTree:
     ``version`` (increases with every plan of a mission, from 1) and ``n``, the readings the
     root's posterior was conditioned on; ``plan_depth`` and ``edge_ahead``: the mission's
     settings it was grown with (:meth:`ground.mission.loop.Mission.set_plan_depth`,
-    :meth:`~ground.mission.loop.Mission.set_edge_ahead`: ``ii replay`` grows it again so)."""
+    :meth:`~ground.mission.loop.Mission.set_edge_ahead`: ``ii replay`` grows it again so);
+    ``policy``: the :class:`Policy` the edge walks below the tree (None: it waits there)."""
 
     nodes: tuple[PlanNode, ...]
     version: int
     n: int
     plan_depth: int = 1
     edge_ahead: int = 0
+    policy: Policy | None = None
 
     @property
     def depth(self) -> int:
@@ -165,6 +176,12 @@ class PlanTree:
                                   parent=n.parent, branch=n.branch, bounds=n.bounds)
                      for n in self.nodes)
 
+    def protocol_policy(self, request_id_of: Callable[[int], str]
+                        ) -> tuple[ProtocolPolicy, ...]:
+        """The plan's policy as the :class:`protocol.messages.Plan`'s ``policy`` field (empty
+        without one)."""
+        return () if self.policy is None else (self.policy.protocol_policy(request_id_of),)
+
     def next_unread(self, values: Mapping[int, float]) -> int | None:
         """Index of the node the edge executes next given the readings by node key ``values``
         (:func:`protocol.plans.next_node`, the edge's own rule), None when the walk has left
@@ -174,6 +191,76 @@ class PlanTree:
     def points(self) -> np.ndarray:
         """Every node's point (k, 2), cm."""
         return np.array([(n.x, n.y) for n in self.nodes], dtype=float).reshape(-1, 2)
+
+
+class Policy:
+    """The policy below a plan's tree (:class:`protocol.messages.PlanPolicy`): the edge's own
+    greedy choices, from hypotheses the ground drew, once the walk has left the tree.
+
+    keys: the mission keys of its readings, in walk order (one per reading it may take).
+    points: its candidate points (C, 2) cm.  classes: each hypothesis' predicted class at the
+    tree's nodes, then at the points ((N + C, S) bool, True = white).  bound: the class
+    boundary (sensor units).  min_alive: the walk ends with fewer agreeing hypotheses.
+    Logged by :meth:`to_dict` without its classes (``ii replay`` draws them again).
+    """
+
+    __slots__ = ("bound", "classes", "keys", "min_alive", "points")
+
+    def __init__(self, keys: Sequence[int], points: np.ndarray, classes: np.ndarray,
+                 bound: float, min_alive: int) -> None:
+        self.keys = tuple(int(k) for k in keys)
+        self.points = np.asarray(points, dtype=float).reshape(-1, 2)
+        self.classes = np.asarray(classes, dtype=bool)
+        self.bound = float(bound)
+        self.min_alive = int(min_alive)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The log's record of it (``ground.records.PolicyRecord``)."""
+        return {"keys": list(self.keys), "points": self.points.tolist(),
+                "samples": int(self.classes.shape[1]), "bound": self.bound,
+                "min_alive": self.min_alive}
+
+    def protocol_policy(self, request_id_of: Callable[[int], str]) -> ProtocolPolicy:
+        """As a :class:`protocol.messages.PlanPolicy`, reading ``k``'s id
+        ``request_id_of(keys[k])``."""
+        packed = np.packbits(self.classes, axis=1, bitorder="little")
+        return ProtocolPolicy(ids=tuple(request_id_of(k) for k in self.keys),
+                              points=tuple(float(v) for v in self.points.ravel()),
+                              samples=int(self.classes.shape[1]),
+                              classes=base64.b64encode(packed.tobytes()).decode("ascii"),
+                              bound=float(self.bound), min_alive=int(self.min_alive))
+
+
+def policy_classes(model: Model, theta: np.ndarray, weights: np.ndarray, data: Data,
+                   tree_points: np.ndarray, candidates: np.ndarray, rng: np.random.Generator, *,
+                   samples: int, steps: int, max_points: int
+                   ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The hypotheses and candidate points of a plan's policy (:class:`Policy`), for a point
+    sensor with known levels (None otherwise: its reading is not a colour).
+
+    ``samples`` equally weighted hypotheses of the posterior given ``data``
+    (:func:`rejuvenate` of the weighted points ``theta``, ``weights``, ``steps`` Metropolis
+    steps), each predicting the colour at the tree's points ``tree_points`` (N, 2) and at the
+    ``candidates`` (m, 2) cm.  A candidate where every hypothesis predicts the same colour can
+    never split those that agree with later readings, so only the others are kept, at most
+    ``max_points`` of them (a uniform draw, in candidate order: spread over the whole band the
+    posterior leaves open, not its currently best points, which the walk soon reads or
+    exhausts).  Returns (points (C, 2) cm, classes (N + C, samples) bool, bound) or None."""
+    point = _known_levels(model)
+    if point is None:
+        return None
+    bound = 0.5 * (point.d_white + point.d_black)
+    th, _ = rejuvenate(model, theta, weights, data, [], rng, size=samples, steps=steps)
+    xy = np.concatenate([np.asarray(tree_points, dtype=float).reshape(-1, 2),
+                         np.asarray(candidates, dtype=float).reshape(-1, 2)])
+    white = np.asarray(model.predict(th, xy[:, 0], xy[:, 1], None)) >= bound  # (S, N + m)
+    n_tree = len(np.asarray(tree_points).reshape(-1, 2))
+    n1 = white[:, n_tree:].sum(axis=0)
+    open_ = np.flatnonzero((n1 > 0) & (n1 < samples))
+    if len(open_) > max_points:
+        open_ = np.sort(rng.choice(open_, size=max_points, replace=False))
+    cols = np.concatenate([np.arange(n_tree), n_tree + open_])
+    return xy[n_tree + open_], np.ascontiguousarray(white[:, cols].T), bound
 
 
 def _key(node: PlanNode) -> int:
