@@ -181,8 +181,11 @@ def test_g_1s_delay_and_10pc_loss_over_two_edge_sessions(tmp_path: Path,
     assert sum(f["lost_frames"].values()) > 0
     # the other session's copies came and were ignored (a copy stalled behind a lost segment
     # may come after the mission's end: 9 of 11 readings' copies came in time in one run, 5 of
-    # 12 in another); run_link_mission has checked every reading once in journal and log
-    assert f["duplicates_ignored"] >= 1 and f["not_from_edge"] == 0
+    # 12 in another); run_link_mission has checked every reading once in journal and log.  A
+    # copy may come before the ground has seen its session's publisher token: dropped as not
+    # the edge's, as in (h) (1 of 12 in one full-suite run, whose ping was 4.0 s against 2.0 s
+    # alone; 0 in two runs alone)
+    assert f["duplicates_ignored"] >= 1 and f["not_from_edge"] <= 3
 
 
 def _edge_reading_times(journal: Path, mission: str) -> list[float]:

@@ -267,20 +267,6 @@ def _outage_mission(seed: int, observers: list, *, tolerance: float = 0.7
     return m, policy_reads
 
 
-def test_through_cuts_the_edge_walks_the_policy_and_each_reading_is_told_once_where_chosen(
-        ) -> None:
-    m, policy_reads = _outage_mission(2, [])
-    r = m.result
-    assert r is not None and r.stop_reason == "converged"
-    assert len(policy_reads) >= 3
-    keys = [ms.extras["plan_node"] for ms in r.measurements]
-    assert len(keys) == len(set(keys))
-    assert set(policy_reads) <= set(keys)
-    # a policy reading is recorded at the point the rule chose (its requested point)
-    for ms in r.measurements:
-        assert (ms.requested_x, ms.requested_y) == (ms.x, ms.y)
-
-
 def test_a_policy_reading_the_walk_does_not_reach_is_refused() -> None:
     scene = Scene(parse_shape(SCENE))
     cfg = MissionConfig(tolerance_cm=0.7, n_live=120, seed=4, plan_depth=2, plan_policy=6)
@@ -295,8 +281,12 @@ def test_a_policy_reading_the_walk_does_not_reach_is_refused() -> None:
         m.tell_planned([(10**6, Measurement(value=0.0, x=1.0, y=1.0))])
 
 
-def test_the_log_of_a_mission_that_walked_policies_replays_to_the_same_mission(
+@pytest.mark.slow  # about 27 s: the full suite runs it
+def test_through_cuts_the_edge_walks_the_policy_each_reading_told_once_and_the_log_replays(
         tmp_path) -> None:
+    """Every plan walked to its end, policy included, before the ground hears of a reading:
+    the mission converges, each reading is told once, at the point the rule chose, and the
+    log replays to the same mission."""
     from ground.logs.missionlog import MissionLogWriter
     from ground.logs.reader import load_mission
     from ground.logs.replay import replay
@@ -304,7 +294,13 @@ def test_the_log_of_a_mission_that_walked_policies_replays_to_the_same_mission(
     log = tmp_path / "m.mcap"
     with MissionLogWriter(log, fsync=False) as w:
         m, policy_reads = _outage_mission(3, [w])
-    assert policy_reads
+    r = m.result
+    assert r is not None and r.stop_reason == "converged"
+    assert len(policy_reads) >= 3
+    keys = [ms.extras["plan_node"] for ms in r.measurements]
+    assert len(keys) == len(set(keys)) and set(policy_reads) <= set(keys)
+    for ms in r.measurements:  # a policy reading is recorded at the point the rule chose
+        assert (ms.requested_x, ms.requested_y) == (ms.x, ms.y)
     steps = load_mission(log).steps
     logged = [s["plan"]["policy"] for s in steps if s.get("plan")]
     assert logged and all(p["samples"] == PLAN_POLICY_SAMPLES and p["keys"] for p in logged)

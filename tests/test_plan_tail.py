@@ -170,18 +170,17 @@ def test_plan_tail_is_checked_and_written_only_when_set() -> None:
     assert "plan_tail" not in MissionConfig().to_dict()
 
 
-@pytest.mark.parametrize("below", [{"plan_tail": 6}, {"plan_policy": 8}],
-                         ids=["tail", "policy"])
-def test_an_in_process_edge_never_reads_a_tail_or_a_policy(below: dict) -> None:
+def test_an_in_process_edge_never_reads_a_tail_or_a_policy() -> None:
     """The in-process edge never waits for a plan, so tails and policies (the readings below
     a plan's tree) change no reading."""
     scene = Scene(parse_shape(SCENE))
     base = MissionConfig(tolerance_cm=0.7, n_live=120, seed=3, plan_depth=3)
     a = run_mission(base, SceneSource(scene, seed=3), edge_lag=1)
-    b = run_mission(dataclasses.replace(base, **below), SceneSource(scene, seed=3),
-                    edge_lag=1)
-    assert [(m.x, m.y, m.value) for m in a.measurements] == \
-        [(m.x, m.y, m.value) for m in b.measurements]
+    for below in ({"plan_tail": 6}, {"plan_policy": 8}):
+        b = run_mission(dataclasses.replace(base, **below), SceneSource(scene, seed=3),
+                        edge_lag=1)
+        assert [(m.x, m.y, m.value) for m in a.measurements] == \
+            [(m.x, m.y, m.value) for m in b.measurements], below
 
 
 def _cut_mission(seed: int, observers: list) -> tuple[Mission, list[int], set[int]]:
