@@ -178,8 +178,8 @@ readings and every parameter covered in 0.80 of the scenes, against 17.5 and 1.0
 PLAN_REFRESH_SIZE = 2000
 PLAN_REFRESH_STEPS = 5
 PLAN_TAIL = 8
-"""Readings of the tail below each plan leaf that deploy/README advises for a link with cuts
-(``--plan-tail``; the default is 0): a chain of points fixed in advance
+"""Readings of the tail below each plan leaf that deploy/README advised for a link with cuts
+before plan policies (``--plan-tail``; the default is 0): a chain of points fixed in advance
 (``ground.science.plan.tail_points``) that the edge reads instead of waiting when the next plan
 is late -- a cut of the link, a stalled stream."""
 PLAN_TAIL_NODES = 64
