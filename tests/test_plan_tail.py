@@ -170,6 +170,7 @@ def test_plan_tail_is_checked_and_written_only_when_set() -> None:
     assert "plan_tail" not in MissionConfig().to_dict()
 
 
+@pytest.mark.slow  # about 8 s (three missions): the full suite runs it
 def test_an_in_process_edge_never_reads_a_tail_or_a_policy() -> None:
     """The in-process edge never waits for a plan, so tails and policies (the readings below
     a plan's tree) change no reading."""
@@ -253,6 +254,7 @@ def test_the_log_of_a_mission_whose_settings_changed_replays_to_the_same_mission
     assert not report.result_divergences
 
 
+@pytest.mark.slow  # about 11 s (a self-calibrating mission): the full suite runs it
 def test_a_self_calibrating_mission_s_tails_read_the_field_never_a_patch() -> None:
     """Under ``--calibrate`` the step's candidates include the calibration patches; a tail's
     points are field points (a patch's reading is not one)."""
