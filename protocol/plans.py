@@ -145,12 +145,12 @@ def expand(plan: Plan | Sequence[PlanNode], readings: Mapping[str, float],
         policy = plan.policy[0] if plan.policy else None
     else:
         nodes = tuple(plan)
-    if policy is None or not nodes or next_node(nodes, readings) is not None:
+    path = walk(nodes, readings) if policy is not None else []
+    if not path or nodes[path[-1]].request_id not in readings:  # (next_node's test)
         return tuple(nodes)
     columns = _columns(policy, len(nodes))
     mask = (1 << policy.samples) - 1
     alive = mask
-    path = walk(nodes, readings)
     for i in path:
         alive = _agree(alive, columns[i], readings[nodes[i].request_id], policy, mask)
     used = set(path)

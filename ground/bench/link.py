@@ -481,16 +481,12 @@ def run(config: LinkBenchConfig) -> int:
         print(f"ii bench link: --edge-sessions: must be within [1, {MAX_SESSIONS}], got "
               f"{config.edge_sessions!r}", file=sys.stderr)
         return 2
-    if isinstance(config.plan_tail, bool) or not isinstance(config.plan_tail, int) \
-            or not 0 <= config.plan_tail <= PLAN_MAX_TAIL:
-        print(f"ii bench link: --plan-tail: must be within [0, {PLAN_MAX_TAIL}] readings, got "
-              f"{config.plan_tail!r}", file=sys.stderr)
-        return 2
-    if isinstance(config.plan_policy, bool) or not isinstance(config.plan_policy, int) \
-            or not 0 <= config.plan_policy <= PLAN_MAX_POLICY:
-        print(f"ii bench link: --plan-policy: must be within [0, {PLAN_MAX_POLICY}] readings, "
-              f"got {config.plan_policy!r}", file=sys.stderr)
-        return 2
+    for option, value, most in (("--plan-tail", config.plan_tail, PLAN_MAX_TAIL),
+                                ("--plan-policy", config.plan_policy, PLAN_MAX_POLICY)):
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= most:
+            print(f"ii bench link: {option}: must be within [0, {most}] readings, got "
+                  f"{value!r}", file=sys.stderr)
+            return 2
     if config.plan_policy and config.plan_tail:
         print("ii bench link: --plan-policy and --plan-tail both read below a plan's tree; give "
               "one of them", file=sys.stderr)

@@ -67,7 +67,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -742,16 +741,14 @@ class Mission:
                                f"{self._result.stop_reason}); no reading is wanted")
         version = self._plan_version if plan_version is None else int(plan_version)
         for key, meas in readings:
-            node = self._issued.get(key)
-            if node is None:
+            if key not in self._issued and key not in self._policy_walks:
                 raise RuntimeError(f"tell_planned: no plan issued a node {key!r}")
             if key in self._node_values:
                 raise RuntimeError(f"tell_planned: node {key} was already read")
-            if math.isnan(node.x):
-                node = self._policy_node(key, self._node_values)
-                if node is None:
-                    raise RuntimeError(f"tell_planned: the walk of policy reading {key}'s plan "
-                                       "does not reach it (a reading missing before it?)")
+            node = self._issued.get(key) or self._policy_node(key, self._node_values)
+            if node is None:
+                raise RuntimeError(f"tell_planned: the walk of policy reading {key}'s plan "
+                                   "does not reach it (a reading missing before it?)")
             if not isinstance(meas, Measurement):
                 meas = Measurement.from_any(meas)
             meas = dataclasses.replace(meas, requested_x=node.x, requested_y=node.y, extras={
@@ -800,14 +797,11 @@ class Mission:
             out.append(node)
         self._plan_version += 1
         pol = None
-        if policy is not None and self.config.plan_policy:
+        if policy is not None:  # its readings' points are where the edge's walk takes them
             points, classes, bound = policy
             keys = tuple(range(self._next_key, self._next_key + self.config.plan_policy))
             self._next_key += len(keys)
             pol = Policy(keys, points, classes, bound, PLAN_POLICY_MIN_ALIVE)
-            for k in keys:  # a policy reading's point is where the edge's walk took it
-                self._issued[k] = PlanNode(key=k, x=math.nan, y=math.nan, parent=-1, branch=0,
-                                           bounds=(bound,), depth=-1, reach=0.0, mean=(), sd=())
         self._plan = PlanTree(tuple(out), self._plan_version, self.n, self._depth, self._ahead,
                               pol)
         if pol is not None:
@@ -949,9 +943,8 @@ class Mission:
         values = dict(self._node_values)
         for meas in batch:
             key = int(meas.extras["plan_node"])
-            node = self._issued.get(key)
-            if node is not None and math.isnan(node.x) and key not in values:
-                node = self._policy_node(key, values)
+            node = self._issued.get(key) or (self._policy_node(key, values)
+                                             if key in self._policy_walks else None)
             req = (meas.requested_x, meas.requested_y)
             if node is None or key in values or (req[0] is not None and req != (node.x, node.y)):
                 break

@@ -902,13 +902,21 @@ class ZenohReadingSource:
         ground disagree about the rule; the walk then waits at that reading)."""
         exp = expand(nodes, values, policy)
         for node in exp[len(nodes):]:
-            got = self._plan_got.get(node.request_id)
-            if got is not None and not self._matches(got, node.x, node.y):
-                del self._plan_got[node.request_id]
+            if self._misplaced(node):
                 values.pop(node.request_id, None)
-                self._reject_data(got, "target differs from the plan policy's choice")
                 return expand(nodes, values, policy)
         return exp
+
+    def _misplaced(self, node: Any) -> bool:
+        """Called with the lock held: whether the reading held for policy node ``node`` (the
+        walk's choice there) was taken at another point; if so it is dropped, rejected and
+        logged."""
+        got = self._plan_got.get(node.request_id)
+        if got is None or self._matches(got, node.x, node.y):
+            return False
+        del self._plan_got[node.request_id]
+        self._reject_data(got, "target differs from the plan policy's choice")
+        return True
 
     def _send_plan(self, version: int, nodes: tuple[Any, ...], policy: PlanPolicy | None,
                    digest: str, *, new: bool) -> None:
@@ -942,11 +950,7 @@ class ZenohReadingSource:
                 nodes, policy = owner
                 node = next((n for n in expand(nodes, values, policy)[len(nodes):]
                              if n.request_id == rid), None)
-                if node is None:
-                    continue
-                if not self._matches(self._plan_got[rid], node.x, node.y):
-                    self._reject_data(self._plan_got.pop(rid),
-                                      "target differs from the plan policy's choice")
+                if node is None or self._misplaced(node):
                     continue
             out.append(rid)
             values[rid] = self._plan_got[rid].value

@@ -52,19 +52,19 @@ from scipy.special import ndtr
 from ground.science.inquiry import ScoringSet, posterior_stats, predicted_information, stop_rule
 from ground.science.models import Data, Model
 from ground.science.sensor import Levels
-from protocol.messages import VALUE_RANGE
 from protocol.messages import PlanNode as ProtocolNode
 from protocol.messages import PlanPolicy as ProtocolPolicy
-from protocol.plans import next_node
+from protocol.plans import CHAIN_BOUNDS, CHAIN_BRANCH, next_node
 
 PRUNE_WEIGHT = 1e-9
 """Reweighted samples below this fraction of the total are dropped before a child is chosen
 (their influence on any expectation is below that fraction)."""
-TAIL_BOUNDS: tuple[float, ...] = (VALUE_RANGE[0],)
+TAIL_BOUNDS: tuple[float, ...] = CHAIN_BOUNDS
 """The bounds of a node whose reading, whatever it is, leads to the same child (every reading
 is at least ``VALUE_RANGE[0]``: class 1, :data:`TAIL_BRANCH`): a leaf of the tree with a tail
-below it, and each node of the tail."""
-TAIL_BRANCH = 1
+below it, and each node of the tail (the protocol's :data:`protocol.plans.CHAIN_BOUNDS`, which
+the edge's policy readings have too)."""
+TAIL_BRANCH = CHAIN_BRANCH
 """The class every reading of a :data:`TAIL_BOUNDS` node falls in: its child's ``branch``."""
 
 
@@ -204,7 +204,7 @@ class Policy:
     Logged by :meth:`to_dict` without its classes (``ii replay`` draws them again).
     """
 
-    __slots__ = ("bound", "classes", "keys", "min_alive", "points")
+    __slots__ = ("_packed", "bound", "classes", "keys", "min_alive", "points")
 
     def __init__(self, keys: Sequence[int], points: np.ndarray, classes: np.ndarray,
                  bound: float, min_alive: int) -> None:
@@ -213,6 +213,7 @@ class Policy:
         self.classes = np.asarray(classes, dtype=bool)
         self.bound = float(bound)
         self.min_alive = int(min_alive)
+        self._packed: str | None = None  # the classes as PlanPolicy.classes, made once
 
     def to_dict(self) -> dict[str, Any]:
         """The log's record of it (``ground.records.PolicyRecord``)."""
@@ -223,11 +224,12 @@ class Policy:
     def protocol_policy(self, request_id_of: Callable[[int], str]) -> ProtocolPolicy:
         """As a :class:`protocol.messages.PlanPolicy`, reading ``k``'s id
         ``request_id_of(keys[k])``."""
-        packed = np.packbits(self.classes, axis=1, bitorder="little")
+        if self._packed is None:  # the mission's walk and the runtime's message share it
+            packed = np.packbits(self.classes, axis=1, bitorder="little")
+            self._packed = base64.b64encode(packed.tobytes()).decode("ascii")
         return ProtocolPolicy(ids=tuple(request_id_of(k) for k in self.keys),
                               points=tuple(float(v) for v in self.points.ravel()),
-                              samples=int(self.classes.shape[1]),
-                              classes=base64.b64encode(packed.tobytes()).decode("ascii"),
+                              samples=int(self.classes.shape[1]), classes=self._packed,
                               bound=float(self.bound), min_alive=int(self.min_alive))
 
 
