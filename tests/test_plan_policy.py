@@ -27,7 +27,14 @@ from edge.sim_driver import SimDriver
 from ground.mission.config import MissionConfig
 from ground.mission.loop import Mission
 from ground.mission.sources import Measurement, SceneSource
-from ground.records import PLAN_MAX_POLICY, PLAN_POLICY_POINTS, PLAN_POLICY_SAMPLES
+from ground.records import (
+    PLAN_KEEP,
+    PLAN_MAX_POLICY,
+    PLAN_POLICY,
+    PLAN_POLICY_POINTS,
+    PLAN_POLICY_SAMPLES,
+)
+from ground.science.inquiry import predicted_information
 from ground.science.sensor import Inferred, SensorModel
 from protocol.errors import FieldError, OversizeError, ProtocolError
 from protocol.messages import (
@@ -279,6 +286,59 @@ def test_a_policy_reading_the_walk_does_not_reach_is_refused() -> None:
         m.tell_planned([(second, src.measure(5.0, 5.0))])
     with pytest.raises(RuntimeError, match="no plan issued"):
         m.tell_planned([(10**6, Measurement(value=0.0, x=1.0, y=1.0))])
+
+
+def _walk(m: Mission, src: SceneSource, limit: int) -> list[tuple[int, Measurement]]:
+    """Up to ``limit`` readings of the current plan's walk, tree and policy, as the edge takes
+    them (the protocol's rule), none told."""
+    tree = m.plan()
+    assert tree is not None
+    plan = Plan(mission="m", request_id=f"m.plan{tree.version}", version=tree.version,
+                nodes=tree.protocol_nodes(str), policy=tree.protocol_policy(str))
+    values = {str(k): v for k, v in m._node_values.items()}
+    batch: list[tuple[int, Measurement]] = []
+    while len(batch) < limit and (i := next_node(exp := expand(plan, values), values)) is not None:
+        meas = src.measure(exp[i].x, exp[i].y)
+        values[exp[i].request_id] = meas.value
+        batch.append((int(exp[i].request_id), meas))
+    return batch
+
+
+def test_after_a_catch_up_the_plan_sent_keeps_no_spent_node_of_a_plan_never_sent() -> None:
+    """A cut's readings told one step at a time, as the remote ground does, its steps' plans
+    withheld (no policy, not sent): the plan it then sends starts where the full posterior
+    values a reading, even with the edge 3 ahead.  Before the fix it started at a withheld
+    plan's node the edge never got, worth 0.33 of the step's best candidate's expected
+    information by then in this mission, and the edge read it."""
+    cfg = MissionConfig(seed=1, tolerance_cm=0.25, n_live=400, plan_depth=4,
+                        plan_past_stop=True, plan_policy=PLAN_POLICY)
+    src = SceneSource(Scene(parse_shape(SCENE)), seed=1)
+    m = Mission(cfg)
+    m.set_edge_ahead(3)
+    while m.n < 8:
+        m.tell_planned(_walk(m, src, 1))
+    batch = _walk(m, src, 8)  # the edge reads on through the cut, policy included
+    assert len(batch) == 8
+    withheld = []
+    for k, item in enumerate(batch):
+        if k:
+            m.set_plan_policy(False)
+            tree = m.plan()
+            assert tree is not None and tree.policy is None and not tree.sent
+            withheld.append(tree)
+        m.tell_planned([item])
+    m.set_plan_policy(True)
+    after = m.plan()
+    assert after is not None and after.sent and after.policy is not None
+    step = m.step
+    assert step is not None
+    best = float(np.max(step.information))
+    post = m.posterior()
+    root = after.nodes[0]
+    info = predicted_information(m._model, post.theta, post.weights, np.array([root.x]),
+                                 np.array([root.y]))[1][0]
+    assert info >= PLAN_KEEP * best, (info / best, root.key in {
+        nd.key for t in withheld for nd in t.nodes})
 
 
 @pytest.mark.slow  # about 27 s: the full suite runs it

@@ -691,7 +691,9 @@ class Mission:
     def set_plan_policy(self, on: bool) -> None:
         """Whether the next steps' plans carry a policy (with ``config.plan_policy``; on by
         default).  The remote ground turns it off for the steps of a catch-up, whose plans it
-        does not send (``ii replay`` does as the log says)."""
+        does not send (``ii replay`` does as the log says): with a policy configured, such a
+        plan is not ``sent``, and a later plan keeps none of its nodes that the full posterior
+        no longer values, however far ahead the edge walks (:meth:`set_edge_ahead`)."""
         self._policy_on = bool(on)
 
     def plan(self) -> PlanTree | None:
@@ -803,7 +805,7 @@ class Mission:
             self._next_key += len(keys)
             pol = Policy(keys, points, classes, bound, PLAN_POLICY_MIN_ALIVE)
         self._plan = PlanTree(tuple(out), self._plan_version, self.n, self._depth, self._ahead,
-                              pol)
+                              pol, sent=self._policy_on or not self.config.plan_policy)
         if pol is not None:
             walk_nodes = self._plan.protocol_nodes(str)
             walk_policy = self._plan.protocol_policy(str)[0]
@@ -843,11 +845,12 @@ class Mission:
                                            np.array([node.x]), np.array([node.y]), kf)[1][0])
         sub = tree.subtree(nxt)
         if not info >= PLAN_KEEP * choice.max_information:
-            if self._ahead < 1:
+            if self._ahead < 1 or not tree.sent:
                 return fresh
             # the edge walks ahead: it may have read this node and the next ones already, so
             # the top ``_ahead`` levels stay (their readings are taken or being taken) and the
-            # nodes below them are chosen again from the full posterior
+            # nodes below them are chosen again from the full posterior (not those of a plan
+            # the edge never got: kept, they would be read for nothing after a catch-up)
             top = node.depth + self._ahead
             sub = [i for i in sub if tree.nodes[i].depth < top]
         # a tail is chosen anew with every plan: the kept nodes end above it (a kept node

@@ -120,7 +120,10 @@ class PlanTree:
     root's posterior was conditioned on; ``plan_depth`` and ``edge_ahead``: the mission's
     settings it was grown with (:meth:`ground.mission.loop.Mission.set_plan_depth`,
     :meth:`~ground.mission.loop.Mission.set_edge_ahead`: ``ii replay`` grows it again so);
-    ``policy``: the :class:`Policy` the edge walks below the tree (None: it waits there)."""
+    ``policy``: the :class:`Policy` the edge walks below the tree (None: it waits there);
+    ``sent``: whether the edge gets it (False for the steps of a remote catch-up with a policy
+    configured, :meth:`~ground.mission.loop.Mission.set_plan_policy`: no node of it is read
+    before a later plan keeps it)."""
 
     nodes: tuple[PlanNode, ...]
     version: int
@@ -128,6 +131,7 @@ class PlanTree:
     plan_depth: int = 1
     edge_ahead: int = 0
     policy: Policy | None = None
+    sent: bool = True
 
     @property
     def depth(self) -> int:
