@@ -240,6 +240,24 @@ def test_plan_policy_is_checked_and_written_only_when_set() -> None:
     assert "plan_policy" not in MissionConfig().to_dict()
 
 
+def _walk(m: Mission, src: SceneSource, limit: int | None = None
+          ) -> list[tuple[int, Measurement]]:
+    """The readings of the current plan's walk, tree and policy, as the edge takes them (the
+    protocol's rule), up to ``limit`` of them (None: to its end), none told."""
+    tree = m.plan()
+    assert tree is not None
+    plan = Plan(mission="m", request_id=f"m.plan{tree.version}", version=tree.version,
+                nodes=tree.protocol_nodes(str), policy=tree.protocol_policy(str))
+    values = {str(k): v for k, v in m._node_values.items()}
+    batch: list[tuple[int, Measurement]] = []
+    while ((limit is None or len(batch) < limit)
+           and (i := next_node(exp := expand(plan, values), values)) is not None):
+        meas = src.measure(exp[i].x, exp[i].y)
+        values[exp[i].request_id] = meas.value
+        batch.append((int(exp[i].request_id), meas))
+    return batch
+
+
 def _outage_mission(seed: int, observers: list, *, tolerance: float = 0.7
                     ) -> tuple[Mission, list[int]]:
     """A mission whose edge walks every plan to its end, tree and policy, before the ground
@@ -252,8 +270,6 @@ def _outage_mission(seed: int, observers: list, *, tolerance: float = 0.7
     policy_reads: list[int] = []
     while (tree := m.plan()) is not None:
         assert tree.policy is not None
-        plan = Plan(mission="m", request_id=f"m.plan{tree.version}", version=tree.version,
-                    nodes=tree.protocol_nodes(str), policy=tree.protocol_policy(str))
         # the policy's columns: the tree's nodes, then field candidates only
         assert tree.policy.classes.shape == (len(tree.nodes) + len(tree.policy.points),
                                              PLAN_POLICY_SAMPLES)
@@ -261,14 +277,8 @@ def _outage_mission(seed: int, observers: list, *, tolerance: float = 0.7
                                               tree.policy.points[:, 1]))
         n1 = tree.policy.classes[len(tree.nodes):].sum(axis=1)
         assert np.all((n1 > 0) & (n1 < PLAN_POLICY_SAMPLES))  # each splits the hypotheses
-        values = {str(k): v for k, v in m._node_values.items()}
-        batch = []
-        while (i := next_node(exp := expand(plan, values), values)) is not None:
-            meas = src.measure(exp[i].x, exp[i].y)
-            values[exp[i].request_id] = meas.value
-            batch.append((int(exp[i].request_id), meas))
-            if i >= len(plan.nodes):
-                policy_reads.append(int(exp[i].request_id))
+        batch = _walk(m, src)
+        policy_reads += [k for k, _ in batch if k in tree.policy.keys]
         m.set_edge_ahead(len(batch))
         m.tell_planned(batch)
     return m, policy_reads
@@ -286,22 +296,6 @@ def test_a_policy_reading_the_walk_does_not_reach_is_refused() -> None:
         m.tell_planned([(second, src.measure(5.0, 5.0))])
     with pytest.raises(RuntimeError, match="no plan issued"):
         m.tell_planned([(10**6, Measurement(value=0.0, x=1.0, y=1.0))])
-
-
-def _walk(m: Mission, src: SceneSource, limit: int) -> list[tuple[int, Measurement]]:
-    """Up to ``limit`` readings of the current plan's walk, tree and policy, as the edge takes
-    them (the protocol's rule), none told."""
-    tree = m.plan()
-    assert tree is not None
-    plan = Plan(mission="m", request_id=f"m.plan{tree.version}", version=tree.version,
-                nodes=tree.protocol_nodes(str), policy=tree.protocol_policy(str))
-    values = {str(k): v for k, v in m._node_values.items()}
-    batch: list[tuple[int, Measurement]] = []
-    while len(batch) < limit and (i := next_node(exp := expand(plan, values), values)) is not None:
-        meas = src.measure(exp[i].x, exp[i].y)
-        values[exp[i].request_id] = meas.value
-        batch.append((int(exp[i].request_id), meas))
-    return batch
 
 
 def test_after_a_catch_up_the_plan_sent_keeps_no_spent_node_of_a_plan_never_sent() -> None:
